@@ -1,0 +1,253 @@
+"""Scene folders and views.
+
+A scene folder is ``images/`` plus, optionally, a COLMAP model of known cameras in ``sparse/0`` or
+``sparse/`` (binary or text, any COLMAP camera model), read with pycolmap.
+
+Conventions used throughout murre
+---------------------------------
+* Poses are ``cam_from_world`` (world-to-camera) 3x4 matrices, OpenCV axes (x right, y down, z forward).
+* Pixel coordinates follow COLMAP: the *corner* of the top-left pixel is (0, 0), so the centre of pixel
+  (col i, row j) is (i + 0.5, j + 0.5).  Most source formats (OpenCV, Open3D, IDR/MonoSDF, 7-Scenes,
+  Middlebury) put pixel centres at integers; importers convert with :func:`opencv_to_colmap_K`.
+  With this convention a continuous coordinate scales exactly with an image resize: ``u' = u * W'/W``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
+
+
+class SceneError(ValueError):
+    """Bad scene input; the message is one line naming the file and the problem."""
+
+
+def opencv_to_colmap_K(K: np.ndarray) -> np.ndarray:
+    """Shift a K whose pixel centres are at integers to COLMAP's half-pixel convention."""
+    K = np.array(K, dtype=np.float64, copy=True)
+    K[0, 2] += 0.5
+    K[1, 2] += 0.5
+    return K
+
+
+def colmap_to_opencv_K(K: np.ndarray) -> np.ndarray:
+    K = np.array(K, dtype=np.float64, copy=True)
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    return K
+
+
+def to_3x4(T: np.ndarray) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape == (4, 4):
+        return T[:3, :4].copy()
+    if T.shape == (3, 4):
+        return T.copy()
+    raise ValueError(f"expected a 3x4 or 4x4 pose, got shape {T.shape}")
+
+
+def invert_pose(T: np.ndarray) -> np.ndarray:
+    """Invert a rigid 3x4/4x4 transform; returns 3x4."""
+    T = to_3x4(T)
+    R, t = T[:, :3], T[:, 3]
+    return np.concatenate([R.T, (-R.T @ t)[:, None]], axis=1)
+
+
+@dataclass
+class KnownView:
+    """One image with a known camera, as importers and the synthetic generator produce them.
+
+    ``K`` is in COLMAP's pixel convention (see module docstring).  ``camera_model``/``camera_params``
+    default to PINHOLE from K; pass them for distorted models (params in COLMAP order).
+    """
+
+    name: str
+    width: int
+    height: int
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    camera_model: str = "PINHOLE"
+    camera_params: np.ndarray | None = None
+
+    def params(self) -> np.ndarray:
+        if self.camera_params is not None:
+            return np.asarray(self.camera_params, dtype=np.float64)
+        K = np.asarray(self.K, dtype=np.float64)
+        if self.camera_model == "PINHOLE":
+            return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+        if self.camera_model == "SIMPLE_PINHOLE":
+            return np.array([K[0, 0], K[0, 2], K[1, 2]])
+        raise ValueError(f"camera_params required for camera model {self.camera_model}")
+
+
+def reconstruction_from_views(views: Sequence[KnownView]):
+    """Build a pycolmap Reconstruction (rigs/frames with poses, no points) from known views.
+
+    Views with identical model, size and parameters share one camera; nothing assumes one camera.
+    """
+    import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    cam_ids: dict[tuple, int] = {}
+    for image_id, v in enumerate(views, start=1):
+        params = v.params()
+        key = (v.camera_model, int(v.width), int(v.height), tuple(np.round(params, 9)))
+        if key not in cam_ids:
+            cid = len(cam_ids) + 1
+            cam = pycolmap.Camera(model=v.camera_model, width=int(v.width), height=int(v.height),
+                                  params=params.tolist(), camera_id=cid)
+            rec.add_camera_with_trivial_rig(cam)
+            cam_ids[key] = cid
+        T = to_3x4(v.cam_from_world)
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(T[:, :3]), T[:, 3].copy())
+        img = pycolmap.Image(name=v.name, camera_id=cam_ids[key], image_id=image_id)
+        rec.add_image_with_trivial_frame(img, pose)
+    return rec
+
+
+def write_model(rec, model_dir: Path | str, text: bool = False) -> Path:
+    """Write a reconstruction atomically (to a temporary sibling, then rename)."""
+    import shutil
+    import tempfile
+
+    model_dir = Path(model_dir)
+    model_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{model_dir.name}.", dir=model_dir.parent))
+    try:
+        (rec.write_text if text else rec.write_binary)(str(tmp))
+        if model_dir.exists():
+            shutil.rmtree(model_dir)
+        tmp.rename(model_dir)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return model_dir
+
+
+def write_known_model(scene_dir: Path | str, views: Sequence[KnownView], text: bool = False) -> Path:
+    """Write ``views`` as the scene's known-camera model at ``scene_dir/sparse/0``."""
+    return write_model(reconstruction_from_views(views), Path(scene_dir) / "sparse" / "0", text=text)
+
+
+def _is_model_dir(p: Path) -> bool:
+    return any((p / f"cameras.{ext}").is_file() for ext in ("bin", "txt"))
+
+
+def find_model_dir(scene_dir: Path | str) -> Path | None:
+    """``sparse/0`` if it holds a model, else ``sparse/``, else None."""
+    scene_dir = Path(scene_dir)
+    for cand in (scene_dir / "sparse" / "0", scene_dir / "sparse"):
+        if cand.is_dir() and _is_model_dir(cand):
+            return cand
+    return None
+
+
+def read_model(model_dir: Path | str):
+    import pycolmap
+
+    model_dir = Path(model_dir)
+    if not _is_model_dir(model_dir):
+        raise SceneError(f"{model_dir}: no COLMAP model (cameras.bin or cameras.txt) found")
+    try:
+        return pycolmap.Reconstruction(str(model_dir))
+    except Exception as e:  # pycolmap raises generic errors on corrupt files
+        raise SceneError(f"{model_dir}: cannot read COLMAP model ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+
+
+def list_images(image_dir: Path | str) -> list[str]:
+    """Relative image names (posix, sorted) under ``image_dir``, recursively."""
+    image_dir = Path(image_dir)
+    if not image_dir.is_dir():
+        raise SceneError(f"{image_dir}: image folder does not exist")
+    names = sorted(
+        p.relative_to(image_dir).as_posix()
+        for p in image_dir.rglob("*")
+        if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".")
+    )
+    return names
+
+
+@dataclass
+class View:
+    """A posed pinhole view of a reconstruction (what the later stages consume)."""
+
+    name: str
+    image_id: int
+    camera_id: int
+    width: int
+    height: int
+    K: np.ndarray  # 3x3, COLMAP pixel convention
+    cam_from_world: np.ndarray  # 3x4
+    camera_model: str = "PINHOLE"
+
+    @property
+    def center(self) -> np.ndarray:
+        return invert_pose(self.cam_from_world)[:, 3]
+
+
+def views_from_reconstruction(rec) -> list[View]:
+    """Registered images of a reconstruction as :class:`View` s, sorted by name."""
+    out = []
+    for image_id, img in rec.images.items():
+        if not img.has_pose:
+            continue
+        cam = rec.cameras[img.camera_id]
+        out.append(View(
+            name=img.name, image_id=int(image_id), camera_id=int(img.camera_id),
+            width=int(cam.width), height=int(cam.height), K=np.asarray(cam.calibration_matrix()),
+            cam_from_world=np.asarray(img.cam_from_world().matrix()), camera_model=cam.model.name,
+        ))
+    return sorted(out, key=lambda v: v.name)
+
+
+@dataclass
+class Scene:
+    root: Path
+    image_names: list[str]
+    known_model_dir: Path | None = None
+    work_dir: Path = field(default=None)  # type: ignore[assignment]
+
+    @property
+    def image_dir(self) -> Path:
+        return self.root / "images"
+
+    @property
+    def has_known_poses(self) -> bool:
+        return self.known_model_dir is not None
+
+    def known_reconstruction(self):
+        return read_model(self.known_model_dir) if self.known_model_dir else None
+
+
+def load_scene(scene_dir: Path | str, work_dir: Path | str | None = None) -> Scene:
+    """Open a scene folder. ``work_dir`` defaults to ``scene_dir/murre``."""
+    root = Path(scene_dir)
+    if not root.is_dir():
+        raise SceneError(f"{root}: scene folder does not exist")
+    names = list_images(root / "images")
+    if not names:
+        raise SceneError(f"{root / 'images'}: no images found (extensions: {', '.join(IMAGE_EXTENSIONS)})")
+    model_dir = find_model_dir(root)
+    return Scene(root=root, image_names=names, known_model_dir=model_dir,
+                 work_dir=Path(work_dir) if work_dir is not None else root / "murre")
+
+
+def project_points(K: np.ndarray, cam_from_world: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole projection of world points (N,3): returns (uv (N,2), z (N,))."""
+    T = to_3x4(cam_from_world)
+    Xc = np.asarray(X, dtype=np.float64) @ T[:, :3].T + T[:, 3]
+    z = Xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (Xc[:, :2] / z[:, None]) * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+    if K[0, 1] != 0:
+        uv[:, 0] += K[0, 1] * Xc[:, 1] / z
+    return uv, z
+
+
+def iter_chunks(seq: Sequence, n: int) -> Iterable[Sequence]:
+    for i in range(0, len(seq), n):
+        yield seq[i:i + n]

@@ -1,0 +1,361 @@
+"""The SfM stage of a scene: features -> matching -> triangulation or mapping -> undistortion -> sparse depth.
+
+Everything lives in ``WORK/sfm`` (``WORK`` defaults to ``SCENE/murre``):
+
+``database.db``          COLMAP database (features, matches, two-view geometries)
+``reconstruction/``      the triangulated (known poses) or mapped (largest) model, original camera models
+``undistorted/``         pinhole images + model, only when a camera has distortion
+``model/``               the final pinhole model every later stage reads
+``state.json``           per-stage fingerprints: a stage whose inputs and options are unchanged is reused
+``summary.json``         registered/total images, points, mean track length, mean reprojection error, timings
+
+and the per-view sparse points in ``WORK/sparse/<name>.npz`` (see :mod:`murre.sparse`).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from murre.scene import Scene, SceneError, load_scene, read_model, write_model
+from murre.sfm.features import CAMERA_MODES, extract_features, seed_database_from_model
+from murre.sfm.matching import MATCHERS, match_features, resolve_matcher
+from murre.sfm.reconstruction import MAPPERS, map_unknown, triangulate_known
+
+PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
+STAGES = ("features", "matching", "reconstruction", "undistortion", "sparse")
+
+
+class SfmError(SceneError):
+    """SfM failed on this scene (one-line message)."""
+
+
+@dataclass
+class SfmOptions:
+    matcher: str = "auto"  # auto | exhaustive | sequential | spatial
+    mapper: str = "incremental"  # incremental | global (unknown poses only)
+    camera_model: str = "SIMPLE_RADIAL"  # for images without known cameras
+    camera_mode: str = "auto"  # auto | single | per_folder | per_image
+    max_num_features: int = 8192
+    max_image_size: int = 3200
+    sequential_overlap: int = 10
+    use_known_poses: bool = True  # triangulate from sparse/ when the scene has it
+    undistort: bool = True
+    seed: int = 0
+    num_threads: int = -1
+
+    def validate(self) -> None:
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"sfm.matcher must be one of {MATCHERS}, got {self.matcher!r}")
+        if self.mapper not in MAPPERS:
+            raise ValueError(f"sfm.mapper must be one of {MAPPERS}, got {self.mapper!r}")
+        if self.camera_mode not in CAMERA_MODES:
+            raise ValueError(f"sfm.camera_mode must be one of {CAMERA_MODES}, got {self.camera_mode!r}")
+
+
+@dataclass
+class SfmResult:
+    work_dir: Path
+    model_dir: Path  # final pinhole model
+    image_dir: Path  # the images matching that model (undistorted when needed)
+    summary: dict = field(default_factory=dict)
+    _rec: object = None
+
+    @property
+    def reconstruction(self):
+        if self._rec is None:
+            self._rec = read_model(self.model_dir)
+        return self._rec
+
+
+def _atomic_write_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".json", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        json.dump(obj, f, indent=2, sort_keys=True)
+    os.replace(tmp, path)
+
+
+def _hash(obj) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def check_images(image_dir: Path, names: list[str]) -> dict[str, tuple[int, int]]:
+    """Decode every image once; returns name -> (width, height). Raises SceneError naming a bad file."""
+    import cv2
+
+    sizes = {}
+    for n in names:
+        p = image_dir / n
+        if p.stat().st_size == 0:
+            raise SceneError(f"{p}: image file is empty (0 bytes)")
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+        if img is None or img.size == 0:
+            raise SceneError(f"{p}: cannot decode image (corrupt or unsupported format)")
+        sizes[n] = (int(img.shape[1]), int(img.shape[0]))
+    return sizes
+
+
+def _known_model_fingerprint(rec) -> dict:
+    cams = {int(k): [c.model.name, c.width, c.height, list(np.round(c.params, 8))] for k, c in rec.cameras.items()}
+    poses = {im.name: np.round(im.cam_from_world().matrix(), 9).tolist() for im in rec.images.values()}
+    return {"cameras": cams, "poses": _hash(poses)}
+
+
+def _reconstruction_summary(rec, total_images: int) -> dict:
+    return {
+        "registered_images": int(rec.num_reg_images()),
+        "total_images": int(total_images),
+        "points": int(rec.num_points3D()),
+        "observations": int(rec.compute_num_observations()),
+        "mean_track_length": float(rec.compute_mean_track_length()),
+        "mean_observations_per_image": float(rec.compute_mean_observations_per_reg_image()),
+        "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
+        "cameras": int(rec.num_cameras()),
+    }
+
+
+def format_summary(summary: dict) -> str:
+    r = summary["reconstruction"]
+    lines = [
+        f"SfM ({summary['mode']}): {r['registered_images']}/{r['total_images']} images registered, "
+        f"{r['points']} points, mean track length {r['mean_track_length']:.2f}, "
+        f"mean reprojection error {r['mean_reprojection_error']:.3f} px, "
+        f"{r['mean_observations_per_image']:.0f} observations per image",
+        "  time per stage: " + ", ".join(
+            f"{k} {v['seconds']:.1f}s{' (cached)' if v.get('cached') else ''}" for k, v in summary["stages"].items()),
+    ]
+    if summary.get("undistorted"):
+        lines.append("  cameras with distortion were undistorted to pinhole images")
+    return "\n".join(lines)
+
+
+def run_sfm(
+    scene: Scene | Path | str,
+    options: SfmOptions | None = None,
+    work_dir: Path | str | None = None,
+    force: bool = False,
+    log: Callable[[str], None] = print,
+) -> SfmResult:
+    """Run (or reuse) the SfM stage of a scene and write the per-view sparse points."""
+    from murre.sparse import all_view_points, save_view_points, sparse_path
+
+    options = options or SfmOptions()
+    options.validate()
+    if not isinstance(scene, Scene):
+        scene = load_scene(scene, work_dir)
+    elif work_dir is not None:
+        scene.work_dir = Path(work_dir)
+    work = Path(scene.work_dir)
+    sfm = work / "sfm"
+    sfm.mkdir(parents=True, exist_ok=True)
+    image_dir = scene.image_dir
+    names = scene.image_names
+
+    known = scene.known_reconstruction() if (options.use_known_poses and scene.has_known_poses) else None
+    if known is not None:
+        model_names = {im.name for im in known.images.values()}
+        missing = sorted(model_names - set(names))
+        if missing:
+            raise SceneError(f"{scene.known_model_dir}: image {missing[0]!r} of the model is not in {image_dir}")
+        extra = sorted(set(names) - model_names)
+        if extra:
+            log(f"warning: {len(extra)} image(s) not in the known model are ignored (e.g. {extra[0]!r})")
+        names = sorted(model_names)
+    if len(names) < 2:
+        raise SfmError(f"{image_dir}: SfM needs at least 2 images, found {len(names)}")
+    sizes = check_images(image_dir, names)
+    if known is not None:
+        for im in known.images.values():
+            cam = known.cameras[im.camera_id]
+            if sizes[im.name] != (cam.width, cam.height):
+                raise SceneError(f"{image_dir / im.name}: image is {sizes[im.name][0]}x{sizes[im.name][1]} but its "
+                                 f"known camera is {cam.width}x{cam.height}")
+
+    state_path = sfm / "state.json"
+    state = {} if force or not state_path.exists() else json.loads(state_path.read_text())
+    stages_state = state.get("stages", {})
+    timings: dict[str, dict] = {}
+    fp: dict[str, str] = {}
+    o = asdict(options)
+    fp["features"] = _hash({"names": names, "sizes": sizes, "mtimes": [os.stat(image_dir / n).st_mtime_ns for n in names],
+                            "known": _known_model_fingerprint(known) if known is not None else None,
+                            "opts": {k: o[k] for k in ("camera_model", "camera_mode", "max_num_features", "max_image_size")}})
+    matcher = resolve_matcher(options.matcher, len(names))
+    fp["matching"] = _hash([fp["features"], matcher, options.sequential_overlap])
+    fp["reconstruction"] = _hash([fp["matching"], options.mapper if known is None else "triangulate", options.seed])
+    fp["undistortion"] = _hash([fp["reconstruction"], options.undistort])
+    fp["sparse"] = _hash([fp["undistortion"], 1])
+
+    invalid = False
+
+    def fresh(stage: str, *outputs: Path) -> bool:
+        nonlocal invalid
+        ok = (not invalid and stages_state.get(stage, {}).get("fingerprint") == fp[stage]
+              and all(p.exists() for p in outputs))
+        if not ok:
+            invalid = True
+        return ok
+
+    def done(stage: str, seconds: float) -> None:
+        stages_state[stage] = {"fingerprint": fp[stage], "seconds": seconds}
+        _atomic_write_json(state_path, {"stages": stages_state})
+        timings[stage] = {"seconds": seconds}
+
+    def reuse(stage: str) -> None:
+        timings[stage] = {"seconds": stages_state[stage]["seconds"], "cached": True}
+
+    db = sfm / "database.db"
+    # 1. features
+    if fresh("features", db):
+        reuse("features")
+    else:
+        t0 = time.perf_counter()
+        log(f"[sfm] extracting SIFT features from {len(names)} images")
+        for p in (db, Path(str(db) + "-wal"), Path(str(db) + "-shm")):
+            if p.exists():
+                p.unlink()
+        if known is not None:
+            seed_database_from_model(db, known)
+        extract_features(db, image_dir, names, camera_model=options.camera_model, camera_mode=options.camera_mode,
+                         max_num_features=options.max_num_features, max_image_size=options.max_image_size,
+                         num_threads=options.num_threads)
+        _check_database(db, names, image_dir)
+        done("features", time.perf_counter() - t0)
+
+    # 2. matching
+    if fresh("matching", db):
+        reuse("matching")
+    else:
+        t0 = time.perf_counter()
+        log(f"[sfm] matching features ({matcher})")
+        _clear_matches(db)
+        match_features(db, matcher, num_threads=options.num_threads, sequential_overlap=options.sequential_overlap)
+        done("matching", time.perf_counter() - t0)
+
+    # 3. triangulation / mapping
+    raw_dir = sfm / "reconstruction"
+    if fresh("reconstruction", raw_dir):
+        reuse("reconstruction")
+        rec = read_model(raw_dir)
+    else:
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory(dir=sfm, prefix=".tmp_rec_") as tmp:
+            if known is not None:
+                log("[sfm] triangulating points from the known poses")
+                rec = triangulate_known(known, db, image_dir, tmp)
+            else:
+                log(f"[sfm] {options.mapper} mapping")
+                rec = map_unknown(db, image_dir, Path(tmp) / "models", options.mapper, options.seed,
+                                  options.num_threads)
+        if rec is None or rec.num_reg_images() < 2:
+            raise SfmError(f"{image_dir}: SfM registered no model (not enough matches between the images)")
+        if rec.num_points3D() == 0:
+            raise SfmError(f"{image_dir}: SfM triangulated no 3D point (no verified matches between the images)")
+        write_model(rec, raw_dir)
+        done("reconstruction", time.perf_counter() - t0)
+
+    # 4. undistortion to pinhole
+    model_dir = sfm / "model"
+    needs_undistort = options.undistort and any(c.model.name not in PINHOLE_MODELS for c in rec.cameras.values())
+    und_dir = sfm / "undistorted"
+    final_image_dir = und_dir / "images" if needs_undistort else image_dir
+    if fresh("undistortion", model_dir, final_image_dir):
+        reuse("undistortion")
+    else:
+        t0 = time.perf_counter()
+        if needs_undistort:
+            log("[sfm] undistorting images to pinhole cameras")
+            _undistort(raw_dir, image_dir, und_dir)
+            write_model(read_model(und_dir / "sparse"), model_dir)
+        else:
+            if und_dir.exists():
+                shutil.rmtree(und_dir)
+            write_model(rec, model_dir)
+        done("undistortion", time.perf_counter() - t0)
+
+    result = SfmResult(work, model_dir, final_image_dir)
+    final = result.reconstruction
+
+    # 5. per-view sparse points
+    sparse_dir = work / "sparse"
+    if fresh("sparse", sparse_dir):
+        reuse("sparse")
+    else:
+        t0 = time.perf_counter()
+        if sparse_dir.exists():
+            shutil.rmtree(sparse_dir)
+        for vp in all_view_points(final):
+            save_view_points(vp, sparse_path(work, vp.name))
+        done("sparse", time.perf_counter() - t0)
+
+    summary = {
+        "mode": "triangulation from known poses" if known is not None else f"{options.mapper} mapping",
+        "matcher": matcher,
+        "image_dir": os.path.relpath(final_image_dir, work),
+        "undistorted": bool(needs_undistort),
+        "reconstruction": _reconstruction_summary(final, len(scene.image_names)),
+        "stages": timings,
+        "options": o,
+    }
+    _atomic_write_json(sfm / "summary.json", summary)
+    result.summary = summary
+    log(format_summary(summary))
+    return result
+
+
+def _check_database(db: Path, names: list[str], image_dir: Path) -> None:
+    import pycolmap
+
+    d = pycolmap.Database.open(str(db))
+    try:
+        have = {im.name: im.image_id for im in d.read_all_images()}
+        for n in names:
+            if n not in have or not d.exists_keypoints(have[n]):
+                raise SceneError(f"{image_dir / n}: COLMAP could not read this image")
+    finally:
+        d.close()
+
+
+def _clear_matches(db: Path) -> None:
+    import pycolmap
+
+    d = pycolmap.Database.open(str(db))
+    try:
+        d.clear_matches()
+        d.clear_two_view_geometries()
+    finally:
+        d.close()
+
+
+def _undistort(model_dir: Path, image_dir: Path, out_dir: Path) -> None:
+    import pycolmap
+
+    tmp = Path(tempfile.mkdtemp(prefix=".tmp_und_", dir=out_dir.parent))
+    try:
+        pycolmap.undistort_images(str(tmp), str(model_dir), str(image_dir))
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        tmp.rename(out_dir)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def load_sfm(work_dir: Path | str) -> SfmResult:
+    """The SfM result of a finished run (raises SfmError when there is none)."""
+    work = Path(work_dir)
+    summary_path = work / "sfm" / "summary.json"
+    if not summary_path.exists() or not (work / "sfm" / "model").is_dir():
+        raise SfmError(f"{work}: no finished SfM run here (run scripts/run_sfm.py first)")
+    summary = json.loads(summary_path.read_text())
+    image_dir = (work / summary["image_dir"]).resolve()
+    return SfmResult(work, work / "sfm" / "model", image_dir, summary)

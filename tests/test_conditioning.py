@@ -1,0 +1,147 @@
+import math
+import warnings
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from murre.conditioning import (EmptyConditioningWarning, Normalization, build_conditioning,
+                                compute_normalization, distance_map, knn_densify, knn_densify_reference)
+
+
+def _random_sparse(H, W, n, seed=0, clustered=False):
+    rng = np.random.default_rng(seed)
+    if clustered:
+        c = rng.uniform([0, 0], [W, H], (8, 2))
+        p = np.round(c[rng.integers(0, 8, n)] + rng.normal(0, 10, (n, 2))).astype(int)
+        p = np.clip(p, 0, [W - 1, H - 1])
+        xs, ys = p[:, 0], p[:, 1]
+    else:
+        idx = rng.choice(H * W, n, replace=False)
+        ys, xs = np.divmod(idx, W)
+    valid = np.zeros((H, W), bool)
+    valid[ys, xs] = True
+    vals = np.zeros((H, W), np.float32)
+    vals[valid] = rng.random(int(valid.sum()), dtype=np.float32)
+    return vals, valid
+
+
+def _no_tie_mask(valid, k):
+    """Pixels whose k nearest points are unambiguous (no tie at the k-th distance)."""
+    H, W = valid.shape
+    ys, xs = np.nonzero(valid)
+    kk = min(k + 1, xs.size)
+    d, _ = cKDTree(np.stack([xs, ys], 1)).query(np.stack(np.meshgrid(np.arange(W), np.arange(H)), -1).reshape(-1, 2), k=kk)
+    d = d.reshape(H, W, kk)
+    if kk <= k:
+        return np.ones((H, W), bool)
+    return ~np.isclose(d[..., k - 1], d[..., k])
+
+
+@pytest.mark.parametrize("n,k,clustered,block", [(40, 3, False, None), (300, 3, False, None), (300, 3, True, None),
+                                                 (2000, 3, False, None), (300, 1, False, 5), (300, 5, True, 3),
+                                                 (2, 3, False, None), (1, 3, False, None)])
+def test_knn_matches_reference(n, k, clustered, block):
+    vals, valid = _random_sparse(100, 150, n, seed=n + k, clustered=clustered)
+    fast = knn_densify(vals, valid, k=k, block=block)
+    ref = knn_densify_reference(vals, valid, k=k)
+    ok = _no_tie_mask(valid, k)
+    assert ok.mean() > 0.6
+    np.testing.assert_allclose(fast[ok], ref[ok], rtol=0, atol=2e-6)
+    np.testing.assert_array_equal(fast[valid], vals[valid])  # valid pixels keep their value
+
+
+def test_knn_known_values():
+    vals = np.zeros((1, 5), np.float32)
+    valid = np.zeros((1, 5), bool)
+    vals[0, 0], vals[0, 4] = 1.0, 0.0
+    valid[0, [0, 4]] = True
+    out = knn_densify(vals, valid, k=2)
+    # pixel 1: distances 1 and 3 -> weights 1, 1/3 -> (1*1 + 0)/(4/3) = 0.75
+    np.testing.assert_allclose(out[0], [1.0, 0.75, 0.5, 0.25, 0.0], atol=1e-6)
+
+
+def test_normalization_constants():
+    d = np.linspace(1.0, 10.0, 1001)
+    norm = compute_normalization(d, np.ones_like(d, bool))
+    assert norm.d_min == pytest.approx(0.8 * np.percentile(d, 2))
+    assert norm.d_max == pytest.approx(1.2 * np.percentile(d, 98))
+    n = norm.normalize(d)
+    assert n.min() >= 0 and n.max() <= 1
+    np.testing.assert_allclose(norm.denormalize(norm.normalize(5.0)), 5.0)
+    # degenerate range guarded
+    c = compute_normalization(np.full(10, 2.0), np.ones(10, bool))
+    assert c.d_max - c.d_min >= 1e-6 - 1e-12
+    assert compute_normalization(np.zeros(5), np.zeros(5, bool)) is None
+    # max_depth pre-clips
+    m = compute_normalization(d, np.ones_like(d, bool), max_depth=5.0)
+    assert m.d_max == pytest.approx(6.0)
+
+
+def test_validity_is_a_mask_not_zero():
+    depth = np.zeros((20, 20), np.float32)
+    valid = np.zeros((20, 20), bool)
+    depth[2, 2], valid[2, 2] = 0.1, True  # far below P2 * 0.8 after clipping -> normalises to 0
+    depth[15, 15], valid[15, 15] = 10.0, True
+    rng = np.random.default_rng(0)
+    for i in range(50):
+        y, x = rng.integers(0, 20, 2)
+        if not valid[y, x]:
+            depth[y, x], valid[y, x] = rng.uniform(4, 6), True
+    c = build_conditioning(depth, valid)
+    assert c.valid[2, 2] and c.sparse[2, 2] == 0.0 and c.dense[2, 2] == 0.0
+    assert c.distance[2, 2] == 0.0
+    # neighbours of the zero-valued valid point are pulled towards 0 by it (it was not treated as missing)
+    c2 = build_conditioning(np.where((np.arange(400).reshape(20, 20) == 42), 0, depth), None)
+    assert c.dense[2, 3] < c2.dense[2, 3]
+
+
+def test_distance_map_definition():
+    valid = np.zeros((30, 40), bool)
+    valid[10, 10] = True
+    dm = distance_map(valid, precise=True)
+    yy, xx = np.mgrid[0:30, 0:40]
+    exact = np.hypot(yy - 10, xx - 10) / math.hypot(30, 40) * 10
+    np.testing.assert_allclose(dm, exact, atol=1e-4)
+    dm5 = distance_map(valid)  # OpenCV 5x5 mask (the release): close to exact
+    assert np.abs(dm5 - exact).max() < 0.02 * exact.max()
+    assert distance_map(np.zeros((4, 4), bool)).sum() == 0
+
+
+def test_build_conditioning_end_to_end():
+    rng = np.random.default_rng(3)
+    H, W = 48, 64
+    yy, xx = np.mgrid[0:H, 0:W]
+    gt = (2.0 + 0.02 * xx + 0.01 * yy).astype(np.float32)  # smooth plane
+    valid = rng.random((H, W)) < 0.05
+    c = build_conditioning(np.where(valid, gt, 0), k=3)
+    assert c.dense.dtype == np.float32 and c.dense.shape == (H, W)
+    assert 0 <= c.dense.min() and c.dense.max() <= 1
+    dense_metric = c.normalization.denormalize(c.dense)
+    assert np.median(np.abs(dense_metric - gt) / gt) < 0.02
+    assert np.all(c.distance[c.valid] == 0) and c.distance[~c.valid].min() > 0
+    k0 = build_conditioning(np.where(valid, gt, 0), k=0)
+    assert np.all(k0.dense[~valid] == 0)
+    nd = build_conditioning(np.where(valid, gt, 0), use_distance=False)
+    assert np.all(nd.distance == 0)
+    fixed = build_conditioning(np.where(valid, gt, 0), normalization=Normalization(1.0, 5.0))
+    assert fixed.normalization == Normalization(1.0, 5.0)
+
+
+def test_empty_view_warns_or_raises():
+    with pytest.warns(EmptyConditioningWarning):
+        c = build_conditioning(np.zeros((8, 8), np.float32))
+    assert c.num_points == 0 and np.all(c.dense == 0) and np.all(c.distance == 0)
+    with pytest.raises(ValueError):
+        build_conditioning(np.zeros((8, 8), np.float32), on_empty="raise")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError):
+            build_conditioning(np.zeros((8,), np.float32))
+
+
+def test_nan_sparse_depth_is_invalid():
+    d = np.zeros((10, 10), np.float32)
+    d[1, 1], d[5, 5], d[8, 8] = np.nan, 3.0, 4.0
+    c = build_conditioning(d)
+    assert not c.valid[1, 1] and c.num_points == 2 and np.isfinite(c.dense).all()
