@@ -170,35 +170,43 @@ def knn_densify(
 
     P = s * s
     oy, ox = np.divmod(np.arange(P), s)
-    ox_t = torch.from_numpy(ox.astype(np.int32))
-    oy_t = torch.from_numpy(oy.astype(np.int32))
+    offs = torch.arange(s, dtype=torch.int32)
     out = torch.empty((nby * nbx, P), dtype=torch.float32)
     pts_t = torch.from_numpy(pts.astype(np.int32))
+    big = torch.iinfo(torch.int32).max
     with torch.inference_mode():
         for m in np.unique(need[resolved]):
+            m = int(m)
             b = np.nonzero(resolved & (need == m))[0]
             cand = torch.from_numpy(ic[b, :m])  # (B, m) point indices
             rel = pts_t[cand] - torch.from_numpy(origins[b].astype(np.int32))[:, None, :]  # (B, m, 2)
-            # Running sorted k smallest keys; key = d2 * 32 + candidate slot (exact integers).
-            best = [torch.full((len(b), P), torch.iinfo(torch.int32).max, dtype=torch.int32) for _ in range(k)]
-            for j in range(int(m)):
-                dx = ox_t[None, :] - rel[:, j, 0:1]
-                dy = oy_t[None, :] - rel[:, j, 1:2]
-                key = (dx * dx + dy * dy) * 32 + j
-                for r in range(k):
-                    lo = torch.minimum(best[r], key)
-                    if r < k - 1:
-                        key = torch.maximum(best[r], key)
-                    best[r] = lo
+            # Exact integer keys d2 * 32 + slot; separable: (ox - rx)^2 and (oy - ry)^2 tables per candidate.
+            tx = (offs[None, None, :] - rel[:, :, 0:1]) ** 2 * 32  # (B, m, s)
+            ty = (offs[None, None, :] - rel[:, :, 1:2]) ** 2 * 32 + torch.arange(m, dtype=torch.int32)[None, :, None]
+
+            def key(j):
+                return (ty[:, j, :, None] + tx[:, j, None, :]).reshape(len(b), P)
+
+            if m == k:  # the k nearest are the same for the whole block: no selection needed
+                best = [key(j) for j in range(k)]
+            else:  # running sorted k smallest keys over the m candidates
+                best = [torch.full((len(b), P), big, dtype=torch.int32) for _ in range(k)]
+                for j in range(m):
+                    kj = key(j)
+                    for r in range(k):
+                        lo = torch.minimum(best[r], kj)
+                        if r < k - 1:
+                            kj = torch.maximum(best[r], kj)
+                        best[r] = lo
             num = torch.zeros((len(b), P))
             den = torch.zeros((len(b), P))
             vals_b = pvals[cand]  # (B, m)
             for r in range(k):
                 w = (best[r] >> 5).to(torch.float32).clamp_min_(1e-12).rsqrt_()
                 v = torch.gather(vals_b, 1, (best[r] & 31).long())
-                num += w * v
-                den += w
-            out[torch.from_numpy(b)] = num / den
+                num.addcmul_(w, v)
+                den.add_(w)
+            out[torch.from_numpy(b)] = num.div_(den)
 
     bad = np.nonzero(~resolved)[0]
     if bad.size:

@@ -6,6 +6,8 @@ from pathlib import Path
 from typing import Sequence
 
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
+# "auto": one shared camera per (sub-folder, image size) group -- the usual case of one physical camera per
+# folder, without assuming that all images share one camera.  The other modes are COLMAP's.
 
 
 def _quiet_colmap() -> None:
@@ -33,10 +35,19 @@ def seed_database_from_model(database: Path | str, rec) -> None:
         db.close()
 
 
+def camera_groups(image_names: Sequence[str], sizes: dict[str, tuple[int, int]]) -> list[list[str]]:
+    """Images that share a camera in ``auto`` mode: same sub-folder and same size."""
+    groups: dict[tuple, list[str]] = {}
+    for n in image_names:
+        groups.setdefault((str(Path(n).parent), sizes[n]), []).append(n)
+    return list(groups.values())
+
+
 def extract_features(
     database: Path | str,
     image_dir: Path | str,
     image_names: Sequence[str],
+    sizes: dict[str, tuple[int, int]] | None = None,
     camera_model: str = "SIMPLE_RADIAL",
     camera_mode: str = "auto",
     camera_params: str = "",
@@ -58,11 +69,17 @@ def extract_features(
     opts.num_threads = num_threads
     opts.max_image_size = max_image_size
     opts.sift.max_num_features = max_num_features
-    pycolmap.extract_features(
-        str(database), str(image_dir), image_names=list(image_names),
-        camera_mode=getattr(pycolmap.CameraMode, camera_mode.upper()), reader_options=reader,
-        extraction_options=opts, device=pycolmap.Device.cpu,
-    )
+    if camera_mode == "auto":
+        if sizes is None:
+            raise ValueError("camera_mode 'auto' needs the image sizes")
+        calls = [(g, pycolmap.CameraMode.SINGLE) for g in camera_groups(image_names, sizes)]
+    else:
+        calls = [(list(image_names), getattr(pycolmap.CameraMode, camera_mode.upper()))]
+    for names, mode in calls:
+        pycolmap.extract_features(
+            str(database), str(image_dir), image_names=list(names), camera_mode=mode, reader_options=reader,
+            extraction_options=opts, device=pycolmap.Device.cpu,
+        )
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -75,7 +92,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     a = ap.parse_args(argv)
     from murre.scene import list_images
 
-    extract_features(a.database, a.images, list_images(a.images), a.camera_model, a.camera_mode,
+    import cv2
+
+    names = list_images(a.images)
+    sizes = {n: cv2.imread(str(a.images / n), cv2.IMREAD_UNCHANGED).shape[1::-1] for n in names}
+    extract_features(a.database, a.images, names, sizes, a.camera_model, a.camera_mode,
                      max_num_features=a.max_num_features)
 
 

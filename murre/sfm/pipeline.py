@@ -31,6 +31,7 @@ from murre.sfm.matching import MATCHERS, match_features, resolve_matcher
 from murre.sfm.reconstruction import MAPPERS, map_unknown, triangulate_known
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
+CACHE_VERSION = 2  # bump when a stage changes what it computes, so old caches are not reused
 STAGES = ("features", "matching", "reconstruction", "undistortion", "sparse")
 
 
@@ -47,6 +48,8 @@ class SfmOptions:
     max_num_features: int = 8192
     max_image_size: int = 3200
     sequential_overlap: int = 10
+    min_num_matches: int = 15  # verified matches for a pair to count (COLMAP default 15)
+    abs_pose_min_num_inliers: int = 15  # to register an image (COLMAP: 30; 15 registers weakly textured views)
     use_known_poses: bool = True  # triangulate from sparse/ when the scene has it
     undistort: bool = True
     seed: int = 0
@@ -186,12 +189,13 @@ def run_sfm(
     timings: dict[str, dict] = {}
     fp: dict[str, str] = {}
     o = asdict(options)
-    fp["features"] = _hash({"names": names, "sizes": sizes, "mtimes": [os.stat(image_dir / n).st_mtime_ns for n in names],
+    fp["features"] = _hash({"v": CACHE_VERSION, "names": names, "sizes": sizes, "mtimes": [os.stat(image_dir / n).st_mtime_ns for n in names],
                             "known": _known_model_fingerprint(known) if known is not None else None,
                             "opts": {k: o[k] for k in ("camera_model", "camera_mode", "max_num_features", "max_image_size")}})
     matcher = resolve_matcher(options.matcher, len(names))
     fp["matching"] = _hash([fp["features"], matcher, options.sequential_overlap])
-    fp["reconstruction"] = _hash([fp["matching"], options.mapper if known is None else "triangulate", options.seed])
+    fp["reconstruction"] = _hash([fp["matching"], options.mapper if known is None else "triangulate", options.seed,
+                                  options.min_num_matches, options.abs_pose_min_num_inliers])
     fp["undistortion"] = _hash([fp["reconstruction"], options.undistort])
     fp["sparse"] = _hash([fp["undistortion"], 1])
 
@@ -225,7 +229,7 @@ def run_sfm(
                 p.unlink()
         if known is not None:
             seed_database_from_model(db, known)
-        extract_features(db, image_dir, names, camera_model=options.camera_model, camera_mode=options.camera_mode,
+        extract_features(db, image_dir, names, sizes, camera_model=options.camera_model, camera_mode=options.camera_mode,
                          max_num_features=options.max_num_features, max_image_size=options.max_image_size,
                          num_threads=options.num_threads)
         _check_database(db, names, image_dir)
@@ -255,7 +259,8 @@ def run_sfm(
             else:
                 log(f"[sfm] {options.mapper} mapping")
                 rec = map_unknown(db, image_dir, Path(tmp) / "models", options.mapper, options.seed,
-                                  options.num_threads)
+                                  options.num_threads, min_num_matches=options.min_num_matches,
+                                  abs_pose_min_num_inliers=options.abs_pose_min_num_inliers)
         if rec is None or rec.num_reg_images() < 2:
             raise SfmError(f"{image_dir}: SfM registered no model (not enough matches between the images)")
         if rec.num_points3D() == 0:

@@ -22,7 +22,8 @@ def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, ou
 
 
 def map_unknown(database: Path | str, image_dir: Path | str, out_dir: Path | str,
-                mapper: str = "incremental", seed: int = 0, num_threads: int = -1):
+                mapper: str = "incremental", seed: int = 0, num_threads: int = -1, min_num_matches: int = 15,
+                abs_pose_min_num_inliers: int = 30):
     """Incremental (default) or global mapping; returns the model with most registered images or None."""
     import pycolmap
 
@@ -38,11 +39,14 @@ def map_unknown(database: Path | str, image_dir: Path | str, out_dir: Path | str
         opts = pycolmap.IncrementalPipelineOptions()
         opts.random_seed = seed
         opts.num_threads = num_threads
+        opts.min_num_matches = min_num_matches
+        opts.mapper.abs_pose_min_num_inliers = abs_pose_min_num_inliers
         models = pycolmap.incremental_mapping(str(database), str(image_dir), str(out_dir), options=opts)
     else:
         opts = pycolmap.GlobalPipelineOptions()
         opts.random_seed = seed
         opts.num_threads = num_threads
+        opts.min_num_matches = min_num_matches
         models = pycolmap.global_mapping(str(database), str(image_dir), str(out_dir), options=opts)
     if not models:
         return None
