@@ -1,0 +1,190 @@
+"""SfM stage on generated data: errors, caching, known poses, mapping."""
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from murre.scene import SceneError
+from murre.sfm import SfmError, SfmOptions, run_sfm
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _noise_images(scene: Path, n: int, size=(96, 64), seed=0):
+    rng = np.random.default_rng(seed)
+    (scene / "images").mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        img = (rng.random((size[1], size[0], 3)) * 255).astype(np.uint8)
+        cv2.imwrite(str(scene / "images" / f"img_{i}.png"), img)
+
+
+def test_fewer_than_two_images(tmp_path):
+    _noise_images(tmp_path, 1)
+    with pytest.raises(SfmError, match="at least 2 images"):
+        run_sfm(tmp_path, log=lambda s: None)
+
+
+def test_empty_images_folder(tmp_path):
+    (tmp_path / "images").mkdir()
+    with pytest.raises(SceneError, match="no images found"):
+        run_sfm(tmp_path, log=lambda s: None)
+
+
+@pytest.mark.parametrize("content", [b"", b"not an image at all"])
+def test_unreadable_image_is_named(tmp_path, content):
+    _noise_images(tmp_path, 2)
+    (tmp_path / "images" / "broken.png").write_bytes(content)
+    with pytest.raises(SceneError, match="broken.png"):
+        run_sfm(tmp_path, log=lambda s: None)
+
+
+def test_no_registered_model(tmp_path):
+    _noise_images(tmp_path, 3)  # independent noise: nothing matches
+    with pytest.raises(SfmError, match="no model|no 3D point"):
+        run_sfm(tmp_path, SfmOptions(camera_mode="single"), log=lambda s: None)
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    _noise_images(tmp_path, 1)
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "run_sfm.py"), str(tmp_path)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith("error:") and len(r.stderr.strip().splitlines()) == 1
+    assert "Traceback" not in r.stderr
+
+
+def test_invalid_options():
+    with pytest.raises(ValueError, match="matcher"):
+        SfmOptions(matcher="vocab").validate()
+    with pytest.raises(ValueError, match="mapper"):
+        SfmOptions(mapper="hierarchical").validate()
+
+
+# ---------------------------------------------------------------- synthetic scenes with ground truth
+from murre.geometry import apply_similarity, umeyama  # noqa: E402
+from murre.scene import (KnownView, colmap_to_opencv_K, read_model, views_from_reconstruction,  # noqa: E402
+                         write_known_model)
+from murre.sparse import load_view_points, sparse_path  # noqa: E402
+from murre.synthetic import SyntheticSceneConfig, generate_scene  # noqa: E402
+
+
+def _gt_depth_at_points(syn, view_name, rec):
+    """GT depth sampled where the view's SfM points project with the GT camera, and the points' z."""
+    gt_view = next(v for v in syn.views if v.name == view_name)
+    img = next(im for im in rec.images.values() if im.name == view_name)
+    ids = [p.point3D_id for p in img.points2D if p.has_point3D()]
+    X = np.array([rec.points3D[i].xyz for i in ids])
+    T = gt_view.cam_from_world
+    Xc = X @ T[:, :3].T + T[:, 3]
+    uv = Xc[:, :2] / Xc[:, 2:] * np.diag(gt_view.K)[:2] + gt_view.K[:2, 2]
+    col, row = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    ok = (col >= 0) & (col < gt_view.width) & (row >= 0) & (row < gt_view.height)
+    gt = syn.load_depth(view_name)[row[ok], col[ok]]
+    return Xc[ok, 2], gt
+
+
+@pytest.fixture(scope="module")
+def synthetic_known(tmp_path_factory):
+    root = tmp_path_factory.mktemp("syn_known")
+    syn = generate_scene(root, SyntheticSceneConfig(seed=3, kind="object", num_views=8, write_known_cameras=True))
+    res = run_sfm(root, SfmOptions(), log=lambda s: None)
+    return syn, res
+
+
+def test_known_poses_triangulation_on_synthetic(synthetic_known):
+    syn, res = synthetic_known
+    rec = res.reconstruction
+    assert res.summary["mode"] == "triangulation from known poses"
+    assert rec.num_reg_images() == 8 and rec.num_points3D() > 300
+    gt = {v.name: v.cam_from_world for v in syn.views}
+    for v in views_from_reconstruction(rec):
+        np.testing.assert_allclose(v.cam_from_world, gt[v.name], atol=1e-9)  # poses unchanged
+    # sparse depth agrees with the ground truth
+    rel = []
+    for v in syn.views:
+        vp = load_view_points(sparse_path(res.work_dir, v.name))
+        d, m = vp.rasterize()
+        g = syn.load_depth(v.name)
+        mm = m & (g > 0)
+        rel.append(np.abs(d[mm] - g[mm]) / g[mm])
+    assert np.median(np.concatenate(rel)) < 0.01
+
+
+def test_summary_and_cache(synthetic_known):
+    syn, res = synthetic_known
+    s = res.summary
+    for key in ("registered_images", "total_images", "points", "mean_track_length", "mean_reprojection_error"):
+        assert key in s["reconstruction"]
+    assert set(s["stages"]) == {"features", "matching", "reconstruction", "undistortion", "sparse"}
+    assert (res.work_dir / "sfm" / "summary.json").exists()
+    again = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
+    assert all(v.get("cached") for v in again.summary["stages"].values())
+    # an interrupted stage (its state entry missing) is redone with everything after it
+    import json
+    state_p = res.work_dir / "sfm" / "state.json"
+    st = json.loads(state_p.read_text())
+    del st["stages"]["reconstruction"]
+    state_p.write_text(json.dumps(st))
+    redo = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
+    flags = {k: bool(v.get("cached")) for k, v in redo.summary["stages"].items()}
+    assert flags == {"features": True, "matching": True, "reconstruction": False, "undistortion": False,
+                     "sparse": False}
+
+
+def test_unknown_poses_mapping_on_synthetic(tmp_path):
+    syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=5, kind="object", num_views=8))
+    assert syn.known_model_dir is None
+    res = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
+    rec = res.reconstruction
+    assert res.summary["mode"] == "incremental mapping"
+    est = {v.name: v.center for v in views_from_reconstruction(rec)}
+    assert len(est) == 8
+    gt = {v.name: np.linalg.inv(np.vstack([v.cam_from_world, [0, 0, 0, 1]]))[:3, 3] for v in syn.views}
+    names = sorted(est)
+    A, B = np.array([est[n] for n in names]), np.array([gt[n] for n in names])
+    s, R, t = umeyama(A, B)
+    err = np.linalg.norm(apply_similarity(s, R, t, A) - B, axis=1)
+    extent = np.linalg.norm(B - B.mean(0), axis=1).mean()
+    assert np.median(err) < 0.01 * extent
+
+
+def test_distorted_known_cameras_are_undistorted(tmp_path):
+    """Images rendered pinhole, warped with radial distortion, declared SIMPLE_RADIAL: after triangulation
+    and undistortion the model is pinhole and the sparse depth still matches the GT."""
+    syn = generate_scene(tmp_path / "src", SyntheticSceneConfig(seed=3, kind="object", num_views=6))
+    scene = tmp_path / "scene"
+    (scene / "images").mkdir(parents=True)
+    k1 = -0.08
+    views = []
+    for v in syn.views:
+        Kcv = colmap_to_opencv_K(v.K)
+        f = v.K[0, 0]
+        gy, gx = np.mgrid[0:v.height, 0:v.width].astype(np.float32)
+        pts = np.stack([gx.ravel(), gy.ravel()], 1)[:, None, :]
+        und = cv2.undistortPoints(pts, Kcv, np.array([k1, 0, 0, 0.0]), P=Kcv).reshape(v.height, v.width, 2)
+        img = cv2.imread(str(syn.image_path(v.name)))
+        warped = cv2.remap(img, und[..., 0], und[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        cv2.imwrite(str(scene / "images" / v.name), warped)
+        views.append(KnownView(v.name, v.width, v.height, v.K, v.cam_from_world, camera_model="SIMPLE_RADIAL",
+                               camera_params=np.array([f, v.K[0, 2], v.K[1, 2], k1])))
+    write_known_model(scene, views)
+    res = run_sfm(scene, SfmOptions(), log=lambda s: None)
+    assert res.summary["undistorted"]
+    rec = res.reconstruction
+    assert all(c.model.name in ("PINHOLE", "SIMPLE_PINHOLE") for c in rec.cameras.values())
+    assert res.image_dir == res.work_dir / "sfm" / "undistorted" / "images"
+    im0 = cv2.imread(str(res.image_dir / views[0].name))
+    cam0 = rec.cameras[next(iter(rec.images.values())).camera_id]
+    assert im0.shape[1::-1] == (cam0.width, cam0.height)
+    zs, gts = [], []
+    for v in views:
+        z, g = _gt_depth_at_points(syn, v.name, rec)
+        zs.append(z[g > 0]), gts.append(g[g > 0])
+    z, g = np.concatenate(zs), np.concatenate(gts)
+    assert len(z) > 200 and np.median(np.abs(z - g) / g) < 0.01
+    # the stored per-view points are in the undistorted (pinhole) images
+    vp = load_view_points(sparse_path(res.work_dir, views[0].name))
+    assert (vp.width, vp.height) == (cam0.width, cam0.height) and len(vp) > 50
