@@ -171,7 +171,7 @@ def knn_densify(
     P = s * s
     oy, ox = np.divmod(np.arange(P), s)
     offs = torch.arange(s, dtype=torch.int32)
-    out = torch.empty((nby * nbx, P), dtype=torch.float32)
+    out = np.empty((nby * nbx, P), dtype=np.float32)
     pts_t = torch.from_numpy(pts.astype(np.int32))
     big = torch.iinfo(torch.int32).max
     with torch.inference_mode():
@@ -206,7 +206,7 @@ def knn_densify(
                 v = torch.gather(vals_b, 1, (best[r] & 31).long())
                 num.addcmul_(w, v)
                 den.add_(w)
-            out[torch.from_numpy(b)] = num.div_(den)
+            out[b] = num.div_(den).numpy()  # numpy fancy assignment: torch's index_put is slow here
 
     bad = np.nonzero(~resolved)[0]
     if bad.size:
@@ -216,10 +216,9 @@ def knn_densify(
         i = i.reshape(len(q), k)
         w = 1.0 / d
         pv = pvals.numpy()
-        out[torch.from_numpy(bad)] = torch.from_numpy(
-            ((w * pv[i]).sum(1) / w.sum(1)).astype(np.float32).reshape(len(bad), P))
+        out[bad] = ((w * pv[i]).sum(1) / w.sum(1)).astype(np.float32).reshape(len(bad), P)
 
-    dense = out.numpy().reshape(nby, nbx, s, s).transpose(0, 2, 1, 3).reshape(nby * s, nbx * s)[:H, :W]
+    dense = out.reshape(nby, nbx, s, s).transpose(0, 2, 1, 3).reshape(nby * s, nbx * s)[:H, :W]
     dense = np.ascontiguousarray(dense)
     dense[valid] = values[valid]
     return dense
