@@ -188,3 +188,19 @@ def test_distorted_known_cameras_are_undistorted(tmp_path):
     # the stored per-view points are in the undistorted (pinhole) images
     vp = load_view_points(sparse_path(res.work_dir, views[0].name))
     assert (vp.width, vp.height) == (cam0.width, cam0.height) and len(vp) > 50
+
+
+def test_spatial_matching_uses_known_positions(tmp_path):
+    syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=3, kind="object", num_views=8,
+                                                              write_known_cameras=True))
+    res = run_sfm(syn.root, SfmOptions(matcher="spatial", spatial_max_neighbors=3), log=lambda s: None)
+    import pycolmap
+    db = pycolmap.Database.open(str(res.work_dir / "sfm" / "database.db"))
+    n_pairs = db.num_matched_image_pairs()
+    db.close()
+    assert n_pairs <= 8 * 3 < 8 * 7 / 2 + 4  # fewer pairs than exhaustive (28)
+    assert res.reconstruction.num_reg_images() == 8 and res.reconstruction.num_points3D() > 200
+    # without known positions the spatial matcher is refused clearly
+    syn2 = generate_scene(tmp_path / "u", SyntheticSceneConfig(seed=3, kind="object", num_views=4))
+    with pytest.raises(SfmError, match="spatial"):
+        run_sfm(syn2.root, SfmOptions(matcher="spatial"), log=lambda s: None)

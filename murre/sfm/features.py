@@ -5,6 +5,8 @@ import argparse
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
+
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
 # "auto": one shared camera per (sub-folder, image size) group -- the usual case of one physical camera per
 # folder, without assuming that all images share one camera.  The other modes are COLMAP's.
@@ -31,6 +33,13 @@ def seed_database_from_model(database: Path | str, rec) -> None:
             db.write_frame(f, use_frame_id=True)
         for im in rec.images.values():
             db.write_image(im, use_image_id=True)
+            if im.has_pose:  # the known camera centre as a position prior: enables spatial matching
+                prior = pycolmap.PosePrior()
+                prior.corr_data_id = pycolmap.data_t(
+                    sensor_id=pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=im.camera_id), id=im.image_id)
+                prior.position = np.asarray(im.projection_center(), dtype=np.float64)
+                prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+                db.write_pose_prior(prior)
     finally:
         db.close()
 

@@ -48,6 +48,7 @@ class SfmOptions:
     max_num_features: int = 8192
     max_image_size: int = 3200
     sequential_overlap: int = 10
+    spatial_max_neighbors: int = 20  # spatial matcher: nearest cameras by position prior (known poses)
     min_num_matches: int = 15  # verified matches for a pair to count (COLMAP default 15)
     abs_pose_min_num_inliers: int = 15  # to register an image (COLMAP: 30; 15 registers weakly textured views)
     use_known_poses: bool = True  # triangulate from sparse/ when the scene has it
@@ -193,7 +194,7 @@ def run_sfm(
                             "known": _known_model_fingerprint(known) if known is not None else None,
                             "opts": {k: o[k] for k in ("camera_model", "camera_mode", "max_num_features", "max_image_size")}})
     matcher = resolve_matcher(options.matcher, len(names))
-    fp["matching"] = _hash([fp["features"], matcher, options.sequential_overlap])
+    fp["matching"] = _hash([fp["features"], matcher, options.sequential_overlap, options.spatial_max_neighbors])
     fp["reconstruction"] = _hash([fp["matching"], options.mapper if known is None else "triangulate", options.seed,
                                   options.min_num_matches, options.abs_pose_min_num_inliers])
     fp["undistortion"] = _hash([fp["reconstruction"], options.undistort])
@@ -242,7 +243,10 @@ def run_sfm(
         t0 = time.perf_counter()
         log(f"[sfm] matching features ({matcher})")
         _clear_matches(db)
-        match_features(db, matcher, num_threads=options.num_threads, sequential_overlap=options.sequential_overlap)
+        if matcher == "spatial" and known is None:
+            raise SfmError(f"{scene.root}: the spatial matcher needs known camera positions (sparse/0)")
+        match_features(db, matcher, num_threads=options.num_threads, sequential_overlap=options.sequential_overlap,
+                       spatial_max_neighbors=options.spatial_max_neighbors, spatial_max_distance=1e12)
         done("matching", time.perf_counter() - t0)
 
     # 3. triangulation / mapping
