@@ -30,7 +30,7 @@ def test_depth_metrics_known_values():
     assert m["abs_rel"] == pytest.approx((0.1 + 0 + 0.5) / 3)
     assert m["rmse"] == pytest.approx(np.sqrt((0.01 + 0 + 4) / 3))
     assert m["delta1"] == pytest.approx(2 / 3)
-    assert m["delta2"] == pytest.approx(2 / 3) and m["delta3"] == pytest.approx(1.0)
+    assert m["delta2"] == pytest.approx(2 / 3) and m["delta3"] == pytest.approx(2 / 3)  # ratio 2 > 1.25^3
     assert depth_metrics(pred, gt, mask=np.array([[True, False], [False, False]]))["num_pixels"] == 1
     assert np.isnan(depth_metrics(pred, np.zeros_like(gt))["abs_rel"])
 
