@@ -18,3 +18,18 @@ def shared_dataset(name: str) -> Path:
 @pytest.fixture
 def shared_data():
     return shared_dataset
+
+
+@pytest.fixture(scope="session")
+def fountain_sfm(tmp_path_factory):
+    """fountain_small imported with its known poses and triangulated once per test session.
+
+    Returns (source folder, scene folder, SfmResult); tests must not modify the scene."""
+    from murre.io.importers import import_scene
+    from murre.sfm import SfmOptions, run_sfm
+
+    src = shared_dataset("fountain_small")
+    scene = tmp_path_factory.mktemp("fountain")
+    import_scene("log", src / "key.log", scene)
+    res = run_sfm(scene, SfmOptions(), log=lambda s: None)
+    return src, scene, res

@@ -15,12 +15,8 @@ pytestmark = pytest.mark.realdata
 
 
 @pytest.fixture(scope="module")
-def fountain(tmp_path_factory):
-    src = shared_dataset("fountain_small")
-    scene = tmp_path_factory.mktemp("fountain")
-    import_scene("log", src / "key.log", scene)
-    res = run_sfm(scene, SfmOptions(), log=lambda s: None)
-    return src, scene, res
+def fountain(fountain_sfm):
+    return fountain_sfm
 
 
 def test_fountain_triangulation_from_known_poses(fountain):
@@ -58,8 +54,12 @@ def test_fountain_second_run_is_cached(fountain):
     again = run_sfm(scene, SfmOptions(), log=lambda s: None)
     assert all(st.get("cached") for st in again.summary["stages"].values())
     assert load_sfm(res.work_dir).model_dir == res.model_dir
-    # a changed option re-runs matching and what follows, not the features
-    seq = run_sfm(scene, SfmOptions(matcher="sequential"), log=lambda s: None)
+    # a changed option re-runs matching and what follows, not the features (in a copy: the
+    # session-wide fountain scene must stay as it is)
+    import shutil
+    copy = res.work_dir.parent.parent / "fountain_copy"
+    shutil.copytree(scene, copy, symlinks=True)
+    seq = run_sfm(copy, SfmOptions(matcher="sequential"), log=lambda s: None)
     st = seq.summary["stages"]
     assert st["features"].get("cached") and not st["matching"].get("cached")
     assert seq.summary["reconstruction"]["points"] > 5000
