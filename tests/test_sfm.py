@@ -204,3 +204,16 @@ def test_spatial_matching_uses_known_positions(tmp_path):
     syn2 = generate_scene(tmp_path / "u", SyntheticSceneConfig(seed=3, kind="object", num_views=4))
     with pytest.raises(SfmError, match="spatial"):
         run_sfm(syn2.root, SfmOptions(matcher="spatial"), log=lambda s: None)
+
+
+def test_changed_image_invalidates_features(tmp_path):
+    syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=4, kind="object", num_views=4,
+                                                              write_known_cameras=True))
+    run_sfm(syn.root, SfmOptions(), log=lambda s: None)
+    p = syn.image_path(syn.views[0].name)
+    img = cv2.imread(str(p))
+    cv2.imwrite(str(p), np.ascontiguousarray(img[:, ::-1]))
+    again = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
+    assert not again.summary["stages"]["features"].get("cached")
+    third = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
+    assert all(v.get("cached") for v in third.summary["stages"].values())

@@ -92,14 +92,23 @@ def _hash(obj) -> str:
     return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def check_images(image_dir: Path, names: list[str]) -> dict[str, tuple[int, int]]:
-    """Decode every image once; returns name -> (width, height). Raises SceneError naming a bad file."""
+def check_images(image_dir: Path, names: list[str], known: dict | None = None) -> dict[str, tuple[int, int]]:
+    """Decode every image once; returns name -> (width, height). Raises SceneError naming a bad file.
+
+    ``known`` maps name -> [width, height, mtime_ns, bytes] from an earlier run: unchanged files are not
+    decoded again.
+    """
     import cv2
 
     sizes = {}
     for n in names:
         p = image_dir / n
-        if p.stat().st_size == 0:
+        st = p.stat()
+        prev = (known or {}).get(n)
+        if prev is not None and prev[2:] == [st.st_mtime_ns, st.st_size]:
+            sizes[n] = (int(prev[0]), int(prev[1]))
+            continue
+        if st.st_size == 0:
             raise SceneError(f"{p}: image file is empty (0 bytes)")
         img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
         if img is None or img.size == 0:
@@ -176,7 +185,10 @@ def run_sfm(
         names = sorted(model_names)
     if len(names) < 2:
         raise SfmError(f"{image_dir}: SfM needs at least 2 images, found {len(names)}")
-    sizes = check_images(image_dir, names)
+    state_path = sfm / "state.json"
+    state = {} if force or not state_path.exists() else json.loads(state_path.read_text())
+    sizes = check_images(image_dir, names, state.get("images"))
+    image_stats = {n: [*sizes[n], (image_dir / n).stat().st_mtime_ns, (image_dir / n).stat().st_size] for n in names}
     if known is not None:
         for im in known.images.values():
             cam = known.cameras[im.camera_id]
@@ -184,13 +196,11 @@ def run_sfm(
                 raise SceneError(f"{image_dir / im.name}: image is {sizes[im.name][0]}x{sizes[im.name][1]} but its "
                                  f"known camera is {cam.width}x{cam.height}")
 
-    state_path = sfm / "state.json"
-    state = {} if force or not state_path.exists() else json.loads(state_path.read_text())
     stages_state = state.get("stages", {})
     timings: dict[str, dict] = {}
     fp: dict[str, str] = {}
     o = asdict(options)
-    fp["features"] = _hash({"v": CACHE_VERSION, "names": names, "sizes": sizes, "mtimes": [os.stat(image_dir / n).st_mtime_ns for n in names],
+    fp["features"] = _hash({"v": CACHE_VERSION, "names": names, "images": image_stats,
                             "known": _known_model_fingerprint(known) if known is not None else None,
                             "opts": {k: o[k] for k in ("camera_model", "camera_mode", "max_num_features", "max_image_size")}})
     matcher = resolve_matcher(options.matcher, len(names))
@@ -212,7 +222,7 @@ def run_sfm(
 
     def done(stage: str, seconds: float) -> None:
         stages_state[stage] = {"fingerprint": fp[stage], "seconds": seconds}
-        _atomic_write_json(state_path, {"stages": stages_state})
+        _atomic_write_json(state_path, {"stages": stages_state, "images": image_stats})
         timings[stage] = {"seconds": seconds}
 
     def reuse(stage: str) -> None:
