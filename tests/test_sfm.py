@@ -207,7 +207,7 @@ def test_spatial_matching_uses_known_positions(tmp_path):
 
 
 def test_changed_image_invalidates_features(tmp_path):
-    syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=4, kind="object", num_views=4,
+    syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=4, kind="object", num_views=4, arc_deg=90,
                                                               write_known_cameras=True))
     run_sfm(syn.root, SfmOptions(), log=lambda s: None)
     p = syn.image_path(syn.views[0].name)
