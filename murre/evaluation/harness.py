@@ -1,0 +1,634 @@
+"""The benchmark harness behind ``scripts/evaluate.py``: (optionally) reconstruct every scene, score it with
+the benchmark's protocol, and write the paper-format table (CSV, Markdown), ``results.json`` and plots.
+
+Config (``configs/evaluate.yaml`` + ``configs/benchmark/<name>.yaml``; a plain dict works too)::
+
+    benchmark: {name, metric, unit, higher_is_better, scenes, paper_columns, geometry, protocol, prepare,
+                open_choices, gt, recon_overrides}
+    data_root, gt_root, run, scene_root, work_name, pred, scenes, seed, out_dir, plots, missing, recon,
+    ablation (optional: {name, variant, variants})
+
+``pred`` is a template (``{scene_root}``, ``{scene}``, ``{work_name}``, ``{data_root}``, ``{benchmark}``,
+``{label}``, ``{pred_root}``) of a scene's reconstruction folder (``mesh.ply`` / ``points.ply`` / ``depth/``)
+or geometry file; without it ``<pred_root>/<scene>``, else ``<scene_root>/<scene>/<work_name>``.
+"""
+from __future__ import annotations
+
+import json
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from murre.evaluation.common import EvaluationError
+
+__all__ = ["SceneSpec", "BENCHMARKS", "evaluate", "scene_specs", "prediction_path", "open_choices",
+           "prepare_scene", "reconstruct_scene", "to_plain"]
+
+
+@dataclass
+class SceneSpec:
+    key: str  # the name in the config's scene list
+    label: str  # the paper's row name
+    data_dir: Path
+    extra: dict = field(default_factory=dict)
+
+
+def to_plain(cfg) -> dict:
+    """A resolved plain dict.  Of an ablation's variants only the selected one is resolved (the others
+    may name checkpoints that are not set)."""
+    try:
+        from omegaconf import DictConfig, OmegaConf, open_dict
+
+        if isinstance(cfg, DictConfig):
+            ab = cfg.get("ablation")
+            if not (isinstance(ab, DictConfig) and ab.get("variants") is not None and ab.get("variant")):
+                return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+            from omegaconf.errors import InterpolationToMissingValueError, MissingMandatoryValue
+
+            sel = str(ab.variant)
+            chosen = {}
+            node = ab.variants.get(sel)
+            for k in (node.keys() if node is not None else []):
+                try:  # a knob naming an unset checkpoint stays "???" (an error only if it is used)
+                    v = node[k]
+                    chosen[str(k)] = OmegaConf.to_container(v, resolve=True) if isinstance(v, DictConfig) else v
+                except (MissingMandatoryValue, InterpolationToMissingValueError):
+                    chosen[str(k)] = "???"
+            rest = cfg.copy()
+            with open_dict(rest):
+                rest.ablation.variants = {}
+                rest.ablation.pop("checkpoints", None)
+            out = OmegaConf.to_container(rest, resolve=True)
+            out["ablation"]["variants"] = {sel: chosen} if node is not None else {}
+            return out  # type: ignore[return-value]
+    except ImportError:  # pragma: no cover
+        pass
+    return json.loads(json.dumps(cfg))
+
+
+def _get(d: dict, dotted: str, default=None):
+    cur: Any = d
+    for part in dotted.split("."):
+        if not isinstance(cur, dict) or part not in cur:
+            return default
+        cur = cur[part]
+    return cur
+
+
+def _fmt(template: str, **kw) -> str:
+    try:
+        return str(template).format(**kw)
+    except KeyError as e:
+        raise EvaluationError(f"template {template!r}: unknown field {e}") from None
+
+
+# ----------------------------------------------------------------------------------------------------
+# scenes per benchmark
+
+
+def _dtu_specs(cfg, keys):
+    root = Path(cfg["data_root"])
+    out = []
+    for k in keys:
+        m = re.fullmatch(r"(?:scan)?(\d+)", str(k))
+        if not m:
+            raise EvaluationError(f"DTU scene {k!r}: expected scan<N>")
+        n = int(m.group(1))
+        out.append(SceneSpec(f"scan{n}", f"scan{n}", root / f"scan{n}", {"scan": n}))
+    return out
+
+
+def _replica_specs(cfg, keys):
+    from murre.evaluation.paper import replica_scenes
+
+    table = replica_scenes()
+    root = Path(cfg["data_root"])
+    out = []
+    for k in keys:
+        k = str(k)
+        if k not in table:
+            raise EvaluationError(f"Replica scene {k!r}: not in data/benchmarks/replica_scenes.csv ({sorted(table)})")
+        r = table[k]
+        out.append(SceneSpec(k, k, root / r["monosdf_scan"], {"gt_name": r["gt"], "monosdf_scan": r["monosdf_scan"]}))
+    return out
+
+
+def _scannet_specs(cfg, keys):
+    from murre.evaluation.paper import scannet_scenes
+
+    table = scannet_scenes()
+    root = Path(cfg["data_root"])
+    preset = cfg["benchmark"]["protocol"]["preset"]
+    out = []
+    for k in keys:
+        k = str(k)
+        if k.startswith("scene"):
+            k = k[len("scene"):]
+        if k not in table:
+            raise EvaluationError(f"ScanNet scene {k!r}: not in data/benchmarks/scannet_scenes.csv ({sorted(table)})")
+        r = table[k]
+        d = root / (k if preset == "manhattan" else r["monosdf_scan"])
+        out.append(SceneSpec(k, k, d, dict(r)))
+    return out
+
+
+def _waymo_specs(cfg, keys):
+    from murre.evaluation.paper import waymo_static32
+
+    table = {r["index"]: r for r in waymo_static32()}
+    root = Path(cfg["data_root"])
+    out = []
+    for k in keys:
+        k = f"{int(k):03d}" if str(k).isdigit() else str(k)
+        r = table.get(k)
+        label = r["short"] if r else k
+        out.append(SceneSpec(k, label, root / k, dict(r or {})))
+    return out
+
+
+def scene_specs(cfg: dict) -> list[SceneSpec]:
+    b = cfg["benchmark"]
+    keys = cfg.get("scenes") or b["scenes"]
+    if isinstance(keys, str):
+        keys = [s for s in re.split(r"[,\s]+", keys) if s]
+    return BENCHMARKS[b["name"]]["specs"](cfg, list(keys))
+
+
+def _gt_root(cfg: dict) -> Path:
+    g = cfg.get("gt_root") or _get(cfg, "benchmark.default_gt_root")
+    if not g:
+        raise EvaluationError("gt_root is not set")
+    return Path(_fmt(g, data_root=cfg["data_root"]))
+
+
+def prediction_path(cfg: dict, spec: SceneSpec) -> Path:
+    tpl = cfg.get("pred") or ("{pred_root}/{scene}" if cfg.get("pred_root") else "{scene_root}/{scene}/{work_name}")
+    return Path(_fmt(tpl, scene_root=cfg.get("scene_root", ""), scene=spec.key, work_name=cfg.get("work_name", "murre"),
+                     data_root=cfg["data_root"], benchmark=cfg["benchmark"]["name"], label=spec.label,
+                     pred_root=cfg.get("pred_root") or ""))
+
+
+def _geometry_file(cfg: dict, pred: Path) -> Path:
+    if pred.suffix.lower() in (".ply", ".obj", ".stl", ".off", ".pcd", ".xyz"):
+        return pred
+    g = cfg["benchmark"].get("geometry", "mesh")
+    name = {"mesh": "mesh.ply", "points": "points.ply"}.get(g, g)
+    return pred / name
+
+
+# ----------------------------------------------------------------------------------------------------
+# scoring per benchmark
+
+
+def _dtu_score(cfg, spec, pred, ctx):
+    from murre.evaluation.dtu import evaluate_dtu_scene
+
+    p = cfg["benchmark"]["protocol"]
+    return evaluate_dtu_scene(_geometry_file(cfg, pred), spec.data_dir, _gt_root(cfg), spec.extra["scan"],
+                              mesh_space=p["mesh_space"], mask_dilation=p["mask_dilation"], density=p["density"],
+                              patch=p["patch"], max_dist=p["max_dist"], seed=cfg.get("seed", 0), cull=p["cull"])
+
+
+def _replica_score(cfg, spec, pred, ctx):
+    from murre.evaluation.replica import evaluate_replica_scene
+
+    p = cfg["benchmark"]["protocol"]
+    gt = _fmt(cfg["benchmark"]["gt"], data_root=cfg["data_root"], gt_root=cfg.get("gt_root") or cfg["data_root"],
+              gt_name=spec.extra["gt_name"], scene=spec.key)
+    return evaluate_replica_scene(_geometry_file(cfg, pred), spec.data_dir, gt, mesh_space=p["mesh_space"],
+                                  camera=tuple(p["camera"]), cull=p["cull"], n_samples=p["n_samples"],
+                                  threshold=p["threshold"], obb_enlarge=p["obb_enlarge"], obb_method=p["obb_method"],
+                                  seed=cfg.get("seed", 0), normals=p.get("normals", False), traj_file=p["traj_file"])
+
+
+def _scannet_score(cfg, spec, pred, ctx):
+    from murre.evaluation.scannet import evaluate_scannet_scene
+
+    p = cfg["benchmark"]["protocol"]
+    gt_tpl = cfg["benchmark"]["gt"][p["preset"]]
+    gt = _fmt(gt_tpl, data_root=cfg["data_root"], gt_root=cfg.get("gt_root") or cfg["data_root"],
+              scene_dir=str(spec.data_dir), scene=spec.key)
+    return evaluate_scannet_scene(_geometry_file(cfg, pred), spec.data_dir, gt, preset=p["preset"],
+                                  mesh_space=p["mesh_space"], scale=spec.extra.get("scale"),
+                                  offset=spec.extra.get("offset"), do_refuse=p["refuse"], voxel=p.get("voxel"),
+                                  depth_trunc=p.get("depth_trunc"), cull_backfaces=p["cull_backfaces"],
+                                  threshold=p["threshold"], down_sample=p["down_sample"],
+                                  frame_stride=p["monosdf_frame_stride"], monosdf_size=tuple(p["monosdf_size"]))
+
+
+def _waymo_range(cfg, spec) -> tuple[int | None, int | None]:
+    p = cfg["benchmark"]["protocol"]
+    if p["frame_range"] == "all":
+        return None, None
+    if p["frame_range"] != "streetsurf":
+        raise EvaluationError(f"benchmark.protocol.frame_range must be 'all' or 'streetsurf', got {p['frame_range']!r}")
+    s, n = spec.extra.get("start"), spec.extra.get("n_frames")
+    return s, (None if n is None else (s or 0) + n)
+
+
+def _waymo_score(cfg, spec, pred, ctx):
+    from murre.evaluation.waymo import evaluate_waymo_scene
+
+    p = cfg["benchmark"]["protocol"]
+    start, end = _waymo_range(cfg, spec)
+    m = evaluate_waymo_scene(spec.data_dir, pred, cameras=p["cameras"], lasers=p["lasers"], clip=p["clip"],
+                             gt_max_depth=p["gt_max_depth"], pixel=p["pixel"], start=start, end=end,
+                             missing=p["missing_frames"], collect_errors=bool(cfg.get("plots", True)),
+                             seed=cfg.get("seed", 0))
+    if "errors" in m:
+        ctx.setdefault("errors", {})[spec.label] = m.pop("errors")
+    return m
+
+
+# ----------------------------------------------------------------------------------------------------
+# run=true: a murre scene folder per benchmark scene
+
+
+def _known_views_dtu(cfg, spec):
+    from murre.evaluation.dtu import find_cameras_file
+    from murre.io.importers import import_monosdf, import_neus
+
+    pp = cfg["benchmark"]["prepare"]
+    normalized = cfg["benchmark"]["protocol"]["mesh_space"] == "normalized"
+    npz = find_cameras_file(spec.data_dir)
+    full = spec.data_dir / "image"
+    imp = import_neus if npz.name == "cameras_sphere.npz" else import_monosdf
+    if pp["images"] == "full" or (pp["images"] == "auto" and full.is_dir()):
+        views, image_dir = imp(npz, image_dir=full, normalize=normalized), full
+    else:  # MonoSDF's 384x384 *_rgb.png crops of the 1600x1200 originals
+        views, image_dir = imp(npz, image_dir=spec.data_dir, normalize=normalized,
+                               source_size=tuple(pp["source_size"])), spec.data_dir
+    sel = [int(i) for i in cfg["benchmark"]["protocol"]["views"]]
+    if max(sel) >= len(views):
+        raise EvaluationError(f"{npz}: view {max(sel)} requested but only {len(views)} cameras")
+    return [views[i] for i in sel], image_dir
+
+
+def _known_views_replica(cfg, spec):
+    from murre.io.importers import import_monosdf
+    from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
+
+    pp = cfg["benchmark"]["prepare"]
+    stride = int(pp.get("view_stride", 1))
+    normalized = cfg["benchmark"]["protocol"]["mesh_space"] == "normalized"
+    if pp["images"] == "monosdf":
+        views = import_monosdf(spec.data_dir / "cameras.npz", image_dir=spec.data_dir, normalize=normalized,
+                               source_size=tuple(pp["source_size"]))
+        return views[::stride], spec.data_dir
+    if pp["images"] != "nice_slam":
+        raise EvaluationError(f"benchmark.prepare.images must be 'monosdf' or 'nice_slam', got {pp['images']!r}")
+    if normalized:
+        raise EvaluationError("prepare.images=nice_slam gives world-frame cameras: set benchmark.protocol.mesh_space=world")
+    from murre.evaluation.common import read_traj
+
+    root = Path(_fmt(pp["nice_slam_root"], data_root=cfg["data_root"])) / spec.extra["gt_name"]
+    img_dir = root / "results"
+    imgs = sorted(p.name for p in img_dir.glob("frame*.jpg"))
+    traj = read_traj(root / "traj.txt")
+    if len(imgs) != len(traj):
+        raise EvaluationError(f"{img_dir}: {len(imgs)} frames but {len(traj)} poses in traj.txt")
+    W, H, fx, fy, cx, cy = cfg["benchmark"]["protocol"]["camera"]
+    K = opencv_to_colmap_K(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]))
+    views = [KnownView(n, int(W), int(H), K, invert_pose(T)) for n, T in zip(imgs, traj)]
+    return views[::stride], img_dir
+
+
+def _known_views_scannet(cfg, spec):
+    from murre.io.importers import import_monosdf
+    from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
+
+    pp = cfg["benchmark"]["prepare"]
+    stride = int(pp.get("view_stride", 1))
+    p = cfg["benchmark"]["protocol"]
+    if p["preset"] == "monosdf":
+        views = import_monosdf(spec.data_dir / "cameras.npz", image_dir=spec.data_dir,
+                               normalize=p["mesh_space"] == "normalized")
+        return views[::stride], spec.data_dir
+    from murre.evaluation.scannet import load_manhattan_frames
+
+    fr = load_manhattan_frames(spec.data_dir)
+    K = opencv_to_colmap_K(fr.K)
+    if p["mesh_space"] == "world":
+        from murre.evaluation.scannet import _read_scale_offset
+
+        s, o = _read_scale_offset(spec.data_dir, spec.extra.get("scale"), spec.extra.get("offset"))
+        poses = []
+        for T in fr.c2w:
+            T = T.copy()
+            T[:3, 3] = T[:3, 3] / s + o
+            poses.append(T)
+    else:
+        poses = fr.c2w
+    views = [KnownView(n, fr.width, fr.height, K, invert_pose(T)) for n, T in zip(fr.names, poses)]
+    return views[::stride], spec.data_dir / "images"
+
+
+def _known_views_waymo(cfg, spec):
+    from murre.evaluation.common import read_matrix
+    from murre.evaluation.waymo import OPENCV_TO_WAYMO, notr_frames, read_intrinsics_notr, _image_size
+    from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
+
+    p = cfg["benchmark"]["protocol"]
+    pp = cfg["benchmark"]["prepare"]
+    start, end = _waymo_range(cfg, spec)
+    frames = notr_frames(spec.data_dir, p["cameras"], start, end)[:: int(pp.get("view_stride", 1))]
+    base = None
+    views = []
+    cams = {}
+    for f in frames:
+        if f.camera not in cams:
+            K, dist = read_intrinsics_notr(spec.data_dir / "intrinsics" / f"{f.camera}.txt")
+            c2e = read_matrix(spec.data_dir / "extrinsics" / f"{f.camera}.txt", (4, 4), "extrinsics") @ OPENCV_TO_WAYMO
+            cams[f.camera] = (K, dist, c2e, _image_size(f.image))
+        K, dist, c2e, (w, h) = cams[f.camera]
+        E = read_matrix(spec.data_dir / "ego_pose" / f"{f.timestep:03d}.txt", (4, 4), "ego pose")
+        if base is None:  # re-base the world at the first ego pose (metres; keeps coordinates small)
+            base = np.linalg.inv(E)
+        c2w = base @ E @ c2e
+        Kc = opencv_to_colmap_K(K)
+        if pp.get("camera_model", "PINHOLE") == "OPENCV":
+            params = np.array([Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2], dist[0], dist[1], dist[2], dist[3]])
+            views.append(KnownView(f.name, w, h, Kc, invert_pose(c2w), camera_model="OPENCV", camera_params=params))
+        else:
+            views.append(KnownView(f.name, w, h, Kc, invert_pose(c2w)))
+    return views, spec.data_dir / "images"
+
+
+def _remove_stale_images(scene_dir: Path, keep: set[str]) -> None:
+    """A re-prepared scene (another view selection) must not keep images of the previous one; only in
+    folders this harness made (marked by ``benchmark_scene.json``)."""
+    img = scene_dir / "images"
+    if not img.is_dir():
+        return
+    stale = [p for p in img.rglob("*") if (p.is_file() or p.is_symlink()) and p.relative_to(img).as_posix() not in keep]
+    if not stale:
+        return
+    if not (scene_dir / "benchmark_scene.json").is_file():
+        raise EvaluationError(f"{img}: holds images outside the benchmark's selection ({stale[0].name}, ...); "
+                              "use an empty scene_root")
+    for p in stale:
+        p.unlink()
+
+
+def prepare_scene(cfg: dict, spec: SceneSpec, scene_dir: Path) -> Path:
+    """Write ``scene_dir/images`` (links to the selected views) and ``scene_dir/sparse/0`` (their known
+    cameras, murre's conventions) for one benchmark scene; returns ``scene_dir``."""
+    from murre.io.importers import populate_scene_images
+    from murre.scene import SceneError, write_known_model
+
+    try:
+        views, image_dir = BENCHMARKS[cfg["benchmark"]["name"]]["views"](cfg, spec)
+        if not views:
+            raise EvaluationError(f"{spec.data_dir}: no views selected")
+        scene_dir.mkdir(parents=True, exist_ok=True)
+        _remove_stale_images(scene_dir, {v.name for v in views})
+        populate_scene_images(scene_dir, views, image_dir, mode=cfg["benchmark"]["prepare"].get("link_mode", "link"))
+        write_known_model(scene_dir, views)
+    except SceneError as e:
+        raise EvaluationError(str(e)) from None
+    (scene_dir / "benchmark_scene.json").write_text(json.dumps(
+        {"benchmark": cfg["benchmark"]["name"], "scene": spec.key, "source": str(spec.data_dir),
+         "views": [v.name for v in views]}, indent=2))
+    return scene_dir
+
+
+def recon_overrides(cfg: dict) -> list[str]:
+    """Hydra overrides for the reconstruction command: the benchmark's, the knobs of ``recon`` (spelled
+    by ``recon.keys``) and ``recon.overrides``."""
+    r = cfg.get("recon") or {}
+    knobs = dict(r.get("settings") or {})
+    ab = cfg.get("ablation") or {}
+    if ab.get("variant"):
+        variants = ab.get("variants") or {}
+        if ab["variant"] not in variants:
+            raise EvaluationError(f"ablation variant {ab['variant']!r} not in {sorted(variants)}")
+        knobs.update({k: v for k, v in variants[ab["variant"]].items()})
+    keys = r.get("keys") or {}
+    out = list(cfg["benchmark"].get("recon_overrides") or [])
+    for k, v in knobs.items():
+        if v is None:
+            continue
+        if k not in keys:
+            raise EvaluationError(f"recon setting {k!r} has no entry in recon.keys (known: {sorted(keys)})")
+        if keys[k] is None:
+            continue
+        if v == "???":
+            raise EvaluationError(f"recon setting {k!r} is not set (for ablations: set ablation.checkpoints.*, "
+                                  f"or the environment variable the config names)")
+        vv = str(v).lower() if isinstance(v, bool) else v
+        out.append(f"{keys[k]}={vv}")
+    out += list(r.get("overrides") or [])
+    return out
+
+
+def _quote(value: str) -> str:
+    """A Hydra override value that keeps a path verbatim."""
+    return "'" + str(value).replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def reconstruct_scene(cfg: dict, scene_dir: Path, work_dir: Path) -> dict:
+    """Run the reconstruction on a prepared scene: ``murre.reconstruct.reconstruct`` (``recon.mode=api``,
+    the default) or ``scripts/reconstruct.py`` in a subprocess (``recon.mode=subprocess``).  Returns
+    ``{"seconds", "depth_source", "overrides"}``."""
+    r = cfg.get("recon") or {}
+    overrides = [f"{r.get('work_key', 'work_dir')}={_quote(work_dir)}", *recon_overrides(cfg)]
+    t0 = time.perf_counter()
+    if r.get("mode", "api") == "api":
+        from murre.reconstruct import reconstruct
+        from murre.scene import SceneError
+
+        log = print if r.get("stream_output", True) else (lambda msg: None)
+        try:
+            res = reconstruct(scene_dir, overrides=overrides, log=log)
+        except SceneError as e:
+            raise EvaluationError(f"reconstruction of {scene_dir} failed: {e}") from None
+        return {"seconds": time.perf_counter() - t0, "depth_source": res.depth_source, "overrides": overrides}
+    _reconstruct_subprocess(cfg, scene_dir, overrides)
+    source = None
+    run_json = Path(work_dir) / "run.json"
+    if run_json.is_file():
+        source = (json.loads(run_json.read_text()).get("summary") or {}).get("depth_source")
+    return {"seconds": time.perf_counter() - t0, "depth_source": source, "overrides": overrides}
+
+
+def _reconstruct_subprocess(cfg: dict, scene_dir: Path, overrides: list[str]) -> None:
+    import subprocess
+    import sys
+
+    r = cfg.get("recon") or {}
+    script = Path(r.get("script") or "scripts/reconstruct.py")
+    if not script.is_absolute():
+        script = Path(__file__).resolve().parents[2] / script
+    if not script.is_file():
+        raise EvaluationError(f"{script}: reconstruction command not found (run=true needs it)")
+    cmd = [sys.executable, str(script), f"{r.get('scene_key', 'scene')}={_quote(scene_dir)}", *overrides]
+    proc = subprocess.run(cmd, capture_output=not r.get("stream_output", True), text=True)
+    if proc.returncode != 0:
+        tail = (proc.stderr or "")[-2000:] if proc.stderr else ""
+        raise EvaluationError(f"reconstruction failed for {scene_dir} (exit {proc.returncode}): {' '.join(cmd)}\n{tail}")
+
+
+# ----------------------------------------------------------------------------------------------------
+
+
+BENCHMARKS: dict[str, dict[str, Callable]] = {
+    "dtu": {"specs": _dtu_specs, "score": _dtu_score, "views": _known_views_dtu},
+    "replica": {"specs": _replica_specs, "score": _replica_score, "views": _known_views_replica},
+    "scannet": {"specs": _scannet_specs, "score": _scannet_score, "views": _known_views_scannet},
+    "waymo": {"specs": _waymo_specs, "score": _waymo_score, "views": _known_views_waymo},
+}
+
+
+def open_choices(cfg: dict) -> dict:
+    """``{dotted key: {value, note}}`` for every open protocol choice the benchmark config marks."""
+    out = {}
+    for k, note in (cfg["benchmark"].get("open_choices") or {}).items():
+        out[k] = {"value": _get(cfg, k), "note": note}
+    return out
+
+
+def _timing(pred: Path) -> dict:
+    """Per-view timings from murre's ``depth/<name>.json`` sidecars (when present)."""
+    d = pred / "depth"
+    if not d.is_dir():
+        return {}
+    tot = []
+    for p in d.rglob("*.json"):
+        try:
+            t = json.loads(p.read_text()).get("timings", {})
+        except (OSError, json.JSONDecodeError):
+            continue
+        if isinstance(t, dict) and isinstance(t.get("total"), (int, float)):
+            tot.append(float(t["total"]))
+    return {"seconds_per_view": float(np.mean(tot)), "num_views_timed": len(tot)} if tot else {}
+
+
+def _depth_source(work: Path) -> str | None:
+    """``murre`` / ``baseline`` from a murre work folder's ``run.json`` (None for other reconstructions)."""
+    p = work / "run.json"
+    if not p.is_file():
+        return None
+    try:
+        return (json.loads(p.read_text()).get("summary") or {}).get("depth_source")
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _average(bench: str, rows: list[dict], metric: str, paper, paper_cols: list[str], n_all: int) -> dict:
+    ok = [r for r in rows if r["status"] == "ok"]
+    keys = sorted({k for r in ok for k, v in r["metrics"].items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
+    metrics = {k: float(np.mean([r["metrics"][k] for r in ok if k in r["metrics"]])) for k in keys} if ok else {}
+    full = len(ok) == n_all and n_all == len(paper.cells)
+    pap, note = {}, ""
+    for m in paper_cols:
+        if full:
+            pap[m] = paper.average.get(m)
+        else:  # paper mean over the same scenes, when the paper gives them per scene
+            vals = [r["paper"].get(m) for r in ok]
+            pap[m] = float(np.mean(vals)) if vals and all(v is not None for v in vals) else None
+    if not full:
+        note = (f"Average over the {len(ok)} scored scene(s) of {len(paper.cells)}; paper columns are the mean of the "
+                "paper's per-scene cells over the same scenes ('-' where the paper gives only an average).")
+    return {"label": "Average", "metrics": metrics, "paper": pap, "num_scenes": len(ok), "note": note}
+
+
+def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> dict:
+    """Run (``cfg.run``) and score every scene of ``cfg.benchmark``; write the outputs to ``out_dir``
+    (default ``cfg.out_dir``); return the result dict (also written as ``results.json``)."""
+    from murre.evaluation.paper import PAPER_TABLES, paper_table
+    from murre.evaluation.tables import text_report, write_benchmark_tables
+
+    cfg = to_plain(cfg)
+    bench = cfg["benchmark"]["name"]
+    if bench not in BENCHMARKS:
+        raise EvaluationError(f"unknown benchmark {bench!r} (have {sorted(BENCHMARKS)})")
+    out_dir = Path(out_dir or cfg.get("out_dir") or ".")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metric = cfg["benchmark"]["metric"]
+    paper = paper_table(bench)
+    paper_cols = [m for m in cfg["benchmark"].get("paper_columns", []) if m in paper.methods]
+    specs = scene_specs(cfg)
+    ctx: dict = {}
+    rows = []
+    t_start = time.perf_counter()
+    for spec in specs:
+        pred = prediction_path(cfg, spec)
+        row = {"scene": spec.key, "label": spec.label, "prediction": str(pred),
+               "paper": {m: paper.value(spec.label, m) for m in paper_cols}}
+        t0 = time.perf_counter()
+        stage = "reconstruction"
+        try:
+            if cfg.get("run"):
+                scene_dir = Path(cfg["scene_root"]) / spec.key
+                prepare_scene(cfg, spec, scene_dir)
+                rec = reconstruct_scene(cfg, scene_dir, pred)
+                row["reconstruction_s"] = rec["seconds"]
+                row["depth_source"] = rec["depth_source"]
+            stage = "scoring"
+            t0 = time.perf_counter()
+            row["metrics"] = BENCHMARKS[bench]["score"](cfg, spec, pred, ctx)
+            row["status"] = "ok"
+        except EvaluationError as e:
+            if cfg.get("missing", "error") != "skip":
+                raise
+            row.update(status="failed" if stage == "reconstruction" else "missing", error=str(e), metrics=None)
+        row["scoring_s"] = time.perf_counter() - t0
+        work = pred if pred.is_dir() else pred.parent
+        row["timing"] = _timing(work)
+        if row.get("depth_source") is None:
+            row["depth_source"] = _depth_source(work)
+        rows.append(row)
+        if verbose:
+            v = (row.get("metrics") or {}).get(metric)
+            print(f"[{bench}] {spec.label}: {metric} = {v if v is None else round(v, 4)} ({row['status']})", flush=True)
+
+    times = [r["timing"]["seconds_per_view"] for r in rows if r.get("timing")]
+    ab = cfg.get("ablation") or {}
+    variant = ab.get("variant")
+    result = {
+        "benchmark": bench, "metric": metric, "unit": cfg["benchmark"].get("unit", ""),
+        "higher_is_better": bool(cfg["benchmark"].get("higher_is_better")),
+        "paper_source": f"murre_paper.tex {PAPER_TABLES[bench][1]} (data/benchmarks/{PAPER_TABLES[bench][0]})",
+        "paper_columns": paper_cols,
+        "scenes": rows,
+        "average": _average(bench, rows, metric, paper, paper_cols, len(specs)),
+        "open_choices": open_choices(cfg),
+        "protocol": cfg["benchmark"].get("protocol", {}),
+        "geometry": cfg["benchmark"].get("geometry"),
+        "run": bool(cfg.get("run")),
+        "recon_overrides": recon_overrides(cfg) if cfg.get("run") else [],
+        "variant": variant,
+        "variant_settings": (ab.get("variants") or {}).get(variant, {}) if variant else {},
+        "timing": {"seconds_per_view": float(np.mean(times))} if times else {},
+        "depth_sources": sorted({r["depth_source"] for r in rows if r.get("depth_source")}),
+        "seed": cfg.get("seed", 0),
+        "wall_s": time.perf_counter() - t_start,
+    }
+    (out_dir / "results.json").write_text(json.dumps(result, indent=2, default=_json_default))
+    paths = write_benchmark_tables(result, out_dir)
+    if cfg.get("plots", True):
+        from murre.evaluation.plots import error_histogram, scene_bar_chart
+
+        paths["bars"] = scene_bar_chart(result, out_dir / f"{bench}_bars.png")
+        if ctx.get("errors"):
+            paths["hist"] = error_histogram(ctx["errors"], out_dir / f"{bench}_errors.png",
+                                            unit=cfg["benchmark"].get("unit", "m"))
+    result["outputs"] = {k: str(v) for k, v in paths.items()}
+    if verbose:
+        print(text_report(result), flush=True)
+        print(f"written: {', '.join(str(v) for v in paths.values())}", flush=True)
+    return result
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")

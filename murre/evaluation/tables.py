@@ -1,0 +1,195 @@
+"""Paper-format tables (text / Markdown / CSV) for benchmark results and ablation sweeps."""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+__all__ = ["fmt_value", "render_table", "write_csv", "benchmark_table", "write_benchmark_tables",
+           "collect_sweep", "ablation_table", "write_ablation_tables"]
+
+# per-benchmark columns of our own metrics: (header, key, digits)
+OUR_COLUMNS = {
+    "dtu": [("Acc", "accuracy", 2), ("Comp", "completeness", 2), ("Chamfer", "chamfer", 2)],
+    "replica": [("Acc", "accuracy", 4), ("Comp", "completion", 4), ("Prec", "precision", 3),
+                ("Recall", "recall", 3), ("F-score", "fscore", 3)],
+    "scannet": [("Acc", "accuracy", 4), ("Comp", "completeness", 4), ("Prec", "precision", 3),
+                ("Recall", "recall", 3), ("F-score", "fscore", 3)],
+    "waymo": [("AbsRel", "abs_rel", 3), ("delta1", "delta1", 3), ("RMSE", "rmse", 2), ("frames", "num_frames", 0)],
+}
+
+
+def fmt_value(v: Any, digits: int = 3) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if digits == 0:
+            return str(int(round(v)))
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def render_table(header: Sequence[str], rows: Sequence[Sequence[str]], fmt: str = "text") -> str:
+    """``markdown`` (a GitHub table) or ``text`` (aligned columns)."""
+    rows = [[str(c) for c in r] for r in rows]
+    if fmt == "markdown":
+        out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+        out += ["| " + " | ".join(r) + " |" for r in rows]
+        return "\n".join(out)
+    widths = [max(len(str(h)), *(len(r[i]) for r in rows)) if rows else len(str(h)) for i, h in enumerate(header)]
+    line = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    sep = "  ".join("-" * w for w in widths)
+    return "\n".join([line([str(h) for h in header]), sep] + [line(r) for r in rows])
+
+
+def write_csv(path: Path | str, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow(["" if c is None else c for c in r])
+    path.write_text(buf.getvalue())
+    return path
+
+
+def benchmark_table(result: dict) -> tuple[list[str], list[list[str]], list[list[Any]]]:
+    """(header, formatted rows, raw rows) of a benchmark result (see ``murre.evaluation.harness``)."""
+    bench = result["benchmark"]
+    cols = OUR_COLUMNS[bench]
+    main = result["metric"]
+    paper_cols = result.get("paper_columns", [])
+    unit = f" ({result['unit']})" if result.get("unit") else ""
+    header = ["Scene"] + [f"{h}{unit if k == main else ''}" for h, k, _ in cols]
+    header += [f"paper {m}" for m in paper_cols] + ["ours - paper Murre"]
+    digits = dict((k, d) for _, k, d in cols)
+    rows_f, rows_r = [], []
+
+    def add(label, metrics, paper, status=None):
+        raw = [label] + [metrics.get(k) if metrics else None for _, k, _ in cols]
+        raw += [paper.get(m) for m in paper_cols]
+        ours, ref = (metrics or {}).get(main), paper.get("Murre")
+        delta = ours - ref if ours is not None and ref is not None else None
+        raw.append(delta)
+        f = [label] + [fmt_value(v, d) for v, (_, _, d) in zip(raw[1:1 + len(cols)], cols)]
+        f += [fmt_value(v, digits[main]) for v in raw[1 + len(cols):-1]]
+        f.append(("+" if delta is not None and delta > 0 else "") + fmt_value(delta, digits[main]))
+        if status:
+            f[1] = status
+        rows_f.append(f)
+        rows_r.append(raw)
+
+    for r in result["scenes"]:
+        add(r["label"], r.get("metrics"), r.get("paper", {}), None if r["status"] == "ok" else r["status"])
+    avg = result["average"]
+    add(avg["label"], avg.get("metrics"), avg.get("paper", {}))
+    return header, rows_f, rows_r
+
+
+def _notes(result: dict) -> list[str]:
+    lines = []
+    better = "higher" if result.get("higher_is_better") else "lower"
+    lines.append(f"Metric: {result['metric']} ({better} is better). Paper numbers: {result.get('paper_source', '')}.")
+    if "baseline" in (result.get("depth_sources") or []):
+        lines.append("**BASELINE DEPTH**: some reconstructions used the KNN-densified SfM depth (no model.checkpoint), "
+                     "not Murre; these numbers are not the method's.")
+    avg = result["average"]
+    if avg.get("note"):
+        lines.append(avg["note"])
+    oc = result.get("open_choices", {})
+    if oc:
+        lines.append("Open protocol choices (value used - why it is open):")
+        for k, v in oc.items():
+            lines.append(f"- `{k}` = `{json.dumps(v['value'])}` - {v['note']}")
+    return lines
+
+
+def write_benchmark_tables(result: dict, out_dir: Path | str, stem: str | None = None) -> dict[str, Path]:
+    """``<stem>.csv`` (raw numbers), ``<stem>.md`` (table + notes); returns the paths; also prints."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = stem or result["benchmark"]
+    header, rows_f, rows_r = benchmark_table(result)
+    paths = {"csv": write_csv(out_dir / f"{stem}.csv", header, rows_r)}
+    md = [f"# {result['benchmark']}: ours vs the paper", "", render_table(header, rows_f, "markdown"), ""]
+    md += _notes(result)
+    (out_dir / f"{stem}.md").write_text("\n".join(md) + "\n")
+    paths["md"] = out_dir / f"{stem}.md"
+    return paths
+
+
+def text_report(result: dict) -> str:
+    header, rows_f, _ = benchmark_table(result)
+    return "\n".join([render_table(header, rows_f, "text"), ""] + _notes(result))
+
+
+# ----------------------------------------------------------------------------------------------------
+# sweeps (Hydra multirun)
+
+
+def collect_sweep(sweep_dir: Path | str) -> list[dict]:
+    """Every ``results.json`` below a Hydra sweep folder (one per job), sorted by job number."""
+    sweep_dir = Path(sweep_dir)
+    found = []
+    for p in sweep_dir.rglob("results.json"):
+        try:
+            r = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        r["_path"] = str(p)
+        try:
+            r["_job"] = int(p.parent.name)
+        except ValueError:
+            r["_job"] = 10**9
+        found.append(r)
+    return sorted(found, key=lambda r: (r["_job"], r["_path"]))
+
+
+ABLATION_FACTORS = ("steps", "ensemble", "alignment", "knn_k", "distance_map", "sfm")
+
+
+def ablation_table(results: Sequence[dict], paper_rows: Sequence[dict] | None = None
+                   ) -> tuple[list[str], list[list[str]], list[list[Any]]]:
+    """One row per sweep job: variant, the factors that vary, s/view, our average metric, the paper's."""
+    paper = {r["variant"]: r for r in (paper_rows or [])}
+    factors = [f for f in ABLATION_FACTORS if any(r.get("variant_settings", {}).get(f) is not None for r in results)]
+    metric = results[0]["metric"] if results else "metric"
+    header = ["variant", "benchmark"] + factors + ["s / view", metric, "paper s / view", "paper F-score (Replica)"]
+    rows_f, rows_r = [], []
+    for r in results:
+        vs = r.get("variant_settings", {})
+        name = r.get("variant") or f"job{r['_job']}"
+        p = paper.get(name, {})
+        t = r.get("timing", {}).get("seconds_per_view")
+        ours = r["average"].get("metrics", {}).get(r["metric"])
+        raw = [name, r["benchmark"]] + [vs.get(f) for f in factors] + [t, ours, p.get("time_s"), p.get("fscore")]
+        rows_r.append(raw)
+        rows_f.append([name, r["benchmark"]] + [fmt_value(vs.get(f)) for f in factors]
+                      + [fmt_value(t, 3), fmt_value(ours, 3), fmt_value(p.get("time_s"), 3), fmt_value(p.get("fscore"), 3)])
+    return header, rows_f, rows_r
+
+
+def write_ablation_tables(sweep_dir: Path | str, name: str = "ablation", paper_rows=None) -> dict[str, Path] | None:
+    results = collect_sweep(sweep_dir)
+    if not results:
+        return None
+    header, rows_f, rows_r = ablation_table(results, paper_rows)
+    sweep_dir = Path(sweep_dir)
+    paths = {"csv": write_csv(sweep_dir / f"{name}.csv", header, rows_r)}
+    note = ("Paper values: murre_paper.tex tab:ablation-speed / tab:ablation-knn / tab:ablation-sfm (Replica, "
+            "F-score@5cm; paper timings: one A6000, 680x1200, batch 1). Our timings: mean `timings.total` of the "
+            "depth/<name>.json sidecars (this machine).")
+    (sweep_dir / f"{name}.md").write_text("\n".join([f"# {name}", "", render_table(header, rows_f, "markdown"), "", note]) + "\n")
+    paths["md"] = sweep_dir / f"{name}.md"
+    print(render_table(header, rows_f, "text"))
+    return paths

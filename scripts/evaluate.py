@@ -1,0 +1,43 @@
+"""Benchmark harness: reconstruct (run=true) and/or score a benchmark, print the paper-format table.
+
+    python scripts/evaluate.py benchmark=dtu data_root=/data/DTU gt_root=/data/Offical_DTU_Dataset
+    python scripts/evaluate.py benchmark=replica data_root=/data/Replica run=true
+    python scripts/evaluate.py benchmark=waymo data_root=/data/waymo/processed/training pred=/preds/{scene}
+    python scripts/evaluate.py ablation=speed benchmark=replica data_root=/data/Replica run=true   # multirun
+    python scripts/evaluate.py collect=multirun/eval_replica_speed/DATE   # re-print a sweep's table
+
+See docs/evaluation.md for the data layouts and every option (configs/evaluate.yaml, configs/benchmark/).
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+@hydra.main(version_base="1.3", config_path="../configs", config_name="evaluate")
+def main(cfg: DictConfig) -> None:
+    from murre.evaluation.common import EvaluationError
+
+    try:
+        if cfg.get("collect"):
+            from murre.evaluation.hydra_callbacks import write_sweep_table
+
+            name = cfg.ablation.name if cfg.get("ablation") else "ablation"
+            if write_sweep_table(cfg.collect, name) is None:
+                raise SystemExit(1)
+            return
+        from murre.evaluation.harness import evaluate
+
+        evaluate(cfg)
+    except EvaluationError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+if __name__ == "__main__":
+    main()
