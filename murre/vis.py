@@ -57,3 +57,31 @@ def save_rgb(path: Path | str, rgb: np.ndarray) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
     return path
+
+
+def read_rgb(path: Path | str) -> np.ndarray:
+    """Read an image as RGB uint8 (H, W, 3) on the pixel grid COLMAP sees.
+
+    EXIF orientation is ignored (``cv2.IMREAD_IGNORE_ORIENTATION``: COLMAP does not apply it either);
+    grayscale is replicated to 3 channels, alpha is dropped, 16-bit images are scaled to 8 bits.
+    Raises ``ValueError`` naming the file when it cannot be decoded.
+    """
+    import cv2
+
+    path = Path(path)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+    if img is None or img.size == 0:
+        raise ValueError(f"{path}: cannot decode image (missing, corrupt or unsupported format)")
+    if img.dtype == np.uint16:
+        img = (img.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        f = img.astype(np.float32)
+        hi = float(np.nanmax(f)) if f.size else 1.0
+        img = np.clip(f / (hi if hi > 1.0 else 1.0) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    if img.ndim == 2:
+        return np.repeat(img[:, :, None], 3, axis=2)
+    if img.shape[2] == 1:
+        return np.repeat(img, 3, axis=2)
+    if img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

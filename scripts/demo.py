@@ -1,16 +1,23 @@
 #!/usr/bin/env python
-"""The demo: a synthetic scene the project generates itself, run through the pipeline's geometric stages
-from images alone (unknown poses): SfM -> per-view sparse depth -> conditioning (normalise, KNN-densify,
-distance map) -> alignment, compared with the scene's ground truth.
+"""The demo: a synthetic scene the project generates itself, reconstructed end to end from its images alone
+(unknown poses) with ``murre.reconstruct`` (scripts/reconstruct.py): SfM -> sparse depth -> depth -> fusion
+-> mesh, then compared with the scene's ground truth (cameras, depth maps, mesh) after a similarity alignment.
 
-    python scripts/demo.py [--out demo_out] [--seed 0] [--views 12]
+Without a checkpoint (``--checkpoint`` or $MURRE_CHECKPOINT) the depth is the KNN-densified SfM baseline.
+
+    python scripts/demo.py [--out demo_out] [--seed 0] [--views 12] [--kind object|room] [--checkpoint DIR]
 """
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
 
 
 def main(argv=None) -> int:
@@ -19,82 +26,75 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--kind", default="object", choices=["object", "room"])
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--checkpoint", default=os.environ.get("MURRE_CHECKPOINT"), help="Murre checkpoint folder")
+    ap.add_argument("--thresholds", type=float, nargs="+", default=[0.02, 0.05, 0.1], help="F-score thresholds (m)")
+    ap.add_argument("overrides", nargs="*", help="extra reconstruct overrides (key=value)")
     a = ap.parse_args(argv)
 
-    from murre.align import align_depth
-    from murre.conditioning import build_conditioning
     from murre.geometry import umeyama
+    from murre.reconstruct import load_config, reconstruct
     from murre.scene import SceneError, invert_pose, views_from_reconstruction
-    from murre.sfm import SfmOptions, run_sfm
+    from murre.sfm import load_sfm
     from murre.sparse import load_view_points, sparse_path
     from murre.synthetic import SyntheticSceneConfig, generate_scene
-    from murre.vis import colorize, draw_points, save_rgb
 
     t0 = time.perf_counter()
     scene_dir = a.out / "scene"
-    print(f"[demo] generating a synthetic '{a.kind}' scene ({a.views} views, seed {a.seed}) in {scene_dir}")
-    syn = generate_scene(scene_dir, SyntheticSceneConfig(seed=a.seed, kind=a.kind, num_views=a.views))
+    print(f"[demo] generating a synthetic '{a.kind}' scene ({a.views} views, {a.width}x{a.height}, seed {a.seed}) "
+          f"in {scene_dir}")
+    syn = generate_scene(scene_dir, SyntheticSceneConfig(seed=a.seed, kind=a.kind, num_views=a.views, width=a.width,
+                                                         height=a.height))
+    overrides = [f"work_dir={a.out / 'work'}", f"evaluation.thresholds=[{','.join(map(str, a.thresholds))}]",
+                 f"model.checkpoint={a.checkpoint}" if a.checkpoint else "model.checkpoint=null", *a.overrides]
+    print(f"[demo] reconstructing from the images alone: scripts/reconstruct.py {scene_dir} {' '.join(overrides)}")
     try:
-        res = run_sfm(scene_dir, SfmOptions(), work_dir=a.out / "work")
+        res = reconstruct(scene_dir, load_config(overrides))
     except SceneError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    rec = res.reconstruction
 
-    # SfM cameras vs ground truth, after a similarity transform (the SfM scale is arbitrary)
+    # ground-truth comparison: cameras (after a similarity), per-view sparse and dense depth, the mesh
+    sfm = load_sfm(res.work_dir)
+    est = views_from_reconstruction(sfm.reconstruction)
     gt = {v.name: v for v in syn.views}
-    est = views_from_reconstruction(rec)
     A = np.array([v.center for v in est])
     B = np.array([invert_pose(gt[v.name].cam_from_world)[:, 3] for v in est])
     s, R, t = umeyama(A, B)
     cam_err = np.linalg.norm(s * A @ R.T + t - B, axis=1)
-    extent = float(np.linalg.norm(B - B.mean(0), axis=1).mean())
-
-    import cv2
-
-    rows = []
-    vis_dir = a.out / "views"
+    radius = float(np.linalg.norm(B - B.mean(0), axis=1).mean())
+    m = res.metrics or {}
+    per_view = (m.get("depth") or {}).get("views", {})
+    print()
+    print(f"{'view':<14} {'points':>6} {'sparse rel.err':>14} {'depth AbsRel':>12} {'delta1':>7}")
+    sparse_rel = []
     for v in est:
         vp = load_view_points(sparse_path(res.work_dir, v.name))
-        depth, valid = vp.rasterize()
-        tc = time.perf_counter()
-        cond = build_conditioning(depth, valid, k=3)
-        ms = 1e3 * (time.perf_counter() - tc)
-        dense = cond.normalization.denormalize(cond.dense)  # KNN-densified SfM depth (the baseline)
-        aligned, fit = align_depth(dense, depth, valid, method="ransac")
-        g = np.load(syn.depth_path(v.name))
-        img = cv2.cvtColor(cv2.imread(str(res.image_dir / v.name)), cv2.COLOR_BGR2RGB)
-        if g.shape != dense.shape:  # undistortion may change the image size; compare at GT size
-            aligned = cv2.resize(aligned, g.shape[::-1], interpolation=cv2.INTER_NEAREST)
-            depth = cv2.resize(depth, g.shape[::-1], interpolation=cv2.INTER_NEAREST)
-            valid = depth > 0
-        m = g > 0
-        scaled = aligned * s  # into GT units
-        absrel = float(np.mean(np.abs(scaled[m] - g[m]) / g[m]))
-        sp = valid & m
-        sparse_rel = float(np.median(np.abs(depth[sp] * s - g[sp]) / g[sp])) if sp.any() else float("nan")
-        rows.append((v.name, len(vp), sparse_rel, absrel, fit.scale, ms))
-        lo, hi = np.percentile(g[m], [2, 98])
-        panel = np.concatenate([
-            draw_points(img, vp.u, vp.v, vp.z),
-            colorize(scaled, m, lo, hi),
-            colorize(cond.distance, None, 0, float(cond.distance.max()), cmap="magma"),
-            colorize(np.abs(scaled - g) / np.maximum(g, 1e-6), m, 0, 0.2, cmap="inferno"),
-        ], axis=1) if img.shape[:2] == g.shape else colorize(scaled, m, lo, hi)
-        save_rgb(vis_dir / f"{Path(v.name).stem}.png", panel)
-
-    print()
-    print(f"{'view':<14} {'points':>6} {'sparse rel.err':>14} {'densified AbsRel':>16} {'cond. ms':>8}")
-    for name, n, sr, ar, _, ms in rows:
-        print(f"{name:<14} {n:>6} {100 * sr:>13.2f}% {ar:>16.3f} {ms:>8.1f}")
-    sr = np.nanmedian([r[2] for r in rows])
-    ar = np.mean([r[3] for r in rows])
+        g = syn.load_depth(v.name)
+        d, valid = vp.rasterize(g.shape[1], g.shape[0])
+        ok = valid & (g > 0)
+        sr = float(np.median(np.abs(d[ok] * s - g[ok]) / g[ok])) if ok.any() else float("nan")
+        sparse_rel.append(sr)
+        pv = per_view.get(v.name, {})
+        print(f"{v.name:<14} {len(vp):>6} {100 * sr:>13.2f}% {pv.get('abs_rel', float('nan')):>12.3f} "
+              f"{pv.get('delta1', float('nan')):>7.3f}")
     print()
     print(f"[demo] cameras: {len(est)}/{len(syn.views)} registered, median centre error "
-          f"{100 * np.median(cam_err) / extent:.2f} % of the camera-ring radius")
-    print(f"[demo] sparse depth: median relative error {100 * sr:.2f} %; KNN-densified depth AbsRel {ar:.3f} "
-          f"(the baseline the depth model improves on)")
-    print(f"[demo] panels (image + points | densified depth | distance map | relative error) in {vis_dir}")
+          f"{100 * np.median(cam_err) / radius:.2f} % of the camera-ring radius (similarity scale {s:.4g})")
+    dm = (m.get("depth") or {}).get("mean", {})
+    src = "KNN-densified SfM depth (baseline, no checkpoint)" if res.is_baseline else "Murre depth"
+    print(f"[demo] sparse depth: median relative error {100 * np.nanmedian(sparse_rel):.2f} %; {src}: AbsRel "
+          f"{dm.get('abs_rel', float('nan')):.3f}, delta1 {dm.get('delta1', float('nan')):.3f}")
+    if m.get("mesh"):
+        print(f"[demo] mesh vs the GT mesh (after the similarity alignment, cropped to its box, GT surface seen by "
+              f"some view):")
+        print(f"{'threshold (m)':>14} {'accuracy':>9} {'completeness':>12} {'precision':>9} {'recall':>7} {'F-score':>8}")
+        for thr, mm in m["mesh"].items():
+            print(f"{thr:>14} {mm['accuracy']:>9.4f} {mm['completeness']:>12.4f} {mm['precision']:>9.3f} "
+                  f"{mm['recall']:>7.3f} {mm['fscore']:>8.3f}")
+    print(f"[demo] mesh: {res.mesh_path}   points: {res.points_path}")
+    print(f"[demo] report: {res.report_path}")
     print(f"[demo] finished in {time.perf_counter() - t0:.1f} s")
     return 0
 

@@ -1,0 +1,8 @@
+# @package model
+# Tiny random UNet + VAE (murre.model.tiny): tests and the debug run.
+_target_: murre.training.components.tiny
+seed: ${seed}
+unet: null        # overrides of murre.model.tiny.tiny_unet_config
+vae: null         # overrides of murre.model.tiny.tiny_vae_config
+vae_path: null    # a diffusers AutoencoderKL folder (the fitted stand-in VAE)
+text_tokens: 8

@@ -1,0 +1,139 @@
+"""The depth baseline without a model: each view's SfM depth, KNN-densified (no learning).
+
+Per view: the sparse points (``WORK/sparse/<name>.npz``, optionally filtered by reprojection error and
+track length) are rasterised at the image resolution and go through the very conditioning code the
+model sees (:func:`murre.conditioning.build_conditioning`: normalise, k-nearest inverse-distance
+densification), then are de-normalised back to SfM units.  The result already agrees with the SfM depth
+at the points, so the alignment is the identity.  ``uncertainty="knn_spread"`` also writes, as the
+"uncertainty", the inverse-distance weighted standard deviation of the ``k`` neighbours' depths: large
+across depth discontinuities, where the interpolation is least trustworthy.
+
+Views with fewer than ``min_points`` points get an empty (all-invalid) depth map and a warning.
+The files are the depth model's (:func:`murre.predict.write_depth_outputs`), so fusion reads both alike.
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+__all__ = ["BaselineOptions", "DepthOutput", "baseline_depth", "knn_spread", "run_baseline", "UNCERTAINTY_MODES"]
+
+UNCERTAINTY_MODES = ("none", "knn_spread")
+
+
+@dataclass
+class BaselineOptions:
+    k: int = 3  # neighbours of the inverse-distance densification (the release's k)
+    max_reprojection_error: float | None = None  # drop SfM points above this error (px)
+    min_track_length: int | None = None  # drop SfM points seen in fewer images
+    min_points: int = 10  # views with fewer points get no depth
+    max_depth: float | None = None  # clip the sparse depth before normalisation (SfM units)
+    uncertainty: str = "knn_spread"  # none | knn_spread
+
+    def validate(self) -> None:
+        if self.k < 1:
+            raise ValueError(f"baseline k must be >= 1, got {self.k}")
+        if self.uncertainty not in UNCERTAINTY_MODES:
+            raise ValueError(f"baseline uncertainty must be one of {UNCERTAINTY_MODES}, got {self.uncertainty!r}")
+        if self.min_points < 1:
+            raise ValueError(f"baseline min_points must be >= 1, got {self.min_points}")
+
+
+@dataclass
+class DepthOutput:
+    """What :func:`murre.predict.write_depth_outputs` needs (the fields of ``MurrePipelineOutput`` it reads)."""
+
+    depth: np.ndarray
+    uncertainty: np.ndarray | None
+    normalization: object
+    alignment: object
+    timings: dict = field(default_factory=dict)
+    note: str | None = None
+
+
+def knn_spread(depth: np.ndarray, valid: np.ndarray, k: int = 3) -> np.ndarray:
+    """Per pixel, the inverse-distance weighted std of the depths of its ``k`` nearest valid pixels."""
+    from scipy.spatial import cKDTree
+
+    H, W = valid.shape
+    ys, xs = np.nonzero(valid)
+    if len(xs) < 2:
+        return np.zeros((H, W), np.float32)
+    k = min(k, len(xs))
+    tree = cKDTree(np.stack([xs, ys], 1).astype(np.float64))
+    zp = depth[ys, xs].astype(np.float64)
+    out = np.empty((H, W), np.float32)
+    rows = max(1, (1 << 20) // W)  # about a million pixels per query: bounded memory for large images
+    for r0 in range(0, H, rows):
+        gy, gx = np.mgrid[r0:min(H, r0 + rows), 0:W]
+        d, i = tree.query(np.stack([gx.ravel(), gy.ravel()], 1).astype(np.float64), k=k, workers=-1)
+        d, i = d.reshape(-1, k), i.reshape(-1, k)
+        z = zp[i]
+        w = 1.0 / np.maximum(d, 1.0)
+        m = (w * z).sum(1) / w.sum(1)
+        out[r0:r0 + gy.shape[0]] = np.sqrt((w * (z - m[:, None]) ** 2).sum(1) / w.sum(1)).reshape(gy.shape)
+    return out
+
+
+def baseline_depth(points, width: int, height: int, options: BaselineOptions | None = None) -> DepthOutput:
+    """KNN-densified SfM depth of one view (``points``: :class:`murre.sparse.ViewPoints`) at (width, height)."""
+    from murre.align import Alignment
+    from murre.conditioning import EmptyConditioningWarning, Normalization, build_conditioning
+
+    opt = options or BaselineOptions()
+    t0 = time.perf_counter()
+    vp = points.filter(opt.max_reprojection_error, opt.min_track_length)
+    sparse, valid = vp.rasterize(width, height)
+    n = int(valid.sum())
+    if n < opt.min_points:
+        empty = np.zeros((height, width), np.float32)
+        return DepthOutput(empty, None, Normalization(0.0, 1.0), Alignment(method="none"),
+                           {"total": time.perf_counter() - t0},
+                           note=f"only {n} SfM point(s) (< min_points={opt.min_points}): no depth")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", EmptyConditioningWarning)
+        cond = build_conditioning(sparse, valid, k=opt.k, use_distance=False, max_depth=opt.max_depth)
+    depth = cond.normalization.denormalize(cond.dense).astype(np.float32)
+    unc = knn_spread(sparse, valid, opt.k) if opt.uncertainty == "knn_spread" else None
+    return DepthOutput(depth, unc, cond.normalization, Alignment(method="none", num_points=n, num_inliers=n),
+                       {"total": time.perf_counter() - t0})
+
+
+def run_baseline(work_dir: Path | str, views: Sequence, options: BaselineOptions | None = None,
+                 settings: dict | None = None, is_done: Callable[[str], bool] | None = None,
+                 log: Callable[[str], None] = print, progress: bool = True) -> dict:
+    """Write baseline depth for ``views`` (``murre.scene.View`` s: name, width, height) into
+    ``work_dir/depth``; views for which ``is_done(name)`` is true are skipped.  Returns a summary dict."""
+    from tqdm.auto import tqdm
+
+    from murre.predict import write_depth_outputs
+    from murre.sparse import load_view_points, sparse_path
+
+    opt = options or BaselineOptions()
+    opt.validate()
+    work_dir = Path(work_dir)
+    done, skipped, empty = [], [], []
+    base_settings = {"source": "baseline", **asdict(opt), **(settings or {})}
+    for v in tqdm(list(views), desc="depth (baseline)", unit="view", disable=not progress, leave=False):
+        if is_done is not None and is_done(v.name):
+            skipped.append(v.name)
+            continue
+        p = sparse_path(work_dir, v.name)
+        if not p.is_file():
+            from murre.scene import SceneError
+
+            raise SceneError(f"{p}: sparse points of view {v.name!r} missing (rerun the SfM stage)")
+        out = baseline_depth(load_view_points(p), v.width, v.height, opt)
+        s = dict(base_settings)
+        if out.note:
+            s["note"] = out.note
+            empty.append(v.name)
+            log(f"warning: view {v.name!r}: {out.note}")
+        write_depth_outputs(work_dir, v.name, out, s)
+        done.append(v.name)
+    return {"predicted": done, "skipped": skipped, "empty": empty}

@@ -1,0 +1,420 @@
+"""The Murre LightningModule: fine-tune the UNet on (image, SfM conditioning) -> GT depth latents.
+
+One training step (paper section 3.4; ``../shared/docs/method.md`` section 6):
+
+1. the batch holds, per view, the image in [-1, 1], the KNN-densified sparse depth and distance map from
+   :func:`murre.conditioning.build_conditioning` (the inference code path) and the GT depth normalised
+   with *that view's SfM range* (:mod:`murre.datasets.base`);
+2. the condition latents come from :meth:`MurrePipeline.encode_conditions` -- the very function inference
+   uses: image latent | densified-depth latent | distance map resized (nearest) to latent size -- and the
+   GT latent from :func:`murre.model.codec.encode_depth` (2n - 1, 3 channels, VAE mean x scaling);
+3. DDPM forward process: ``t ~ U{0..T-1}``, ``x_t = sqrt(a_t) x_0 + sqrt(1 - a_t) eps``;
+4. the UNet sees ``[condition | x_t]`` (13 channels for SD) and the empty-text embedding; the target is
+   the scheduler's prediction type (``epsilon`` as in the paper, ``v_prediction`` or ``sample``);
+5. MSE on latents, masked where the GT is invalid (the pixel mask average-pooled to latent resolution,
+   a latent cell counts when at least ``loss_mask_threshold`` of its pixels are valid).
+
+The VAE is frozen (eval mode, no gradients, optionally cast to bf16); only the UNet trains.  Noise and
+timesteps are drawn from a generator seeded by (seed, epoch, step, rank), so a resumed run reproduces the
+uninterrupted one exactly; the data position, EMA and RNG states travel in the checkpoint.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytorch_lightning as pl
+import torch
+import torch.nn.functional as F
+
+from murre.model.codec import encode_depth, vae_scale_factor
+from murre.training.components import Components
+from murre.training.ema import EMA
+
+__all__ = ["MurreTrainingModule", "NonFiniteLossError", "CHECKPOINT_FORMAT", "latent_mask", "masked_mse",
+           "training_target"]
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = 1
+PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+
+
+class NonFiniteLossError(RuntimeError):
+    """The training loss became NaN or infinite; a checkpoint of the last good weights was saved."""
+
+
+def latent_mask(valid: torch.Tensor, factor: int, threshold: float = 0.5) -> torch.Tensor:
+    """(B, 1, H, W) bool pixel mask -> (B, 1, H/f, W/f) float {0, 1} latent mask."""
+    frac = F.avg_pool2d(valid.float(), kernel_size=factor, stride=factor)
+    return (frac >= threshold - 1e-6).float()
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over the latent cells where ``mask`` (B, 1, h, w) is 1 (all channels); 0 if none."""
+    err = (pred.float() - target.float()) ** 2
+    denom = (mask.sum() * err.shape[1]).clamp_min(1.0)
+    return (err * mask).sum() / denom
+
+
+def training_target(scheduler, latents: torch.Tensor, noise: torch.Tensor, timesteps: torch.Tensor) -> torch.Tensor:
+    """What the UNet must predict under the scheduler's ``prediction_type``."""
+    pt = scheduler.config.prediction_type
+    if pt == "epsilon":
+        return noise
+    if pt == "v_prediction":
+        return scheduler.get_velocity(latents, noise, timesteps)
+    if pt == "sample":
+        return latents
+    raise ValueError(f"unsupported prediction_type {pt!r} (use one of {PREDICTION_TYPES})")
+
+
+def _seed_of(*parts: int) -> int:
+    return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(1, np.uint64)[0] >> 1)
+
+
+class MurreTrainingModule(pl.LightningModule):
+    """``components``: see :mod:`murre.training.components`.  Other arguments are plain values (the
+    ``module:`` section of ``configs/train.yaml``)."""
+
+    def __init__(
+        self,
+        components: Components,
+        prediction_type: str = "epsilon",
+        optimizer: dict | None = None,
+        lr_scheduler: dict | None = None,
+        ema: dict | None = None,
+        gradient_checkpointing: bool = False,
+        channels_last: bool = False,
+        frozen_dtype: str | None = None,
+        loss_mask_threshold: float = 0.5,
+        conditioning: dict | None = None,
+        validation: dict | None = None,
+        pipeline_defaults: dict | None = None,
+        seed: int = 0,
+        check_finite: bool = True,
+        nonfinite_checkpoint_dir: str | None = None,
+    ):
+        super().__init__()
+        from diffusers import DDIMScheduler, DDPMScheduler
+
+        from murre.pipeline import MurrePipeline
+
+        if prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
+        self.save_hyperparameters(ignore=["components"])
+        self.unet = components.unet
+        self.vae = components.vae
+        self.vae.requires_grad_(False)
+        self.vae.eval()
+        self.unet.requires_grad_(True)
+        self.register_buffer("empty_text_embedding", components.empty_text_embedding.detach().float().clone(),
+                             persistent=True)
+        self.source = components.source
+        sched_cfg = {k: v for k, v in dict(components.scheduler_config).items() if not k.startswith("_")}
+        sched_cfg["prediction_type"] = prediction_type
+        self.scheduler_config = sched_cfg
+        self.noise_scheduler = DDPMScheduler.from_config(sched_cfg)
+        self.optimizer_cfg = {"name": "adam", "lr": 3e-5, "betas": (0.9, 0.999), "eps": 1e-8, "weight_decay": 0.0,
+                              **(optimizer or {})}
+        self.lr_scheduler_cfg = {"name": "constant", "warmup_steps": 0, **(lr_scheduler or {})}
+        self.ema_cfg = dict(ema or {})
+        self.loss_mask_threshold = float(loss_mask_threshold)
+        self.conditioning = dict(conditioning or {})
+        self.validation_cfg = {"num_inference_steps": 10, "ensemble_size": 1, "alignment": "ransac", "seed": 0,
+                               "num_images": 4, "use_ema": True, **(validation or {})}
+        self.seed = int(seed)
+        self.check_finite = bool(check_finite)
+        self.nonfinite_checkpoint_dir = nonfinite_checkpoint_dir
+        self.latent_factor = vae_scale_factor(self.vae)
+
+        if gradient_checkpointing:
+            self.unet.enable_gradient_checkpointing()
+        if channels_last:
+            torch.nn.Module.to(self.unet, memory_format=torch.channels_last)
+            torch.nn.Module.to(self.vae, memory_format=torch.channels_last)
+        if frozen_dtype:
+            from murre.model.runtime import DTYPE_NAMES
+
+            torch.nn.Module.to(self.vae, dtype=DTYPE_NAMES[frozen_dtype])
+        defaults = {"default_denoising_steps": 10, "default_ensemble_size": 5, **(pipeline_defaults or {})}
+        self.pipeline = MurrePipeline(
+            unet=self.unet, vae=self.vae, scheduler=DDIMScheduler.from_config(sched_cfg),
+            empty_text_embedding=self.empty_text_embedding.detach().cpu(),
+            knn_k=int(self.conditioning.get("k", 3)), use_distance=bool(self.conditioning.get("use_distance", True)),
+            **defaults)
+        self.ema: EMA | None = None
+        self._ema_state_to_load: dict | None = None
+        self.resume_data_position: tuple[int, int] | None = None
+        self._last_position: tuple[int, int] | None = None
+        self._val_results: list[dict] = []
+        self._val_images: list[np.ndarray] = []
+
+    # ------------------------------------------------------------------ modes / setup
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.vae.eval()  # frozen: always in eval mode
+        return self
+
+    def _ensure_ema(self) -> None:
+        if self.ema is None and self.ema_cfg.get("enabled", False):
+            kw = {k: v for k, v in self.ema_cfg.items() if k in ("decay", "start_step", "update_every", "warmup")}
+            self.ema = EMA(self.unet, **kw)
+            if self._ema_state_to_load is not None:
+                self.ema.load_state_dict(self._ema_state_to_load)
+                self._ema_state_to_load = None
+        if self.ema is not None:
+            self.ema.to(self.unet.conv_in.weight.device)
+
+    def on_fit_start(self) -> None:
+        self._ensure_ema()
+
+    def on_validation_start(self) -> None:
+        self._ensure_ema()
+
+    # ------------------------------------------------------------------ the objective
+    def _generator(self, position: tuple[int, int]) -> torch.Generator:
+        g = torch.Generator(device=self.device)
+        g.manual_seed(_seed_of(self.seed, position[0], position[1], self.global_rank, 0x6E6F6973))
+        return g
+
+    def encode_batch(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """(condition latents (B, 2L+1, h, w), GT depth latents (B, L, h, w)), both float32, no grad."""
+        H, W = batch["image"].shape[-2:]
+        m = self.pipeline.pad_multiple
+        if H % m or W % m:
+            raise ValueError(f"training resolution {H}x{W} must be a multiple of {m} (VAE x UNet down-sampling); "
+                             f"change data.resolution")
+        with torch.no_grad():
+            cond = self.pipeline.encode_conditions(batch["image"], batch["dense"], batch["distance"],
+                                                   batch_size=batch["image"].shape[0])
+            gt = encode_depth(self.vae, batch["depth"])
+        return cond.float(), gt.float()
+
+    def compute_loss(self, batch: dict, position: tuple[int, int] = (0, 0)) -> tuple[torch.Tensor, dict]:
+        cond, gt_lat = self.encode_batch(batch)
+        B = gt_lat.shape[0]
+        g = self._generator(position)
+        noise = torch.randn(gt_lat.shape, generator=g, device=self.device, dtype=torch.float32)
+        t = torch.randint(0, int(self.noise_scheduler.config.num_train_timesteps), (B,), generator=g,
+                          device=self.device, dtype=torch.long)
+        noisy = self.noise_scheduler.add_noise(gt_lat, noise, t)
+        x = torch.cat([cond, noisy], dim=1)
+        if self.hparams.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        emb = self.empty_text_embedding.expand(B, -1, -1)
+        pred = self.unet(x, t, encoder_hidden_states=emb).sample
+        target = training_target(self.noise_scheduler, gt_lat, noise, t)
+        mask = latent_mask(batch["depth_valid"], self.latent_factor, self.loss_mask_threshold).to(pred.device)
+        loss = masked_mse(pred, target, mask)
+        return loss, {"mask_fraction": mask.mean().detach()}
+
+    def training_step(self, batch: dict, batch_idx: int):
+        pos = batch.get("position")
+        position = (int(pos[0, 0]), int(pos[0, 1])) if pos is not None else (int(self.current_epoch), int(batch_idx))
+        loss, extra = self.compute_loss(batch, position)
+        if self.check_finite:
+            self._check_finite(loss)
+        self._last_position = position
+        B = batch["image"].shape[0]
+        self.log("train/loss", loss.detach(), on_step=True, on_epoch=False, prog_bar=True, batch_size=B)
+        self.log("train/mask_fraction", extra["mask_fraction"], on_step=True, on_epoch=False, batch_size=B)
+        return loss
+
+    def _check_finite(self, loss: torch.Tensor) -> None:
+        bad = (~torch.isfinite(loss.detach())).float().reshape(1)
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.all_reduce(bad, op=torch.distributed.ReduceOp.MAX)
+        if bad.item() == 0:
+            return
+        step = int(self.global_step)
+        path = None
+        if self._trainer is not None:
+            folder = Path(self.nonfinite_checkpoint_dir or Path(self.trainer.default_root_dir) / "checkpoints")
+            path = folder / f"nonfinite-step{step:08d}.ckpt"
+            self.trainer.save_checkpoint(str(path))
+        raise NonFiniteLossError(
+            f"training loss is {float(loss.detach().cpu())} at global step {step} (epoch {self.current_epoch}); "
+            f"stopped before updating the weights"
+            + (f"; checkpoint of the last good state: {path}" if path else "")
+            + ". Try a lower learning rate, fp32/bf16 instead of fp16, or gradient clipping.")
+
+    def optimizer_step(self, *args, **kwargs) -> None:
+        super().optimizer_step(*args, **kwargs)
+        # right after the weights change, before any callback (checkpoints!) sees this step
+        if self.ema is not None:
+            self.ema.update(self.unet, int(self.global_step))
+
+    # ------------------------------------------------------------------ optimisation
+    def configure_optimizers(self):
+        cfg = dict(self.optimizer_cfg)
+        name = str(cfg.pop("name")).lower()
+        params = [p for p in self.unet.parameters() if p.requires_grad]
+        kw = dict(lr=float(cfg.pop("lr")), betas=tuple(cfg.pop("betas")), eps=float(cfg.pop("eps")),
+                  weight_decay=float(cfg.pop("weight_decay")))
+        fused = cfg.pop("fused", None)
+        if fused is None:
+            fused = self.device.type == "cuda"
+        if fused:
+            kw["fused"] = True
+        if cfg:
+            raise ValueError(f"unknown optimizer settings {sorted(cfg)}")
+        cls = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW}.get(name)
+        if cls is None:
+            raise ValueError(f"optimizer must be adam or adamw, got {name!r}")
+        opt = cls(params, **kw)
+        sc = dict(self.lr_scheduler_cfg)
+        kind, warm = str(sc.get("name", "constant")), int(sc.get("warmup_steps", 0))
+        total = int(sc.get("total_steps", 0) or 0)
+        min_ratio = float(sc.get("min_lr_ratio", 0.0))
+        if kind not in ("constant", "cosine", "linear"):
+            raise ValueError(f"lr_scheduler must be constant, cosine or linear, got {kind!r}")
+
+        def factor(step: int) -> float:
+            f = min(1.0, (step + 1) / warm) if warm > 0 else 1.0
+            if kind != "constant" and total > warm:
+                r = min(1.0, max(0.0, (step - warm) / (total - warm)))
+                d = 0.5 * (1 + math.cos(math.pi * r)) if kind == "cosine" else 1.0 - r
+                f *= min_ratio + (1 - min_ratio) * d
+            return f
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
+
+    # ------------------------------------------------------------------ validation
+    def on_validation_epoch_start(self) -> None:
+        self._val_results, self._val_images = [], []
+        self._ensure_ema()
+        self._ema_swapped = bool(self.ema is not None and self.validation_cfg.get("use_ema", True))
+        if self._ema_swapped:
+            self.ema.store(self.unet)
+            self.ema.copy_to(self.unet)
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        from murre.training.evaluate import evaluate_batch, visual_row
+
+        v = self.validation_cfg
+        pad = batch.get("val_padding")
+        if pad is not None and bool(pad.all()):
+            return  # a repeated batch that only keeps the ranks' batch counts equal
+        if pad is not None and bool(pad.any()):
+            keep = ~pad
+            batch = {k: (val[keep] if isinstance(val, torch.Tensor) else [x for x, f in zip(val, keep.tolist()) if f])
+                     for k, val in batch.items()}
+        want_images = self.global_rank == 0 and len(self._val_images) < int(v["num_images"])
+        res = evaluate_batch(self.pipeline, batch, int(v["num_inference_steps"]), int(v["ensemble_size"]),
+                             str(v["alignment"]), int(v["seed"]) + 1000 * batch_idx, keep_arrays=want_images,
+                             max_depth=self.conditioning.get("max_depth"))
+        for r in res:
+            if want_images and len(self._val_images) < int(v["num_images"]):
+                self._val_images.append(visual_row(r))
+            self._val_results.append({"model": {k: r["model"][k] for k in ("abs_rel", "delta1", "rmse")},
+                                      "knn": {k: r["knn"][k] for k in ("abs_rel", "delta1", "rmse")}})
+
+    def on_validation_epoch_end(self) -> None:
+        if getattr(self, "_ema_swapped", False):
+            self.ema.restore(self.unet)
+            self._ema_swapped = False
+        keys = ("abs_rel", "delta1", "rmse")
+        vec = []
+        for who in ("model", "knn"):
+            for k in keys:
+                vals = [r[who][k] for r in self._val_results if np.isfinite(r[who][k])]
+                vec += [float(np.sum(vals)), float(len(vals))]
+        t = torch.tensor(vec, dtype=torch.float64, device=self.device)
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.all_reduce(t)
+        t = t.cpu().numpy()
+        metrics, i = {}, 0
+        for who, prefix in (("model", ""), ("knn", "knn_")):
+            for k in keys:
+                s, n = t[i], t[i + 1]
+                metrics[f"val/{prefix}{k}"] = float(s / n) if n > 0 else float("nan")
+                i += 2
+        if np.isfinite(metrics["val/abs_rel"]) and np.isfinite(metrics["val/knn_abs_rel"]):
+            metrics["val/abs_rel_gain_over_knn"] = metrics["val/knn_abs_rel"] - metrics["val/abs_rel"]
+        for k, val in metrics.items():
+            self.log(k, val, sync_dist=False, rank_zero_only=False)
+        self.last_validation = dict(metrics)
+        self._log_images()
+
+    def _log_images(self) -> None:
+        if not self._val_images or self.global_rank != 0 or self.logger is None:
+            return
+        exp = getattr(self.logger, "experiment", None)
+        if exp is None or not hasattr(exp, "add_image"):
+            return
+        w = max(im.shape[1] for im in self._val_images)
+        rows = [np.pad(im, ((0, 0), (0, w - im.shape[1]), (0, 0))) for im in self._val_images]
+        grid = np.concatenate(rows, axis=0)
+        exp.add_image("val/image|points|condition|prediction|gt|error", grid, int(self.global_step), dataformats="HWC")
+
+    # ------------------------------------------------------------------ checkpoints
+    def murre_metadata(self) -> dict:
+        """What :mod:`murre.training.export` needs to write a pipeline folder without this code's config."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "unet_config": dict(self.unet.config),
+            "vae_config": dict(self.vae.config),
+            "scheduler_config": dict(self.scheduler_config),
+            "prediction_type": self.hparams.prediction_type,
+            "pipeline_config": {k: v for k, v in dict(self.pipeline.config).items() if not k.startswith("_")
+                                and k not in ("unet", "vae", "scheduler", "text_encoder", "tokenizer")},
+            "empty_text_embedding": self.empty_text_embedding.detach().cpu().clone(),
+            "source": self.source,
+        }
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["murre"] = self.murre_metadata()
+        if self.ema is not None:
+            checkpoint["murre_ema"] = self.ema.state_dict()
+        checkpoint["murre_position"] = list(self._last_position) if self._last_position is not None else None
+        kind, keys, pos, has_gauss, cached = np.random.get_state()
+        checkpoint["murre_rng"] = {  # plain types and tensors only, so torch.load(weights_only=True) reads it
+            "torch": torch.get_rng_state(), "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), int(pos),
+                                                      int(has_gauss), float(cached)],
+            "python": random.getstate(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        if checkpoint.get("murre_ema") is not None:
+            self._ema_state_to_load = checkpoint["murre_ema"]
+            if self.ema is not None:
+                self.ema.load_state_dict(self._ema_state_to_load)
+                self._ema_state_to_load = None
+        pos = checkpoint.get("murre_position")
+        if pos is not None:
+            self._last_position = (int(pos[0]), int(pos[1]))
+            self.resume_data_position = (int(pos[0]), int(pos[1]) + 1)
+        rng = checkpoint.get("murre_rng")
+        if rng:
+            torch.set_rng_state(rng["torch"])
+            kind, keys, pos, has_gauss, cached = rng["numpy"]
+            np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
+            random.setstate(rng["python"])
+            if rng.get("cuda") is not None and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(rng["cuda"])
+
+    def exported_unet_state(self, weights: str = "auto") -> dict[str, torch.Tensor]:
+        """UNet weights to export: ``ema`` (the average), ``raw`` (training weights), ``auto`` (EMA if any)."""
+        if weights not in ("auto", "ema", "raw"):
+            raise ValueError("weights must be auto, ema or raw")
+        if weights != "raw" and self.ema is not None:
+            state = {k: v.detach().cpu() for k, v in self.unet.state_dict().items()}
+            state.update(self.ema.shadow_state())
+            return state
+        if weights == "ema":
+            raise ValueError("no EMA weights in this module (module.ema.enabled was false)")
+        return {k: v.detach().cpu() for k, v in self.unet.state_dict().items()}
+
+
+def describe(module: MurreTrainingModule) -> dict[str, Any]:
+    n_train = sum(p.numel() for p in module.unet.parameters() if p.requires_grad)
+    n_vae = sum(p.numel() for p in module.vae.parameters())
+    return {"unet_trainable_params": n_train, "vae_frozen_params": n_vae, "source": module.source,
+            "prediction_type": module.hparams.prediction_type}
+

@@ -1,0 +1,139 @@
+"""A training run from a composed config (what ``scripts/train.py`` calls).
+
+Steps: seed -> data module -> (optional) fit the stand-in VAE on the training data -> components ->
+:class:`MurreTrainingModule` -> callbacks, logger, trainer -> (optional) validate the untrained model
+-> fit (resuming from ``ckpt_path``) -> (optional) validate again -> write ``report_file``.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+__all__ = ["run", "build", "NonFiniteLossError"]
+
+from murre.training.module import NonFiniteLossError
+
+log = logging.getLogger(__name__)
+
+
+def _container(node) -> Any:
+    from omegaconf import DictConfig, ListConfig, OmegaConf
+
+    if isinstance(node, (DictConfig, ListConfig)):
+        return OmegaConf.to_container(node, resolve=True)
+    return node
+
+
+def _say(msg: str) -> None:
+    import pytorch_lightning as pl
+
+    if pl.utilities.rank_zero_only.rank == 0:
+        print(msg, flush=True)
+
+
+def build(cfg) -> dict[str, Any]:
+    """Instantiate data module, module, callbacks, logger and trainer (nothing is run)."""
+    import pytorch_lightning as pl
+    import torch
+    from hydra.utils import instantiate
+
+    from murre.training.components import vae_architecture
+    from murre.training.module import MurreTrainingModule
+
+    if cfg.get("threads"):
+        torch.set_num_threads(int(cfg.threads))
+    # the frozen VAE is in eval mode on purpose
+    warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode")
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)")
+    pl.seed_everything(int(cfg.seed), workers=True, verbose=False)
+    datamodule = instantiate(cfg.data, _recursive_=True)
+    model_kw: dict[str, Any] = {}
+    if cfg.get("vae_fit"):
+        from murre.training.vae_fit import fit_vae
+
+        vf = _container(cfg.vae_fit)
+        datamodule.prepare_data()
+        datamodule.setup("fit")
+        arch = vae_architecture(vf.pop("architecture", None), vf.pop("base", "tiny"))
+        out_dir = vf.pop("cache_dir")
+        model_kw["vae_path"] = str(fit_vae(datamodule.train_sets, out_dir, arch, log=_say, **vf))
+    components = instantiate(cfg.model, **model_kw)
+    from hydra.utils import get_class
+
+    module_cls = get_class(cfg.get("module_class") or "murre.training.module.MurreTrainingModule")
+    if not issubclass(module_cls, MurreTrainingModule):
+        raise TypeError(f"module_class must be a MurreTrainingModule, got {module_cls}")
+    module = module_cls(components, **_container(cfg.module))
+    from murre.training.module import describe
+
+    d = describe(module)
+    _say(f"model: {d['source']}, UNet {d['unet_trainable_params'] / 1e6:.2f} M trainable parameters, frozen VAE "
+         f"{d['vae_frozen_params'] / 1e6:.2f} M, prediction type {d['prediction_type']}")
+    callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c and "_target_" in c]
+    logger_cfg = cfg.get("logger")
+    logger = instantiate(logger_cfg) if logger_cfg and "_target_" in logger_cfg else False
+    if logger is False:  # these callbacks only write to a logger
+        from pytorch_lightning.callbacks import LearningRateMonitor
+
+        callbacks = [c for c in callbacks if not isinstance(c, LearningRateMonitor)]
+    trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=logger)
+    return {"datamodule": datamodule, "module": module, "trainer": trainer, "components": components}
+
+
+def run(cfg) -> dict[str, Any]:
+    """Run the configured stages; returns the built objects plus ``metrics`` (untrained / trained)."""
+    t0 = time.perf_counter()
+    parts = build(cfg)
+    trainer, module, dm = parts["trainer"], parts["module"], parts["datamodule"]
+    metrics: dict[str, Any] = {}
+    if cfg.get("validate_before_training"):
+        trainer.validate(module, datamodule=dm, verbose=False)
+        metrics["untrained"] = dict(getattr(module, "last_validation", {}))
+        _say(_format("untrained model", metrics["untrained"]))
+    if cfg.get("train", True):
+        trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
+        metrics["global_step"] = int(trainer.global_step)
+        metrics["train_seconds"] = round(time.perf_counter() - t0, 1)
+    if cfg.get("validate_after_training"):
+        trainer.validate(module, datamodule=dm, verbose=False)
+        metrics["trained"] = dict(getattr(module, "last_validation", {}))
+        _say(_format("trained model", metrics["trained"]))
+    if "untrained" in metrics and "trained" in metrics:
+        _say(learning_proof_table(metrics))
+    report = cfg.get("report_file")
+    if report and trainer.global_rank == 0:
+        path = Path(report)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        metrics["total_seconds"] = round(time.perf_counter() - t0, 1)
+        path.write_text(json.dumps(metrics, indent=2, default=float) + "\n")
+    parts["metrics"] = metrics
+    return parts
+
+
+def _format(title: str, m: dict) -> str:
+    if not m:
+        return f"{title}: no validation metrics"
+    return (f"{title}: AbsRel {m.get('val/abs_rel', float('nan')):.4f}  delta1 {m.get('val/delta1', float('nan')):.4f}"
+            f"   | KNN-densified conditioning: AbsRel {m.get('val/knn_abs_rel', float('nan')):.4f}"
+            f"  delta1 {m.get('val/knn_delta1', float('nan')):.4f}")
+
+
+def learning_proof_table(metrics: dict) -> str:
+    u, t = metrics["untrained"], metrics["trained"]
+    rows = [("untrained model", u.get("val/abs_rel"), u.get("val/delta1")),
+            ("trained model", t.get("val/abs_rel"), t.get("val/delta1")),
+            ("KNN conditioning (input)", t.get("val/knn_abs_rel"), t.get("val/knn_delta1"))]
+    lines = ["", "held-out scenes, after RANSAC alignment to the sparse depth:",
+             f"  {'':28s} {'AbsRel':>8s} {'delta1':>8s}"]
+    lines += [f"  {n:28s} {a:8.4f} {d:8.4f}" for n, a, d in rows]
+    verdict = "beats" if t.get("val/abs_rel", 1e9) < t.get("val/knn_abs_rel", -1) else "does NOT beat"
+    lines.append(f"  -> the trained model {verdict} its own KNN-densified input")
+    return "\n".join(lines)
+
+
+os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")

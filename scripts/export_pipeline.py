@@ -1,0 +1,44 @@
+#!/usr/bin/env python
+"""Export a training checkpoint as a Murre pipeline folder: ``python scripts/export_pipeline.py CKPT OUT_DIR``.
+
+The folder loads with ``MurrePipeline.from_pretrained(OUT_DIR)`` (and ``scripts/predict_depth.py``).
+``--weights``: ``auto`` (the EMA average when the run kept one, else the training weights), ``ema`` or
+``raw``.  ``--steps/--ensemble/--processing-resolution/--alignment`` set the stored inference defaults.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", type=Path)
+    ap.add_argument("out_dir", type=Path)
+    ap.add_argument("--weights", choices=("auto", "ema", "raw"), default="auto")
+    ap.add_argument("--steps", type=int, default=None, help="default_denoising_steps")
+    ap.add_argument("--ensemble", type=int, default=None, help="default_ensemble_size")
+    ap.add_argument("--processing-resolution", type=int, default=None)
+    ap.add_argument("--alignment", choices=("ransac", "least_squares", "none"), default=None)
+    args = ap.parse_args(argv)
+    from murre.training.export import export_pipeline
+
+    over = {k: v for k, v in {"default_denoising_steps": args.steps, "default_ensemble_size": args.ensemble,
+                              "default_processing_resolution": args.processing_resolution,
+                              "default_alignment": args.alignment}.items() if v is not None}
+    try:
+        out = export_pipeline(args.checkpoint, args.out_dir, weights=args.weights, **over)
+    except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
+        print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+        return 2
+    print(f"wrote {out} (load it with MurrePipeline.from_pretrained)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

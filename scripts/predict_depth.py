@@ -1,0 +1,102 @@
+"""Predict Murre depth for every view of a scene (resumable; see murre/predict.py for the files).
+
+Images come from the SfM stage's pinhole/undistorted image folder (``murre.sfm.load_sfm(work_dir)``),
+per-view points from ``WORK/sparse/<name>.npz``.  ``--image-dir`` skips the SfM lookup: the views are then
+the ``.npz`` files under ``WORK/sparse``.
+
+Example:
+    python scripts/predict_depth.py /data/scene --checkpoint /models/murre --steps 10 --ensemble 5
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+
+def _views_from_sfm(work_dir: Path) -> tuple[Path, list[str]]:
+    try:
+        from murre.sfm import load_sfm
+    except ImportError as e:
+        raise SystemExit(f"error: murre.sfm.load_sfm is not available ({e}); run the SfM stage or pass --image-dir")
+    from murre.scene import views_from_reconstruction
+
+    try:
+        res = load_sfm(work_dir)
+        return Path(res.image_dir), [v.name for v in views_from_reconstruction(res.reconstruction)]
+    except ValueError as e:  # SfmError / SceneError: one-line messages
+        raise SystemExit(f"error: {e}")
+
+
+def _views_from_sparse(work_dir: Path) -> list[str]:
+    root = work_dir / "sparse"
+    if not root.is_dir():
+        raise SystemExit(f"error: {root}: no sparse points folder (run the sparse-depth stage first)")
+    return sorted(p.relative_to(root).as_posix()[:-len(".npz")] for p in root.rglob("*.npz")
+                  if not p.name.startswith("."))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scene_dir", type=Path, help="scene folder")
+    ap.add_argument("--work-dir", type=Path, help="work folder (default SCENE_DIR/murre)")
+    ap.add_argument("--checkpoint", type=Path, default=os.environ.get("MURRE_CHECKPOINT"),
+                    help="Murre checkpoint folder (default $MURRE_CHECKPOINT)")
+    ap.add_argument("--image-dir", type=Path, help="images folder instead of the SfM stage's")
+    ap.add_argument("--names", nargs="+", help="only these views")
+    ap.add_argument("--steps", type=int, help="denoising steps (default: checkpoint config)")
+    ap.add_argument("--ensemble", type=int, help="ensemble size (default: checkpoint config)")
+    ap.add_argument("--processing-resolution", type=int, help="longest edge; 0 = native (default: checkpoint)")
+    ap.add_argument("--alignment", choices=["ransac", "least_squares", "none"])
+    ap.add_argument("--max-depth", type=float, help="clip sparse depth at this value before normalisation")
+    ap.add_argument("--batch-size", type=int, help="(view, member) items per UNet/VAE call (default: ensemble)")
+    ap.add_argument("--views-per-batch", type=int, default=4, help="views loaded and predicted together")
+    ap.add_argument("--scheduler", choices=["ddim", "lcm"], help="override the checkpoint's scheduler")
+    ap.add_argument("--dtype", default="auto", help="auto | fp32 | fp16 | bf16 (auto: bf16 on AMX CPUs)")
+    ap.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N | mps")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--overwrite", action="store_true", help="recompute finished views")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+
+    if args.checkpoint is None:
+        ap.error("--checkpoint is required (or set MURRE_CHECKPOINT)")
+    work_dir = args.work_dir or args.scene_dir / "murre"
+    if args.image_dir is not None:
+        image_dir, names = args.image_dir, _views_from_sparse(work_dir)
+    else:
+        image_dir, names = _views_from_sfm(work_dir)
+    if args.names:
+        unknown = sorted(set(args.names) - set(names))
+        if unknown:
+            raise SystemExit(f"error: unknown view names: {', '.join(unknown)} (not in {work_dir / 'sparse'})")
+        names = [n for n in names if n in set(args.names)]
+    if not names:
+        raise SystemExit(f"error: no views to predict in {work_dir}")
+
+    from murre.model.loading import CheckpointError
+    from murre.pipeline import MurrePipeline
+    from murre.predict import predict_scene
+
+    try:
+        pipe = MurrePipeline.from_pretrained(args.checkpoint, device=args.device, dtype=args.dtype)
+    except (CheckpointError, ValueError) as e:
+        raise SystemExit(f"error: {e}")
+    if args.scheduler:
+        pipe.set_scheduler(args.scheduler)
+    kwargs = {k: v for k, v in dict(num_inference_steps=args.steps, ensemble_size=args.ensemble,
+                                    processing_resolution=args.processing_resolution, alignment=args.alignment,
+                                    max_depth=args.max_depth, batch_size=args.batch_size).items() if v is not None}
+    try:
+        summary = predict_scene(pipe, work_dir, image_dir, names, views_per_batch=args.views_per_batch,
+                                overwrite=args.overwrite, seed=args.seed, progress=not args.quiet, **kwargs)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"error: {e}")
+    print(f"predicted {len(summary.predicted)} view(s), skipped {len(summary.skipped)} finished; "
+          f"depth in {work_dir / 'depth'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,63 @@
+#!/usr/bin/env python
+"""Reconstruct a scene folder end to end: images -> SfM -> sparse depth -> depth -> alignment -> fusion -> mesh.
+
+    python scripts/reconstruct.py SCENE_DIR [key=value ...]
+    python scripts/reconstruct.py SCENE_DIR model.checkpoint=/models/murre fusion=coarse depth.num_processes=2
+
+Hydra config: configs/reconstruct.yaml (groups sfm/, depth/, fusion/, evaluation/, report/, model/); see
+docs/reconstruct.md.  Bad input stops with a one-line "error: ..." naming the file and exit code 2.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+
+def _quote(value: str) -> str:
+    """A Hydra override value that keeps any path verbatim (spaces, commas, quotes, '=')."""
+    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def _rewrite_argv(argv: list[str]) -> list[str]:
+    """The first argument that is neither an option nor key=value is the scene folder."""
+    out, seen = [], False
+    for a in argv:
+        if not seen and not a.startswith("-") and ("=" not in a or Path(a).exists()):
+            out.append(f"scene={_quote(a)}")
+            seen = True
+        else:
+            out.append(a)
+    return out
+
+
+def main() -> None:
+    import signal
+
+    import hydra
+
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run the clean-up (lock, temporary files)
+
+    @hydra.main(config_path=str(REPO / "configs"), config_name="reconstruct", version_base=None)
+    def _app(cfg) -> None:
+        from murre.reconstruct import reconstruct
+        from murre.scene import SceneError
+
+        try:
+            reconstruct(None, cfg)
+        except SceneError as e:
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(2)
+        except KeyboardInterrupt:
+            print("error: interrupted (finished stages and views are kept; rerun to resume)", file=sys.stderr)
+            sys.exit(130)
+
+    sys.argv = [sys.argv[0]] + _rewrite_argv(sys.argv[1:])
+    _app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,39 @@
+#!/usr/bin/env python
+"""Train Murre (Hydra): ``python scripts/train.py [experiment=paper|tiny_synthetic|debug] [overrides]``.
+
+Configs live in ``configs/`` (``train.yaml`` + groups); see ``docs/training.md``.  Multi-GPU:
+``trainer=ddp trainer.devices=8``; SLURM: run under ``srun`` with ``trainer.num_nodes=N``.
+Resume: ``ckpt_path=outputs/.../checkpoints/last.ckpt``.  Exit status 1 with a one-line message when
+the loss becomes NaN/inf (a checkpoint of the last good state is saved first).
+"""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+os.environ.setdefault("MURRE_ROOT", str(REPO))
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+import hydra  # noqa: E402
+
+from murre.training.config import register_resolvers  # noqa: E402
+
+register_resolvers()
+
+
+@hydra.main(config_path=str(REPO / "configs"), config_name="train", version_base="1.3")
+def main(cfg) -> None:
+    from murre.training.run import NonFiniteLossError, run
+
+    try:
+        run(cfg)
+    except NonFiniteLossError as e:
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

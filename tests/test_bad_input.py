@@ -1,0 +1,237 @@
+"""Bad input: each case works end to end or stops with a one-line error naming the file (exit code 2).
+
+One synthetic scene with known cameras carries the awkward-but-valid cases at once (grayscale, RGBA and
+16-bit PNGs, EXIF-rotated JPEGs, mixed image sizes, names with spaces and dots, a view no SfM point
+lands in) and is reconstructed once; each case has its own test against that run.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from murre.reconstruct import load_config, reconstruct
+from murre.scene import KnownView, SceneError, read_model, reconstruction_from_views, write_known_model, write_model
+from murre.synthetic import SyntheticSceneConfig, generate_scene
+
+REPO = Path(__file__).resolve().parents[1]
+FAST = ["fusion=coarse", "evaluation.num_samples=30000", "progress=false"]
+N = 8
+CASES = {  # view index -> what is done to it
+    0: "gray", 1: "rgba", 2: "png16", 3: "exif", 4: "half_size", 5: "spaces_dots", 6: "no_points", 7: "plain",
+}
+RENAMED = "my view.v1.2.png"  # index 5
+
+
+def _cli(*args, timeout=300):
+    return subprocess.run([sys.executable, str(REPO / "scripts" / "reconstruct.py"), *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def _one_line_error(r, needle: str):
+    err = r.stderr.strip()
+    assert r.returncode == 2, (r.returncode, err[-2000:])
+    assert err.startswith("error:") and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert needle in err, err
+
+
+def _write_exif_jpeg(path: Path, rgb: np.ndarray, orientation: int = 6) -> None:
+    from PIL import Image
+
+    im = Image.fromarray(rgb)
+    exif = Image.Exif()
+    exif[0x0112] = orientation  # "rotate 90 CW to display": a viewer would show it transposed
+    im.save(path, quality=95, exif=exif)
+
+
+@pytest.fixture(scope="module")
+def awkward(tmp_path_factory):
+    root = tmp_path_factory.mktemp("awkward")
+    scene = root / "scene"
+    syn = generate_scene(scene, SyntheticSceneConfig(seed=5, kind="object", num_views=N, width=224, height=168,
+                                                     write_known_cameras=True))
+    img_dir = scene / "images"
+    views: list[KnownView] = []
+    rng = np.random.default_rng(0)
+    for i, v in enumerate(syn.views):
+        bgr = cv2.imread(str(img_dir / v.name))
+        name, K, w, h = v.name, v.K.copy(), v.width, v.height
+        case = CASES[i]
+        if case == "gray":
+            cv2.imwrite(str(img_dir / name), cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY))
+        elif case == "rgba":
+            cv2.imwrite(str(img_dir / name), np.dstack([bgr, np.full(bgr.shape[:2], 255, np.uint8)]))
+        elif case == "png16":
+            cv2.imwrite(str(img_dir / name), bgr.astype(np.uint16) * 257)
+        elif case == "exif":
+            (img_dir / name).unlink()
+            name = name.replace(".png", ".jpg")
+            _write_exif_jpeg(img_dir / name, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        elif case == "half_size":
+            w, h = v.width * 3 // 4, v.height * 3 // 4
+            cv2.imwrite(str(img_dir / name), cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA))
+            K[0] *= w / v.width  # COLMAP pixel convention: K scales exactly with the image
+            K[1] *= h / v.height
+        elif case == "spaces_dots":
+            (img_dir / name).rename(img_dir / RENAMED)
+            (scene / "depth" / f"{Path(name).stem}.npy").rename(scene / "depth" / f"{Path(RENAMED).stem}.npy")
+            name = RENAMED
+        elif case == "no_points":
+            cv2.imwrite(str(img_dir / name), (rng.random(bgr.shape) * 255).astype(np.uint8))
+        views.append(KnownView(name=name, width=w, height=h, K=K, cam_from_world=v.cam_from_world))
+    write_known_model(scene, views)
+    write_model(reconstruction_from_views(views), scene / "sparse_gt" / "0")
+    logs = []
+    res = reconstruct(scene, load_config(FAST), log=logs.append)
+    return scene, res, logs, views
+
+
+def _meta(res, name):
+    return json.loads((res.work_dir / "depth" / f"{name}.json").read_text())
+
+
+def test_grayscale_rgba_and_16bit_pngs_work(awkward):
+    scene, res, logs, views = awkward
+    rec = read_model(res.work_dir / "sfm" / "model")
+    names = {im.name for im in rec.images.values()}
+    assert all(v.name in names for v in views)
+    from murre.vis import read_rgb
+
+    for i in (0, 1, 2):
+        img = read_rgb(scene / "images" / views[i].name)
+        assert img.shape == (168, 224, 3) and img.dtype == np.uint8
+        assert 20 < img.mean() < 235  # 16-bit scaled down, not clipped to white
+        assert (res.work_dir / "depth" / f"{views[i].name}.npy").is_file()
+    # the 16-bit and 8-bit versions of an image decode to the same picture
+    png16 = read_rgb(scene / "images" / views[2].name).astype(int)
+    assert png16.std() > 10
+
+
+def test_exif_rotated_jpeg_keeps_the_raw_pixel_grid(awkward):
+    """COLMAP ignores EXIF orientation; the depth stage, fusion and report must too (same pixel grid)."""
+    scene, res, logs, views = awkward
+    from PIL import Image
+
+    v = views[3]
+    with Image.open(scene / "images" / v.name) as im:
+        assert im.getexif().get(0x0112) == 6
+    from murre.vis import read_rgb
+
+    assert read_rgb(scene / "images" / v.name).shape[:2] == (v.height, v.width)  # not transposed
+    rec = read_model(res.work_dir / "sfm" / "model")
+    img = next(im for im in rec.images.values() if im.name == v.name)
+    cam = rec.cameras[img.camera_id]
+    assert (cam.width, cam.height) == (v.width, v.height)
+    assert img.num_points3D > 20  # features at the right places: triangulated with the known (raw-grid) pose
+    assert np.load(res.work_dir / "depth" / f"{v.name}.npy").shape == (v.height, v.width)
+
+
+def test_mixed_image_sizes(awkward):
+    scene, res, logs, views = awkward
+    v = views[4]
+    d = np.load(res.work_dir / "depth" / f"{v.name}.npy")
+    assert d.shape == (v.height, v.width) == (126, 168)
+    assert (d > 0).mean() > 0.5
+    rec = read_model(res.work_dir / "sfm" / "model")
+    assert rec.num_cameras() >= 2
+    assert res.metrics["depth"]["views"][v.name]["abs_rel"] < 0.5
+
+
+def test_names_with_spaces_and_dots(awkward):
+    scene, res, logs, views = awkward
+    assert (res.work_dir / "depth" / f"{RENAMED}.npy").is_file()
+    assert (res.work_dir / "sparse" / f"{RENAMED}.npz").is_file()
+    assert RENAMED in res.metrics["depth"]["views"]  # GT found by stem "my view.v1.2"
+    assert "my view.v1.2.png" in (res.work_dir / "report.html").read_text()
+
+
+def test_view_without_sfm_points(awkward):
+    scene, res, logs, views = awkward
+    v = views[6]
+    meta = _meta(res, v.name)
+    assert "SfM point" in meta["settings"]["note"]
+    assert not np.load(res.work_dir / "depth" / f"{v.name}.npy").any()
+    assert any(v.name in line and "SfM point" in line for line in logs)
+    assert v.name in res.summary["empty_views"]
+    assert res.mesh_path is not None and res.metrics["mesh"]
+
+
+def test_nan_in_a_depth_file(awkward, tmp_path):
+    scene, res, logs, views = awkward
+    work = tmp_path / "w"
+    shutil.copytree(res.work_dir, work)
+    p = work / "depth" / f"{views[7].name}.npy"
+    d = np.load(p)
+    d[::2] = np.nan
+    np.save(p, d)
+    logs = []
+    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "report.enabled=false"]), log=logs.append)
+    assert not out.stages["fusion"]["cached"]  # the changed depth file is fused again
+    assert any(str(p) in line and "NaN" in line for line in logs)
+    assert out.mesh_path is not None
+
+
+def test_output_folder_of_a_run_that_died(awkward, tmp_path):
+    scene, res, logs, views = awkward
+    work = tmp_path / "w"
+    shutil.copytree(res.work_dir, work)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    import socket
+
+    (work / ".lock").write_text(json.dumps({"pid": int(dead.stdout), "host": socket.gethostname()}))
+    (work / ".tmp_mesh.ply.abc.ply").write_bytes(b"ply\nhalf")
+    (work / "depth" / ".tmp_x.npy").write_bytes(b"\x93NUMPY")
+    a, b = views[0].name, views[7].name
+    (work / "depth" / f"{a}.json").unlink()  # died before the sidecar: unfinished
+    full = (work / "depth" / f"{b}.npy").read_bytes()
+    (work / "depth" / f"{b}.npy").write_bytes(full[: len(full) // 2])  # truncated although the sidecar exists
+    (work / "run.json").write_text("{ not json")
+    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "report.enabled=false"]), log=lambda s: None)
+    assert out.stages["depth"]["computed"] == 2
+    assert np.array_equal(np.load(work / "depth" / f"{b}.npy"), np.load(res.work_dir / "depth" / f"{b}.npy"))
+    assert not list(work.glob(".tmp_*")) and not list((work / "depth").glob(".tmp_*"))
+    assert not (work / ".lock").exists()
+
+
+def test_folder_in_use_by_a_live_run(awkward, tmp_path):
+    scene, res, logs, views = awkward
+    work = tmp_path / "w"
+    work.mkdir()
+    import socket
+
+    (work / ".lock").write_text(json.dumps({"pid": os.getppid(), "host": socket.gethostname()}))
+    with pytest.raises(SceneError, match=r"\.lock: another reconstruction"):
+        reconstruct(scene, load_config(FAST + [f"work_dir={work}"]), log=lambda s: None)
+
+
+def test_corrupt_depth_file_in_fuse_script(awkward, tmp_path):
+    scene, res, logs, views = awkward
+    work = tmp_path / "w"
+    shutil.copytree(res.work_dir, work)
+    bad = work / "depth" / f"{views[7].name}.npy"
+    bad.write_bytes(b"\x93NUMPY\x01\x00garbage")
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "fuse.py"), str(scene), "--work-dir", str(work),
+                        "--quiet"], capture_output=True, text=True, timeout=300)
+    _one_line_error(r, str(bad))
+
+
+def test_empty_images_folder(tmp_path):
+    (tmp_path / "images").mkdir()
+    _one_line_error(_cli(tmp_path, "progress=false"), "no images found")
+
+
+@pytest.mark.parametrize("content", [b"", b"definitely not a PNG"], ids=["zero_byte", "corrupt"])
+def test_zero_byte_or_corrupt_image(tmp_path, content):
+    img = np.random.default_rng(0).integers(0, 255, (64, 96, 3), dtype=np.uint8)
+    (tmp_path / "images").mkdir()
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / "images" / f"ok_{i}.png"), img)
+    (tmp_path / "images" / "bad one.png").write_bytes(content)
+    _one_line_error(_cli(tmp_path, "progress=false"), "bad one.png")

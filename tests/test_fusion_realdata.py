@@ -1,0 +1,98 @@
+"""Real captures (../shared/data; skipped when absent): the baseline reconstruction against reference meshes.
+
+The scenes' SfM results are kept in pytest's cache folder (.pytest_cache/d/...) between runs, so a rerun
+only recomputes depth, fusion and evaluation.  Run with ``-s`` to see the figures.
+"""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import shared_dataset
+
+pytestmark = pytest.mark.realdata
+
+
+def _scene(request, name: str, fmt: str, src_arg) -> Path:
+    from murre.io.importers import import_scene
+
+    root = Path(request.config.cache.mkdir(f"murre-{name}"))
+    scene = root / "scene"
+    if not (scene / "sparse" / "0").is_dir():
+        if scene.exists():
+            shutil.rmtree(scene)
+        import_scene(fmt, src_arg, scene)
+    return scene
+
+
+def _print_table(title: str, metrics: dict) -> None:
+    print(f"\n{title}")
+    print(f"{'threshold':>10} {'accuracy':>9} {'complete':>9} {'precision':>9} {'recall':>7} {'F':>6}")
+    for thr, m in metrics.items():
+        print(f"{thr:>10} {m['accuracy']:>9.4f} {m['completeness']:>9.4f} {m['precision']:>9.3f} {m['recall']:>7.3f} "
+              f"{m['fscore']:>6.3f}")
+
+
+def test_fountain_baseline_mesh_fscore(request):
+    from murre.reconstruct import load_config, reconstruct
+
+    src = shared_dataset("fountain_small")
+    scene = _scene(request, "fountain", "log", src / "key.log")
+    res = reconstruct(scene, load_config([
+        "progress=false", "fusion.method=tsdf", "fusion.tsdf.voxel_size=0.01", "report.enabled=false",
+        f"evaluation.gt_mesh={src / 'mesh.ply'}", "evaluation.thresholds=[0.02,0.05]",
+        "force=[depth,fusion,evaluation]"]), log=lambda s: None)
+    assert res.is_baseline and res.summary["registered"] == 33
+    m = res.metrics["mesh"]
+    _print_table("fountain_small, known poses, KNN baseline depth, TSDF 1 cm, cropped to mesh.ply's box", m)
+    assert m["0.02"]["fscore"] >= 0.70
+    assert m["0.05"]["fscore"] >= 0.85
+
+
+def _sensor_reference(scene: Path, src: Path, out: Path, voxel: float) -> Path:
+    """A reference mesh: TSDF of the Kinect depth with the depth camera's K and the poses."""
+    import cv2
+
+    from murre.fusion import FusionView, TsdfOptions, fuse_tsdf, scene_bounds
+    from murre.io.importers import import_7scenes, read_intrinsics
+    from murre.scene import opencv_to_colmap_K
+
+    if out.is_file():
+        return out
+    K = opencv_to_colmap_K(read_intrinsics(src / "camera-intrinsics.txt"))
+    ddir = out.parent / "sensor_depth"
+    ddir.mkdir(parents=True, exist_ok=True)
+    views, centers = [], []
+    for v in import_7scenes(src):
+        png = cv2.imread(str(src / v.name.replace(".color.jpg", ".depth.png")), cv2.IMREAD_UNCHANGED)
+        d = png.astype(np.float32) / 1000.0
+        d[(png == 0) | (png == 65535)] = 0
+        p = ddir / f"{v.name}.npy"
+        np.save(p, d)
+        views.append(FusionView(v.name, 640, 480, K, v.cam_from_world, p, image_path=src / v.name))
+        centers.append(views[-1].center)
+    pts = np.concatenate([np.asarray(centers) + dz for dz in np.eye(3) * 1.5])
+    mesh = fuse_tsdf(views, scene_bounds(pts, 0.0), TsdfOptions(voxel_size=voxel, depth_max=4.0, trunc_voxels=4,
+                                                                 uncertainty_weights=False),
+                     log=lambda s: None, progress=False)
+    mesh.write(out)
+    return out
+
+
+def test_redkitchen_baseline_vs_sensor_reference(request):
+    from murre.reconstruct import load_config, reconstruct
+
+    src = shared_dataset("redkitchen")
+    scene = _scene(request, "redkitchen", "7scenes", src)
+    ref = _sensor_reference(scene, src, scene.parent / "reference" / "sensor_tsdf.ply", voxel=0.02)
+    res = reconstruct(scene, load_config([
+        "progress=false", "fusion.method=tsdf", "fusion.tsdf.voxel_size=0.02", "report.enabled=false",
+        f"evaluation.gt_mesh={ref}", "evaluation.thresholds=[0.05]", "force=[depth,fusion,evaluation]"]),
+        log=lambda s: None)
+    m = res.metrics["mesh"]
+    _print_table("redkitchen (50 frames), known poses, KNN baseline depth vs TSDF of the sensor depth", m)
+    assert res.summary["registered"] == 50
+    assert m["0.05"]["fscore"] > 0.15

@@ -1,0 +1,238 @@
+"""scripts/reconstruct.py / murre.reconstruct: config mirrors the code, stages cached and resumable, sharded
+depth, the Murre source with a tiny checkpoint, the CLIs."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from murre.baseline import BaselineOptions
+from murre.fusion.evaluate import EvaluationOptions
+from murre.fusion.points import PointFusionOptions
+from murre.fusion.tsdf import TsdfOptions
+from murre.reconstruct import (CONFIG_DIR, DepthOptions, FusionOptions, load_config, options_from_config,
+                               reconstruct, shard)
+from murre.report import ReportOptions
+from murre.sfm import SfmOptions
+from murre.synthetic import SyntheticSceneConfig, generate_scene
+
+REPO = Path(__file__).resolve().parents[1]
+FAST = ["fusion=coarse", "evaluation.num_samples=40000", "progress=false"]
+
+
+def _quiet(*_):
+    pass
+
+
+# ------------------------------------------------------------------------------------------ config
+GROUPS = {"sfm": SfmOptions, "depth": DepthOptions, "fusion": FusionOptions, "evaluation": EvaluationOptions,
+          "report": ReportOptions}
+
+
+@pytest.mark.parametrize("group", sorted(GROUPS))
+def test_every_config_group_option_instantiates(group):
+    options = sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
+    assert "default" in options
+    for opt in options:
+        cfg = load_config([f"{group}={opt}", "scene=/nowhere"])
+        run = options_from_config(cfg)  # strict: unknown keys raise
+        assert isinstance(getattr(run, group), GROUPS[group])
+
+
+def test_default_configs_mirror_the_dataclasses():
+    """Every default group file has exactly the dataclass's keys (nested too) and its default values."""
+    def check(d: dict, obj, where):
+        names = [f.name for f in fields(obj)]
+        assert sorted(d) == sorted(names), f"{where}: {sorted(set(d) ^ set(names))}"
+        for f in fields(obj):
+            v = getattr(obj, f.name)
+            if hasattr(v, "__dataclass_fields__"):
+                check(d[f.name], v, f"{where}.{f.name}")
+            else:
+                assert d[f.name] == v, f"{where}.{f.name}: yaml {d[f.name]!r} != code {v!r}"
+
+    for group, cls in GROUPS.items():
+        d = yaml.safe_load((CONFIG_DIR / group / "default.yaml").read_text())
+        check(d, cls(), f"{group}/default.yaml")
+    # nested dataclasses really are the stage option classes
+    assert isinstance(DepthOptions().baseline, BaselineOptions)
+    assert isinstance(FusionOptions().tsdf, TsdfOptions) and isinstance(FusionOptions().points, PointFusionOptions)
+
+
+def test_model_group_and_bad_keys():
+    cfg = load_config(["scene=/x", "model.checkpoint=/some/where"])
+    run = options_from_config(cfg)
+    assert run.model["checkpoint"] == "/some/where"
+    from murre.reconstruct import ConfigError
+
+    with pytest.raises(ConfigError, match="fusion.tsdf.voxel_sise"):
+        options_from_config(load_config(["scene=/x", "+fusion.tsdf.voxel_sise=1"]))
+    with pytest.raises(ConfigError, match="force"):
+        options_from_config(load_config(["scene=/x", "force=[meshing]"]))
+    with pytest.raises(ConfigError, match="depth.source"):
+        options_from_config(load_config(["scene=/x", "depth.source=magic"]))
+
+
+def test_shard_is_a_partition():
+    items = [f"v{i}" for i in range(11)]
+    parts = [shard(items, r, 3) for r in range(3)]
+    assert sorted(sum(parts, [])) == sorted(items)
+    assert max(map(len, parts)) - min(map(len, parts)) <= 1
+
+
+# ------------------------------------------------------------------------------------------ runs
+@pytest.fixture(scope="module")
+def done(tmp_path_factory):
+    """A synthetic object scene with known cameras, reconstructed once with the baseline."""
+    root = tmp_path_factory.mktemp("recon")
+    scene = root / "scene"
+    generate_scene(scene, SyntheticSceneConfig(seed=2, kind="object", num_views=6, width=224, height=168,
+                                               write_known_cameras=True))
+    logs = []
+    res = reconstruct(scene, load_config(FAST), log=logs.append)
+    return scene, res, logs
+
+
+def _copy_work(done, dst: Path) -> Path:
+    scene, res, _ = done
+    shutil.copytree(res.work_dir, dst)
+    return dst
+
+
+def test_end_to_end_outputs_metrics_and_loud_baseline(done):
+    scene, res, logs = done
+    w = res.work_dir
+    for f in ("mesh.ply", "points.ply", "report.html", "metrics.json", "run.json", "reconstruct.log"):
+        assert (w / f).is_file(), f
+    assert res.is_baseline and any("BASELINE" in line for line in logs)
+    assert "BASELINE" in (w / "report.html").read_text()
+    m = res.metrics
+    assert m["alignment"]["source"].startswith("identity")
+    assert 0 < m["depth"]["mean"]["abs_rel"] < 0.3 and m["depth"]["mean"]["delta1"] > 0.6
+    (thr, mm), = m["mesh"].items()
+    assert mm["fscore"] > 0.05 and mm["precision"] > 0.3  # 6 views, coarse voxels: plumbing, not quality
+    assert set(m["points"]) == set(m["mesh"])
+    state = json.loads((w / "run.json").read_text())
+    assert set(state["stages"]) == {"sfm", "depth", "fusion", "evaluation", "report"}
+    assert not list(w.glob(".tmp_*")) and not (w / ".lock").exists()
+    import open3d as o3d
+
+    mesh = o3d.io.read_triangle_mesh(str(w / "mesh.ply"))
+    assert mesh.has_vertex_colors() and len(mesh.triangles) > 1000
+
+
+def test_second_run_is_cached(done, tmp_path):
+    scene, res, _ = done
+    work = _copy_work(done, tmp_path / "w")
+    again = reconstruct(scene, load_config(FAST + [f"work_dir={work}"]), log=_quiet)
+    assert all(s.get("cached") for s in again.stages.values()), again.stages
+    assert again.stages["depth"]["computed"] == 0
+    # a fusion option change re-runs fusion (and what follows), not SfM or depth
+    third = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "fusion.tsdf.trunc_voxels=3"]), log=_quiet)
+    assert third.stages["sfm"]["cached"] and third.stages["depth"]["cached"]
+    assert not third.stages["fusion"]["cached"] and not third.stages["evaluation"]["cached"]
+
+
+def test_interrupted_depth_stage_resumes(done, tmp_path, monkeypatch):
+    import murre.predict as predict
+
+    scene, res, _ = done
+    work = _copy_work(done, tmp_path / "w")
+    real, calls = predict.write_depth_outputs, []
+
+    def dying(*a, **k):
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        calls.append(a[1])
+        return real(*a, **k)
+
+    monkeypatch.setattr(predict, "write_depth_outputs", dying)
+    with pytest.raises(KeyboardInterrupt):
+        reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.k=2"]), log=_quiet)
+    assert not (work / ".lock").exists()
+    (work / "depth" / ".tmp_leftover.npy").write_bytes(b"half")  # as if killed mid-write
+    monkeypatch.setattr(predict, "write_depth_outputs", real)
+    logs = []
+    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.k=2"]), log=logs.append)
+    assert out.stages["depth"]["computed"] == 6 - 2
+    assert not (work / "depth" / ".tmp_leftover.npy").exists()
+    assert any("interrupted run" in line for line in logs)
+
+
+def test_sharded_depth_matches_single_process(done, tmp_path):
+    scene, res, _ = done
+    work = _copy_work(done, tmp_path / "w")
+    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "force=[depth]", "depth.num_processes=2",
+                                                 "report.enabled=false"]), log=_quiet)
+    assert out.stages["depth"]["computed"] == 6
+    for p in sorted((res.work_dir / "depth").glob("*.png.npy")):
+        a, b = np.load(p), np.load(work / "depth" / p.name)
+        assert np.array_equal(a, b), p.name
+
+
+def test_murre_source_with_tiny_checkpoint(done, tmp_path):
+    from murre.model.tiny import save_tiny_release
+
+    scene, res, _ = done
+    ckpt = save_tiny_release(tmp_path / "tiny", default_denoising_steps=1, default_ensemble_size=2)
+    work = _copy_work(done, tmp_path / "w")
+    logs = []
+    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", f"model.checkpoint={ckpt}",
+                                                 "model.processing_resolution=32", "model.dtype=fp32",
+                                                 "fusion.tsdf.uncertainty_weights=true", "report.enabled=false"]),
+                      log=logs.append)
+    assert out.depth_source == "murre" and not any("WARNING: BASELINE" in line for line in logs)
+    assert out.stages["depth"]["computed"] == 6
+    meta = json.loads(next((work / "depth").glob("*.png.json")).read_text())
+    assert meta["settings"]["source"] == "murre" and meta["has_uncertainty"]
+    assert out.mesh_path is not None
+
+
+def test_cli_and_fuse_script(done, tmp_path):
+    scene, res, _ = done
+    work = _copy_work(done, tmp_path / "w w")  # a path with a space
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "reconstruct.py"), str(scene), f"work_dir={work}",
+                        *FAST], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "DEPTH SOURCE: BASELINE" in r.stdout and "outputs:" in r.stdout
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "fuse.py"), str(scene), "--work-dir", str(work),
+                        "--method", "tsdf", "--voxel-divisions", "64", "--quiet"], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "mesh.ply" in r.stdout
+
+
+def test_cli_bad_override_and_missing_scene(tmp_path):
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "reconstruct.py"), str(tmp_path / "nope"),
+                        "progress=false"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().startswith("error:") and "nope" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    (tmp_path / "images").mkdir()
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "reconstruct.py"), str(tmp_path),
+                        "fusion.method=voxels"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "fusion.method" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_baseline_depth_unit():
+    from murre.baseline import BaselineOptions, baseline_depth, knn_spread
+    from murre.sparse import ViewPoints
+
+    rng = np.random.default_rng(0)
+    u, v = rng.uniform(0, 64, 40), rng.uniform(0, 48, 40)
+    z = np.where(u < 32, 2.0, 4.0)  # a depth step at u = 32
+    vp = ViewPoints("a.png", 64, 48, u, v, z, np.zeros(40), np.full(40, 3))
+    out = baseline_depth(vp, 64, 48, BaselineOptions())
+    d, valid = vp.rasterize()
+    assert np.allclose(out.depth[valid], d[valid], rtol=1e-5)  # the SfM depth where there are points
+    assert out.depth.min() >= 2.0 - 1e-5 and out.depth.max() <= 4.0 + 1e-5
+    assert out.uncertainty[:, 30:34].mean() > 5 * out.uncertainty[:, :10].mean()  # large across the step
+    assert np.array_equal(knn_spread(d, valid), out.uncertainty)
+    few = baseline_depth(vp.subset(np.arange(40) < 5), 64, 48, BaselineOptions(min_points=10))
+    assert not few.depth.any() and "min_points" in few.note
