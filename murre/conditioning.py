@@ -133,7 +133,6 @@ def knn_densify(
     pixels all of them are used.  Returns float32 (H, W); all zeros when nothing is valid.
     Ties between equidistant neighbours are broken towards the point nearer the block centre.
     """
-    import torch
     from scipy.spatial import cKDTree
 
     valid = np.asarray(valid, dtype=bool)
@@ -150,7 +149,7 @@ def knn_densify(
     if C > 31:
         raise ValueError("candidates must be <= 31")
     pts = np.stack([xs, ys], 1)
-    pvals = torch.from_numpy(values[ys, xs])
+    pvals = values[ys, xs]
     tree = cKDTree(pts.astype(np.float64))
     s = block or _auto_block(n, H, W)
     nby, nbx = -(-H // s), -(-W // s)
@@ -170,43 +169,44 @@ def knn_densify(
 
     P = s * s
     oy, ox = np.divmod(np.arange(P), s)
-    offs = torch.arange(s, dtype=torch.int32)
+    offs = np.arange(s, dtype=np.int32)
     out = np.empty((nby * nbx, P), dtype=np.float32)
-    pts_t = torch.from_numpy(pts.astype(np.int32))
-    big = torch.iinfo(torch.int32).max
-    with torch.inference_mode():
-        for m in np.unique(need[resolved]):
-            m = int(m)
-            b = np.nonzero(resolved & (need == m))[0]
-            cand = torch.from_numpy(ic[b, :m])  # (B, m) point indices
-            rel = pts_t[cand] - torch.from_numpy(origins[b].astype(np.int32))[:, None, :]  # (B, m, 2)
-            # Exact integer keys d2 * 32 + slot; separable: (ox - rx)^2 and (oy - ry)^2 tables per candidate.
-            tx = (offs[None, None, :] - rel[:, :, 0:1]) ** 2 * 32  # (B, m, s)
-            ty = (offs[None, None, :] - rel[:, :, 1:2]) ** 2 * 32 + torch.arange(m, dtype=torch.int32)[None, :, None]
+    pts32 = pts.astype(np.int32)
+    big = np.iinfo(np.int32).max
+    # Plain numpy (single-threaded elementwise work): thread-pool libraries degrade badly when the
+    # cores are shared, and these are memory-bound integer ops anyway.
+    for m in np.unique(need[resolved]):
+        m = int(m)
+        b = np.nonzero(resolved & (need == m))[0]
+        cand = ic[b, :m]  # (B, m) point indices
+        rel = pts32[cand] - origins[b].astype(np.int32)[:, None, :]  # (B, m, 2)
+        # Exact integer keys d2 * 32 + slot; separable: (ox - rx)^2 and (oy - ry)^2 tables per candidate.
+        tx = (offs[None, None, :] - rel[:, :, 0:1]) ** 2 * 32  # (B, m, s)
+        ty = (offs[None, None, :] - rel[:, :, 1:2]) ** 2 * 32 + np.arange(m, dtype=np.int32)[None, :, None]
 
-            def key(j):
-                return (ty[:, j, :, None] + tx[:, j, None, :]).reshape(len(b), P)
+        def key(j):
+            return (ty[:, j, :, None] + tx[:, j, None, :]).reshape(len(b), P)
 
-            if m == k:  # the k nearest are the same for the whole block: no selection needed
-                best = [key(j) for j in range(k)]
-            else:  # running sorted k smallest keys over the m candidates
-                best = [torch.full((len(b), P), big, dtype=torch.int32) for _ in range(k)]
-                for j in range(m):
-                    kj = key(j)
-                    for r in range(k):
-                        lo = torch.minimum(best[r], kj)
-                        if r < k - 1:
-                            kj = torch.maximum(best[r], kj)
-                        best[r] = lo
-            num = torch.zeros((len(b), P))
-            den = torch.zeros((len(b), P))
-            vals_b = pvals[cand]  # (B, m)
-            for r in range(k):
-                w = (best[r] >> 5).to(torch.float32).clamp_min_(1e-12).rsqrt_()
-                v = torch.gather(vals_b, 1, (best[r] & 31).long())
-                num.addcmul_(w, v)
-                den.add_(w)
-            out[b] = num.div_(den).numpy()  # numpy fancy assignment: torch's index_put is slow here
+        if m == k:  # the k nearest are the same for the whole block: no selection needed
+            best = [key(j) for j in range(k)]
+        else:  # running sorted k smallest keys over the m candidates
+            best = [np.full((len(b), P), big, dtype=np.int32) for _ in range(k)]
+            for j in range(m):
+                kj = key(j)
+                for r in range(k):
+                    lo = np.minimum(best[r], kj)
+                    if r < k - 1:
+                        kj = np.maximum(best[r], kj, out=kj)
+                    best[r] = lo
+        num = np.zeros((len(b), P), np.float32)
+        den = np.zeros((len(b), P), np.float32)
+        vals_b = pvals[cand]  # (B, m)
+        for r in range(k):
+            w = 1.0 / np.sqrt(np.maximum((best[r] >> 5).astype(np.float32), 1e-12))
+            v = np.take_along_axis(vals_b, best[r] & 31, axis=1)
+            num += w * v
+            den += w
+        out[b] = num / den
 
     bad = np.nonzero(~resolved)[0]
     if bad.size:
@@ -215,7 +215,7 @@ def knn_densify(
         d = np.maximum(d.reshape(len(q), k), 1e-6)
         i = i.reshape(len(q), k)
         w = 1.0 / d
-        pv = pvals.numpy()
+        pv = pvals
         out[bad] = ((w * pv[i]).sum(1) / w.sum(1)).astype(np.float32).reshape(len(bad), P)
 
     dense = out.reshape(nby, nbx, s, s).transpose(0, 2, 1, 3).reshape(nby * s, nbx * s)[:H, :W]
