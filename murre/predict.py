@@ -157,12 +157,12 @@ class SceneSummary:
 
 
 def _load_image(path: Path) -> np.ndarray:
-    from PIL import Image
+    """RGB uint8 on COLMAP's pixel grid (EXIF ignored; grayscale/RGBA/16-bit handled): see ``murre.vis.read_rgb``."""
+    from murre.vis import read_rgb
 
     if not path.is_file():
         raise FileNotFoundError(f"{path}: image not found")
-    with Image.open(path) as im:
-        return np.asarray(im.convert("RGB"))
+    return read_rgb(path)
 
 
 def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequence[str],

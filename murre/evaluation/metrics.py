@@ -50,18 +50,26 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = No
     }
 
 
-def nn_distances(src: np.ndarray, dst: np.ndarray, workers: int = -1) -> np.ndarray:
-    """Distance from every point of ``src`` to its nearest neighbour in ``dst``."""
+def nn_distances(src: np.ndarray, dst: np.ndarray, workers: int = -1,
+                 max_distance: float | None = None) -> np.ndarray:
+    """Distance from every point of ``src`` to its nearest neighbour in ``dst``.
+
+    With ``max_distance`` the KD-tree search is bounded (much faster for far-away points) and distances
+    beyond it are returned as ``max_distance``.
+    """
     from scipy.spatial import cKDTree
 
     src = np.asarray(src, np.float64).reshape(-1, 3)
     dst = np.asarray(dst, np.float64).reshape(-1, 3)
     if len(dst) == 0:
-        return np.full(len(src), np.inf)
+        return np.full(len(src), np.inf if max_distance is None else float(max_distance))
     if len(src) == 0:
         return np.zeros(0)
-    d, _ = cKDTree(dst).query(src, k=1, workers=workers)
-    return d
+    if max_distance is None:
+        d, _ = cKDTree(dst).query(src, k=1, workers=workers)
+        return d
+    d, _ = cKDTree(dst).query(src, k=1, workers=workers, distance_upper_bound=float(max_distance))
+    return np.minimum(d, max_distance)
 
 
 def mesh_metrics(pred_points: np.ndarray, gt_points: np.ndarray, threshold: float,
@@ -71,11 +79,8 @@ def mesh_metrics(pred_points: np.ndarray, gt_points: np.ndarray, threshold: floa
     ``max_distance`` caps the distances before averaging (DTU's 20 mm cap); precision and recall count
     distances ``< threshold``.
     """
-    d_acc = nn_distances(pred_points, gt_points)
-    d_comp = nn_distances(gt_points, pred_points)
-    if max_distance is not None:
-        d_acc = np.minimum(d_acc, max_distance)
-        d_comp = np.minimum(d_comp, max_distance)
+    d_acc = nn_distances(pred_points, gt_points, max_distance=max_distance)
+    d_comp = nn_distances(gt_points, pred_points, max_distance=max_distance)
     acc = float(np.mean(d_acc)) if d_acc.size else float("inf")
     comp = float(np.mean(d_comp)) if d_comp.size else float("inf")
     prec = float(np.mean(d_acc < threshold)) if d_acc.size else 0.0
