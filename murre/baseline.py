@@ -28,7 +28,7 @@ UNCERTAINTY_MODES = ("none", "knn_spread")
 
 @dataclass
 class BaselineOptions:
-    k: int = 3  # neighbours of the inverse-distance densification (the release's k)
+    k: int = 3  # neighbours of the inverse-distance densification (the release's k; 0: sparse depth only)
     max_reprojection_error: float | None = None  # drop SfM points above this error (px)
     min_track_length: int | None = None  # drop SfM points seen in fewer images
     min_points: int = 10  # views with fewer points get no depth
@@ -36,8 +36,8 @@ class BaselineOptions:
     uncertainty: str = "knn_spread"  # none | knn_spread
 
     def validate(self) -> None:
-        if self.k < 1:
-            raise ValueError(f"baseline k must be >= 1, got {self.k}")
+        if self.k < 0:
+            raise ValueError(f"baseline k must be >= 0 (0: the sparse depth alone), got {self.k}")
         if self.uncertainty not in UNCERTAINTY_MODES:
             raise ValueError(f"baseline uncertainty must be one of {UNCERTAINTY_MODES}, got {self.uncertainty!r}")
         if self.min_points < 1:
@@ -95,6 +95,9 @@ def baseline_depth(points, width: int, height: int, options: BaselineOptions | N
         return DepthOutput(empty, None, Normalization(0.0, 1.0), Alignment(method="none"),
                            {"total": time.perf_counter() - t0},
                            note=f"only {n} SfM point(s) (< min_points={opt.min_points}): no depth")
+    if opt.k == 0:  # the "k = 0" ablation: only the SfM pixels have depth
+        return DepthOutput(np.where(valid, sparse, 0.0).astype(np.float32), None, Normalization(0.0, 1.0),
+                           Alignment(method="none", num_points=n, num_inliers=n), {"total": time.perf_counter() - t0})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", EmptyConditioningWarning)
         cond = build_conditioning(sparse, valid, k=opt.k, use_distance=False, max_depth=opt.max_depth)

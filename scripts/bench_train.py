@@ -100,28 +100,36 @@ def child(args) -> dict:
     ctx = torch.autocast(device.type, dtype=torch.bfloat16) if opt["bf16"] else nullcontext()
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    times = []
-    for i in range(args.warmup + args.steps):
+    def sync():
         if device.type == "cuda":
             torch.cuda.synchronize(device)
-        t0 = time.perf_counter()
+        return time.perf_counter()
+
+    times, phases = [], []
+    for i in range(args.warmup + args.steps):
+        t0 = sync()
         with ctx:
             loss, _ = module.compute_loss(batch, (0, i))
+        t1 = sync()
         loss.backward()
+        t2 = sync()
         optim.step()
         optim.zero_grad(set_to_none=True)
         if module.ema is not None:
             module.ema.update(module.unet, i)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        times.append(time.perf_counter() - t0)
+        t3 = sync()
+        times.append(t3 - t0)
+        phases.append((t1 - t0, t2 - t1, t3 - t2))
         if not torch.isfinite(loss):
             raise RuntimeError(f"non-finite loss in the benchmark ({args.config})")
-    t = sorted(times[args.warmup:])[len(times[args.warmup:]) // 2]  # median step
+    order = sorted(range(args.warmup, len(times)), key=lambda j: times[j])
+    mid = order[len(order) // 2]  # the median step
+    t = times[mid]
     peak = torch.cuda.max_memory_allocated(device) if device.type == "cuda" else _peak_rss()
     n_params = sum(p.numel() for p in module.unet.parameters())
     return {"config": args.config, "device": str(device), "height": args.height, "width": args.width,
             "batch": args.batch, "seconds_per_step": t, "samples_per_s": args.batch / t, "peak_mem_gb": peak / 2 ** 30,
+            "forward_s": phases[mid][0], "backward_s": phases[mid][1], "optimizer_s": phases[mid][2],
             "unet_params": n_params, "steps": args.steps,
             "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
 
@@ -183,7 +191,8 @@ def main(argv=None) -> int:
         res = json.loads(line[0][len("RESULT "):])
         results.append(res)
         print(f"  {c:18s} {res['seconds_per_step']:8.3f} s/step  {res['samples_per_s']:7.2f} samples/s  "
-              f"peak {res['peak_mem_gb']:6.2f} GiB", flush=True)
+              f"peak {res['peak_mem_gb']:6.2f} GiB   (encode+forward {res['forward_s']:.2f} s, backward "
+              f"{res['backward_s']:.2f} s, optimizer{'+EMA' if 'ema' in c else ''} {res['optimizer_s']:.2f} s)", flush=True)
     print(f"paper: ~{PAPER_SAMPLES_PER_S_PER_GPU:.1f} samples/s per A100 (batch 16/GPU, 384x512, 8 GPUs)")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2) + "\n")

@@ -236,3 +236,5 @@ def test_baseline_depth_unit():
     assert np.array_equal(knn_spread(d, valid), out.uncertainty)
     few = baseline_depth(vp.subset(np.arange(40) < 5), 64, 48, BaselineOptions(min_points=10))
     assert not few.depth.any() and "min_points" in few.note
+    sparse_only = baseline_depth(vp, 64, 48, BaselineOptions(k=0))
+    assert np.array_equal(sparse_only.depth > 0, valid) and sparse_only.uncertainty is None

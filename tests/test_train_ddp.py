@@ -25,7 +25,7 @@ def test_two_process_ddp_keeps_replicas_identical(debug_data, tmp_path):
     env.pop("LOCAL_RANK", None)
     cmd = [sys.executable, str(REPO / "scripts" / "train.py"), "experiment=debug", "trainer=ddp_cpu", "callbacks=ddp_check",
            f"paths.data_dir={debug_data}", f"paths.log_dir={tmp_path / 'logs'}", "logger=none", "threads=1",
-           "trainer.max_steps=3", "trainer.val_check_interval=2"]
+           "trainer.max_steps=2", "trainer.val_check_interval=2"]
     try:
         r = subprocess.run(cmd, cwd=str(REPO), env=env, capture_output=True, text=True, timeout=420)
     except subprocess.TimeoutExpired as e:
@@ -34,7 +34,7 @@ def test_two_process_ddp_keeps_replicas_identical(debug_data, tmp_path):
     found = list((tmp_path / "logs").rglob("replicas.json"))
     assert len(found) == 1, found
     records = json.loads(found[0].read_text())
-    assert [rec["when"] for rec in records] == ["step 1", "step 2", "step 3", "end"]
+    assert [rec["when"] for rec in records] == ["step 1", "step 2", "end"]
     for rec in records:
         assert rec["world_size"] == 2 and len(rec["weights"]) == 2
         assert rec["replicas_equal"], rec

@@ -3,7 +3,7 @@ source: auto          # auto: Murre when model.checkpoint is set, else the KNN b
 num_processes: 1      # > 1: views sharded across spawned processes (one GPU each when there are GPUs)
 min_points: 10        # views with fewer SfM points get no depth (logged, shown in the report)
 baseline:             # murre.baseline.BaselineOptions (the source without a checkpoint)
-  k: 3                          # KNN densification neighbours (the release's k)
+  k: 3                          # KNN densification neighbours (the release's k; 0: sparse depth only)
   max_reprojection_error: null  # px; drop worse SfM points
   min_track_length: null        # drop SfM points seen in fewer images
   min_points: 10                # (overridden by depth.min_points)

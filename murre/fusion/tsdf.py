@@ -509,7 +509,7 @@ def fuse_tsdf(views: Sequence[FusionView], bounds: Bounds, options: TsdfOptions 
     stats = {
         "method": "tsdf", "device": str(device), "voxel_size": geom.voxel_size, "truncation": geom.trunc,
         "depth_max": geom.depth_max, "views": len(views), "blocks": int(len(blocks)), "chunks": len(chunks),
-        "blocks_per_chunk": per_chunk, "volume_mb": len(blocks) * opt.block_resolution ** 3 * BYTES_PER_VOXEL / 2 ** 20,
+        "blocks_per_chunk": per_chunk, "volume_mb": len(blocks) * opt.block_resolution ** 3 * (BYTES_PER_VOXEL + 4 * opt.uncertainty_weights) / 2 ** 20,
         "floater_vertices_removed": removed_floaters, "small_component_triangles_removed": n_before_cc - len(F),
         "vertices": int(len(V)), "triangles": int(len(F)), "plan_seconds": t_plan,
         "seconds": time.perf_counter() - t_start, "options": asdict(opt),
