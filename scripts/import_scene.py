@@ -2,7 +2,7 @@
 
 Example:
     python scripts/import_scene.py --format log --input ../shared/data/fountain_small/key.log \
-        --intrinsics ../shared/data/fountain_small/intrinsics.txt --scene /tmp/fountain
+        --intrinsics ../shared/data/fountain_small/intrinsics.txt --scene scenes/fountain
 """
 from __future__ import annotations
 

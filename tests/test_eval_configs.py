@@ -27,8 +27,8 @@ def compose(overrides, hydra_cfg=False):
 def _plain(cfg):
     from omegaconf import OmegaConf
 
-    OmegaConf.update(cfg, "scene_root", "/tmp/scenes")
-    OmegaConf.update(cfg, "out_dir", "/tmp/out")
+    OmegaConf.update(cfg, "scene_root", "scenes")
+    OmegaConf.update(cfg, "out_dir", "out")
     return to_plain(cfg)
 
 
