@@ -200,10 +200,11 @@ def knn_densify(
                     best[r] = lo
         num = np.zeros((len(b), P), np.float32)
         den = np.zeros((len(b), P), np.float32)
-        vals_b = pvals[cand]  # (B, m)
+        vals_b = pvals[cand].ravel()  # (B * m,)
+        row0 = (np.arange(len(b), dtype=np.int32) * m)[:, None]
         for r in range(k):
             w = 1.0 / np.sqrt(np.maximum((best[r] >> 5).astype(np.float32), 1e-12))
-            v = np.take_along_axis(vals_b, best[r] & 31, axis=1)
+            v = vals_b[row0 + (best[r] & 31)]
             num += w * v
             den += w
         out[b] = num / den
