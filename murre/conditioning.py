@@ -27,7 +27,8 @@ import numpy as np
 
 __all__ = [
     "Normalization", "Conditioning", "EmptyConditioningWarning", "compute_normalization",
-    "knn_densify", "knn_densify_reference", "distance_map", "build_conditioning",
+    "normalization_of_values",
+    "knn_densify", "knn_fill", "knn_densify_reference", "distance_map", "build_conditioning",
 ]
 
 # Constants of the released checkpoint's conditioning (method.md section 4).
@@ -74,12 +75,24 @@ def compute_normalization(
     high_scale: float = HIGH_SCALE,
 ) -> Normalization | None:
     """Normalisation range from the valid depths; ``None`` when there is no valid depth."""
-    d = np.asarray(depth, dtype=np.float64)
+    d = np.asarray(depth)
     if valid is None:
         valid = np.isfinite(d) & (d > 0)
     vals = d[valid]
     if max_depth is not None:
         vals = np.minimum(vals, max_depth)
+    return normalization_of_values(vals, low_percentile, high_percentile, low_scale, high_scale)
+
+
+def normalization_of_values(
+    vals: np.ndarray,
+    low_percentile: float = LOW_PERCENTILE,
+    high_percentile: float = HIGH_PERCENTILE,
+    low_scale: float = LOW_SCALE,
+    high_scale: float = HIGH_SCALE,
+) -> Normalization | None:
+    """Normalisation range of a 1-D array of valid (already clipped) depths; ``None`` when empty."""
+    vals = np.asarray(vals, dtype=np.float64)
     if vals.size == 0:
         return None
     lo, hi = np.percentile(vals, [low_percentile, high_percentile])
@@ -126,103 +139,151 @@ def knn_densify(
     k: int = 3,
     block: int | None = None,
     candidates: int = 16,
+    chunk: int = 32768,
 ) -> np.ndarray:
     """Exact inverse-distance weighted KNN fill of empty pixels (valid pixels keep their value).
 
     ``values`` (H, W) holds the (normalised) depth at ``valid`` pixels.  With fewer than ``k`` valid
     pixels all of them are used.  Returns float32 (H, W); all zeros when nothing is valid.
-    Ties between equidistant neighbours are broken towards the point nearer the block centre.
+    See :func:`knn_fill` for the parameters.
+    """
+    valid = np.asarray(valid, dtype=bool)
+    ys, xs = np.nonzero(valid)
+    values = np.asarray(values, dtype=np.float32)
+    return knn_fill(xs, ys, values[ys, xs], valid.shape, k=k, block=block, candidates=candidates, chunk=chunk)
+
+
+def knn_fill(
+    xs: np.ndarray,
+    ys: np.ndarray,
+    point_values: np.ndarray,
+    shape: tuple[int, int],
+    k: int = 3,
+    block: int | None = None,
+    candidates: int = 16,
+    chunk: int = 32768,
+) -> np.ndarray:
+    """Dense (H, W) float32 map: every pixel gets the inverse-distance weighted mean of the values of its
+    ``k`` nearest points (distinct integer pixels ``(xs, ys)``); the points' own pixels keep their value.
+
+    ``block``: side of the square pixel blocks (default from the point density); ``candidates``: how
+    many nearest points of each block centre are tested (<= 31); ``chunk``: pixels processed per step
+    (sized for the L2 cache).  Ties between equidistant neighbours are broken towards the point nearer
+    the block centre.
     """
     from scipy.spatial import cKDTree
 
-    valid = np.asarray(valid, dtype=bool)
-    H, W = valid.shape
-    values = np.asarray(values, dtype=np.float32)
-    ys, xs = np.nonzero(valid)
+    H, W = int(shape[0]), int(shape[1])
+    xs = np.asarray(xs).astype(np.int64, copy=False)
+    ys = np.asarray(ys).astype(np.int64, copy=False)
+    pvals = np.asarray(point_values, dtype=np.float32)
     n = xs.size
     if n == 0:
         return np.zeros((H, W), np.float32)
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
+    if candidates > 31:
+        raise ValueError("candidates must be <= 31")
     k = min(k, n)
     C = min(max(candidates, k + 1), n)
-    if C > 31:
-        raise ValueError("candidates must be <= 31")
-    pts = np.stack([xs, ys], 1)
-    pvals = values[ys, xs]
-    tree = cKDTree(pts.astype(np.float64))
+    tree = cKDTree(np.stack([xs, ys], 1).astype(np.float64))
     s = block or _auto_block(n, H, W)
     nby, nbx = -(-H // s), -(-W // s)
-    # Block origins (integer) and centres; any pixel of a block is within `half_diag` of its centre.
-    oy0, ox0 = np.meshgrid(np.arange(nby) * s, np.arange(nbx) * s, indexing="ij")
-    origins = np.stack([ox0.ravel(), oy0.ravel()], 1)
-    centres = origins + (s - 1) / 2.0
+    N, P = nby * nbx, s * s
+    oy0, ox0 = np.meshgrid(np.arange(nby, dtype=np.int32) * s, np.arange(nbx, dtype=np.int32) * s, indexing="ij")
+    ox0, oy0 = ox0.ravel(), oy0.ravel()
+    # Any pixel of a block is within `half_diag` of its centre.
+    centres = np.stack([ox0, oy0], 1) + (s - 1) / 2.0
     half_diag = (s - 1) / math.sqrt(2.0)
     dc, ic = tree.query(centres, k=C, workers=-1)
-    dc = dc.reshape(len(centres), C)
-    ic = ic.reshape(len(centres), C)
+    dc, ic = dc.reshape(N, C), ic.reshape(N, C)
     # Every point that can be among the k nearest of a pixel of the block lies within
     # d_k(centre) + 2 * half_diag of the centre; `need` counts them (KD-tree results are sorted).
-    need = (dc <= (dc[:, k - 1:k] + 2.0 * half_diag + 1e-9)).sum(1)
-    resolved = need < C if C < n else np.ones(len(centres), bool)
-    need = np.where(resolved, need, C)
-
-    P = s * s
-    oy, ox = np.divmod(np.arange(P), s)
-    offs = np.arange(s, dtype=np.int32)
-    out = np.empty((nby * nbx, P), dtype=np.float32)
-    pts32 = pts.astype(np.int32)
-    big = np.iinfo(np.int32).max
-    # Plain numpy (single-threaded elementwise work): thread-pool libraries degrade badly when the
-    # cores are shared, and these are memory-bound integer ops anyway.
-    for m in np.unique(need[resolved]):
-        m = int(m)
-        b = np.nonzero(resolved & (need == m))[0]
-        cand = ic[b, :m]  # (B, m) point indices
-        rel = pts32[cand] - origins[b].astype(np.int32)[:, None, :]  # (B, m, 2)
-        # Exact integer keys d2 * 32 + slot; separable: (ox - rx)^2 and (oy - ry)^2 tables per candidate.
-        tx = (offs[None, None, :] - rel[:, :, 0:1]) ** 2 * 32  # (B, m, s)
-        ty = (offs[None, None, :] - rel[:, :, 1:2]) ** 2 * 32 + np.arange(m, dtype=np.int32)[None, :, None]
-
-        def key(j):
-            return (ty[:, j, :, None] + tx[:, j, None, :]).reshape(len(b), P)
-
-        if m == k:  # the k nearest are the same for the whole block: no selection needed
-            best = [key(j) for j in range(k)]
-        else:  # running sorted k smallest keys over the m candidates
-            best = [np.full((len(b), P), big, dtype=np.int32) for _ in range(k)]
-            for j in range(m):
-                kj = key(j)
-                for r in range(k):
-                    lo = np.minimum(best[r], kj)
-                    if r < k - 1:
-                        kj = np.maximum(best[r], kj, out=kj)
-                    best[r] = lo
-        num = np.zeros((len(b), P), np.float32)
-        den = np.zeros((len(b), P), np.float32)
-        vals_b = pvals[cand].ravel()  # (B * m,)
-        row0 = (np.arange(len(b), dtype=np.int32) * m)[:, None]
-        for r in range(k):
-            w = 1.0 / np.sqrt(np.maximum((best[r] >> 5).astype(np.float32), 1e-12))
-            v = vals_b[row0 + (best[r] & 31)]
-            num += w * v
-            den += w
-        out[b] = num / den
-
-    bad = np.nonzero(~resolved)[0]
-    if bad.size:
-        q = (origins[bad][:, None, :] + np.stack([ox, oy], 1)[None]).reshape(-1, 2).astype(np.float64)
-        d, i = tree.query(q, k=k, workers=-1)
-        d = np.maximum(d.reshape(len(q), k), 1e-6)
-        i = i.reshape(len(q), k)
-        w = 1.0 / d
-        pv = pvals
-        out[bad] = ((w * pv[i]).sum(1) / w.sum(1)).astype(np.float32).reshape(len(bad), P)
-
-    dense = out.reshape(nby, nbx, s, s).transpose(0, 2, 1, 3).reshape(nby * s, nbx * s)[:H, :W]
+    # need == C: the C candidates may not suffice; those blocks take per-pixel KD queries.
+    need = (dc <= dc[:, k - 1:k] + (2.0 * half_diag + 1e-9)).sum(1)
+    if C < n:
+        need[need >= C] = C + 1
+    order = np.argsort(need, kind="stable")
+    need_sorted = need[order]
+    edges = np.r_[0, np.flatnonzero(np.diff(need_sorted)) + 1, N]
+    blocks = np.empty((N, P), np.float32)  # row: block by * nbx + bx; column: pixel y * s + x of the block
+    xs32, ys32 = xs.astype(np.int32), ys.astype(np.int32)
+    cb = max(1, chunk // P)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a point's own pixel (d = 0) is overwritten below
+        for a, e in zip(edges[:-1], edges[1:]):
+            m = int(need_sorted[a])
+            if m > C:
+                b = order[a:e]
+                blocks[b] = _fill_by_query(tree, pvals, ox0[b], oy0[b], s, k).T
+                continue
+            for c in range(a, e, cb):
+                b = order[c:min(c + cb, e)]
+                cand = ic[b, :m].T  # (m, B)
+                blocks[b] = _fill_block_chunk(xs32[cand] - ox0[b], ys32[cand] - oy0[b], pvals[cand], s, k).T
+    dense = blocks.reshape(nby, nbx, s, s).transpose(0, 2, 1, 3).reshape(nby * s, nbx * s)[:H, :W]
     dense = np.ascontiguousarray(dense)
-    dense[valid] = values[valid]
+    dense[ys, xs] = pvals
     return dense
+
+
+def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int, k: int) -> np.ndarray:
+    """IDW of the k nearest of m candidates for B blocks of s x s pixels; (P, B) float32.
+
+    ``rx, ry`` (m, B): candidate positions relative to each block's origin; ``cvals`` (m, B): their values.
+    Each candidate's integer key ``d^2 << q | (slot * B + column)`` orders candidates by squared distance
+    exactly (ties by slot) and indexes its value; a running min/max network keeps the k smallest keys.
+    """
+    m, B = rx.shape
+    P = s * s
+    q = max(1, int(m * B - 1).bit_length())
+    offs = np.arange(s, dtype=np.int32)[None, :, None]
+    dx = offs - rx[:, None, :]  # (m, s, B)
+    dy = offs - ry[:, None, :]
+    max_d2 = int((dx * dx).max()) + int((dy * dy).max())
+    dtype = np.int32 if max_d2 < (1 << (31 - q)) else np.int64
+    tx = (dx * dx).astype(dtype) << q
+    ty = (dy * dy).astype(dtype) << q
+    ty += (np.arange(m, dtype=dtype)[:, None] * B + np.arange(B, dtype=dtype)[None, :])[:, None, :]
+    best: list[np.ndarray] = []
+    for j in range(m):
+        x = np.add(ty[j][:, None, :], tx[j][None, :, :]).reshape(P, B)
+        for r in range(len(best)):
+            if r == k - 1:
+                np.minimum(best[r], x, out=best[r])
+                x = None
+                break
+            lo = np.minimum(best[r], x)
+            np.maximum(best[r], x, out=x)
+            best[r] = lo
+        if x is not None:
+            best.append(x)
+    vflat = cvals.ravel()
+    mask = (1 << q) - 1
+    num = den = None
+    for key in best:
+        v = np.take(vflat, (key & mask).astype(np.intp))
+        w = (key >> q).astype(np.float32)
+        np.sqrt(w, out=w)
+        np.divide(1.0, w, out=w)
+        v *= w
+        if num is None:
+            num, den = v, w
+        else:
+            num += v
+            den += w
+    return np.divide(num, den, out=num)
+
+
+def _fill_by_query(tree, pvals: np.ndarray, ox: np.ndarray, oy: np.ndarray, s: int, k: int) -> np.ndarray:
+    """Per-pixel KD-tree IDW for blocks whose candidate set is not proven sufficient; (P, B) float32."""
+    offs = np.arange(s)
+    px, py = np.tile(offs, s), np.repeat(offs, s)  # pixel y * s + x
+    q = np.stack([ox[None, :] + px[:, None], oy[None, :] + py[:, None]], -1).reshape(-1, 2).astype(np.float64)
+    d, i = tree.query(q, k=k, workers=-1)
+    d = np.maximum(d.reshape(len(q), k), 1e-6)
+    w = 1.0 / d
+    res = (w * pvals[i.reshape(len(q), k)]).sum(1) / w.sum(1)
+    return res.astype(np.float32).reshape(s * s, len(ox))
 
 
 def distance_map(valid: np.ndarray, precise: bool = False) -> np.ndarray:
@@ -237,9 +298,10 @@ def distance_map(valid: np.ndarray, precise: bool = False) -> np.ndarray:
     H, W = valid.shape
     if not valid.any():
         return np.zeros((H, W), np.float32)
-    src = np.where(valid, 0, 1).astype(np.uint8)
+    src = (~valid).view(np.uint8)  # 0 at valid pixels, 1 elsewhere
     dist = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE if precise else 5)
-    return (dist * (DISTANCE_SCALE / math.sqrt(H * H + W * W))).astype(np.float32)
+    dist *= np.float32(DISTANCE_SCALE / math.sqrt(H * H + W * W))
+    return dist.astype(np.float32, copy=False)
 
 
 @dataclass
@@ -283,8 +345,12 @@ def build_conditioning(
         valid = np.asarray(valid, dtype=bool) & np.isfinite(d)
         if valid.shape != d.shape:
             raise ValueError(f"valid mask shape {valid.shape} != sparse_depth shape {d.shape}")
-    norm = normalization or compute_normalization(d, valid, max_depth=max_depth)
     H, W = d.shape
+    ys, xs = np.nonzero(valid)
+    pd = d[ys, xs]
+    if max_depth is not None:
+        pd = np.minimum(pd, np.float32(max_depth))
+    norm = normalization or normalization_of_values(pd)
     if norm is None:
         msg = "no valid sparse depth in this view: conditioning is constant"
         if on_empty == "raise":
@@ -294,8 +360,9 @@ def build_conditioning(
         warnings.warn(msg, EmptyConditioningWarning, stacklevel=2)
         zeros = np.zeros((H, W), np.float32)
         return Conditioning(zeros, zeros.copy(), zeros.copy(), valid, Normalization(0.0, 1.0))
-    dv = np.minimum(d, max_depth) if max_depth is not None else d
-    sparse_n = np.where(valid, norm.normalize(np.nan_to_num(dv, nan=0.0)), 0.0).astype(np.float32)
-    dense = knn_densify(sparse_n, valid, k=k) if k > 0 else sparse_n.copy()
+    pn = norm.normalize(pd).astype(np.float32, copy=False)
+    sparse_n = np.zeros((H, W), np.float32)
+    sparse_n[ys, xs] = pn
+    dense = knn_fill(xs, ys, pn, (H, W), k=k) if k > 0 else sparse_n.copy()
     dist = distance_map(valid, precise=precise_distance) if use_distance else np.zeros((H, W), np.float32)
     return Conditioning(dense=dense, distance=dist, sparse=sparse_n, valid=valid, normalization=norm)
