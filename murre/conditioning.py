@@ -20,6 +20,7 @@ per-pixel KD-tree queries.  See ``scripts/bench_conditioning.py``.
 from __future__ import annotations
 
 import math
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -128,9 +129,13 @@ def knn_densify_reference(values: np.ndarray, valid: np.ndarray, k: int = 3) -> 
     return out
 
 
-def _auto_block(n_points: int, H: int, W: int) -> int:
+def _auto_block(n_points: int, H: int, W: int) -> tuple[int, int]:
+    """Block side and candidate count for a point density (measured with scripts/bench_conditioning.py):
+    blocks of about half the mean point spacing, at least 5 px; more candidates when blocks are larger
+    than that relative to the spacing (dense points)."""
     spacing = math.sqrt(H * W / max(n_points, 1))
-    return int(np.clip(round(0.5 * spacing), 3, 12))
+    block = int(np.clip(round(0.5 * spacing), 5, 16))
+    return block, (16 if block <= 0.6 * spacing else 24)
 
 
 def knn_densify(
@@ -138,7 +143,7 @@ def knn_densify(
     valid: np.ndarray,
     k: int = 3,
     block: int | None = None,
-    candidates: int = 16,
+    candidates: int | None = None,
     chunk: int = 32768,
 ) -> np.ndarray:
     """Exact inverse-distance weighted KNN fill of empty pixels (valid pixels keep their value).
@@ -160,14 +165,14 @@ def knn_fill(
     shape: tuple[int, int],
     k: int = 3,
     block: int | None = None,
-    candidates: int = 16,
+    candidates: int | None = None,
     chunk: int = 32768,
 ) -> np.ndarray:
     """Dense (H, W) float32 map: every pixel gets the inverse-distance weighted mean of the values of its
     ``k`` nearest points (distinct integer pixels ``(xs, ys)``); the points' own pixels keep their value.
 
     ``block``: side of the square pixel blocks (default from the point density); ``candidates``: how
-    many nearest points of each block centre are tested (<= 31); ``chunk``: pixels processed per step
+    many nearest points of each block centre are tested; ``chunk``: pixels processed per step
     (sized for the L2 cache).  Ties between equidistant neighbours are broken towards the point nearer
     the block centre.
     """
@@ -182,12 +187,14 @@ def knn_fill(
         return np.zeros((H, W), np.float32)
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
-    if candidates > 31:
-        raise ValueError("candidates must be <= 31")
+    auto_block, auto_candidates = _auto_block(n, H, W)
+    s = auto_block if block is None else block
+    candidates = auto_candidates if candidates is None else candidates
+    if s < 1 or candidates < 1:
+        raise ValueError(f"block and candidates must be >= 1, got {s} and {candidates}")
     k = min(k, n)
     C = min(max(candidates, k + 1), n)
     tree = cKDTree(np.stack([xs, ys], 1).astype(np.float64))
-    s = block or _auto_block(n, H, W)
     nby, nbx = -(-H // s), -(-W // s)
     N, P = nby * nbx, s * s
     oy0, ox0 = np.meshgrid(np.arange(nby, dtype=np.int32) * s, np.arange(nbx, dtype=np.int32) * s, indexing="ij")
@@ -209,6 +216,7 @@ def knn_fill(
     blocks = np.empty((N, P), np.float32)  # row: block by * nbx + bx; column: pixel y * s + x of the block
     xs32, ys32 = xs.astype(np.int32), ys.astype(np.int32)
     cb = max(1, chunk // P)
+    ws = _Workspace(cb * P, k)
     with np.errstate(divide="ignore", invalid="ignore"):  # a point's own pixel (d = 0) is overwritten below
         for a, e in zip(edges[:-1], edges[1:]):
             m = int(need_sorted[a])
@@ -219,56 +227,91 @@ def knn_fill(
             for c in range(a, e, cb):
                 b = order[c:min(c + cb, e)]
                 cand = ic[b, :m].T  # (m, B)
-                blocks[b] = _fill_block_chunk(xs32[cand] - ox0[b], ys32[cand] - oy0[b], pvals[cand], s, k).T
+                blocks[b] = _fill_block_chunk(xs32[cand] - ox0[b], ys32[cand] - oy0[b], pvals[cand], s, k, ws).T
     dense = blocks.reshape(nby, nbx, s, s).transpose(0, 2, 1, 3).reshape(nby * s, nbx * s)[:H, :W]
     dense = np.ascontiguousarray(dense)
     dense[ys, xs] = pvals
     return dense
 
 
-def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int, k: int) -> np.ndarray:
-    """IDW of the k nearest of m candidates for B blocks of s x s pixels; (P, B) float32.
+class _Workspace:
+    """Buffers reused across chunks: fresh arrays of this size would each be an mmap + page faults."""
 
-    ``rx, ry`` (m, B): candidate positions relative to each block's origin; ``cvals`` (m, B): their values.
-    Each candidate's integer key ``d^2 << q | (slot * B + column)`` orders candidates by squared distance
-    exactly (ties by slot) and indexes its value; a running min/max network keeps the k smallest keys.
+    def __init__(self, size: int, k: int):
+        self.size = size
+        self.ints = [np.empty(size, np.int32) for _ in range(k + 3)]
+        self.floats = [np.empty(size, np.float32) for _ in range(4)]
+
+    def int_buffers(self, shape, dtype):
+        n = int(np.prod(shape))
+        if dtype != np.int32 or n > self.size:
+            return [np.empty(shape, dtype) for _ in self.ints]
+        return [buf[:n].reshape(shape) for buf in self.ints]
+
+    def float_buffers(self, shape):
+        n = int(np.prod(shape))
+        if n > self.size:
+            return [np.empty(shape, np.float32) for _ in self.floats]
+        return [buf[:n].reshape(shape) for buf in self.floats]
+
+
+def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int, k: int,
+                      ws: _Workspace) -> np.ndarray:
+    """IDW of the k nearest of m candidates for B blocks of s x s pixels; (P, B) float32 (a workspace view).
+
+    ``rx, ry`` (m, B) int32: candidate positions relative to each block's origin; ``cvals`` (m, B): their
+    values.  Each candidate's integer key ``d^2 << q | (slot * B + column)`` orders candidates by squared
+    distance exactly (ties by slot) and indexes its value; a running min/max network keeps the k smallest.
     """
     m, B = rx.shape
     P = s * s
     q = max(1, int(m * B - 1).bit_length())
-    offs = np.arange(s, dtype=np.int32)[None, :, None]
-    dx = offs - rx[:, None, :]  # (m, s, B)
-    dy = offs - ry[:, None, :]
-    max_d2 = int((dx * dx).max()) + int((dy * dy).max())
-    dtype = np.int32 if max_d2 < (1 << (31 - q)) else np.int64
-    tx = (dx * dx).astype(dtype) << q
-    ty = (dy * dy).astype(dtype) << q
+    # Largest |pixel - candidate| per axis over the block: decides whether int32 keys suffice.
+    mx = max(int(rx.max()), (s - 1) - int(rx.min()))
+    my = max(int(ry.max()), (s - 1) - int(ry.min()))
+    dtype = np.int32 if mx * mx + my * my < (1 << (31 - q)) else np.int64
+    offs = np.arange(s, dtype=dtype)[None, :, None]
+    tx = offs - rx[:, None, :].astype(dtype, copy=False)  # (m, s, B)
+    np.multiply(tx, tx, out=tx)
+    tx <<= q
+    ty = offs - ry[:, None, :].astype(dtype, copy=False)
+    np.multiply(ty, ty, out=ty)
+    ty <<= q
     ty += (np.arange(m, dtype=dtype)[:, None] * B + np.arange(B, dtype=dtype)[None, :])[:, None, :]
+    free = ws.int_buffers((P, B), dtype)
     best: list[np.ndarray] = []
     for j in range(m):
-        x = np.add(ty[j][:, None, :], tx[j][None, :, :]).reshape(P, B)
+        x = free.pop()
+        np.add(ty[j][:, None, :], tx[j][None, :, :], out=x.reshape(s, s, B))
         for r in range(len(best)):
             if r == k - 1:
                 np.minimum(best[r], x, out=best[r])
+                free.append(x)
                 x = None
                 break
-            lo = np.minimum(best[r], x)
+            lo = free.pop()
+            np.minimum(best[r], x, out=lo)
             np.maximum(best[r], x, out=x)
+            free.append(best[r])
             best[r] = lo
         if x is not None:
             best.append(x)
     vflat = cvals.ravel()
     mask = (1 << q) - 1
-    num = den = None
-    for key in best:
-        v = np.take(vflat, (key & mask).astype(np.intp))
-        w = (key >> q).astype(np.float32)
+    tmp = free.pop()
+    num, den, w, v = ws.float_buffers((P, B))
+    for r, key in enumerate(best):
+        np.bitwise_and(key, mask, out=tmp)
+        np.take(vflat, tmp, mode="clip", out=v)  # indices are in range: "clip" only skips the checks
+        np.right_shift(key, q, out=tmp)
+        np.copyto(w, tmp, casting="unsafe")
         np.sqrt(w, out=w)
         np.divide(1.0, w, out=w)
-        v *= w
-        if num is None:
-            num, den = v, w
+        if r == 0:
+            np.multiply(v, w, out=num)
+            np.copyto(den, w)
         else:
+            np.multiply(v, w, out=v)
             num += v
             den += w
     return np.divide(num, den, out=num)
@@ -363,6 +406,20 @@ def build_conditioning(
     pn = norm.normalize(pd).astype(np.float32, copy=False)
     sparse_n = np.zeros((H, W), np.float32)
     sparse_n[ys, xs] = pn
-    dense = knn_fill(xs, ys, pn, (H, W), k=k) if k > 0 else sparse_n.copy()
-    dist = distance_map(valid, precise=precise_distance) if use_distance else np.zeros((H, W), np.float32)
+    if use_distance and k > 0:
+        # OpenCV releases the GIL: the distance transform runs on another core while numpy densifies.
+        # (A fresh thread per call, not a pool: pools do not survive the fork of DataLoader workers.)
+        result: dict[str, np.ndarray] = {}
+        worker = threading.Thread(target=lambda: result.update(d=distance_map(valid, precise=precise_distance)))
+        worker.start()
+        try:
+            dense = knn_fill(xs, ys, pn, (H, W), k=k)
+        finally:
+            worker.join()
+        if "d" not in result:  # the thread failed: recompute here to raise its error
+            result["d"] = distance_map(valid, precise=precise_distance)
+        dist = result["d"]
+    else:
+        dense = knn_fill(xs, ys, pn, (H, W), k=k) if k > 0 else sparse_n.copy()
+        dist = distance_map(valid, precise=precise_distance) if use_distance else np.zeros((H, W), np.float32)
     return Conditioning(dense=dense, distance=dist, sparse=sparse_n, valid=valid, normalization=norm)
