@@ -11,16 +11,18 @@ One implementation shared by training and inference (``../shared/docs/method.md`
 Validity is carried by a boolean mask, never by the value 0 (a valid point clipped to ``d_min``
 normalises to exactly 0 and stays valid).
 
-The KNN densification is exact and vectorised: pixels are processed in square blocks; for each block
-the ``C`` nearest points of its centre are found with a KD-tree, and if the C-th of them is farther
-than the k-th plus the block diameter, those C points provably contain the k nearest points of every
-pixel of the block, whose distances are then computed densely.  Blocks failing the test fall back to
-per-pixel KD-tree queries.  See ``scripts/bench_conditioning.py``.
+The KNN densification is exact and vectorised (:func:`knn_fill`): pixels are processed in square blocks;
+for each block the ``C`` nearest points of its centre are found with a KD-tree, and if the C-th of them
+is farther than the k-th plus the block diameter, the first m of them (those within that bound)
+provably contain the k nearest points of every pixel of the block.  Blocks are grouped by m and their
+pixels processed a cache-sized chunk at a time: each candidate's integer key (squared distance, then
+its slot) comes from two separable tables, a min/max network keeps the k smallest keys, and the keys'
+low bits index the candidates' values.  Blocks failing the test take per-pixel KD-tree queries.
+``scripts/bench_conditioning.py`` measures it against the release's per-pixel query.
 """
 from __future__ import annotations
 
 import math
-import threading
 import warnings
 from dataclasses import dataclass
 
@@ -384,13 +386,20 @@ def build_conditioning(
         raise ValueError(f"sparse_depth must be (H, W), got shape {d.shape}")
     if valid is None:
         valid = np.isfinite(d) & (d > 0)
+        ys, xs = np.nonzero(valid)
+        pd = d[ys, xs]
     else:
-        valid = np.asarray(valid, dtype=bool) & np.isfinite(d)
+        valid = np.array(valid, dtype=bool)  # a copy: the Conditioning owns its mask
         if valid.shape != d.shape:
             raise ValueError(f"valid mask shape {valid.shape} != sparse_depth shape {d.shape}")
+        ys, xs = np.nonzero(valid)
+        pd = d[ys, xs]
+        finite = np.isfinite(pd)
+        if not finite.all():  # a non-finite depth is not a point
+            valid = valid.copy()
+            valid[ys[~finite], xs[~finite]] = False
+            ys, xs, pd = ys[finite], xs[finite], pd[finite]
     H, W = d.shape
-    ys, xs = np.nonzero(valid)
-    pd = d[ys, xs]
     if max_depth is not None:
         pd = np.minimum(pd, np.float32(max_depth))
     norm = normalization or normalization_of_values(pd)
@@ -406,20 +415,6 @@ def build_conditioning(
     pn = norm.normalize(pd).astype(np.float32, copy=False)
     sparse_n = np.zeros((H, W), np.float32)
     sparse_n[ys, xs] = pn
-    if use_distance and k > 0:
-        # OpenCV releases the GIL: the distance transform runs on another core while numpy densifies.
-        # (A fresh thread per call, not a pool: pools do not survive the fork of DataLoader workers.)
-        result: dict[str, np.ndarray] = {}
-        worker = threading.Thread(target=lambda: result.update(d=distance_map(valid, precise=precise_distance)))
-        worker.start()
-        try:
-            dense = knn_fill(xs, ys, pn, (H, W), k=k)
-        finally:
-            worker.join()
-        if "d" not in result:  # the thread failed: recompute here to raise its error
-            result["d"] = distance_map(valid, precise=precise_distance)
-        dist = result["d"]
-    else:
-        dense = knn_fill(xs, ys, pn, (H, W), k=k) if k > 0 else sparse_n.copy()
-        dist = distance_map(valid, precise=precise_distance) if use_distance else np.zeros((H, W), np.float32)
+    dense = knn_fill(xs, ys, pn, (H, W), k=k) if k > 0 else sparse_n.copy()
+    dist = distance_map(valid, precise=precise_distance) if use_distance else np.zeros((H, W), np.float32)
     return Conditioning(dense=dense, distance=dist, sparse=sparse_n, valid=valid, normalization=norm)

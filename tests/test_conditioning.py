@@ -5,8 +5,11 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+import murre.conditioning as cond
+
 from murre.conditioning import (EmptyConditioningWarning, Normalization, build_conditioning,
-                                compute_normalization, distance_map, knn_densify, knn_densify_reference)
+                                compute_normalization, distance_map, knn_densify, knn_densify_reference,
+                                knn_fill)
 
 
 def _random_sparse(H, W, n, seed=0, clustered=False):
@@ -145,3 +148,66 @@ def test_nan_sparse_depth_is_invalid():
     d[1, 1], d[5, 5], d[8, 8] = np.nan, 3.0, 4.0
     c = build_conditioning(d)
     assert not c.valid[1, 1] and c.num_points == 2 and np.isfinite(c.dense).all()
+
+
+def _assert_matches_reference(vals, valid, k=3, **kw):
+    fast = knn_densify(vals, valid, k=k, **kw)
+    ref = knn_densify_reference(vals, valid, k=k)
+    ok = _no_tie_mask(valid, k)
+    assert ok.mean() > 0.6
+    np.testing.assert_allclose(fast[ok], ref[ok], rtol=0, atol=2e-6)
+    np.testing.assert_array_equal(fast[valid], vals[valid])
+
+
+def test_knn_far_points_use_wide_keys():
+    # A few points far apart in a large image: squared distances too large for the int32 key layout.
+    # (Large chunks: more index bits in the key, fewer left for the distance.)
+    vals, valid = _random_sparse(700, 900, 6, seed=5)
+    _assert_matches_reference(vals, valid, k=3, chunk=1 << 20)
+    dtypes = []
+    real = cond._Workspace.int_buffers
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cond._Workspace, "int_buffers",
+                   lambda self, shape, dtype: dtypes.append(dtype) or real(self, shape, dtype))
+        knn_densify(vals, valid, chunk=1 << 20)
+    assert np.int64 in dtypes and np.int32 in dtypes  # both key widths were exercised
+
+
+def test_knn_per_pixel_fallback():
+    # Dense clusters plus a large empty region: with few candidates many blocks cannot be proven,
+    # and those take the per-pixel KD-tree path; the result must not change.
+    vals, valid = _random_sparse(120, 160, 400, seed=7, clustered=True)
+    _assert_matches_reference(vals, valid, k=3, candidates=10, block=8)  # some blocks proven, some not
+    _assert_matches_reference(vals, valid, k=3, candidates=4, block=8)  # none proven
+    _assert_matches_reference(vals, valid, k=3, chunk=64)  # many tiny chunks
+
+
+@pytest.mark.parametrize("k", [1, 2, 4])
+def test_knn_other_k_at_benchmark_density(k):
+    vals, valid = _random_sparse(136, 240, 120, seed=11 + k)  # ~3000 points at 680x1200, scaled down 5x
+    _assert_matches_reference(vals, valid, k=k)
+
+
+def test_knn_fill_equals_knn_densify():
+    vals, valid = _random_sparse(50, 70, 90, seed=2)
+    ys, xs = np.nonzero(valid)
+    np.testing.assert_array_equal(knn_fill(xs, ys, vals[ys, xs], valid.shape), knn_densify(vals, valid))
+    assert not knn_fill(np.zeros(0, int), np.zeros(0, int), np.zeros(0), (4, 5)).any()
+    with pytest.raises(ValueError):
+        knn_fill(xs, ys, vals[ys, xs], valid.shape, k=0)
+
+
+def test_given_mask_drops_non_finite_depths():
+    vals, valid = _random_sparse(40, 50, 60, seed=4)
+    depth = np.where(valid, 1.0 + vals, 0).astype(np.float32)
+    ys, xs = np.nonzero(valid)
+    depth[ys[0], xs[0]] = np.nan
+    depth[ys[1], xs[1]] = np.inf
+    mask = valid.copy()
+    c = build_conditioning(depth, mask)
+    assert not c.valid[ys[0], xs[0]] and not c.valid[ys[1], xs[1]]
+    assert c.num_points == valid.sum() - 2 and np.isfinite(c.dense).all()
+    assert mask.sum() == valid.sum()  # the caller's mask is not modified
+    ref = build_conditioning(np.where(c.valid, depth, 0), c.valid)
+    np.testing.assert_array_equal(c.dense, ref.dense)
+    np.testing.assert_array_equal(c.distance, distance_map(c.valid))
