@@ -245,15 +245,13 @@ class _Workspace:
         self.floats = [np.empty(size, np.float32) for _ in range(4)]
 
     def int_buffers(self, shape, dtype):
-        n = int(np.prod(shape))
-        if dtype != np.int32 or n > self.size:
+        if dtype != np.int32:  # wide keys (rare: very distant points) get fresh arrays
             return [np.empty(shape, dtype) for _ in self.ints]
+        n = shape[0] * shape[1]
         return [buf[:n].reshape(shape) for buf in self.ints]
 
     def float_buffers(self, shape):
-        n = int(np.prod(shape))
-        if n > self.size:
-            return [np.empty(shape, np.float32) for _ in self.floats]
+        n = shape[0] * shape[1]
         return [buf[:n].reshape(shape) for buf in self.floats]
 
 

@@ -18,6 +18,16 @@ def _plt():
     return plt
 
 
+def _save(fig, path: Path | str) -> Path:
+    """Lay out, write (creating the folder) and close a figure."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return path
+
+
 def scene_bar_chart(result: dict, path: Path | str) -> Path:
     """Grouped bars per scene (+ average): ours and every paper column that has per-scene numbers."""
     plt = _plt()
@@ -44,12 +54,7 @@ def scene_bar_chart(result: dict, path: Path | str) -> Path:
     ax.set_ylabel(f"{metric}{unit}")
     ax.set_title(f"{result['benchmark']}: {metric} per scene ({arrow})")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def error_histogram(errors: dict[str, np.ndarray], path: Path | str, unit: str = "m", bins: int = 80,
@@ -72,12 +77,7 @@ def error_histogram(errors: dict[str, np.ndarray], path: Path | str, unit: str =
     ax[1].set_xlabel(f"error ({unit})")
     if len(errors) <= 12:
         ax[1].legend(fontsize=6)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def ablation_bar_chart(header: Sequence[str], rows: Sequence[Sequence], path: Path | str) -> Path:
@@ -95,8 +95,4 @@ def ablation_bar_chart(header: Sequence[str], rows: Sequence[Sequence], path: Pa
     ax.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
     ax.set_ylabel(str(header[-3]))
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

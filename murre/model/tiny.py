@@ -164,10 +164,9 @@ def _write_index(folder: Path, class_name: str, components: dict[str, tuple[str,
     (folder / "model_index.json").write_text(json.dumps(index, indent=2))
 
 
-def save_tiny_release(folder: Path | str, seed: int = 0, unet_in_channels: int | None = None, **config) -> Path:
-    """Write a tiny checkpoint in the authors' released layout (text_encoder/ + tokenizer/, no stored
-    embedding).  ``unet_in_channels`` lets tests write a deliberately wrong UNet; ``config`` goes into
-    ``model_index.json`` (pipeline defaults)."""
+def _save_sd_folder(folder: Path | str, seed: int, unet_in_channels: int | None, class_name: str,
+                    config: dict) -> Path:
+    """Write tiny UNet, VAE, DDIM scheduler, text encoder and tokenizer plus ``model_index.json``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     build_tiny_unet(seed, in_channels=unet_in_channels).save_pretrained(folder / "unet", safe_serialization=True)
@@ -175,24 +174,20 @@ def save_tiny_release(folder: Path | str, seed: int = 0, unet_in_channels: int |
     _scheduler().save_pretrained(folder / "scheduler")
     build_tiny_text_encoder(seed).save_pretrained(folder / "text_encoder", safe_serialization=True)
     write_tiny_tokenizer(folder / "tokenizer")
-    _write_index(folder, "MurrePipeline", {
+    _write_index(folder, class_name, {
         "unet": ("diffusers", "UNet2DConditionModel"), "vae": ("diffusers", "AutoencoderKL"),
         "scheduler": ("diffusers", "DDIMScheduler"), "text_encoder": ("transformers", "CLIPTextModel"),
         "tokenizer": ("transformers", "CLIPTokenizer")}, config)
     return folder
 
 
+def save_tiny_release(folder: Path | str, seed: int = 0, unet_in_channels: int | None = None, **config) -> Path:
+    """Write a tiny checkpoint in the authors' released layout (text_encoder/ + tokenizer/, no stored
+    embedding).  ``unet_in_channels`` lets tests write a deliberately wrong UNet; ``config`` goes into
+    ``model_index.json`` (pipeline defaults)."""
+    return _save_sd_folder(folder, seed, unet_in_channels, "MurrePipeline", config)
+
+
 def save_tiny_stable_diffusion(folder: Path | str, seed: int = 0) -> Path:
     """Write a tiny Stable-Diffusion-v2-like folder (4-channel UNet, DDIM scheduler)."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    build_tiny_unet(seed, in_channels=TINY_LATENT_CHANNELS).save_pretrained(folder / "unet", safe_serialization=True)
-    build_tiny_vae(seed).save_pretrained(folder / "vae", safe_serialization=True)
-    _scheduler().save_pretrained(folder / "scheduler")
-    build_tiny_text_encoder(seed).save_pretrained(folder / "text_encoder", safe_serialization=True)
-    write_tiny_tokenizer(folder / "tokenizer")
-    _write_index(folder, "StableDiffusionPipeline", {
-        "unet": ("diffusers", "UNet2DConditionModel"), "vae": ("diffusers", "AutoencoderKL"),
-        "scheduler": ("diffusers", "DDIMScheduler"), "text_encoder": ("transformers", "CLIPTextModel"),
-        "tokenizer": ("transformers", "CLIPTokenizer")}, {})
-    return folder
+    return _save_sd_folder(folder, seed, TINY_LATENT_CHANNELS, "StableDiffusionPipeline", {})
