@@ -196,44 +196,64 @@ def knn_fill(
         raise ValueError(f"block and candidates must be >= 1, got {s} and {candidates}")
     k = min(k, n)
     C = min(max(candidates, k + 1), n)
-    tree = cKDTree(np.stack([xs, ys], 1).astype(np.float64))
-    nby, nbx = -(-H // s), -(-W // s)
-    N, P = nby * nbx, s * s
-    oy0, ox0 = np.meshgrid(np.arange(nby, dtype=np.int32) * s, np.arange(nbx, dtype=np.int32) * s, indexing="ij")
-    ox0, oy0 = ox0.ravel(), oy0.ravel()
-    # Any pixel of a block is within `half_diag` of its centre.
-    centres = np.stack([ox0, oy0], 1) + (s - 1) / 2.0
+    # Blocks tile a grid of 2 x 2-block cells (see _grid_candidates), which may overhang the image;
+    # block 4 * cell + 2 * qy + qx is (qy, qx) in its cell, cells row-major.
+    ncy, ncx = -(-H // (2 * s)), -(-W // (2 * s))
+    N, P = 4 * ncy * ncx, s * s
+    cy, cx = np.divmod(np.arange(ncy * ncx, dtype=np.int32), ncx)
+    q = np.arange(4, dtype=np.int32)
+    ox0 = ((2 * cx[:, None] + q % 2) * s).ravel()
+    oy0 = ((2 * cy[:, None] + q // 2) * s).ravel()
+    # Any pixel of a block is within `half_diag` of its centre.  Every point that can be among the k
+    # nearest of a pixel of the block lies within d_k(centre) + 2 * half_diag of the centre.
     half_diag = (s - 1) / math.sqrt(2.0)
-    dc, ic = tree.query(centres, k=C, workers=-1)
-    dc, ic = dc.reshape(N, C), ic.reshape(N, C)
-    # Every point that can be among the k nearest of a pixel of the block lies within
-    # d_k(centre) + 2 * half_diag of the centre; `need` counts them (KD-tree results are sorted).
-    # need == C: the C candidates may not suffice; those blocks take per-pixel KD queries.
-    need = (dc <= dc[:, k - 1:k] + (2.0 * half_diag + 1e-9)).sum(1)
-    if C < n:
-        need[need >= C] = C + 1
+    need, ic = _grid_candidates(xs, ys, H, W, s, k, 2.0 * half_diag)
+    rest = np.flatnonzero(need == 0)
+    tree = None
+    if rest.size:  # blocks the grid could not settle: the C nearest points of their centres (KD-tree)
+        tree = cKDTree(np.stack([xs, ys], 1).astype(np.float64))
+        centres = np.stack([ox0[rest], oy0[rest]], 1) + (s - 1) / 2.0
+        dc, icr = tree.query(centres, k=C, workers=-1)
+        dc, icr = dc.reshape(-1, C), icr.reshape(-1, C)
+        # need == C: the C candidates may not suffice; those blocks take per-pixel KD queries.
+        nr = (dc <= dc[:, k - 1:k] + (2.0 * half_diag + 1e-9)).sum(1)
+        if C < n:
+            nr[nr >= C] = _PER_PIXEL
+        if icr.shape[1] > ic.shape[1]:
+            ic = np.pad(ic, ((0, 0), (0, icr.shape[1] - ic.shape[1])))
+        ic[rest, :icr.shape[1]] = icr
+        need[rest] = nr
+    need[(ox0 >= W) | (oy0 >= H)] = _OUTSIDE  # blocks wholly in the grid's overhang
     order = np.argsort(need, kind="stable")
     need_sorted = need[order]
     edges = np.r_[0, np.flatnonzero(np.diff(need_sorted)) + 1, N]
-    blocks = np.empty((N, P), np.float32)  # row: block by * nbx + bx; column: pixel y * s + x of the block
+    blocks = np.empty((N, P), np.float32)  # row: block; column: pixel y * s + x of the block
     xs32, ys32 = xs.astype(np.int32), ys.astype(np.int32)
     cb = max(1, chunk // P)
     ws = _Workspace(cb * P, k)
     with np.errstate(divide="ignore", invalid="ignore"):  # a point's own pixel (d = 0) is overwritten below
         for a, e in zip(edges[:-1], edges[1:]):
             m = int(need_sorted[a])
-            if m > C:
+            if m == _OUTSIDE:
+                continue
+            if m == _PER_PIXEL:
                 b = order[a:e]
+                if tree is None:
+                    tree = cKDTree(np.stack([xs, ys], 1).astype(np.float64))
                 blocks[b] = _fill_by_query(tree, pvals, ox0[b], oy0[b], s, k).T
                 continue
             for c in range(a, e, cb):
                 b = order[c:min(c + cb, e)]
                 cand = ic[b, :m].T  # (m, B)
                 blocks[b] = _fill_block_chunk(xs32[cand] - ox0[b], ys32[cand] - oy0[b], pvals[cand], s, k, ws).T
-    dense = blocks.reshape(nby, nbx, s, s).transpose(0, 2, 1, 3).reshape(nby * s, nbx * s)[:H, :W]
+    dense = blocks.reshape(ncy, ncx, 2, 2, s, s).transpose(0, 2, 4, 1, 3, 5).reshape(2 * ncy * s, 2 * ncx * s)
+    dense = dense[:H, :W]
     dense = np.ascontiguousarray(dense)
     dense[ys, xs] = pvals
     return dense
+
+
+_PER_PIXEL, _OUTSIDE = -1, -2  # need markers: per-pixel KD queries; nothing to compute
 
 
 class _Workspace:
@@ -243,12 +263,18 @@ class _Workspace:
         self.size = size
         self.ints = [np.empty(size, np.int32) for _ in range(k + 3)]
         self.floats = [np.empty(size, np.float32) for _ in range(4)]
+        self.index = np.empty(size, np.intp)  # take() converts other index types first
 
     def int_buffers(self, shape, dtype):
+        n = shape[0] * shape[1]
+        if dtype == np.uint16:
+            return [buf.view(np.uint16)[:n].reshape(shape) for buf in self.ints]
         if dtype != np.int32:  # wide keys (rare: very distant points) get fresh arrays
             return [np.empty(shape, dtype) for _ in self.ints]
-        n = shape[0] * shape[1]
         return [buf[:n].reshape(shape) for buf in self.ints]
+
+    def index_buffer(self, shape):
+        return self.index[:shape[0] * shape[1]].reshape(shape)
 
     def float_buffers(self, shape):
         n = shape[0] * shape[1]
@@ -260,24 +286,37 @@ def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int,
     """IDW of the k nearest of m candidates for B blocks of s x s pixels; (P, B) float32 (a workspace view).
 
     ``rx, ry`` (m, B) int32: candidate positions relative to each block's origin; ``cvals`` (m, B): their
-    values.  Each candidate's integer key ``d^2 << q | (slot * B + column)`` orders candidates by squared
-    distance exactly (ties by slot) and indexes its value; a running min/max network keeps the k smallest.
+    values.  Each candidate gets an integer key that orders candidates by squared distance exactly
+    (ties by slot) and identifies the candidate; a running min/max network keeps the k smallest.
+    Narrow keys ``d^2 << b | slot`` (uint16) when the distances allow, else ``d^2 << q | (slot * B +
+    column)`` (int32, or int64 for very distant points).
     """
     m, B = rx.shape
     P = s * s
-    q = max(1, int(m * B - 1).bit_length())
-    # Largest |pixel - candidate| per axis over the block: decides whether int32 keys suffice.
+    # Largest |pixel - candidate| per axis over the block: decides the key width.
     mx = max(int(rx.max()), (s - 1) - int(rx.min()))
     my = max(int(ry.max()), (s - 1) - int(ry.min()))
-    dtype = np.int32 if mx * mx + my * my < (1 << (31 - q)) else np.int64
-    offs = np.arange(s, dtype=dtype)[None, :, None]
-    tx = offs - rx[:, None, :].astype(dtype, copy=False)  # (m, s, B)
+    d2max = mx * mx + my * my
+    sb = max(1, int(m - 1).bit_length())
+    narrow = d2max < (1 << (16 - sb))
+    if narrow:
+        q, dtype, tdtype = sb, np.uint16, np.int32
+        slot_ids = np.arange(m, dtype=np.int32)[:, None]
+    else:
+        q = max(1, int(m * B - 1).bit_length())
+        dtype = np.int32 if d2max < (1 << (31 - q)) else np.int64
+        tdtype = dtype
+        slot_ids = np.arange(m, dtype=dtype)[:, None] * B + np.arange(B, dtype=dtype)[None, :]
+    offs = np.arange(s, dtype=tdtype)[None, :, None]
+    tx = offs - rx[:, None, :].astype(tdtype, copy=False)  # (m, s, B)
     np.multiply(tx, tx, out=tx)
     tx <<= q
-    ty = offs - ry[:, None, :].astype(dtype, copy=False)
+    ty = offs - ry[:, None, :].astype(tdtype, copy=False)
     np.multiply(ty, ty, out=ty)
     ty <<= q
-    ty += (np.arange(m, dtype=dtype)[:, None] * B + np.arange(B, dtype=dtype)[None, :])[:, None, :]
+    ty += slot_ids[:, None, :]
+    if narrow:
+        tx, ty = tx.astype(dtype), ty.astype(dtype)
     free = ws.int_buffers((P, B), dtype)
     best: list[np.ndarray] = []
     for j in range(m):
@@ -300,9 +339,14 @@ def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int,
     mask = (1 << q) - 1
     tmp = free.pop()
     num, den, w, v = ws.float_buffers((P, B))
+    idx = ws.index_buffer((P, B)) if narrow else tmp
+    cols = np.arange(B, dtype=np.intp)
     for r, key in enumerate(best):
         np.bitwise_and(key, mask, out=tmp)
-        np.take(vflat, tmp, mode="clip", out=v)  # indices are in range: "clip" only skips the checks
+        if narrow:  # value index slot * B + column
+            np.multiply(tmp, B, out=idx, casting="unsafe")
+            idx += cols
+        np.take(vflat, idx, mode="clip", out=v)  # indices are in range: "clip" only skips the checks
         np.right_shift(key, q, out=tmp)
         np.copyto(w, tmp, casting="unsafe")
         np.sqrt(w, out=w)
@@ -315,6 +359,173 @@ def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int,
             num += v
             den += w
     return np.divide(num, den, out=num)
+
+
+def _grid_candidates(xs: np.ndarray, ys: np.ndarray, H: int, W: int, s: int, k: int, slack: float,
+                     max_reach: int = 4, max_pool: int = 128) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate points of every s x s block from a grid of 2s x 2s cells (2 x 2 blocks each), no KD-tree.
+
+    A cell's pool is every point in the (2 r + 1)^2 cells around it.  For each of its blocks the pool is
+    sorted by distance to the block centre c (integer keys ``4 d^2 << b | slot``); its first ``need``
+    points are those within ``d_k(c) + slack``.  That prefix is complete when ``d_k(c) + slack`` is
+    smaller than the distance from c to any pixel outside the pool's cells.  The reach r starts from
+    the local point count and grows, up to ``max_reach``, for cells with a block not yet proven.
+    Blocks are numbered 4 * cell + 2 * qy + qx (cells row-major, (qy, qx) the block in its cell).  Returns ``need`` (0: not proven, or
+    pool over ``max_pool``) and the candidates (blocks, max need), in increasing distance.
+    """
+    S = 2 * s
+    ncy, ncx = -(-H // S), -(-W // S)
+    nb = 4 * ncy * ncx
+    need = np.zeros(nb, np.int64)
+    if 2 * math.hypot(2 * max_reach + 1, 2 * max_reach + 1) * S >= (1 << 12):  # keys would not fit
+        return need, np.zeros((nb, 1), np.int64)
+    cell = (ys // S) * ncx + xs // S
+    by_cell = np.argsort(cell, kind="stable")
+    counts = np.bincount(cell, minlength=ncy * ncx).reshape(ncy, ncx)
+    grid = _CellGrid(xs, ys, by_cell, counts, s, k, slack)
+    # First reach: the smallest whose point count predicts d_k(c) + slack inside the pool.
+    reaches = np.arange(1, max_reach + 1)
+    window = grid.window_counts(reaches)  # (reach, cells)
+    area = ((2 * reaches + 1) * S).astype(np.float64) ** 2
+    dk_guess = np.sqrt(k * area[:, None] / (math.pi * np.maximum(window, 1)))
+    fits = dk_guess + slack < (reaches * S + (s + 1) / 2.0)[:, None]
+    r_cell = np.where(fits.any(0), fits.argmax(0) + 1, max_reach)
+    # One pass, then one retry at reach + 1 for cells with an unproven block; the rest is left unproven.
+    parts = []
+    cells = np.arange(ncy * ncx)
+    for attempt in range(2):
+        pool_n = window[r_cell[cells] - 1, cells]
+        cls = np.searchsorted(_POOL_CLASSES, pool_n)  # similar pool sizes: little padding
+        unproven = []
+        for c in np.unique(cls[pool_n <= max_pool]):
+            sel = cls == c
+            blocks, nd, cd = grid.settle(cells[sel], r_cell[cells[sel]], pool_n[sel])
+            need[blocks] = nd
+            parts.append((blocks, cd))
+            unproven.append(np.unique(blocks[nd == 0] // 4))
+        if attempt or not unproven:
+            break
+        cells = np.concatenate(unproven + [cells[pool_n > max_pool]])
+        cells = cells[r_cell[cells] < max_reach]
+        if not cells.size:
+            break
+        r_cell[cells] += 1
+    width = max([cd.shape[1] for _, cd in parts] + [1])
+    if len(parts) == 1 and parts[0][0].size == nb:
+        return need, parts[0][1]
+    out = np.zeros((nb, width), np.int64)
+    for blocks, cd in parts:
+        out[blocks, :cd.shape[1]] = cd
+    return need, out
+
+
+_POOL_CLASSES = np.array([32, 64, 128])
+
+
+class _CellGrid:
+    """Points sorted by 2s x 2s cell, with what :func:`_grid_candidates` needs to build cell pools."""
+
+    def __init__(self, xs, ys, by_cell, counts, s, k, slack):
+        self.s, self.k, self.slack = s, k, slack
+        self.ncy, self.ncx = counts.shape
+        self.n = xs.size
+        self.by_cell = by_cell
+        self.counts = counts
+        # Doubled coordinates (offsets from block centres are integers), then one padding point per cell
+        # at its corner, so that padding keys stay small before they get their offset.
+        cy, cx = np.divmod(np.arange(self.ncy * self.ncx), self.ncx)
+        self.xe = np.r_[2 * xs, 4 * s * cx].astype(np.int32)
+        self.ye = np.r_[2 * ys, 4 * s * cy].astype(np.int32)
+        # Index in cell order of the first point of every cell, plus one column past each row's end.
+        starts = np.zeros((self.ncy, self.ncx + 1), np.int64)
+        starts[:, 1:] = np.cumsum(counts, 1)
+        starts += np.r_[0, np.cumsum(counts.sum(1))[:-1]][:, None]
+        self.starts = starts
+
+    def window_counts(self, reaches: np.ndarray) -> np.ndarray:
+        """Points in the (2r + 1)^2 cells around every cell, for each r; (len(reaches), cells)."""
+        ncy, ncx = self.ncy, self.ncx
+        integral = np.zeros((ncy + 1, ncx + 1), np.int64)
+        integral[1:, 1:] = self.counts.cumsum(0).cumsum(1)
+        cy, cx = np.arange(ncy), np.arange(ncx)
+        y0 = np.clip(cy[None, :] - reaches[:, None], 0, ncy)[:, :, None]
+        y1 = np.clip(cy[None, :] + reaches[:, None] + 1, 0, ncy)[:, :, None]
+        x0 = np.clip(cx[None, :] - reaches[:, None], 0, ncx)[:, None, :]
+        x1 = np.clip(cx[None, :] + reaches[:, None] + 1, 0, ncx)[:, None, :]
+        w = integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
+        return w.reshape(len(reaches), -1)
+
+    def settle(self, cells: np.ndarray, reach: np.ndarray, pool_n: np.ndarray):
+        """Sorted pools of the 4 blocks of each cell; returns their ids (4 * cell + quadrant), need
+        (0: not proven) and candidates (blocks, max need)."""
+        s, k, n = self.s, self.k, self.n
+        S = 2 * s
+        nc = cells.size
+        if nc == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 1), np.int64)
+        width = max(int(pool_n.max()), k)
+        sb = max(1, int(width - 1).bit_length())
+        cy, cx = np.divmod(cells, self.ncx)
+        # Each pool is 2 r + 1 runs of consecutive cells, i.e. of consecutive points in cell order.
+        rmax = int(reach.max())
+        dy = np.arange(-rmax, rmax + 1)
+        rows = cy[:, None] + dy[None, :]
+        use = (rows >= 0) & (rows < self.ncy) & (np.abs(dy)[None, :] <= reach[:, None])
+        rows = np.clip(rows, 0, self.ncy - 1)
+        x0 = np.maximum(cx - reach, 0)[:, None]
+        x1 = np.minimum(cx + reach, self.ncx - 1)[:, None]
+        lo = self.starts[rows, x0]
+        lens = np.where(use, self.starts[rows, x1 + 1] - lo, 0)
+        flat_len = lens.ravel()
+        run = np.repeat(np.arange(flat_len.size), flat_len)
+        within = np.arange(run.size) - (np.cumsum(flat_len) - flat_len)[run]
+        col = (np.cumsum(lens, 1) - lens).ravel()[run] + within
+        pool = np.empty((nc, width), np.int64)
+        pool[:] = (n + cells)[:, None]  # the cell's padding point
+        pool[run // lens.shape[1], col] = self.by_cell[lo.ravel()[run] + within]
+        px, py = self.xe[pool], self.ye[pool]
+        # Key tails: the slot, plus an offset beyond every real key for padding.
+        tail = (pool >= n).astype(np.int32)
+        tail <<= 30
+        tail += np.arange(width, dtype=np.int32)[None, :]
+        keys = np.empty((nc, 2, 2, width), np.int32)
+        dxq = []
+        for qx in range(2):
+            d = px - (2 * s * (2 * cx + qx) + s - 1).astype(np.int32)[:, None]
+            np.multiply(d, d, out=d)
+            d <<= sb
+            dxq.append(d)
+        for qy in range(2):
+            d = py - (2 * s * (2 * cy + qy) + s - 1).astype(np.int32)[:, None]
+            np.multiply(d, d, out=d)
+            d <<= sb
+            d += tail
+            for qx in range(2):
+                np.add(d, dxq[qx], out=keys[:, qy, qx, :])
+        keys = keys.reshape(4 * nc, width)
+        keys.sort(1)
+        bound = np.sqrt((keys[:, k - 1] >> sb).astype(np.float64)) / 2.0 + self.slack
+        thr = np.minimum((np.floor(4.0 * bound * bound + 1e-6).astype(np.int64) + 1) << sb, 1 << 30)
+        need = np.count_nonzero(keys < thr.astype(np.int32)[:, None], axis=1)
+        # Distance from each block centre to the nearest pixel outside the pool's cells (image edge: none).
+        q = np.arange(4)
+        bcx = (s * (2 * cx[:, None] + q[None, :] % 2) + (s - 1) / 2.0).ravel()
+        bcy = (s * (2 * cy[:, None] + q[None, :] // 2) + (s - 1) / 2.0).ravel()
+        cx4, cy4, r4 = np.repeat(cx, 4), np.repeat(cy, 4), np.repeat(reach, 4)
+        inf = np.inf
+        clear = np.minimum.reduce([
+            np.where(cx4 - r4 <= 0, inf, bcx - (cx4 - r4) * S + 1),
+            np.where(cx4 + r4 >= self.ncx - 1, inf, (cx4 + r4 + 1) * S - bcx),
+            np.where(cy4 - r4 <= 0, inf, bcy - (cy4 - r4) * S + 1),
+            np.where(cy4 + r4 >= self.ncy - 1, inf, (cy4 + r4 + 1) * S - bcy),
+        ])
+        proven = (np.repeat(pool_n, 4) >= k) & (bound < clear)
+        need = np.where(proven, need, 0)
+        mm = max(int(need.max()), 1)
+        slot = (keys[:, :mm] & ((1 << sb) - 1)).astype(np.intp)
+        slot += (np.arange(nc) * width).repeat(4)[:, None]
+        blocks = (cells[:, None] * 4 + q[None, :]).ravel()
+        return blocks, need, pool.reshape(-1)[slot]
 
 
 def _fill_by_query(tree, pvals: np.ndarray, ox: np.ndarray, oy: np.ndarray, s: int, k: int) -> np.ndarray:
