@@ -178,8 +178,6 @@ def knn_fill(
     (sized for the L2 cache).  Ties between equidistant neighbours are broken towards the point nearer
     the block centre.
     """
-    from scipy.spatial import cKDTree
-
     H, W = int(shape[0]), int(shape[1])
     xs = np.asarray(xs).astype(np.int64, copy=False)
     ys = np.asarray(ys).astype(np.int64, copy=False)
@@ -204,13 +202,21 @@ def knn_fill(
     q = np.arange(4, dtype=np.int32)
     ox0 = ((2 * cx[:, None] + q % 2) * s).ravel()
     oy0 = ((2 * cy[:, None] + q // 2) * s).ravel()
+    # From here on points are in cell order.
+    cell = (ys // (2 * s)) * ncx + xs // (2 * s)
+    perm = np.argsort(cell, kind="stable")
+    xs, ys, pvals = xs[perm], ys[perm], pvals[perm]
+    counts = np.bincount(cell, minlength=ncy * ncx).reshape(ncy, ncx)
     # Any pixel of a block is within `half_diag` of its centre.  Every point that can be among the k
     # nearest of a pixel of the block lies within d_k(centre) + 2 * half_diag of the centre.
+    # Block i's candidates, nearest first: pool[base[i] + slot[i, :need[i]]].
     half_diag = (s - 1) / math.sqrt(2.0)
-    need, ic = _grid_candidates(xs, ys, H, W, s, k, 2.0 * half_diag)
+    need, pool, base, slot = _grid_candidates(xs, ys, counts, s, k, 2.0 * half_diag)
     rest = np.flatnonzero(need == 0)
     tree = None
     if rest.size:  # blocks the grid could not settle: the C nearest points of their centres (KD-tree)
+        from scipy.spatial import cKDTree
+
         tree = cKDTree(np.stack([xs, ys], 1).astype(np.float64))
         centres = np.stack([ox0[rest], oy0[rest]], 1) + (s - 1) / 2.0
         dc, icr = tree.query(centres, k=C, workers=-1)
@@ -219,15 +225,31 @@ def knn_fill(
         nr = (dc <= dc[:, k - 1:k] + (2.0 * half_diag + 1e-9)).sum(1)
         if C < n:
             nr[nr >= C] = _PER_PIXEL
-        if icr.shape[1] > ic.shape[1]:
-            ic = np.pad(ic, ((0, 0), (0, icr.shape[1] - ic.shape[1])))
-        ic[rest, :icr.shape[1]] = icr
+        if C > slot.shape[1]:
+            slot = np.pad(slot, ((0, 0), (0, C - slot.shape[1])))
+        if C > 256:
+            slot = slot.astype(np.int32)
+        base[rest] = pool.size + C * np.arange(rest.size)
+        slot[rest, :C] = np.arange(C)
+        pool = np.concatenate([pool, icr.ravel()])
         need[rest] = nr
     need[(ox0 >= W) | (oy0 >= H)] = _OUTSIDE  # blocks wholly in the grid's overhang
     order = np.argsort(need, kind="stable")
     need_sorted = need[order]
     edges = np.r_[0, np.flatnonzero(np.diff(need_sorted)) + 1, N]
-    blocks = np.empty((N, P), np.float32)  # row: block; column: pixel y * s + x of the block
+    # The image, flat, plus one slot that takes the pixels of blocks overhanging its edges.
+    image = np.empty(H * W + 1, np.float32)
+    pix_y, pix_x = np.divmod(np.arange(P), s)
+    pixel_offset = (pix_y * W + pix_x)[:, None]  # pixel y * s + x of a block, from its corner
+
+    def targets(b):
+        idx = pixel_offset + (oy0[b].astype(np.intp) * W + ox0[b])
+        edge = np.flatnonzero((ox0[b] + s > W) | (oy0[b] + s > H))
+        if edge.size:
+            out = ((ox0[b][edge] + pix_x[:, None]) >= W) | ((oy0[b][edge] + pix_y[:, None]) >= H)
+            idx[:, edge] = np.where(out, H * W, idx[:, edge])
+        return idx
+
     xs32, ys32 = xs.astype(np.int32), ys.astype(np.int32)
     cb = max(1, chunk // P)
     ws = _Workspace(cb * P, k)
@@ -239,16 +261,17 @@ def knn_fill(
             if m == _PER_PIXEL:
                 b = order[a:e]
                 if tree is None:
+                    from scipy.spatial import cKDTree
+
                     tree = cKDTree(np.stack([xs, ys], 1).astype(np.float64))
-                blocks[b] = _fill_by_query(tree, pvals, ox0[b], oy0[b], s, k).T
+                image[targets(b)] = _fill_by_query(tree, pvals, ox0[b], oy0[b], s, k)
                 continue
             for c in range(a, e, cb):
                 b = order[c:min(c + cb, e)]
-                cand = ic[b, :m].T  # (m, B)
-                blocks[b] = _fill_block_chunk(xs32[cand] - ox0[b], ys32[cand] - oy0[b], pvals[cand], s, k, ws).T
-    dense = blocks.reshape(ncy, ncx, 2, 2, s, s).transpose(0, 2, 4, 1, 3, 5).reshape(2 * ncy * s, 2 * ncx * s)
-    dense = dense[:H, :W]
-    dense = np.ascontiguousarray(dense)
+                cand = pool[slot[b, :m].T + base[b]]  # (m, B)
+                image[targets(b)] = _fill_block_chunk(
+                    xs32[cand] - ox0[b], ys32[cand] - oy0[b], pvals[cand], s, k, ws)
+    dense = image[:H * W].reshape(H, W)
     dense[ys, xs] = pvals
     return dense
 
@@ -361,28 +384,28 @@ def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int,
     return np.divide(num, den, out=num)
 
 
-def _grid_candidates(xs: np.ndarray, ys: np.ndarray, H: int, W: int, s: int, k: int, slack: float,
-                     max_reach: int = 4, max_pool: int = 128) -> tuple[np.ndarray, np.ndarray]:
+def _grid_candidates(xs: np.ndarray, ys: np.ndarray, counts: np.ndarray, s: int, k: int, slack: float,
+                     max_reach: int = 4, max_pool: int = 128):
     """Candidate points of every s x s block from a grid of 2s x 2s cells (2 x 2 blocks each), no KD-tree.
 
+    ``xs, ys``: the points in cell order (cells row-major); ``counts`` (cells_y, cells_x): points per cell.
     A cell's pool is every point in the (2 r + 1)^2 cells around it.  For each of its blocks the pool is
     sorted by distance to the block centre c (integer keys ``4 d^2 << b | slot``); its first ``need``
     points are those within ``d_k(c) + slack``.  That prefix is complete when ``d_k(c) + slack`` is
     smaller than the distance from c to any pixel outside the pool's cells.  The reach r starts from
-    the local point count and grows, up to ``max_reach``, for cells with a block not yet proven.
-    Blocks are numbered 4 * cell + 2 * qy + qx (cells row-major, (qy, qx) the block in its cell).  Returns ``need`` (0: not proven, or
-    pool over ``max_pool``) and the candidates (blocks, max need), in increasing distance.
+    the local point count; cells with a block not proven retry once with r + 1 (up to ``max_reach``).
+    Blocks are numbered 4 * cell + 2 * qy + qx ((qy, qx): the block in its cell).  Returns ``need``
+    (0: not proven, or pool over ``max_pool``), and ``pool, base, slot``: block i's candidates, nearest
+    first, are ``pool[base[i] + slot[i, :need[i]]]``.
     """
+    ncy, ncx = counts.shape
     S = 2 * s
-    ncy, ncx = -(-H // S), -(-W // S)
     nb = 4 * ncy * ncx
     need = np.zeros(nb, np.int64)
+    base = np.zeros(nb, np.intp)
     if 2 * math.hypot(2 * max_reach + 1, 2 * max_reach + 1) * S >= (1 << 12):  # keys would not fit
-        return need, np.zeros((nb, 1), np.int64)
-    cell = (ys // S) * ncx + xs // S
-    by_cell = np.argsort(cell, kind="stable")
-    counts = np.bincount(cell, minlength=ncy * ncx).reshape(ncy, ncx)
-    grid = _CellGrid(xs, ys, by_cell, counts, s, k, slack)
+        return need, np.zeros(1, np.intp), base, np.zeros((nb, 1), np.uint8)
+    grid = _CellGrid(xs, ys, counts, s, k, slack)
     # First reach: the smallest whose point count predicts d_k(c) + slack inside the pool.
     reaches = np.arange(1, max_reach + 1)
     window = grid.window_counts(reaches)  # (reach, cells)
@@ -390,7 +413,6 @@ def _grid_candidates(xs: np.ndarray, ys: np.ndarray, H: int, W: int, s: int, k: 
     dk_guess = np.sqrt(k * area[:, None] / (math.pi * np.maximum(window, 1)))
     fits = dk_guess + slack < (reaches * S + (s + 1) / 2.0)[:, None]
     r_cell = np.where(fits.any(0), fits.argmax(0) + 1, max_reach)
-    # One pass, then one retry at reach + 1 for cells with an unproven block; the rest is left unproven.
     parts = []
     cells = np.arange(ncy * ncx)
     for attempt in range(2):
@@ -399,9 +421,8 @@ def _grid_candidates(xs: np.ndarray, ys: np.ndarray, H: int, W: int, s: int, k: 
         unproven = []
         for c in np.unique(cls[pool_n <= max_pool]):
             sel = cls == c
-            blocks, nd, cd = grid.settle(cells[sel], r_cell[cells[sel]], pool_n[sel])
-            need[blocks] = nd
-            parts.append((blocks, cd))
+            blocks, nd, pool, sl = grid.settle(cells[sel], r_cell[cells[sel]], pool_n[sel])
+            parts.append((blocks, nd, pool, sl))
             unproven.append(np.unique(blocks[nd == 0] // 4))
         if attempt or not unproven:
             break
@@ -410,34 +431,36 @@ def _grid_candidates(xs: np.ndarray, ys: np.ndarray, H: int, W: int, s: int, k: 
         if not cells.size:
             break
         r_cell[cells] += 1
-    width = max([cd.shape[1] for _, cd in parts] + [1])
-    if len(parts) == 1 and parts[0][0].size == nb:
-        return need, parts[0][1]
-    out = np.zeros((nb, width), np.int64)
-    for blocks, cd in parts:
-        out[blocks, :cd.shape[1]] = cd
-    return need, out
+    width = max([p[3].shape[1] for p in parts] + [1])
+    slot = np.zeros((nb, width), np.uint8)
+    pools, offset = [], 0
+    for blocks, nd, pool, sl in parts:  # later attempts overwrite earlier ones
+        need[blocks] = nd
+        base[blocks] = offset + (np.arange(blocks.size) // 4) * pool.shape[1]
+        slot[blocks, :sl.shape[1]] = sl
+        pools.append(pool.ravel())
+        offset += pool.size
+    return need, (np.concatenate(pools) if pools else np.zeros(1, np.intp)), base, slot
 
 
 _POOL_CLASSES = np.array([32, 64, 128])
 
 
 class _CellGrid:
-    """Points sorted by 2s x 2s cell, with what :func:`_grid_candidates` needs to build cell pools."""
+    """Points in cell order, with what :func:`_grid_candidates` needs to build cell pools."""
 
-    def __init__(self, xs, ys, by_cell, counts, s, k, slack):
+    def __init__(self, xs, ys, counts, s, k, slack):
         self.s, self.k, self.slack = s, k, slack
         self.ncy, self.ncx = counts.shape
         self.n = xs.size
-        self.by_cell = by_cell
         self.counts = counts
         # Doubled coordinates (offsets from block centres are integers), then one padding point per cell
         # at its corner, so that padding keys stay small before they get their offset.
         cy, cx = np.divmod(np.arange(self.ncy * self.ncx), self.ncx)
         self.xe = np.r_[2 * xs, 4 * s * cx].astype(np.int32)
         self.ye = np.r_[2 * ys, 4 * s * cy].astype(np.int32)
-        # Index in cell order of the first point of every cell, plus one column past each row's end.
-        starts = np.zeros((self.ncy, self.ncx + 1), np.int64)
+        # Index of the first point of every cell, plus one column past each row's end.
+        starts = np.zeros((self.ncy, self.ncx + 1), np.intp)
         starts[:, 1:] = np.cumsum(counts, 1)
         starts += np.r_[0, np.cumsum(counts.sum(1))[:-1]][:, None]
         self.starts = starts
@@ -456,33 +479,28 @@ class _CellGrid:
         return w.reshape(len(reaches), -1)
 
     def settle(self, cells: np.ndarray, reach: np.ndarray, pool_n: np.ndarray):
-        """Sorted pools of the 4 blocks of each cell; returns their ids (4 * cell + quadrant), need
-        (0: not proven) and candidates (blocks, max need)."""
+        """Sorted pools of the 4 blocks of each cell.  Returns the blocks (4 * cell + quadrant), their
+        need (0: not proven), the pools (cells, width) and the blocks' slots (blocks, max need)."""
         s, k, n = self.s, self.k, self.n
         S = 2 * s
         nc = cells.size
-        if nc == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 1), np.int64)
         width = max(int(pool_n.max()), k)
         sb = max(1, int(width - 1).bit_length())
         cy, cx = np.divmod(cells, self.ncx)
-        # Each pool is 2 r + 1 runs of consecutive cells, i.e. of consecutive points in cell order.
+        # Each pool is 2 r + 1 runs of consecutive cells, i.e. of consecutive points.
         rmax = int(reach.max())
         dy = np.arange(-rmax, rmax + 1)
         rows = cy[:, None] + dy[None, :]
         use = (rows >= 0) & (rows < self.ncy) & (np.abs(dy)[None, :] <= reach[:, None])
         rows = np.clip(rows, 0, self.ncy - 1)
-        x0 = np.maximum(cx - reach, 0)[:, None]
-        x1 = np.minimum(cx + reach, self.ncx - 1)[:, None]
-        lo = self.starts[rows, x0]
-        lens = np.where(use, self.starts[rows, x1 + 1] - lo, 0)
-        flat_len = lens.ravel()
-        run = np.repeat(np.arange(flat_len.size), flat_len)
-        within = np.arange(run.size) - (np.cumsum(flat_len) - flat_len)[run]
-        col = (np.cumsum(lens, 1) - lens).ravel()[run] + within
-        pool = np.empty((nc, width), np.int64)
+        lo = self.starts[rows, np.maximum(cx - reach, 0)[:, None]].ravel()
+        lens = np.where(use.ravel(), self.starts[rows, np.minimum(cx + reach, self.ncx - 1)[:, None] + 1].ravel() - lo, 0)
+        first = np.cumsum(lens) - lens  # where each run starts in the flat list of all pools
+        cell_first = np.cumsum(pool_n) - pool_n
+        t = np.arange(int(pool_n.sum()))
+        pool = np.empty((nc, width), np.intp)
         pool[:] = (n + cells)[:, None]  # the cell's padding point
-        pool[run // lens.shape[1], col] = self.by_cell[lo.ravel()[run] + within]
+        pool.ravel()[t + np.repeat(np.arange(nc) * width - cell_first, pool_n)] = t + np.repeat(lo - first, lens)
         px, py = self.xe[pool], self.ye[pool]
         # Key tails: the slot, plus an offset beyond every real key for padding.
         tail = (pool >= n).astype(np.int32)
@@ -506,26 +524,24 @@ class _CellGrid:
         keys.sort(1)
         bound = np.sqrt((keys[:, k - 1] >> sb).astype(np.float64)) / 2.0 + self.slack
         thr = np.minimum((np.floor(4.0 * bound * bound + 1e-6).astype(np.int64) + 1) << sb, 1 << 30)
-        need = np.count_nonzero(keys < thr.astype(np.int32)[:, None], axis=1)
+        need = (keys < thr.astype(np.int32)[:, None]).view(np.uint8).sum(1, dtype=np.uint8).astype(np.int64)
         # Distance from each block centre to the nearest pixel outside the pool's cells (image edge: none).
-        q = np.arange(4)
-        bcx = (s * (2 * cx[:, None] + q[None, :] % 2) + (s - 1) / 2.0).ravel()
-        bcy = (s * (2 * cy[:, None] + q[None, :] // 2) + (s - 1) / 2.0).ravel()
-        cx4, cy4, r4 = np.repeat(cx, 4), np.repeat(cy, 4), np.repeat(reach, 4)
-        inf = np.inf
-        clear = np.minimum.reduce([
-            np.where(cx4 - r4 <= 0, inf, bcx - (cx4 - r4) * S + 1),
-            np.where(cx4 + r4 >= self.ncx - 1, inf, (cx4 + r4 + 1) * S - bcx),
-            np.where(cy4 - r4 <= 0, inf, bcy - (cy4 - r4) * S + 1),
-            np.where(cy4 + r4 >= self.ncy - 1, inf, (cy4 + r4 + 1) * S - bcy),
-        ])
+        q = np.arange(2)
+        bcx = s * (2 * cx[:, None] + q) + (s - 1) / 2.0  # (cells, qx)
+        bcy = s * (2 * cy[:, None] + q) + (s - 1) / 2.0
+        r = reach[:, None]
+        gx = np.minimum(np.where((cx[:, None] - r) <= 0, np.inf, bcx - (cx[:, None] - r) * S + 1),
+                        np.where((cx[:, None] + r) >= self.ncx - 1, np.inf, (cx[:, None] + r + 1) * S - bcx))
+        gy = np.minimum(np.where((cy[:, None] - r) <= 0, np.inf, bcy - (cy[:, None] - r) * S + 1),
+                        np.where((cy[:, None] + r) >= self.ncy - 1, np.inf, (cy[:, None] + r + 1) * S - bcy))
+        clear = np.minimum(gy[:, :, None], gx[:, None, :]).ravel()  # (cells, qy, qx)
         proven = (np.repeat(pool_n, 4) >= k) & (bound < clear)
         need = np.where(proven, need, 0)
         mm = max(int(need.max()), 1)
-        slot = (keys[:, :mm] & ((1 << sb) - 1)).astype(np.intp)
-        slot += (np.arange(nc) * width).repeat(4)[:, None]
-        blocks = (cells[:, None] * 4 + q[None, :]).ravel()
-        return blocks, need, pool.reshape(-1)[slot]
+        slot = np.empty((4 * nc, mm), np.uint8)
+        np.bitwise_and(keys[:, :mm], (1 << sb) - 1, out=slot, casting="unsafe")
+        blocks = (cells[:, None] * 4 + np.arange(4)[None, :]).ravel()
+        return blocks, need, pool, slot
 
 
 def _fill_by_query(tree, pvals: np.ndarray, ox: np.ndarray, oy: np.ndarray, s: int, k: int) -> np.ndarray:
