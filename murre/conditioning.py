@@ -23,6 +23,7 @@ low bits index the candidates' values.  Blocks failing the test take per-pixel K
 from __future__ import annotations
 
 import math
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -133,10 +134,10 @@ def knn_densify_reference(values: np.ndarray, valid: np.ndarray, k: int = 3) -> 
 
 def _auto_block(n_points: int, H: int, W: int) -> tuple[int, int]:
     """Block side and candidate count for a point density (measured with scripts/bench_conditioning.py):
-    blocks of about half the mean point spacing, at least 5 px; more candidates when blocks are larger
-    than that relative to the spacing (dense points)."""
+    blocks of about half the mean point spacing, 6 to 16 px; more candidates for the KD-tree search
+    when blocks are larger than that relative to the spacing (dense points)."""
     spacing = math.sqrt(H * W / max(n_points, 1))
-    block = int(np.clip(round(0.5 * spacing), 5, 16))
+    block = int(np.clip(round(0.5 * spacing), 6, 16))
     return block, (16 if block <= 0.6 * spacing else 24)
 
 
@@ -321,25 +322,35 @@ def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int,
     my = max(int(ry.max()), (s - 1) - int(ry.min()))
     d2max = mx * mx + my * my
     sb = max(1, int(m - 1).bit_length())
-    narrow = d2max < (1 << (16 - sb))
-    if narrow:
-        q, dtype, tdtype = sb, np.uint16, np.int32
-        slot_ids = np.arange(m, dtype=np.int32)[:, None]
+    if d2max < (1 << (16 - sb)):  # narrow keys; candidate values at (column << sb) | slot
+        q, dtype = sb, np.uint16
+        offs = np.arange(s, dtype=np.int16)[None, :, None]
+        tx = offs - rx.astype(np.int16)[:, None, :]  # (m, s, B); squares fit: d2max < 2^15
+        np.multiply(tx, tx, out=tx)
+        tx = tx.view(np.uint16)
+        tx <<= sb
+        ty = offs - ry.astype(np.int16)[:, None, :]
+        np.multiply(ty, ty, out=ty)
+        ty = ty.view(np.uint16)
+        ty <<= sb
+        ty += np.arange(m, dtype=np.uint16)[:, None, None]
+        table = np.zeros((B, 1 << sb), np.float32)
+        table[:, :m] = cvals.T
+        vflat = table.ravel()
+        column_base = np.arange(B, dtype=np.intp) << sb
     else:
         q = max(1, int(m * B - 1).bit_length())
         dtype = np.int32 if d2max < (1 << (31 - q)) else np.int64
-        tdtype = dtype
-        slot_ids = np.arange(m, dtype=dtype)[:, None] * B + np.arange(B, dtype=dtype)[None, :]
-    offs = np.arange(s, dtype=tdtype)[None, :, None]
-    tx = offs - rx[:, None, :].astype(tdtype, copy=False)  # (m, s, B)
-    np.multiply(tx, tx, out=tx)
-    tx <<= q
-    ty = offs - ry[:, None, :].astype(tdtype, copy=False)
-    np.multiply(ty, ty, out=ty)
-    ty <<= q
-    ty += slot_ids[:, None, :]
-    if narrow:
-        tx, ty = tx.astype(dtype), ty.astype(dtype)
+        offs = np.arange(s, dtype=dtype)[None, :, None]
+        tx = offs - rx[:, None, :].astype(dtype, copy=False)
+        np.multiply(tx, tx, out=tx)
+        tx <<= q
+        ty = offs - ry[:, None, :].astype(dtype, copy=False)
+        np.multiply(ty, ty, out=ty)
+        ty <<= q
+        ty += (np.arange(m, dtype=dtype)[:, None] * B + np.arange(B, dtype=dtype)[None, :])[:, None, :]
+        vflat = cvals.ravel()
+        column_base = None
     free = ws.int_buffers((P, B), dtype)
     best: list[np.ndarray] = []
     for j in range(m):
@@ -358,17 +369,14 @@ def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int,
             best[r] = lo
         if x is not None:
             best.append(x)
-    vflat = cvals.ravel()
     mask = (1 << q) - 1
     tmp = free.pop()
     num, den, w, v = ws.float_buffers((P, B))
-    idx = ws.index_buffer((P, B)) if narrow else tmp
-    cols = np.arange(B, dtype=np.intp)
+    idx = ws.index_buffer((P, B))
     for r, key in enumerate(best):
-        np.bitwise_and(key, mask, out=tmp)
-        if narrow:  # value index slot * B + column
-            np.multiply(tmp, B, out=idx, casting="unsafe")
-            idx += cols
+        np.bitwise_and(key, mask, out=idx, casting="unsafe")
+        if column_base is not None:
+            idx += column_base
         np.take(vflat, idx, mode="clip", out=v)  # indices are in range: "clip" only skips the checks
         np.right_shift(key, q, out=tmp)
         np.copyto(w, tmp, casting="unsafe")
@@ -574,6 +582,29 @@ def distance_map(valid: np.ndarray, precise: bool = False) -> np.ndarray:
     return dist.astype(np.float32, copy=False)
 
 
+class _Background:
+    """``fn(*args, **kwargs)`` on a thread of its own (a fresh one: safe in forked data-loader workers)."""
+
+    def __init__(self, fn, *args, **kwargs):
+        self._out = None
+        self._err: BaseException | None = None
+
+        def run():
+            try:
+                self._out = fn(*args, **kwargs)
+            except BaseException as e:  # re-raised in the caller's thread
+                self._err = e
+
+        self._thread = threading.Thread(target=run, daemon=True)
+        self._thread.start()
+
+    def result(self):
+        self._thread.join()
+        if self._err is not None:
+            raise self._err
+        return self._out
+
+
 @dataclass
 class Conditioning:
     """What the depth model is conditioned on, for one view at one resolution."""
@@ -640,6 +671,11 @@ def build_conditioning(
     pn = norm.normalize(pd).astype(np.float32, copy=False)
     sparse_n = np.zeros((H, W), np.float32)
     sparse_n[ys, xs] = pn
-    dense = knn_fill(xs, ys, pn, (H, W), k=k) if k > 0 else sparse_n.copy()
-    dist = distance_map(valid, precise=precise_distance) if use_distance else np.zeros((H, W), np.float32)
+    if use_distance and k > 0:  # OpenCV releases the GIL: the distance map runs beside the densification
+        dist_job = _Background(distance_map, valid, precise=precise_distance)
+        dense = knn_fill(xs, ys, pn, (H, W), k=k)
+        dist = dist_job.result()
+    else:
+        dense = knn_fill(xs, ys, pn, (H, W), k=k) if k > 0 else sparse_n.copy()
+        dist = distance_map(valid, precise=precise_distance) if use_distance else np.zeros((H, W), np.float32)
     return Conditioning(dense=dense, distance=dist, sparse=sparse_n, valid=valid, normalization=norm)
