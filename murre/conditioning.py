@@ -11,13 +11,16 @@ One implementation shared by training and inference (``../shared/docs/method.md`
 Validity is carried by a boolean mask, never by the value 0 (a valid point clipped to ``d_min``
 normalises to exactly 0 and stays valid).
 
-The KNN densification is exact and vectorised (:func:`knn_fill`): pixels are processed in square blocks;
-for each block the ``C`` nearest points of its centre are found with a KD-tree, and if the C-th of them
-is farther than the k-th plus the block diameter, the first m of them (those within that bound)
-provably contain the k nearest points of every pixel of the block.  Blocks are grouped by m and their
-pixels processed a cache-sized chunk at a time: each candidate's integer key (squared distance, then
-its slot) comes from two separable tables, a min/max network keeps the k smallest keys, and the keys'
-low bits index the candidates' values.  Blocks failing the test take per-pixel KD-tree queries.
+The KNN densification is exact and vectorised (:func:`knn_fill`).  Pixels are processed in square
+blocks of s px, grouped 2 x 2 into cells.  Each cell gathers the points of the cells around it into a
+pool; for each block the pool is sorted by distance to the block centre c, and every point that can
+be among the k nearest of a pixel of the block lies within ``d_k(c) + block diameter`` of c.  When
+that radius stays inside the pool's cells the pool's first m points provably hold the k nearest of
+every pixel of the block (:func:`_grid_candidates`; blocks it cannot settle take a KD-tree query of
+their centre, and failing that per-pixel queries).  Blocks are grouped by m and their pixels processed
+a cache-sized chunk at a time: each candidate's integer key (squared distance, then its slot) comes
+from two separable tables, a min/max network keeps the k smallest keys, and the keys' low bits index
+the candidates' values.  The distance map runs on a second thread meanwhile (OpenCV releases the GIL).
 ``scripts/bench_conditioning.py`` measures it against the release's per-pixel query.
 """
 from __future__ import annotations
@@ -175,9 +178,9 @@ def knn_fill(
     ``k`` nearest points (distinct integer pixels ``(xs, ys)``); the points' own pixels keep their value.
 
     ``block``: side of the square pixel blocks (default from the point density); ``candidates``: how
-    many nearest points of each block centre are tested; ``chunk``: pixels processed per step
-    (sized for the L2 cache).  Ties between equidistant neighbours are broken towards the point nearer
-    the block centre.
+    many nearest points of a block centre the KD-tree query tests for the (few) blocks the cell grid
+    cannot settle; ``chunk``: pixels processed per step (sized for the L2 cache).  Ties between
+    equidistant neighbours are broken towards the point nearer the block centre.
     """
     H, W = int(shape[0]), int(shape[1])
     xs = np.asarray(xs).astype(np.int64, copy=False)
@@ -393,7 +396,7 @@ def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int,
 
 
 def _grid_candidates(xs: np.ndarray, ys: np.ndarray, counts: np.ndarray, s: int, k: int, slack: float,
-                     max_reach: int = 4, max_pool: int = 128):
+                     max_reach: int = 8, max_pool: int = 128):
     """Candidate points of every s x s block from a grid of 2s x 2s cells (2 x 2 blocks each), no KD-tree.
 
     ``xs, ys``: the points in cell order (cells row-major); ``counts`` (cells_y, cells_x): points per cell.
@@ -401,7 +404,8 @@ def _grid_candidates(xs: np.ndarray, ys: np.ndarray, counts: np.ndarray, s: int,
     sorted by distance to the block centre c (integer keys ``4 d^2 << b | slot``); its first ``need``
     points are those within ``d_k(c) + slack``.  That prefix is complete when ``d_k(c) + slack`` is
     smaller than the distance from c to any pixel outside the pool's cells.  The reach r starts from
-    the local point count; cells with a block not proven retry once with r + 1 (up to ``max_reach``).
+    the local point count; cells with a block not proven retry with r + 1 (up to ``max_reach``, at
+    most ``_ATTEMPTS`` reaches).
     Blocks are numbered 4 * cell + 2 * qy + qx ((qy, qx): the block in its cell).  Returns ``need``
     (0: not proven, or pool over ``max_pool``), and ``pool, base, slot``: block i's candidates, nearest
     first, are ``pool[base[i] + slot[i, :need[i]]]``.
@@ -411,7 +415,8 @@ def _grid_candidates(xs: np.ndarray, ys: np.ndarray, counts: np.ndarray, s: int,
     nb = 4 * ncy * ncx
     need = np.zeros(nb, np.int64)
     base = np.zeros(nb, np.intp)
-    if 2 * math.hypot(2 * max_reach + 1, 2 * max_reach + 1) * S >= (1 << 12):  # keys would not fit
+    # Keys (2 d)^2 << slot bits (at most 7) must stay below 2^30 for any point of the widest pool.
+    if (2 * math.sqrt(2.0) * (2 * max_reach + 1) * S) ** 2 * 128 >= (1 << 30):
         return need, np.zeros(1, np.intp), base, np.zeros((nb, 1), np.uint8)
     grid = _CellGrid(xs, ys, counts, s, k, slack)
     # First reach: the smallest whose point count predicts d_k(c) + slack inside the pool.
@@ -421,9 +426,10 @@ def _grid_candidates(xs: np.ndarray, ys: np.ndarray, counts: np.ndarray, s: int,
     dk_guess = np.sqrt(k * area[:, None] / (math.pi * np.maximum(window, 1)))
     fits = dk_guess + slack < (reaches * S + (s + 1) / 2.0)[:, None]
     r_cell = np.where(fits.any(0), fits.argmax(0) + 1, max_reach)
+    # Passes at growing reach for the cells with an unproven block; what is left goes to the KD-tree.
     parts = []
     cells = np.arange(ncy * ncx)
-    for attempt in range(2):
+    for _ in range(_ATTEMPTS):
         pool_n = window[r_cell[cells] - 1, cells]
         cls = np.searchsorted(_POOL_CLASSES, pool_n)  # similar pool sizes: little padding
         unproven = []
@@ -432,9 +438,7 @@ def _grid_candidates(xs: np.ndarray, ys: np.ndarray, counts: np.ndarray, s: int,
             blocks, nd, pool, sl = grid.settle(cells[sel], r_cell[cells[sel]], pool_n[sel])
             parts.append((blocks, nd, pool, sl))
             unproven.append(np.unique(blocks[nd == 0] // 4))
-        if attempt or not unproven:
-            break
-        cells = np.concatenate(unproven + [cells[pool_n > max_pool]])
+        cells = np.concatenate(unproven) if unproven else cells[:0]  # (pools over max_pool: left)
         cells = cells[r_cell[cells] < max_reach]
         if not cells.size:
             break
@@ -452,6 +456,7 @@ def _grid_candidates(xs: np.ndarray, ys: np.ndarray, counts: np.ndarray, s: int,
 
 
 _POOL_CLASSES = np.array([32, 64, 128])
+_ATTEMPTS = 4  # reaches tried per cell
 
 
 class _CellGrid:

@@ -173,13 +173,106 @@ def test_knn_far_points_use_wide_keys():
     assert np.int64 in dtypes and np.int32 in dtypes  # both key widths were exercised
 
 
-def test_knn_per_pixel_fallback():
-    # Dense clusters plus a large empty region: with few candidates many blocks cannot be proven,
-    # and those take the per-pixel KD-tree path; the result must not change.
+def _without_grid(xs, ys, counts, s, k, slack):
+    """_grid_candidates that settles nothing: every block goes to the KD-tree search."""
+    nb = 4 * counts.size
+    return np.zeros(nb, np.int64), np.zeros(1, np.intp), np.zeros(nb, np.intp), np.zeros((nb, 1), np.uint8)
+
+
+class _TreeSpy:
+    """Counts KD-trees built and per-pixel fallback blocks."""
+
+    def __init__(self, mp):
+        self.trees = 0
+        self.per_pixel = 0
+        real_tree, real_fill = cond_tree(), cond._fill_by_query
+
+        def tree(*a, **kw):
+            self.trees += 1
+            return real_tree(*a, **kw)
+
+        def fill(tree_, pvals, ox, oy, s, k):
+            self.per_pixel += len(ox)
+            return real_fill(tree_, pvals, ox, oy, s, k)
+
+        import scipy.spatial
+        mp.setattr(scipy.spatial, "cKDTree", tree)
+        mp.setattr(cond, "_fill_by_query", fill)
+
+
+def cond_tree():
+    import scipy.spatial
+    return scipy.spatial.cKDTree
+
+
+def test_knn_kdtree_search_and_per_pixel_fallback():
+    # Without the cell grid every block takes the KD-tree query of its centre; with few candidates many
+    # blocks cannot be proven and take per-pixel queries.  The result must not change.
     vals, valid = _random_sparse(120, 160, 400, seed=7, clustered=True)
-    _assert_matches_reference(vals, valid, k=3, candidates=10, block=8)  # some blocks proven, some not
-    _assert_matches_reference(vals, valid, k=3, candidates=4, block=8)  # none proven
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cond, "_grid_candidates", _without_grid)
+        spy = _TreeSpy(mp)
+        _assert_matches_reference(vals, valid, k=3, candidates=10, block=8)  # some blocks proven, some not
+        assert spy.trees >= 1 and 0 < spy.per_pixel
+        spy.per_pixel = 0
+        _assert_matches_reference(vals, valid, k=3, candidates=4, block=8)  # none proven
+        assert spy.per_pixel == math.ceil(120 / 8) * math.ceil(160 / 8)  # every block in the image
     _assert_matches_reference(vals, valid, k=3, chunk=64)  # many tiny chunks
+
+
+def test_knn_grid_settles_typical_views_without_kdtree():
+    vals, valid = _random_sparse(136, 240, 120, seed=3)  # ~3000 points at 680x1200, scaled down 5x
+    with pytest.MonkeyPatch.context() as mp:
+        spy = _TreeSpy(mp)
+        dtypes = []
+        real = cond._Workspace.int_buffers
+        mp.setattr(cond._Workspace, "int_buffers",
+                   lambda self, shape, dtype: dtypes.append(dtype) or real(self, shape, dtype))
+        _assert_matches_reference(vals, valid, k=3)
+        assert spy.trees == 1  # the reference's own tree only: the grid proved every block
+        assert np.uint16 in dtypes and np.int64 not in dtypes  # narrow keys where distances allow
+
+
+def test_knn_far_and_dense_regions_leave_the_grid():
+    # A few points in one corner of a large image: far blocks are beyond any cell pool (KD-tree);
+    # a dense cluster: cell pools over the size limit (KD-tree, then per-pixel queries).
+    H, W = 700, 900
+    valid = np.zeros((H, W), bool)
+    rng = np.random.default_rng(8)
+    valid[rng.integers(0, 40, 30), rng.integers(0, 40, 30)] = True
+    vals = np.where(valid, rng.random((H, W)), 0).astype(np.float32)
+    with pytest.MonkeyPatch.context() as mp:
+        spy = _TreeSpy(mp)
+        _assert_matches_reference(vals, valid, k=3)
+        assert spy.trees == 2  # the search's tree and the reference's
+    valid = np.zeros((300, 400), bool)
+    valid[rng.integers(100, 160, 2500), rng.integers(200, 260, 2500)] = True
+    valid[rng.integers(0, 300, 300), rng.integers(0, 400, 300)] = True
+    vals = np.where(valid, rng.random(valid.shape), 0).astype(np.float32)
+    with pytest.MonkeyPatch.context() as mp:
+        spy = _TreeSpy(mp)
+        _assert_matches_reference(vals, valid, k=3)
+        assert spy.trees == 2 and spy.per_pixel > 0
+
+
+@pytest.mark.parametrize("shape", [(37, 1000), (101, 157), (680, 1200)])
+@pytest.mark.parametrize("clustered", [False, True])
+def test_knn_matches_reference_at_benchmark_density(shape, clustered):
+    # ~3000 points per 680x1200 view; image sizes that are and are not whole cells.
+    H, W = shape
+    n = max(3, round(3000 * H * W / (680 * 1200)))
+    rng = np.random.default_rng(H + W + clustered)
+    if clustered:  # SfM-like: points gathered on textured regions
+        c = rng.uniform([0, 0], [W, H], (40, 2))
+        p = np.round(c[rng.integers(0, 40, n)] + rng.normal(0, 0.06 * max(H, W), (n, 2))).astype(int)
+        p = np.clip(p, 0, [W - 1, H - 1])
+        xs, ys = p[:, 0], p[:, 1]
+    else:
+        ys, xs = np.divmod(rng.choice(H * W, n, replace=False), W)
+    valid = np.zeros((H, W), bool)
+    valid[ys, xs] = True
+    vals = np.where(valid, rng.random((H, W)), 0).astype(np.float32)
+    _assert_matches_reference(vals, valid, k=3)
 
 
 @pytest.mark.parametrize("k", [1, 2, 4])
@@ -195,6 +288,18 @@ def test_knn_fill_equals_knn_densify():
     assert not knn_fill(np.zeros(0, int), np.zeros(0, int), np.zeros(0), (4, 5)).any()
     with pytest.raises(ValueError):
         knn_fill(xs, ys, vals[ys, xs], valid.shape, k=0)
+
+
+def test_distance_map_thread_errors_reach_the_caller():
+    vals, valid = _random_sparse(30, 40, 20, seed=1)
+
+    def broken(*a, **kw):
+        raise RuntimeError("distance transform failed")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cond, "distance_map", broken)
+        with pytest.raises(RuntimeError, match="distance transform failed"):
+            build_conditioning(np.where(valid, 1.0 + vals, 0), valid)
 
 
 def test_given_mask_drops_non_finite_depths():
