@@ -238,10 +238,11 @@ def knn_fill(
         pool = np.concatenate([pool, icr.ravel()])
         need[rest] = nr
     need[(ox0 >= W) | (oy0 >= H)] = _OUTSIDE  # blocks wholly in the grid's overhang
-    order = np.argsort(need, kind="stable")
+    inside = (ox0 + s <= W) & (oy0 + s <= H)
+    order = np.lexsort((~inside, need))  # by need; within a need, blocks inside the image first
     need_sorted = need[order]
     edges = np.r_[0, np.flatnonzero(np.diff(need_sorted)) + 1, N]
-    # The image, flat, plus one slot that takes the pixels of blocks overhanging its edges.
+    # The image, flat, plus one slot that takes the pixels of blocks overhanging its edges (flat indices).
     image = np.empty(H * W + 1, np.float32)
     pix_y, pix_x = np.divmod(np.arange(P), s)
     pixel_offset = (pix_y * W + pix_x)[:, None]  # pixel y * s + x of a block, from its corner
@@ -254,6 +255,8 @@ def knn_fill(
             idx[:, edge] = np.where(out, H * W, idx[:, edge])
         return idx
 
+    # Blocks inside the image are written through a (block row, y, block column, x) view of it.
+    tiles = image[:H * W].reshape(H, W)[:H - H % s, :W - W % s].reshape(H // s, s, W // s, s)
     xs32, ys32 = xs.astype(np.int32), ys.astype(np.int32)
     cb = max(1, chunk // P)
     ws = _Workspace(cb * P, k)
@@ -273,8 +276,11 @@ def knn_fill(
             for c in range(a, e, cb):
                 b = order[c:min(c + cb, e)]
                 cand = pool[slot[b, :m].T + base[b]]  # (m, B)
-                image[targets(b)] = _fill_block_chunk(
-                    xs32[cand] - ox0[b], ys32[cand] - oy0[b], pvals[cand], s, k, ws)
+                res = _fill_block_chunk(xs32[cand] - ox0[b], ys32[cand] - oy0[b], pvals[cand], s, k, ws)
+                if inside[b[-1]]:  # (inside first, so all of them are)
+                    tiles[oy0[b] // s, :, ox0[b] // s, :] = res.reshape(s, s, -1).transpose(2, 0, 1)
+                else:
+                    image[targets(b)] = res
     dense = image[:H * W].reshape(H, W)
     dense[ys, xs] = pvals
     return dense
