@@ -265,12 +265,8 @@ def knn_fill(
             m = int(need_sorted[a])
             if m == _OUTSIDE:
                 continue
-            if m == _PER_PIXEL:
+            if m == _PER_PIXEL:  # (only blocks of the KD-tree search, so the tree exists)
                 b = order[a:e]
-                if tree is None:
-                    from scipy.spatial import cKDTree
-
-                    tree = cKDTree(np.stack([xs, ys], 1).astype(np.float64))
                 image[targets(b)] = _fill_by_query(tree, pvals, ox0[b], oy0[b], s, k)
                 continue
             for c in range(a, e, cb):
