@@ -137,10 +137,11 @@ def knn_densify_reference(values: np.ndarray, valid: np.ndarray, k: int = 3) -> 
 
 def _auto_block(n_points: int, H: int, W: int) -> tuple[int, int]:
     """Block side and candidate count for a point density (measured with scripts/bench_conditioning.py):
-    blocks of about half the mean point spacing, 6 to 16 px; more candidates for the KD-tree search
-    when blocks are larger than that relative to the spacing (dense points)."""
+    blocks of half the mean point spacing, but at least 6 px, and no more than the spacing itself when
+    points are dense (cell pools stay small), 2 to 16 px; more candidates for the KD-tree search when
+    blocks are large relative to the spacing."""
     spacing = math.sqrt(H * W / max(n_points, 1))
-    block = int(np.clip(round(0.5 * spacing), 6, 16))
+    block = int(np.clip(round(min(spacing, max(6.0, 0.5 * spacing))), 2, 16))
     return block, (16 if block <= 0.6 * spacing else 24)
 
 
