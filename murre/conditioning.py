@@ -418,8 +418,9 @@ def _grid_candidates(xs: np.ndarray, ys: np.ndarray, counts: np.ndarray, s: int,
     nb = 4 * ncy * ncx
     need = np.zeros(nb, np.int64)
     base = np.zeros(nb, np.intp)
-    # Keys (2 d)^2 << slot bits (at most 7) must stay below 2^30 for any point of the widest pool.
-    if (2 * math.sqrt(2.0) * (2 * max_reach + 1) * S) ** 2 * 128 >= (1 << 30):
+    # Keys (2 d)^2 << slot bits (at most 7) must stay below 2^30 for any point of the widest pool;
+    # slots and counts are bytes.
+    if (2 * math.sqrt(2.0) * (2 * max_reach + 1) * S) ** 2 * 128 >= (1 << 30) or k > max_pool:
         return need, np.zeros(1, np.intp), base, np.zeros((nb, 1), np.uint8)
     grid = _CellGrid(xs, ys, counts, s, k, slack)
     # First reach: the smallest whose point count predicts d_k(c) + slack inside the pool.
