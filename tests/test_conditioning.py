@@ -290,6 +290,22 @@ def test_knn_fill_equals_knn_densify():
         knn_fill(xs, ys, vals[ys, xs], valid.shape, k=0)
 
 
+@pytest.mark.parametrize("seed", range(12))
+def test_knn_random_configurations_match_reference(seed):
+    # Random image sizes, densities (a few points to a third of the pixels), layouts, k and block sizes.
+    rng = np.random.default_rng(100 + seed)
+    H, W = (int(v) for v in rng.integers(9, 180, 2))
+    n = int(min(H * W // 3, max(1, round(10 ** rng.uniform(0, np.log10(H * W / 3))))))
+    vals, valid = _random_sparse(H, W, n, seed=seed, clustered=bool(seed % 2))
+    k = int(rng.integers(1, 6))
+    block = None if seed % 3 else int(rng.integers(2, 12))
+    fast = knn_densify(vals, valid, k=k, block=block)
+    ref = knn_densify_reference(vals, valid, k=k)
+    ok = _no_tie_mask(valid, k)
+    np.testing.assert_allclose(fast[ok], ref[ok], rtol=0, atol=2e-6)
+    np.testing.assert_array_equal(fast[valid], vals[valid])
+
+
 def test_distance_map_thread_errors_reach_the_caller():
     vals, valid = _random_sparse(30, 40, 20, seed=1)
 
