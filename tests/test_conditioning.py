@@ -3,6 +3,7 @@ import warnings
 
 import numpy as np
 import pytest
+import scipy.spatial
 from scipy.spatial import cKDTree
 
 import murre.conditioning as cond
@@ -185,7 +186,7 @@ class _TreeSpy:
     def __init__(self, mp):
         self.trees = 0
         self.per_pixel = 0
-        real_tree, real_fill = cond_tree(), cond._fill_by_query
+        real_tree, real_fill = scipy.spatial.cKDTree, cond._fill_by_query
 
         def tree(*a, **kw):
             self.trees += 1
@@ -195,14 +196,8 @@ class _TreeSpy:
             self.per_pixel += len(ox)
             return real_fill(tree_, pvals, ox, oy, s, k)
 
-        import scipy.spatial
         mp.setattr(scipy.spatial, "cKDTree", tree)
         mp.setattr(cond, "_fill_by_query", fill)
-
-
-def cond_tree():
-    import scipy.spatial
-    return scipy.spatial.cKDTree
 
 
 def test_knn_kdtree_search_and_per_pixel_fallback():
