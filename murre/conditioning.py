@@ -311,6 +311,15 @@ class _Workspace:
         return [buf[:n].reshape(shape) for buf in self.floats]
 
 
+def _square_shift(d: np.ndarray, shift: int, view=None) -> np.ndarray:
+    """``d^2 << shift`` in place (``d``: a fresh integer array), optionally viewed as ``view`` first."""
+    np.multiply(d, d, out=d)
+    if view is not None:
+        d = d.view(view)
+    d <<= shift
+    return d
+
+
 def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int, k: int,
                       ws: _Workspace) -> np.ndarray:
     """IDW of the k nearest of m candidates for B blocks of s x s pixels; (P, B) float32 (a workspace view).
@@ -330,15 +339,9 @@ def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int,
     sb = max(1, int(m - 1).bit_length())
     if d2max < (1 << (16 - sb)):  # narrow keys; candidate values at (column << sb) | slot
         q, dtype = sb, np.uint16
-        offs = np.arange(s, dtype=np.int16)[None, :, None]
-        tx = offs - rx.astype(np.int16)[:, None, :]  # (m, s, B); squares fit: d2max < 2^15
-        np.multiply(tx, tx, out=tx)
-        tx = tx.view(np.uint16)
-        tx <<= sb
-        ty = offs - ry.astype(np.int16)[:, None, :]
-        np.multiply(ty, ty, out=ty)
-        ty = ty.view(np.uint16)
-        ty <<= sb
+        offs = np.arange(s, dtype=np.int16)[None, :, None]  # (m, s, B) tables; squares fit: d2max < 2^15
+        tx = _square_shift(offs - rx.astype(np.int16)[:, None, :], sb, np.uint16)
+        ty = _square_shift(offs - ry.astype(np.int16)[:, None, :], sb, np.uint16)
         ty += np.arange(m, dtype=np.uint16)[:, None, None]
         table = np.zeros((B, 1 << sb), np.float32)
         table[:, :m] = cvals.T
@@ -348,12 +351,8 @@ def _fill_block_chunk(rx: np.ndarray, ry: np.ndarray, cvals: np.ndarray, s: int,
         q = max(1, int(m * B - 1).bit_length())
         dtype = np.int32 if d2max < (1 << (31 - q)) else np.int64
         offs = np.arange(s, dtype=dtype)[None, :, None]
-        tx = offs - rx[:, None, :].astype(dtype, copy=False)
-        np.multiply(tx, tx, out=tx)
-        tx <<= q
-        ty = offs - ry[:, None, :].astype(dtype, copy=False)
-        np.multiply(ty, ty, out=ty)
-        ty <<= q
+        tx = _square_shift(offs - rx[:, None, :].astype(dtype, copy=False), q)
+        ty = _square_shift(offs - ry[:, None, :].astype(dtype, copy=False), q)
         ty += (np.arange(m, dtype=dtype)[:, None] * B + np.arange(B, dtype=dtype)[None, :])[:, None, :]
         vflat = cvals.ravel()
         column_base = None
@@ -524,16 +523,9 @@ class _CellGrid:
         tail <<= 30
         tail += np.arange(width, dtype=np.int32)[None, :]
         keys = np.empty((nc, 2, 2, width), np.int32)
-        dxq = []
-        for qx in range(2):
-            d = px - (2 * s * (2 * cx + qx) + s - 1).astype(np.int32)[:, None]
-            np.multiply(d, d, out=d)
-            d <<= sb
-            dxq.append(d)
+        dxq = [_square_shift(px - (2 * s * (2 * cx + qx) + s - 1).astype(np.int32)[:, None], sb) for qx in range(2)]
         for qy in range(2):
-            d = py - (2 * s * (2 * cy + qy) + s - 1).astype(np.int32)[:, None]
-            np.multiply(d, d, out=d)
-            d <<= sb
+            d = _square_shift(py - (2 * s * (2 * cy + qy) + s - 1).astype(np.int32)[:, None], sb)
             d += tail
             for qx in range(2):
                 np.add(d, dxq[qx], out=keys[:, qy, qx, :])
@@ -680,11 +672,8 @@ def build_conditioning(
     pn = norm.normalize(pd).astype(np.float32, copy=False)
     sparse_n = np.zeros((H, W), np.float32)
     sparse_n[ys, xs] = pn
-    if use_distance and k > 0:  # OpenCV releases the GIL: the distance map runs beside the densification
-        dist_job = _Background(distance_map, valid, precise=precise_distance)
-        dense = knn_fill(xs, ys, pn, (H, W), k=k)
-        dist = dist_job.result()
-    else:
-        dense = knn_fill(xs, ys, pn, (H, W), k=k) if k > 0 else sparse_n.copy()
-        dist = distance_map(valid, precise=precise_distance) if use_distance else np.zeros((H, W), np.float32)
+    # OpenCV releases the GIL: the distance map runs beside the densification.
+    dist_job = _Background(distance_map, valid, precise=precise_distance) if use_distance else None
+    dense = knn_fill(xs, ys, pn, (H, W), k=k) if k > 0 else sparse_n.copy()
+    dist = dist_job.result() if dist_job is not None else np.zeros((H, W), np.float32)
     return Conditioning(dense=dense, distance=dist, sparse=sparse_n, valid=valid, normalization=norm)

@@ -13,11 +13,11 @@ from murre.conditioning import (EmptyConditioningWarning, Normalization, build_c
                                 knn_fill)
 
 
-def _random_sparse(H, W, n, seed=0, clustered=False):
+def _random_sparse(H, W, n, seed=0, clustered=False, centres=8, sigma=10.0):
     rng = np.random.default_rng(seed)
-    if clustered:
-        c = rng.uniform([0, 0], [W, H], (8, 2))
-        p = np.round(c[rng.integers(0, 8, n)] + rng.normal(0, 10, (n, 2))).astype(int)
+    if clustered:  # SfM-like: points gathered on textured regions
+        c = rng.uniform([0, 0], [W, H], (centres, 2))
+        p = np.round(c[rng.integers(0, centres, n)] + rng.normal(0, sigma, (n, 2))).astype(int)
         p = np.clip(p, 0, [W - 1, H - 1])
         xs, ys = p[:, 0], p[:, 1]
     else:
@@ -151,11 +151,11 @@ def test_nan_sparse_depth_is_invalid():
     assert not c.valid[1, 1] and c.num_points == 2 and np.isfinite(c.dense).all()
 
 
-def _assert_matches_reference(vals, valid, k=3, **kw):
+def _assert_matches_reference(vals, valid, k=3, min_unambiguous=0.6, **kw):
     fast = knn_densify(vals, valid, k=k, **kw)
     ref = knn_densify_reference(vals, valid, k=k)
     ok = _no_tie_mask(valid, k)
-    assert ok.mean() > 0.6
+    assert ok.mean() >= min_unambiguous
     np.testing.assert_allclose(fast[ok], ref[ok], rtol=0, atol=2e-6)
     np.testing.assert_array_equal(fast[valid], vals[valid])
 
@@ -256,17 +256,8 @@ def test_knn_matches_reference_at_benchmark_density(shape, clustered):
     # ~3000 points per 680x1200 view; image sizes that are and are not whole cells.
     H, W = shape
     n = max(3, round(3000 * H * W / (680 * 1200)))
-    rng = np.random.default_rng(H + W + clustered)
-    if clustered:  # SfM-like: points gathered on textured regions
-        c = rng.uniform([0, 0], [W, H], (40, 2))
-        p = np.round(c[rng.integers(0, 40, n)] + rng.normal(0, 0.06 * max(H, W), (n, 2))).astype(int)
-        p = np.clip(p, 0, [W - 1, H - 1])
-        xs, ys = p[:, 0], p[:, 1]
-    else:
-        ys, xs = np.divmod(rng.choice(H * W, n, replace=False), W)
-    valid = np.zeros((H, W), bool)
-    valid[ys, xs] = True
-    vals = np.where(valid, rng.random((H, W)), 0).astype(np.float32)
+    vals, valid = _random_sparse(H, W, n, seed=H + W + clustered, clustered=clustered, centres=40,
+                                 sigma=0.06 * max(H, W))
     _assert_matches_reference(vals, valid, k=3)
 
 
@@ -294,11 +285,7 @@ def test_knn_random_configurations_match_reference(seed):
     vals, valid = _random_sparse(H, W, n, seed=seed, clustered=bool(seed % 2))
     k = int(rng.integers(1, 6))
     block = None if seed % 3 else int(rng.integers(2, 12))
-    fast = knn_densify(vals, valid, k=k, block=block)
-    ref = knn_densify_reference(vals, valid, k=k)
-    ok = _no_tie_mask(valid, k)
-    np.testing.assert_allclose(fast[ok], ref[ok], rtol=0, atol=2e-6)
-    np.testing.assert_array_equal(fast[valid], vals[valid])
+    _assert_matches_reference(vals, valid, k=k, min_unambiguous=0.0, block=block)
 
 
 def test_distance_map_thread_errors_reach_the_caller():
