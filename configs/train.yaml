@@ -20,6 +20,8 @@ threads: null                   # torch.set_num_threads (null: torch's default)
 effective_batch_size: null      # null: no accumulation; else batch_size x accumulation x devices x nodes == this
 report_file: ${paths.output_dir}/metrics.json
 vae_fit: null                   # fit a stand-in VAE on the training data first (experiment=tiny_synthetic)
+teacher: null                   # find or train the distillation teacher first (experiment=tiny_lcm)
+distillation_report: null       # after training, score the student against its teacher (experiment=tiny_lcm)
 
 # One conditioning setting, shared by the data (training samples) and the exported pipeline (inference).
 conditioning:

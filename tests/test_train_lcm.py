@@ -1,7 +1,12 @@
 """LCM distillation: teacher frozen, student trained, target follows it by EMA; the export is an
 LCM-scheduler pipeline that predicts in one step."""
+import json
+from pathlib import Path
+
+import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from murre.pipeline import MurrePipeline
 from murre.training.lcm import MurreLCMModule, predicted_x0_eps
@@ -73,3 +78,52 @@ def instantiate_tiny():
     from murre.training.components import tiny
 
     return tiny(0)
+
+
+def _tiny_lcm_overrides(data_dir, out, teacher_cache):
+    """experiment=tiny_lcm shortened: the debug scenes at 32x32, a debug-size teacher trained for 60 steps
+    (in a subprocess, as the proof trains its own), 80 distillation steps, fixed seed."""
+    data = ["data.train.synthetic.source.split_file=${paths.splits_dir}/debug_train.txt",
+            "data.train.synthetic.source.width=128", "data.train.synthetic.source.height=96",
+            "data.train.synthetic.source.num_views=6", "data.min_points=4", "data.augmentation.min_points=4",
+            "data.resolution=[32,32]", "data.batch_size=4"]
+    teacher = ["trainer.max_steps=60", "trainer.val_check_interval=100000", "module.prediction_type=v_prediction",
+               "module.optimizer.lr=2e-3", "logger=none", "threads=1", "data.resolution=[32,32]",
+               "data.batch_size=4", "callbacks.model_checkpoint.every_n_train_steps=100000",
+               "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false"]
+    quoted = ",".join(f"'{o}'" for o in teacher)
+    return ["experiment=tiny_lcm", f"paths.data_dir={data_dir}", f"paths.output_dir={out}",
+            f"paths.log_dir={out / 'logs'}", "logger=none", *data,
+            "data.val.synthetic_val.source.split_file=${paths.splits_dir}/debug_val.txt",
+            f"teacher.cache_dir={teacher_cache}", "teacher.experiment=debug", f"teacher.overrides=[{quoted}]",
+            "trainer.max_steps=80", "module.optimizer.lr=1e-3", "module.lr_scheduler.warmup_steps=0",
+            "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false"]
+
+
+def test_tiny_lcm_student_one_step_moves_towards_the_teachers_many_step_output(debug_data, tmp_path):
+    """The learning proof's direction, shortened: after distillation the student's 1-step output (same views,
+    same initial noise) is closer to the teacher's many-step output than the teacher's own 1 step is;
+    at initialisation both are the same function.  Also: the teacher is trained once and then reused."""
+    from murre.training.teacher import ensure_teacher
+
+    cfg = compose(_tiny_lcm_overrides(debug_data, tmp_path / "run", tmp_path / "teachers"))
+    parts = run(cfg)
+    rep = parts["metrics"]["distillation"]
+    assert rep["num_views"] == 6
+    c = rep["closeness_to_teacher_many_1"]
+    assert c["student"] < 0.95 * c["teacher_1"], c
+    assert rep["student_closer_than_teacher_1"]
+    rows = rep["rows"]
+    assert (rows["student"]["steps"], rows["student"]["ensemble"]) == (1, 1)
+    assert (rows["teacher_default"]["steps"], rows["teacher_default"]["ensemble"]) == (10, 5)  # its own defaults
+    assert all(np.isfinite(rows[k]["abs_rel"]) for k in rows)
+    report = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert report["distillation"]["closeness_to_teacher_many_1"] == pytest.approx(c)
+    # the cached teacher is found again (same config, same samples): nothing is retrained
+    folder = Path(parts["components"].info["path"])
+    stamp = (folder / "model_index.json").stat().st_mtime_ns
+    spec = OmegaConf.to_container(cfg.teacher, resolve=True)
+    again = ensure_teacher(spec, parts["datamodule"], data_dir=str(debug_data), log=lambda s: None)
+    assert again == folder and (folder / "model_index.json").stat().st_mtime_ns == stamp
+    info = json.loads((folder.parent / "teacher.json").read_text())
+    assert "experiment=debug" in info["command"] and "trainer.max_steps=60" in info["command"]

@@ -53,7 +53,7 @@ def from_murre(path, allow_bin_weights: bool = False) -> Components:
 
     pipe = MurrePipeline.from_pretrained(path, device="cpu", dtype="fp32", allow_bin_weights=allow_bin_weights)
     return Components(pipe.unet, pipe.vae, pipe.empty_text_embedding, dict(pipe.scheduler.config),
-                      source=f"murre:{path}")
+                      source=f"murre:{path}", info={"path": str(path)})
 
 
 def random_sd2(seed: int = 0, prediction_type: str = "epsilon") -> Components:

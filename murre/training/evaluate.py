@@ -25,9 +25,10 @@ REPORTED = ("abs_rel", "delta1", "rmse")
 @torch.no_grad()
 def evaluate_batch(pipe, batch: dict, num_inference_steps: int = 10, ensemble_size: int = 1,
                    alignment: str = "ransac", seed: int = 0, keep_arrays: bool = False,
-                   max_depth: float | None = None) -> list[dict]:
+                   max_depth: float | None = None, keep_outputs: bool = False) -> list[dict]:
     """Score every view of a collated batch (see :func:`murre.datasets.base.make_sample`).  ``max_depth``:
-    the training conditioning's (the pipeline clips the sparse depth the same way)."""
+    the training conditioning's (the pipeline clips the sparse depth the same way).  ``keep_outputs``:
+    each result also holds the pipeline's :class:`MurrePipelineOutput` (``"output"``)."""
     images = ((batch["image"].detach().float().cpu() + 1.0) / 2.0).clamp(0.0, 1.0)
     sparse = batch["sparse_depth"][:, 0].detach().float().cpu().numpy()
     gt = batch["gt_depth"][:, 0].detach().float().cpu().numpy()
@@ -49,6 +50,8 @@ def evaluate_batch(pipe, batch: dict, num_inference_steps: int = 10, ensemble_si
             r = {"name": names[i],
                  "model": depth_metrics(out.depth, gt[i], valid),
                  "knn": depth_metrics(knn_aligned, gt[i], valid)}
+            if keep_outputs:
+                r["output"] = out
             if keep_arrays:
                 r.update(image=images[i].permute(1, 2, 0).numpy(), sparse=sparse[i], dense=knn, pred=out.depth,
                          gt=gt[i])

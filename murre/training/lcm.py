@@ -20,13 +20,16 @@ checkpoint's metadata).
 from __future__ import annotations
 
 import copy
+import time
 
+import numpy as np
 import torch
 
 from murre.training.components import Components
 from murre.training.module import MurreTrainingModule, latent_mask
 
-__all__ = ["MurreLCMModule", "predicted_x0_eps"]
+__all__ = ["MurreLCMModule", "predicted_x0_eps", "student_pipeline", "distillation_report",
+           "format_distillation_report"]
 
 
 def predicted_x0_eps(output: torch.Tensor, x_t: torch.Tensor, alpha_t: torch.Tensor, prediction_type: str):
@@ -154,3 +157,102 @@ class MurreLCMModule(MurreTrainingModule):
         meta["lcm"] = dict(self.lcm_cfg)
         return meta
 
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The learning proof's comparison (experiment=tiny_lcm, docs/training.md): is the 1-step student any good?
+def student_pipeline(module: MurreLCMModule):
+    """The distilled model as it is exported: the target UNet with the LCM scheduler (float32, CPU copy)."""
+    from diffusers import LCMScheduler
+
+    from murre.pipeline import MurrePipeline
+
+    cfg = {k: v for k, v in dict(module.pipeline.config).items() if not k.startswith("_")
+           and k not in ("unet", "vae", "scheduler", "text_encoder", "tokenizer")}
+    return MurrePipeline(unet=copy.deepcopy(module.target_unet).float().cpu().eval(),
+                         vae=copy.deepcopy(module.vae).float().cpu().eval(),
+                         scheduler=LCMScheduler.from_config(module.lcm_scheduler.config),
+                         empty_text_embedding=module.empty_text_embedding.detach().cpu(), **cfg)
+
+
+def _score(pipe, datasets, steps: int, ensemble: int, seed: int, batch_size: int, max_depth=None,
+           max_views: int | None = None) -> list[dict]:
+    from torch.utils.data import default_collate
+
+    from murre.training.evaluate import evaluate_batch
+
+    results: list[dict] = []
+    for ds in datasets:
+        n = len(ds) if max_views is None else min(len(ds), int(max_views))
+        for s in range(0, n, batch_size):
+            batch = default_collate([ds[(i, seed + i)] for i in range(s, min(n, s + batch_size))])
+            results += evaluate_batch(pipe, batch, steps, ensemble, "ransac", seed + len(results),
+                                      max_depth=max_depth, keep_outputs=True)
+    return results
+
+
+def _mean(results: list[dict], who: str, key: str) -> float:
+    vals = [r[who][key] for r in results if np.isfinite(r[who][key])]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def distillation_report(module: MurreLCMModule, datasets, teacher, seed: int = 0, batch_size: int = 8,
+                        student_steps: int = 1, max_views: int | None = None, max_depth: float | None = None,
+                        log=print) -> dict:
+    """Score, on the same views with the same initial noise per view, after RANSAC alignment:
+
+    * ``student``: the distilled model in ``student_steps`` LCM step(s), 1 member;
+    * ``teacher_1``: the teacher in 1 DDIM step, 1 member;
+    * ``teacher_default``: the teacher at its own default steps and ensemble size;
+    * ``teacher_many_1``: the teacher at its default steps with 1 member: the output the student imitates;
+    * ``knn``: the KNN-densified conditioning, de-normalised and aligned the same way.
+
+    ``closeness``: mean |normalised depth - teacher_many_1's| (same noise) of the student and of
+    ``teacher_1``; distillation works when the student is the closer.  ``teacher``: a pipeline (DDIM).
+    """
+    student = student_pipeline(module)
+    S, E = int(teacher.config.default_denoising_steps), int(teacher.config.default_ensemble_size)
+    runs = {"student": (student, student_steps, 1), "teacher_1": (teacher, 1, 1),
+            "teacher_default": (teacher, S, E), "teacher_many_1": (teacher, S, 1)}
+    res, seconds = {}, {}
+    for name, (pipe, steps, ens) in runs.items():
+        t0 = time.perf_counter()
+        res[name] = _score(pipe, datasets, steps, ens, seed, batch_size, max_depth, max_views)
+        seconds[name] = time.perf_counter() - t0
+    ref = [r["output"].depth_normalized for r in res["teacher_many_1"]]
+
+    def closeness(name):
+        return float(np.mean([np.abs(r["output"].depth_normalized - t).mean() for r, t in zip(res[name], ref)]))
+
+    rows = {name: {"steps": runs[name][1], "ensemble": runs[name][2], "seconds": round(seconds[name], 2),
+                   **{k: _mean(res[name], "model", k) for k in ("abs_rel", "delta1", "rmse")}} for name in runs}
+    rows["knn"] = {k: _mean(res["student"], "knn", k) for k in ("abs_rel", "delta1", "rmse")}
+    report = {"num_views": len(ref), "rows": rows,
+              "closeness_to_teacher_many_1": {"student": closeness("student"), "teacher_1": closeness("teacher_1")}}
+    st, t1, knn = rows["student"], rows["teacher_1"], rows["knn"]
+    report["student_beats_teacher_1"] = bool(st["abs_rel"] < t1["abs_rel"] and st["delta1"] >= t1["delta1"])
+    report["student_beats_knn"] = bool(st["abs_rel"] < knn["abs_rel"] and st["delta1"] >= knn["delta1"])
+    report["student_closer_than_teacher_1"] = bool(report["closeness_to_teacher_many_1"]["student"]
+                                                   < report["closeness_to_teacher_many_1"]["teacher_1"])
+    log(format_distillation_report(report))
+    return report
+
+
+def format_distillation_report(report: dict) -> str:
+    names = {"student": "student (LCM)", "teacher_1": "teacher (DDIM)", "teacher_default": "teacher (DDIM)",
+             "teacher_many_1": "teacher (DDIM)", "knn": "KNN conditioning (input)"}
+    close = report["closeness_to_teacher_many_1"]
+    lines = [f"held-out views ({report['num_views']}), after RANSAC alignment to the sparse depth:",
+             "| model | steps | members | AbsRel | delta1 | RMSE | mean abs. diff. to teacher many-step (norm.) |",
+             "|---|---|---|---|---|---|---|"]
+    for key, r in report["rows"].items():
+        steps = r.get("steps", "")
+        ens = r.get("ensemble", "")
+        c = f"{close[key]:.4f}" if key in close else ("0" if key == "teacher_many_1" else "")
+        lines.append(f"| {names[key]} | {steps} | {ens} | {r['abs_rel']:.4f} | {r['delta1']:.4f} | {r['rmse']:.3f} "
+                     f"| {c} |")
+    yes = lambda b: "yes" if b else "NO"  # noqa: E731
+    lines.append(f"student beats the teacher in 1 step: {yes(report['student_beats_teacher_1'])}; beats the KNN "
+                 f"conditioning: {yes(report['student_beats_knn'])}; closer to the teacher's many-step output "
+                 f"than the teacher's own 1 step: {yes(report['student_closer_than_teacher_1'])}")
+    return "\n".join(lines)

@@ -62,6 +62,11 @@ def build(cfg) -> dict[str, Any]:
         arch = vae_architecture(vf.pop("architecture", None), vf.pop("base", "tiny"))
         out_dir = vf.pop("cache_dir")
         model_kw["vae_path"] = str(fit_vae(datamodule.train_sets, out_dir, arch, log=_say, **vf))
+    if cfg.get("teacher") and cfg.model.get("path") is None:  # experiment=tiny_lcm: find or train the teacher
+        from murre.training.teacher import ensure_teacher
+
+        model_kw["path"] = str(ensure_teacher(_container(cfg.teacher), datamodule, data_dir=str(cfg.paths.data_dir),
+                                              log=_say))
     components = instantiate(cfg.model, **model_kw)
     from hydra.utils import get_class
 
@@ -105,6 +110,8 @@ def run(cfg) -> dict[str, Any]:
         _say(_format("trained model", metrics["trained"]))
     if "untrained" in metrics and "trained" in metrics:
         _say(learning_proof_table(metrics))
+    if cfg.get("distillation_report"):
+        metrics["distillation"] = _distillation_report(cfg, module, dm, parts["components"])
     report = cfg.get("report_file")
     if report and trainer.global_rank == 0:
         path = Path(report)
@@ -113,6 +120,28 @@ def run(cfg) -> dict[str, Any]:
         path.write_text(json.dumps(metrics, indent=2, default=float) + "\n")
     parts["metrics"] = metrics
     return parts
+
+
+def _distillation_report(cfg, module, dm, components) -> dict:
+    """experiment=tiny_lcm: the student in 1 step against the teacher (1 step, default) and the KNN input."""
+    from murre.pipeline import MurrePipeline
+    from murre.training.lcm import MurreLCMModule, distillation_report
+
+    if not isinstance(module, MurreLCMModule):
+        raise TypeError("distillation_report needs module_class=murre.training.lcm.MurreLCMModule")
+    spec = _container(cfg.distillation_report)
+    dm.setup("validate")
+    path = components.info.get("path")
+    if path is None:
+        raise ValueError("distillation_report needs a teacher folder (train_model=murre)")
+    teacher = MurrePipeline.from_pretrained(path, device="cpu", dtype="fp32")
+    t0 = time.perf_counter()
+    rep = distillation_report(module, dm.val_sets, teacher, seed=int(spec.get("seed", 0)),
+                              batch_size=int(spec.get("batch_size", 8)), student_steps=int(spec.get("student_steps", 1)),
+                              max_views=spec.get("max_views"), max_depth=module.conditioning.get("max_depth"),
+                              log=_say)
+    rep["seconds"] = round(time.perf_counter() - t0, 1)
+    return rep
 
 
 def _format(title: str, m: dict) -> str:

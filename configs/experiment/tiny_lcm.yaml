@@ -1,0 +1,55 @@
+# @package _global_
+# The LCM learning proof (docs/training.md section 11): python scripts/train.py experiment=tiny_lcm
+# 1. the teacher: experiment=tiny_synthetic trained for a fixed number of steps (teacher.overrides), once,
+#    cached under a fingerprint of its config and of its training samples (a change of the data or of the
+#    conditioning code trains a new one); teacher.checkpoint=<run>/checkpoints/last.ckpt (or an exported
+#    folder) uses an existing run instead;
+# 2. distils it (murre.training.lcm.MurreLCMModule) for trainer.max_steps steps;
+# 3. scores on the held-out scenes, same views and initial noise: the student in 1 LCM step, the teacher in
+#    1 DDIM step, the teacher at its default steps and members, and the KNN-densified conditioning.
+defaults:
+  - override /train_model: murre     # model.path: the teacher folder from the teacher stage
+  - override /data: synthetic
+  - override /trainer: cpu
+  - override /callbacks: default
+
+task_name: tiny_lcm
+threads: 1                 # as tiny_synthetic: the 2-core machine is shared
+module_class: murre.training.lcm.MurreLCMModule
+
+teacher:
+  checkpoint: null
+  experiment: tiny_synthetic
+  overrides: ["trainer.max_steps=750", "trainer.max_time=null", "vae_fit.max_seconds=null", "validate_before_training=false",
+              "logger=csv"]
+  cache_dir: ${paths.cache_dir}/teacher
+
+distillation_report:
+  student_steps: 1
+  seed: 0
+  batch_size: 8
+  max_views: null
+
+data:                      # the teacher's data (experiment=tiny_synthetic)
+  resolution: [48, 64]
+  batch_size: 8
+  val_batch_size: 8
+
+trainer:
+  max_steps: 600
+  max_time: null
+  val_check_interval: 100000   # no intermediate validation: the report scores the final student
+  log_every_n_steps: 20
+
+module:
+  prediction_type: v_prediction   # the teacher's (experiment=tiny_synthetic)
+  lcm: {num_ddim_timesteps: 10, target_decay: 0.95, huber_c: 0.001}   # t_i = 99, 199, ..., 999: the teacher's 10-step DDIM grid
+  optimizer: {lr: 1.0e-4}
+  lr_scheduler: {name: constant, warmup_steps: 50}
+  ema: {enabled: false}
+  pipeline_defaults: {default_denoising_steps: 1, default_ensemble_size: 1}
+  validation: {num_inference_steps: 1, ensemble_size: 1, num_images: 4}
+
+callbacks:
+  model_checkpoint:
+    every_n_train_steps: 1000
