@@ -122,7 +122,7 @@ def test_runtime_dtype_choice():
     assert resolve_dtype("fp32", cpu) == torch.float32
     assert resolve_dtype(torch.bfloat16, cpu) == torch.bfloat16
     assert resolve_dtype("auto", cpu) == (torch.bfloat16 if cpu_has_amx_bf16() else torch.float32)
-    assert default_channels_last(cpu, torch.float32) is False
+    assert default_channels_last(cpu, torch.float16) is False  # per-CPU choices: tests/test_runtime.py
     with pytest.raises(ValueError, match="unknown dtype"):
         resolve_dtype("fp8", cpu)
 
