@@ -37,7 +37,6 @@ from tqdm.auto import tqdm
 from murre.align import ALIGNMENT_METHODS, Alignment, align_depth
 from murre.conditioning import Conditioning, Normalization, build_conditioning
 from murre.model.codec import decode_depth, encode_depth, encode_image, vae_scale_factor
-from murre.model.runtime import default_channels_last, resolve_device, resolve_dtype
 from murre.model.text import encode_empty_prompt, save_empty_embedding
 from murre.model.unet import check_unet, unet_downsampling_factor
 from murre.sparse import ViewPoints, rasterize
@@ -324,25 +323,33 @@ class MurrePipeline(DiffusionPipeline):
         save_empty_embedding(self.empty_text_embedding, save_directory)
 
     def set_runtime(self, device: str | torch.device | None = None, dtype: str | torch.dtype | None = "auto",
-                    channels_last: bool | None = None) -> "MurrePipeline":
-        """Move/cast UNet and VAE (and a kept text encoder).
+                    channels_last: bool | None = None, compile: bool | None = None,
+                    decode_batch_size: int | None = None) -> "MurrePipeline":
+        """Move/cast UNet and VAE (and a kept text encoder) and choose how they run.
 
         ``device``: None/"auto" = CUDA > MPS > CPU.  ``dtype``: "auto" = bf16 on CPUs with AMX-BF16 (else
-        fp32), bf16/fp16 on CUDA, fp16 on MPS; or "fp32"/"fp16"/"bf16"/a torch dtype.
-        ``channels_last``: None = on for bf16 on AMX CPUs.
+        fp32), bf16/fp16 on CUDA, fp16 on MPS; or "fp32"/"fp16"/"bf16"/a torch dtype.  ``channels_last``,
+        ``compile`` (``torch.compile`` of the UNet and the VAE) and ``decode_batch_size`` (members per
+        decoder call): None = chosen per device and CPU kind by :func:`murre.model.runtime.runtime_plan`.
         """
-        dev = resolve_device(device)
-        dt = resolve_dtype(dtype, dev)
-        cl = default_channels_last(dev, dt) if channels_last is None else bool(channels_last)
-        fmt = torch.channels_last if cl else torch.contiguous_format
+        from murre.model.runtime import runtime_plan
+
+        plan = runtime_plan(device, dtype, channels_last, compile, decode_batch_size)
+        fmt = torch.channels_last if plan.channels_last else torch.contiguous_format
         for module in (self.unet, self.vae):
             if getattr(module, "_keep_in_fp32_modules", None):
-                module.to(device=dev, dtype=dt)
+                module.to(device=plan.device, dtype=plan.dtype)
             else:  # plain cast: diffusers' ModelMixin.to warns spuriously about an empty fp32-module list
-                torch.nn.Module.to(module, device=dev, dtype=dt)
+                torch.nn.Module.to(module, device=plan.device, dtype=plan.dtype)
             torch.nn.Module.to(module, memory_format=fmt)
+        for module in (self.unet, self.vae.encoder, self.vae.decoder):
+            if plan.compile:
+                module.compile(dynamic=False)  # in place: state_dict and save_pretrained unchanged
+            else:
+                module._compiled_call_impl = None
         if self.text_encoder is not None:
-            self.text_encoder.to(device=dev)
+            self.text_encoder.to(device=plan.device)
+        self.runtime_plan = plan
         return self
 
     def set_scheduler(self, name: str) -> "MurrePipeline":
@@ -522,7 +529,9 @@ class MurrePipeline(DiffusionPipeline):
                                           gens[s], bar) for s in chunks])
         bar.close()
         clock.lap("denoise")
-        depth = torch.cat([decode_depth(self.vae, latents[s]) for s in chunks])[:, 0].cpu()  # (V*E, hp, wp)
+        dbs = getattr(getattr(self, "runtime_plan", None), "decode_batch_size", None) or batch_size
+        depth = torch.cat([decode_depth(self.vae, latents[s])
+                           for s in self._chunks(V * E, dbs)])[:, 0].cpu()  # (V*E, hp, wp)
         clock.lap("decode")
         times = {k: v / V for k, v in clock.times.items()}
         times["total"] = sum(times.values())

@@ -1,22 +1,29 @@
-"""Benchmark Murre inference per view: this pipeline vs. a reference following the release's design.
+"""Benchmark Murre inference per view: this pipeline against the release's CPU behaviour.
 
-Both runs use the same full-size SD2 UNet (13 input channels) and SD VAE, built from their configs with
-random weights (nothing is downloaded), the same inputs and the same initial noise:
+Both use the same full-size SD2 UNet (13 input channels) and SD VAE, built from their configs with random
+weights (nothing is downloaded), the same inputs and the same initial noise:
 
-* ours: ``MurrePipeline.__call__`` with the chosen dtype (default: bf16 + channels-last on AMX CPUs),
-  image and condition latents encoded once per view, ensemble members denoised and decoded in batches;
-* reference: float32, contiguous, the image and the condition re-encoded for every ensemble member,
-  members denoised and decoded one at a time (what the released code does).
+* ours: ``MurrePipeline.__call__`` with the runtime chosen for this machine (``--dtype/--channels-last/
+  --compile/--decode-batch-size auto``: :func:`murre.model.runtime.runtime_plan`): the conditioning of
+  :func:`murre.conditioning.build_conditioning`, image and condition latents encoded once per view,
+  ensemble members denoised in batches;
+* reference, what the released code does on a CPU: float32, contiguous, eager; its conditioning (the whole
+  map clipped and normalised, n <= 0 treated as empty, a KD-tree query for every empty pixel, OpenCV's
+  distance map); then for every member, one after the other at batch 1: VAE-encode the image and the
+  condition, denoise, decode.
 
-Per configuration it prints wall time split into prepare / encode / denoise / decode, peak memory (CPU:
-weights + growth of the process RSS during the run, sampled, approximate; CUDA: peak allocated), FLOPs
-counted with FlopCounterMode on a warm-up run, achieved TFLOP/s, the speed-up reference/ours, the CPU
-pressure (Linux PSI) during the kept run, and how far our normalised depth is from the reference's (the
-effect of the dtype).  Runs of the two methods are interleaved and the fastest of ``--repeats`` kept,
-so load from other processes on a shared machine affects both alike; denormals are flushed for both.
+Per configuration it prints the CPU model and ISA (and the GPU), wall time split into prepare
+(conditioning) / encode / denoise / decode, the first call (compilation, oneDNN warm-up), peak memory
+(CPU: weights + growth of the process RSS during the run, sampled, approximate; CUDA: peak allocated),
+FLOPs counted with FlopCounterMode on eager runs, achieved TFLOP/s, the speed-up reference/ours, the CPU
+pressure (Linux PSI) during the reported run, and how far our normalised depth is from the reference's.
+Runs of the two methods are interleaved and the median of ``--repeats`` reported, so load from other
+processes on a shared machine affects both alike; denormals are flushed for both.
 
-Example (the CPU acceptance run):
-    python scripts/bench_inference.py --height 256 --width 320 --configs 2x3 1x1
+Examples:
+    python scripts/bench_inference.py                       # the CPU acceptance run: 256x320, 2 steps x 3
+    python scripts/bench_inference.py --device cuda --height 680 --width 1200 --configs 10x5 1x1:lcm \\
+        --dtype bf16 --no-reference                          # what scripts/bench_gpu.sh runs
 """
 from __future__ import annotations
 
@@ -26,6 +33,7 @@ import os
 import sys
 import threading
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,24 +119,43 @@ def make_inputs(height: int, width: int, seed: int, density: float = 0.01):
     return img, sparse
 
 
-def reference_predict(ref, image, sparse, steps: int, ensemble: int, noise: torch.Tensor, clock_device):
-    """The release's design on fp32 modules: per member, encode image + condition, denoise alone, decode."""
-    from murre.model.codec import decode_depth
-    from murre.pipeline import _Clock, ensemble_median, unpad
+def release_conditioning(sparse: np.ndarray, k: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """The release's conditioning of one view (method.md section 4), as it computes it: the whole map
+    clipped to (0.8 P2, 1.2 P98) of the valid depths and normalised, every pixel with n <= 0 treated as
+    empty, a KD-tree query for every empty pixel (k = 3, inverse-distance weights), OpenCV's distance map.
+    Returns (dense, distance), (H, W) float32."""
+    from murre.conditioning import distance_map, knn_densify_reference, normalization_of_values
 
-    view = ref._prepare_view(0, image, sparse, 0, True, None, None, None)
+    norm = normalization_of_values(sparse[sparse > 0])
+    n = ((np.clip(sparse, norm.d_min, norm.d_max) - norm.d_min) / norm.range).astype(np.float32)
+    valid = n > 0
+    return knn_densify_reference(n, valid, k=k), distance_map(valid)
+
+
+def reference_predict(ref, image, sparse, steps: int, ensemble: int, noise: torch.Tensor, clock_device):
+    """The release's CPU behaviour on fp32 contiguous modules: its conditioning (per-pixel KD-tree), then
+    for every member: VAE-encode image and condition, denoise alone (batch 1), decode."""
+    from murre.model.codec import decode_depth
+    from murre.pipeline import _Clock, ensemble_median, image_to_tensor, pad_to_multiple, unpad
+
     clock = _Clock(clock_device)
+    H, W = sparse.shape
+    dense, dist = release_conditioning(sparse, k=ref.config.knn_k)
+    m = ref.pad_multiple
+    img = pad_to_multiple(image_to_tensor(image)[None] * 2.0 - 1.0, m)
+    dense_t = pad_to_multiple(torch.from_numpy(dense)[None, None], m)
+    dist_t = pad_to_multiple(torch.from_numpy(dist)[None, None], m)
+    clock.lap("prepare")
     preds = []
     for e in range(ensemble):
-        cond = ref.encode_conditions(view.image, view.dense, view.distance, 1)
+        cond = ref.encode_conditions(img, dense_t, dist_t, 1)
         clock.lap("encode")
         lat = ref.denoise(cond, noise[e:e + 1], steps)
         clock.lap("denoise")
         preds.append(decode_depth(ref.vae, lat)[:, 0].cpu())
         clock.lap("decode")
-    med, _ = ensemble_median(unpad(torch.cat(preds), *view.proc_size))
-    times = {"prepare": view.prepare_time, **clock.times}
-    return med.clamp(0, 1).numpy(), times
+    med, _ = ensemble_median(unpad(torch.cat(preds), H, W))
+    return med.clamp(0, 1).numpy(), dict(clock.times)
 
 
 @dataclass
@@ -137,11 +164,13 @@ class Row:
     steps: int
     ensemble: int
     batch: int
-    dtype: str
+    runtime: str
     wall: float
+    first: float
     times: dict
     peak: int
     flops: float
+    scheduler: str = "ddim"
 
 
 def cpu_pressure() -> float | None:
@@ -154,20 +183,43 @@ def cpu_pressure() -> float | None:
         return None
 
 
-def run_config(pipe, ref, img, sparse, steps, ensemble, batch, seed, device, repeats: int = 2
-               ) -> tuple[Row, Row, float, float]:
-    """FLOP-counted warm-up of each method, then ``repeats`` rounds of (ours, reference), interleaved so
-    both sample the same load on a shared machine; each method's fastest run is reported."""
+def parse_config(c: str) -> tuple[int, int, str]:
+    """``STEPSxENSEMBLE`` or ``STEPSxENSEMBLE:lcm`` -> (steps, ensemble, scheduler)."""
+    body, _, sched = c.lower().partition(":")
+    s, e = (int(x) for x in body.split("x"))
+    sched = sched or "ddim"
+    if sched not in ("ddim", "lcm") or s < 1 or e < 1:
+        raise ValueError(c)
+    return s, e, sched
+
+
+def run_config(pipe, ref, img, sparse, steps, ensemble, batch, seed, device, repeats: int = 3,
+               scheduler: str = "ddim", reference: bool = True) -> tuple[list[Row], tuple[float, float] | None]:
+    """FLOPs counted on eager fp32 runs of both algorithms, one warm-up call each (compiles ours when it
+    is compiled), then ``repeats`` rounds of (ours, reference), interleaved so both sample the same load on
+    a shared machine; each method's median wall time is reported, with the phase times of that run."""
     H, W = sparse.shape
+    for p in (pipe, ref):
+        if p is not None:
+            p.set_scheduler(scheduler)
     noise = torch.randn(pipe.latent_shape(H, W, ensemble, 0), generator=torch.Generator().manual_seed(seed))
     kw = dict(num_inference_steps=steps, ensemble_size=ensemble, processing_resolution=0, batch_size=batch,
               latents=noise, show_progress_bar=False)
-    methods = {
-        "ours": (lambda: pipe(img, sparse, **kw), pipe),
-        "reference": (lambda: reference_predict(ref, img, sparse, steps, ensemble, noise, device), ref),
-    }
-    flops = {name: count_flops(fn)[0] for name, (fn, _) in methods.items()}  # also warms oneDNN caches
-    best: dict[str, tuple] = {}
+    methods = {"ours": (lambda: pipe(img, sparse, **kw), pipe)}
+    # a compiled pipeline is counted on its eager twin (the same algorithm: the same FLOPs)
+    flop_fns = {"ours": (lambda: ref(img, sparse, **kw)) if pipe.runtime_plan.compile else methods["ours"][0]}
+    if reference:
+        methods["reference"] = (lambda: reference_predict(ref, img, sparse, steps, ensemble, noise, device), ref)
+        flop_fns["reference"] = methods["reference"][0]
+    flops = {name: count_flops(fn)[0] for name, fn in flop_fns.items()}
+    first = {}
+    for name, (fn, _) in methods.items():
+        t0 = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        first[name] = time.perf_counter() - t0
+    runs: dict[str, list[tuple]] = {name: [] for name in methods}
     for _ in range(max(1, repeats)):
         for name, (fn, _) in methods.items():
             with PeakMemory(device) as mem:
@@ -176,56 +228,85 @@ def run_config(pipe, ref, img, sparse, steps, ensemble, batch, seed, device, rep
                 if device.type == "cuda":
                     torch.cuda.synchronize(device)
                 wall = time.perf_counter() - t0
-            peak = max(mem.peak, best[name][2] if name in best else 0)
-            if name not in best or wall < best[name][0]:
-                best[name] = (wall, out, peak, cpu_pressure())
-            else:
-                best[name] = best[name][:2] + (peak,) + best[name][3:]
+            runs[name].append((wall, out, mem.peak, cpu_pressure()))
     rows, results = [], []
     for name, (_, module) in methods.items():
-        wall, out, peak, psi = best[name]
+        ordered = sorted(runs[name], key=lambda r: r[0])
+        wall, out, _, psi = ordered[(len(ordered) - 1) // 2]  # the median run (lower median)
+        peak = max(r[2] for r in runs[name])
         times = dict(out.timings if name == "ours" else out[1])
         times["psi"] = psi
         results.append(out.depth_normalized if name == "ours" else out[0])
         if device.type != "cuda":
             peak += weight_bytes(module)
-        rows.append(Row(name, steps, ensemble, batch if name == "ours" else 1, str(module.unet.dtype).split(".")[-1],
-                        wall, times, peak, flops[name]))
-    diff = np.abs(results[0] - results[1])
-    return rows[0], rows[1], float(diff.max()), float(diff.mean())
+        plan = module.runtime_plan
+        runtime = plan.describe().replace(f"{plan.device}, ", "").split(", CPU code path")[0]
+        rows.append(Row(name, steps, ensemble, batch if name == "ours" else 1, runtime, wall, first[name], times,
+                        peak, flops[name], scheduler))
+    diff = None
+    if reference:
+        d = np.abs(results[0] - results[1])
+        diff = (float(d.max()), float(d.mean()))
+    return rows, diff
 
 
-def format_table(rows: list[Row], height: int, width: int, device: torch.device, threads: int) -> str:
-    lines = [f"device {device} ({threads} threads), {height}x{width}, per view; fastest of the timed runs",
-             "| method | steps | ens | batch | dtype | prepare s | encode s | denoise s | decode s | wall s "
-             "| peak mem GB | GFLOP | TFLOP/s | ref/ours | CPU PSI % |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for i in range(0, len(rows), 2):
-        ours, ref = rows[i], rows[i + 1]
-        for r in (ours, ref):
-            t = r.times
-            speed = f"{ref.wall / ours.wall:.2f}" if r is ours else ""
-            psi = "n/a" if t.get("psi") is None else f"{t['psi']:.0f}"
-            lines.append(f"| {r.method} | {r.steps} | {r.ensemble} | {r.batch} | {r.dtype} | {t.get('prepare', 0):.2f} "
-                         f"| {t.get('encode', 0):.2f} | {t.get('denoise', 0):.2f} | {t.get('decode', 0):.2f} "
-                         f"| {r.wall:.2f} | {r.peak / 2**30:.2f} | {r.flops / 1e9:.0f} "
-                         f"| {r.flops / r.wall / 1e12:.3f} | {speed} | {psi} |")
+def format_table(rows: list[Row], header: str) -> str:
+    lines = [header,
+             "| method | sched. | steps | ens | batch | runtime | prepare s | encode s | denoise s | decode s "
+             "| wall s | first call s | peak mem GB | GFLOP | TFLOP/s | ref/ours | CPU PSI % |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    ours = None
+    for r in rows:
+        t = r.times
+        if r.method == "ours":
+            ours = r
+        speed = f"{r.wall / ours.wall:.2f}" if r.method == "reference" and ours is not None else ""
+        psi = "n/a" if t.get("psi") is None else f"{t['psi']:.0f}"
+        lines.append(f"| {r.method} | {r.scheduler} | {r.steps} | {r.ensemble} | {r.batch} | {r.runtime} "
+                     f"| {t.get('prepare', 0):.2f} | {t.get('encode', 0):.2f} | {t.get('denoise', 0):.2f} "
+                     f"| {t.get('decode', 0):.2f} | {r.wall:.2f} | {r.first:.1f} | {r.peak / 2**30:.2f} "
+                     f"| {r.flops / 1e9:.0f} | {r.flops / r.wall / 1e12:.3f} | {speed} | {psi} |")
     return "\n".join(lines)
+
+
+def machine_line(device: torch.device, threads: int) -> str:
+    from murre.model.runtime import detect_cpu
+
+    line = f"torch {torch.__version__}; CPU: {detect_cpu().describe()}; {threads} threads"
+    if device.type == "cuda":
+        p = torch.cuda.get_device_properties(device)
+        line += f"; GPU: {p.name} ({p.total_memory / 2**30:.0f} GiB)"
+    return line
+
+
+def default_min_speedup(device: torch.device) -> float:
+    """The targets of the release comparison (256x320, 2 steps x 3 members): 4x on AMX CPUs, 2x on other
+    CPUs; no target elsewhere."""
+    from murre.model.runtime import detect_cpu
+
+    if device.type != "cpu":
+        return 0.0
+    return 4.0 if detect_cpu().kind == "amx" else 2.0
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--height", type=int, default=256)
     ap.add_argument("--width", type=int, default=320)
-    ap.add_argument("--configs", nargs="+", default=["2x3", "1x1"], help="STEPSxENSEMBLE, e.g. 10x5 1x1")
+    ap.add_argument("--configs", nargs="+", default=["2x3"],
+                    help="STEPSxENSEMBLE[:lcm], e.g. 2x3 10x5 1x1:lcm (':lcm': the LCM scheduler, both methods)")
     ap.add_argument("--batch-size", type=int, help="ours: members per UNet/VAE call (default: ensemble)")
-    ap.add_argument("--dtype", default="auto", help="ours: auto | fp32 | bf16 | fp16")
+    ap.add_argument("--dtype", nargs="+", default=["auto"], help="ours: auto | fp32 | bf16 | fp16 (several: each)")
     ap.add_argument("--channels-last", choices=["auto", "on", "off"], default="auto")
+    ap.add_argument("--compile", choices=["auto", "on", "off"], default="auto", help="ours: torch.compile")
+    ap.add_argument("--decode-batch-size", type=int, default=None, help="ours: members per decoder call")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=os.cpu_count(), help="CPU threads (torch.set_num_threads)")
     ap.add_argument("--tiny", action="store_true", help="tiny random models instead of SD2 size (smoke test)")
-    ap.add_argument("--min-speedup", type=float, default=3.0, help="exit 1 if ref/ours is below this")
-    ap.add_argument("--repeats", type=int, default=2, help="timed runs per method and config (fastest kept)")
+    ap.add_argument("--no-reference", action="store_true", help="time ours only")
+    ap.add_argument("--min-speedup", type=float, default=None,
+                    help="exit 1 if reference/ours is below this (default: 4 on AMX CPUs, 2 on other CPUs)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per method and config (median kept)")
     ap.add_argument("--keep-denormals", action="store_true",
                     help="do not flush denormals (random weights make many; slows fp32 CPU convs several-fold)")
     ap.add_argument("--seed", type=int, default=0)
@@ -235,48 +316,69 @@ def main(argv: list[str] | None = None) -> int:
     from murre.pipeline import MurrePipeline
 
     torch.set_num_threads(args.threads)
+    warnings.filterwarnings("ignore", module=r"murre\.align")  # alignment fallbacks: random weights, random depth
     if not args.keep_denormals:
         torch.set_flush_denormal(True)  # same setting for both methods
     device = resolve_device(args.device)
     configs = []
     for c in args.configs:
         try:
-            s, e = (int(x) for x in c.lower().split("x"))
+            configs.append(parse_config(c))
         except ValueError:
-            ap.error(f"--configs entries must look like 2x3 (steps x ensemble), got {c!r}")
-        configs.append((s, e))
+            ap.error(f"--configs entries must look like 2x3 or 1x1:lcm (steps x ensemble[:scheduler]), got {c!r}")
 
     t0 = time.perf_counter()
-    unet, vae, scheduler, emb = build_models(args.tiny, args.seed)
-    ref = MurrePipeline(unet=unet, vae=vae, scheduler=scheduler, empty_text_embedding=emb)
-    ref.set_runtime(device, "fp32", channels_last=False)
-    pipe = MurrePipeline(unet=copy.deepcopy(unet), vae=copy.deepcopy(vae), scheduler=copy.deepcopy(scheduler),
-                         empty_text_embedding=emb)
-    cl = None if args.channels_last == "auto" else args.channels_last == "on"
-    pipe.set_runtime(device, args.dtype, channels_last=cl)
-    nparams = sum(p.numel() for p in unet.parameters()) / 1e6
-    print(f"built {'tiny' if args.tiny else 'SD2-size'} UNet ({nparams:.0f} M params) + VAE in "
-          f"{time.perf_counter() - t0:.1f} s; ours: {pipe.unet.dtype}, channels_last="
-          f"{pipe._runtime()[2]}; reference: float32, contiguous", flush=True)
-
+    unet, vae, scheduler, emb = build_models(args.tiny, args.seed)  # float32 masters on the CPU
+    opt = lambda v: None if v == "auto" else v == "on"  # noqa: E731
+    ref = None
+    header = machine_line(device, args.threads)
+    print(header, flush=True)
     img, sparse = make_inputs(args.height, args.width, args.seed)
     rows, diffs = [], []
-    for steps, ens in configs:
-        batch = args.batch_size or ens
-        ours, refrow, dmax, dmean = run_config(pipe, ref, img, sparse, steps, ens, batch, args.seed, device,
-                                               args.repeats)
-        rows += [ours, refrow]
-        diffs.append((steps, ens, dmax, dmean))
-        print(f"  {steps} steps x {ens}: ours {ours.wall:.2f} s, reference {refrow.wall:.2f} s "
-              f"({refrow.wall / ours.wall:.2f}x)", flush=True)
+    for dtype in args.dtype:
+        pipe = MurrePipeline(unet=copy.deepcopy(unet), vae=copy.deepcopy(vae), scheduler=copy.deepcopy(scheduler),
+                             empty_text_embedding=emb)
+        pipe.set_runtime(device, dtype, channels_last=opt(args.channels_last), compile=opt(args.compile),
+                         decode_batch_size=args.decode_batch_size)
+        if ref is None and (not args.no_reference or pipe.runtime_plan.compile):
+            # the reference, or the eager twin a compiled pipeline's FLOPs are counted on
+            ref = MurrePipeline(unet=copy.deepcopy(unet), vae=copy.deepcopy(vae), scheduler=copy.deepcopy(scheduler),
+                                empty_text_embedding=emb)
+            ref.set_runtime(device, "fp32", channels_last=False, compile=False, decode_batch_size=1)
+        nparams = sum(p.numel() for p in pipe.unet.parameters()) / 1e6
+        msg = (f"{'tiny' if args.tiny else 'SD2-size'} UNet ({nparams:.0f} M params) + VAE ready after "
+               f"{time.perf_counter() - t0:.1f} s; ours: {pipe.runtime_plan.describe()}")
+        if not args.no_reference:
+            msg += (f"; reference: {ref.runtime_plan.describe()}, batch 1, image and condition re-encoded per "
+                    f"member, per-pixel KD-tree conditioning")
+        print(msg, flush=True)
+        for steps, ens, sched in configs:
+            batch = args.batch_size or ens
+            got, diff = run_config(pipe, ref, img, sparse, steps, ens, batch, args.seed, device, args.repeats,
+                                   sched, reference=not args.no_reference)
+            rows += got
+            diffs.append((steps, ens, sched, diff))
+            msg = f"  {got[0].runtime}, {steps} steps x {ens} ({sched}): ours {got[0].wall:.2f} s"
+            if diff is not None:
+                msg += f", reference {got[1].wall:.2f} s ({got[1].wall / got[0].wall:.2f}x)"
+            print(msg, flush=True)
+        del pipe
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
     print()
-    print(format_table(rows, args.height, args.width, device, args.threads))
+    print(format_table(rows, f"{header}; {args.height}x{args.width} per view; median of {args.repeats} "
+                             f"interleaved runs"))
     print()
-    for steps, ens, dmax, dmean in diffs:
-        print(f"{steps}x{ens}: |ours - reference| normalised depth (same noise): max {dmax:.4f}, mean {dmean:.4f}")
-    worst = min(rows[i + 1].wall / rows[i].wall for i in range(0, len(rows), 2))
-    ok = worst >= args.min_speedup
-    print(f"min speed-up reference/ours = {worst:.2f} ({'>=' if ok else '<'} {args.min_speedup})")
+    if args.no_reference:
+        return 0
+    for steps, ens, sched, (dmax, dmean) in diffs:
+        print(f"{steps}x{ens} ({sched}): |ours - reference| normalised depth (same noise): max {dmax:.4f}, "
+              f"mean {dmean:.4f}")
+    target = default_min_speedup(device) if args.min_speedup is None else args.min_speedup
+    pairs = [(rows[i], rows[i + 1]) for i in range(0, len(rows), 2)]
+    worst = min(r.wall / o.wall for o, r in pairs)
+    ok = worst >= target
+    print(f"min speed-up reference/ours = {worst:.2f} ({'>=' if ok else '<'} target {target:g})")
     return 0 if ok else 1
 
 

@@ -196,7 +196,7 @@ def main(argv=None) -> int:
     print(f"paper: ~{PAPER_SAMPLES_PER_S_PER_GPU:.1f} samples/s per A100 (batch 16/GPU, 384x512, 8 GPUs)")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2) + "\n")
-    return 0
+    return 1 if any("error" in r for r in results) else 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,104 @@
+"""The speed scripts cannot rot: their CPU-safe parts run here with tiny models (timings are not checked)."""
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _script(name: str):
+    key = f"murre_scripts_{name}"
+    if key not in sys.modules:
+        spec = importlib.util.spec_from_file_location(key, REPO / "scripts" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[key] = mod  # dataclasses look their module up
+        spec.loader.exec_module(mod)
+    return sys.modules[key]
+
+
+@pytest.fixture
+def one_thread():
+    n = torch.get_num_threads()
+    yield
+    torch.set_num_threads(n)
+
+
+def test_release_conditioning_drops_points_at_or_below_d_min():
+    """The reference's conditioning is the release's: the whole map clipped and normalised, n <= 0 empty."""
+    bench = _script("bench_inference")
+    sparse = np.zeros((8, 10), np.float32)
+    pts = {(1, 1): 5.0, (1, 8): 6.0, (6, 2): 7.0, (6, 7): 8.0, (3, 5): 0.5}  # (3, 5): far below 0.8 x P2
+    for (r, c), z in pts.items():
+        sparse[r, c] = z
+    dense, dist = bench.release_conditioning(sparse, k=3)
+    vals = np.array(list(pts.values()), np.float64)
+    lo, hi = np.percentile(vals, 2) * 0.8, np.percentile(vals, 98) * 1.2  # numpy, from the formula
+    n = lambda z: (min(max(z, lo), hi) - lo) / (hi - lo)  # noqa: E731
+    kept = [(r, c) for (r, c), z in pts.items() if n(z) > 0]
+    assert (3, 5) not in kept and len(kept) == 4
+    for r, c in kept:
+        assert dense[r, c] == pytest.approx(n(pts[(r, c)]), abs=1e-6) and dist[r, c] == 0
+    # the dropped point's pixel is filled from its 3 nearest kept points, inverse-distance weighted
+    d = np.array([np.hypot(r - 3, c - 5) for r, c in kept])
+    nn = np.argsort(d)[:3]
+    want = sum(n(pts[kept[i]]) / d[i] for i in nn) / sum(1 / d[i] for i in nn)
+    assert dense[3, 5] == pytest.approx(want, rel=1e-5) and dist[3, 5] > 0
+
+
+def test_bench_inference_reference_matches_ours_on_tiny_models(one_thread, capsys):
+    """The acceptance benchmark end to end (tiny models): the release-style reference (batch 1, re-encoding
+    per member, per-pixel KD-tree conditioning) computes what the pipeline computes, on the same noise."""
+    bench = _script("bench_inference")
+    rc = bench.main(["--tiny", "--height", "24", "--width", "32", "--configs", "2x3", "1x1:lcm", "--repeats", "1",
+                     "--threads", "1", "--min-speedup", "0", "--dtype", "fp32"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "CPU: " in out and "code path:" in out and "| reference | ddim | 2 | 3 | 1 |" in out
+    assert "| ours | lcm | 1 | 1 | 1 |" in out
+    # equal up to float32 rounding and KNN distance ties (broken differently by the two densifications)
+    lines = [line for line in out.splitlines() if "|ours - reference|" in line]
+    dmax = [float(line.split("max ")[1].split(",")[0]) for line in lines]
+    dmean = [float(line.split("mean ")[1]) for line in lines]
+    assert len(lines) == 2 and max(dmax) < 1e-2 and max(dmean) < 1e-3, lines
+
+
+def test_bench_cpu_options_runs_every_variant_kind(one_thread, capsys):
+    bench = _script("bench_cpu_options")
+    rc = bench.main(["--tiny", "--height", "16", "--width", "16", "--ensemble", "2", "--repeats", "1", "--threads", "1",
+                     "--variants", "eager", "cl", "math+cl", "bf16"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    for phase in ("encode", "unet", "decode"):
+        assert f"| {phase} | 1 | eager |" in out and f"| {phase} | 1 | math+cl |" in out
+    assert "| decode | 2 | bf16 |" in out
+
+
+def test_bench_gpu_script_cpu_parts():
+    """scripts/bench_gpu.sh --tiny: the GPU run's commands (inference bf16 + fp16 at (steps, members) and
+    1-step LCM, training steps) on the CPU with tiny models."""
+    env = {**os.environ, "PYTHON": sys.executable}
+    r = subprocess.run(["bash", str(REPO / "scripts" / "bench_gpu.sh"), "--tiny"], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+    out = r.stdout
+    for dtype in ("bfloat16", "float16"):
+        assert f"| ours | ddim | 2 | 2 | 2 | {dtype}" in out and f"| ours | lcm | 1 | 1 | 1 | {dtype}" in out
+    train = [line for line in out.splitlines() if "samples/s" in line and "peak" in line]
+    assert len(train) == 1 and train[0].split()[0] == "bf16", train
+    assert "bench_gpu.sh (tiny) finished" in out
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")
+def test_bench_gpu_script_says_when_there_is_no_gpu():
+    env = {**os.environ, "PYTHON": sys.executable}
+    r = subprocess.run(["bash", str(REPO / "scripts" / "bench_gpu.sh")], cwd=REPO, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "no CUDA GPU" in r.stderr and "--tiny" in r.stderr
