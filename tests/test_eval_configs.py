@@ -127,8 +127,8 @@ def test_ablation_multirun_writes_the_table(tmp_path):
     rows = [ln.split(",") for ln in (sweep / "speed.csv").read_text().splitlines()]
     by = {r[0]: r for r in rows[1:]}
     hdr = rows[0]
-    assert float(by["s10_e5_ransac"][hdr.index("s / view")]) == pytest.approx(12.0)
-    assert float(by["s1_e1_none"][hdr.index("rmse")]) == pytest.approx(2.0, abs=1e-4)
+    assert float(by["s10_e5_ransac"][hdr.index("time (s / view)")]) == pytest.approx(12.0)
+    assert float(by["s1_e1_none"][hdr.index("rmse (m)")]) == pytest.approx(2.0, abs=1e-4)
     assert (sweep / "speed.png").is_file()
     # collect= re-prints an existing sweep
     p2 = subprocess.run([sys.executable, str(REPO / "scripts" / "evaluate.py"), f"collect={sweep}", "ablation=speed",

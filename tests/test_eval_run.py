@@ -95,20 +95,27 @@ def test_prepare_replica_scannet_waymo_cameras(tmp_path):
 
 def test_dtu_run_true_reconstructs_and_scores(tmp_path):
     """The whole loop on a 3-view fixture: prepare -> murre.reconstruct (SfM triangulation from the known
-    cameras, baseline depth without a checkpoint, point fusion) -> cull -> DTU Chamfer."""
+    cameras, baseline depth without a checkpoint, point fusion) -> DTU Chamfer (the fused points as they are,
+    as the reference's pcd mode; then, re-scored, culled by the masks: a departure the output names)."""
     pytest.importorskip("murre.reconstruct")
     from murre.evaluation.fixtures import write_dtu_fixture
     from murre.evaluation.harness import evaluate
 
     write_dtu_fixture(tmp_path / "DTU", scan=24, size=(320, 240), focal=800.0)
-    cfg = compose(["benchmark=dtu", f"data_root={tmp_path}/DTU", "scenes=[scan24]", f"scene_root={tmp_path}/scenes",
-                   f"out_dir={tmp_path}/out", "run=true", "benchmark.protocol.views=[0,1,7]", "recon.stream_output=false",
-                   "recon.settings.checkpoint=null", "recon.overrides=['report.enabled=false','progress=false']"])
-    r = evaluate(cfg, verbose=False)
+    base = ["benchmark=dtu", f"data_root={tmp_path}/DTU", "scenes=[scan24]", f"scene_root={tmp_path}/scenes",
+            "benchmark.protocol.views=[0,1,7]", "recon.stream_output=false", "recon.settings.checkpoint=null",
+            "recon.overrides=['report.enabled=false','progress=false']"]
+    r = evaluate(compose(base + [f"out_dir={tmp_path}/out", "run=true"]), verbose=False)
     row = r["scenes"][0]
     assert row["status"] == "ok" and row["depth_source"] == "baseline"
     assert (tmp_path / "scenes" / "scan24" / "murre" / "points.ply").is_file()
     m = row["metrics"]
-    assert m["num_in_obs"] > 1000
-    assert m["chamfer"] < 1.5  # mm; a plane 300 mm away seen by 3 views
+    assert m["num_in_obs"] > 1000 and m["culled"] is False and r["departures"] == []
     assert "fusion=dtu" in r["recon_overrides"] and "BASELINE DEPTH" in (tmp_path / "out" / "dtu.md").read_text()
+    # the same points culled by the masks: the textured background beside the 20 mm patch goes
+    rc = evaluate(compose(base + [f"out_dir={tmp_path}/out_culled", "run=false", "benchmark.protocol.cull=true",
+                                  "plots=false"]), verbose=False)
+    mc = rc["scenes"][0]["metrics"]
+    assert mc["culled"] is True and mc["num_culled_vertices"] < m["num_culled_vertices"]
+    assert mc["chamfer"] < 1.5 and mc["chamfer"] < m["chamfer"]  # mm; a plane 300 mm away seen by 3 views
+    assert "point cloud culled" in (tmp_path / "out_culled" / "dtu.md").read_text()

@@ -10,7 +10,8 @@ geometry: points            # points (points.ply) | mesh (mesh.ply) | a file nam
 protocol:
   views: [25, 22, 28]       # 0-based indices into the sorted image list (PixelNeRF/RegNeRF 3-view split)
   mesh_space: normalized    # normalized (cameras.npz unit-sphere frame, world = scale_mat_0 @ x) | world (mm)
-  cull: true                # mask culling with the 12-px-dilated masks of all cameras (49 views)
+  cull: auto                # auto (the reference: meshes culled by the 12-px-dilated masks of all 49 cameras, point
+                            # clouds scored as they are, as eval.py --mode pcd) | true | false (named as departures)
   mask_dilation: 12         # px, disk radius
   density: 0.2              # mm: mesh sampling and radius down-sampling
   patch: 60                 # mm: bounding-box margin (upper margin 2 x patch, as the reference)
@@ -23,6 +24,11 @@ prepare:                    # run=true: the murre scene of a scan
 # 3 views a pixel can agree with at most 2 others (min_consistent 1 here), and a depth cut-off well beyond the
 # camera distance (the default, 1 x the SfM-point diagonal, is nearer than DTU's cameras)
 recon_overrides: [fusion=dtu, fusion.points.min_consistent=1, fusion.points.depth_max_factor=10]
+reference:                  # the reference evaluation code's values (MonoSDF dtu_eval); other values are named as departures
+  benchmark.protocol.mask_dilation: 12
+  benchmark.protocol.density: 0.2
+  benchmark.protocol.patch: 60
+  benchmark.protocol.max_dist: 20
 open_choices:
   benchmark.geometry: "the paper does not say whether DTU was scored on a TSDF mesh or a fused point cloud; the DTU figure caption says depth maps were fused with Fusibile, so the default scores the fused point cloud (eval_protocols.md 3.4)"
   benchmark.protocol.mesh_space: "Murre's units / frame on DTU are unspecified (issue #27 unanswered); reconstructions of scenes prepared by run=true are in the normalised frame"

@@ -21,6 +21,8 @@ prepare:
   camera_model: PINHOLE     # PINHOLE (distortion ignored, as EmerNeRF) | OPENCV
   link_mode: link
 recon_overrides: []
+reference:                  # Murre's EVAL.md snippet; other values are named as departures
+  benchmark.protocol.clip: 80.0
 open_choices:
   benchmark.protocol.cameras: "the cameras Murre evaluated are unspecified (StreetSurf's paper: 3 frontal, its later configs: 5)"
   benchmark.protocol.lasers: "all five LiDARs or TOP only is unspecified"

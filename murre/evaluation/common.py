@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Geometry", "load_geometry", "save_geometry", "load_points", "apply_transform", "similarity_from",
-           "read_npz_cameras", "NpzCameras", "filter_faces", "read_matrix", "read_traj", "repo_data_dir",
+__all__ = ["Geometry", "load_geometry", "merge_duplicate_vertices", "save_geometry", "load_points", "apply_transform",
+           "similarity_from", "read_npz_cameras", "NpzCameras", "filter_faces", "read_matrix", "read_traj", "repo_data_dir",
            "EvaluationError"]
 
 
@@ -35,8 +35,25 @@ class Geometry:
         return Geometry(apply_transform(self.vertices, T), None if self.faces is None else self.faces.copy())
 
 
-def load_geometry(path: Path | str) -> Geometry:
-    """A mesh (PLY/OBJ/STL/OFF with faces) or a point cloud (PLY/PCD/XYZ...), read with Open3D."""
+def merge_duplicate_vertices(geom: Geometry) -> Geometry:
+    """The vertex clean-up ``trimesh.load`` applies by default (``process=True``), which the DTU and
+    MonoSDF-ScanNet reference scripts rely on: vertices at the same position (to 1e-8) become one,
+    vertices no face uses are dropped, vertices/faces with non-finite coordinates go.  Point clouds are
+    returned unchanged (the references read them with Open3D, as they are)."""
+    if not geom.is_mesh:
+        return geom
+    import trimesh
+
+    m = trimesh.Trimesh(np.asarray(geom.vertices, np.float64), np.asarray(geom.faces, np.int64), process=True)
+    return Geometry(np.asarray(m.vertices, np.float64).copy(), np.asarray(m.faces, np.int64).copy())
+
+
+def load_geometry(path: Path | str, merge_vertices: bool = False) -> Geometry:
+    """A mesh (PLY/OBJ/STL/OFF with faces) or a point cloud (PLY/PCD/XYZ...), read with Open3D.
+
+    ``merge_vertices``: apply :func:`merge_duplicate_vertices` to a mesh (what a reference script that
+    loads the file with ``trimesh.load`` sees); off, the vertices are the file's, as Open3D reads them.
+    """
     import open3d as o3d
 
     path = Path(path)
@@ -49,7 +66,8 @@ def load_geometry(path: Path | str) -> Geometry:
     finally:
         o3d.utility.set_verbosity_level(level)
     if len(mesh.triangles) > 0:
-        return Geometry(np.asarray(mesh.vertices, np.float64).copy(), np.asarray(mesh.triangles, np.int64).copy())
+        geom = Geometry(np.asarray(mesh.vertices, np.float64).copy(), np.asarray(mesh.triangles, np.int64).copy())
+        return merge_duplicate_vertices(geom) if merge_vertices else geom
     pcd = o3d.io.read_point_cloud(str(path))
     pts = np.asarray(pcd.points, np.float64)
     if len(pts) == 0 and len(mesh.vertices) > 0:

@@ -3,10 +3,13 @@
 Follows ``../shared/docs/eval_protocols.md`` section 3 (MonoSDF's ``dtu_eval``, itself from
 DTUeval-python), re-implemented vectorised:
 
-1. :func:`cull_dtu` -- a vertex/point survives iff it falls inside the 12-px-dilated object mask of every
-   view in whose image it projects (points projecting outside an image are not removed by that view);
-   faces survive iff their three vertices do.  All cameras of ``cameras.npz`` (49 on DTU) are used, also
-   for the 3-view setting.
+1. :func:`cull_dtu` (meshes; MonoSDF's ``cull_scan``) -- a vertex survives iff it falls inside the
+   12-px-dilated object mask of every view in whose image it projects (points projecting outside an image
+   are not removed by that view); faces survive iff their three vertices do.  All cameras of
+   ``cameras.npz`` (49 on DTU) are used, also for the 3-view setting.  Masks are read as the reference
+   reads them (3-channel 8-bit, channel 0); the mesh as ``trimesh.load`` gives it (duplicate vertices
+   merged).  Point clouds are not culled by default: the reference scores them as they are
+   (``eval.py --mode pcd``); culling them too is an option, named as a departure in the output.
 2. :func:`dtu_chamfer` -- densify a mesh at 0.2 mm (vertices plus a barycentric grid per triangle),
    radius-downsample at 0.2 mm in a seeded random order, keep the points inside the bounding box (BB_min
    - 60, BB_max + 120 mm) and, for accuracy, inside the observation mask; accuracy = mean distance to the
@@ -32,9 +35,9 @@ import numpy as np
 
 from murre.evaluation.common import EvaluationError, Geometry, NpzCameras, compact, load_geometry, read_npz_cameras
 
-__all__ = ["DTU_SCANS", "DTU_VIEWS", "DTUGroundTruth", "load_dtu_gt", "load_dtu_masks", "dilate_mask",
+__all__ = ["DTU_SCANS", "DTU_VIEWS", "DTUGroundTruth", "load_dtu_gt", "read_dtu_mask", "load_dtu_masks", "dilate_mask",
            "cull_dtu", "densify_mesh", "radius_downsample", "dtu_chamfer", "evaluate_dtu_scene",
-           "find_cameras_file"]
+           "find_cameras_file", "resolve_cull"]
 
 DTU_SCANS = (24, 37, 40, 55, 63, 65, 69, 83, 97, 105, 106, 110, 114, 118, 122)
 #: PixelNeRF/RegNeRF sparse-view order; 3 views = the first three (indices into the sorted image list).
@@ -75,19 +78,21 @@ def dilate_mask(mask: np.ndarray, radius: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
 
 
-def load_dtu_masks(mask_dir: Path | str, dilation: int = 12) -> list[np.ndarray]:
-    """Object masks in sorted order, channel 0 (as read by OpenCV), nonzero = foreground, dilated."""
+def read_dtu_mask(path: Path | str) -> np.ndarray:
+    """One object mask as the reference reads it: ``cv2.imread`` with its default flag (3-channel, 8-bit:
+    grey masks are replicated, 16-bit ones scaled by 1/256 and rounded, alpha dropped), channel 0 (blue),
+    any nonzero value = foreground."""
     import cv2
 
-    out = []
-    for p in _sorted_pngs(Path(mask_dir)):
-        m = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if m is None:
-            raise EvaluationError(f"{p}: cannot read mask")
-        if m.ndim == 3:
-            m = m[..., 0]
-        out.append(dilate_mask(m > 0, dilation))
-    return out
+    m = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if m is None:
+        raise EvaluationError(f"{path}: cannot read mask")
+    return m[..., 0] > 0
+
+
+def load_dtu_masks(mask_dir: Path | str, dilation: int = 12) -> list[np.ndarray]:
+    """Object masks in sorted order (:func:`read_dtu_mask`), dilated by a disk of ``dilation`` px."""
+    return [dilate_mask(read_dtu_mask(p), dilation) for p in _sorted_pngs(Path(mask_dir))]
 
 
 @dataclass
@@ -261,20 +266,48 @@ def dtu_chamfer(geom: Geometry | np.ndarray, gt: DTUGroundTruth, density: float 
             "comp_inlier_frac": float(comp_d.size / max(s2d.size, 1))}
 
 
+def resolve_cull(cull: bool | str, is_mesh: bool) -> tuple[bool, str | None]:
+    """(cull or not, the departure from the reference it makes or None).  The reference culls meshes by the
+    masks (MonoSDF's ``cull_scan``) and scores point clouds as they are (``eval.py --mode pcd``);
+    ``cull="auto"`` follows it for either geometry."""
+    if isinstance(cull, str):
+        c = cull.strip().lower()
+        if c == "auto":
+            return is_mesh, None
+        if c not in ("true", "false"):
+            raise EvaluationError(f"DTU cull must be 'auto', true or false, got {cull!r}")
+        cull = c == "true"
+    cull = bool(cull)
+    if cull and not is_mesh:
+        return True, "point cloud culled by the dilated masks (cull=true; the reference's pcd mode does not cull)"
+    if not cull and is_mesh:
+        return False, "mesh not culled (cull=false; the reference culls meshes by the dilated masks)"
+    return cull, None
+
+
 def evaluate_dtu_scene(pred_path: Path | str, scan_dir: Path | str, gt_root: Path | str, scan: int,
                        mesh_space: str = "normalized", mask_dilation: int = 12, density: float = 0.2,
-                       patch: float = 60.0, max_dist: float = 20.0, seed: int = 0, cull: bool = True,
+                       patch: float = 60.0, max_dist: float = 20.0, seed: int = 0, cull: bool | str = "auto",
                        save_culled: Path | str | None = None) -> dict:
     """Cull and score one scan.  ``mesh_space``: ``normalized`` (the npz's unit-sphere frame, as MonoSDF
-    meshes and murre reconstructions of imported scenes) or ``world`` (mm)."""
+    meshes and murre reconstructions of imported scenes) or ``world`` (mm).  ``cull``: ``auto`` (the
+    reference: meshes are culled by the masks, point clouds are not), ``True`` or ``False``; a choice
+    that differs from the reference is listed in the result's ``departures``.  A culled mesh is loaded as
+    the reference's ``trimesh.load`` sees it (duplicate vertices merged, unused vertices dropped)."""
     if mesh_space not in ("normalized", "world"):
         raise ValueError(f"mesh_space must be 'normalized' or 'world', got {mesh_space!r}")
     scan_dir = Path(scan_dir)
     geom = load_geometry(pred_path)
+    do_cull, departure = resolve_cull(cull, geom.is_mesh)
+    n_in = len(geom.vertices)
+    if do_cull and geom.is_mesh:
+        from murre.evaluation.common import merge_duplicate_vertices
+
+        geom = merge_duplicate_vertices(geom)
     cams = read_npz_cameras(find_cameras_file(scan_dir))
     normalized = mesh_space == "normalized"
-    n_in = len(geom.vertices)
-    if cull:
+    n_loaded = len(geom.vertices)
+    if do_cull:
         masks = load_dtu_masks(scan_dir / "mask", mask_dilation)
         if len(masks) != len(cams):
             raise EvaluationError(f"{scan_dir}: {len(cams)} cameras but {len(masks)} masks")
@@ -287,6 +320,7 @@ def evaluate_dtu_scene(pred_path: Path | str, scan_dir: Path | str, gt_root: Pat
         save_geometry(save_culled, geom)
     gt = load_dtu_gt(gt_root, scan)
     m = dtu_chamfer(geom, gt, density=density, patch=patch, max_dist=max_dist, seed=seed)
-    m.update(num_input_vertices=int(n_in), num_culled_vertices=int(len(geom.vertices)),
-             geometry="mesh" if geom.is_mesh else "points")
+    m.update(num_input_vertices=int(n_in), num_removed_by_merge=int(n_in - n_loaded),
+             num_culled_vertices=int(len(geom.vertices)), geometry="mesh" if geom.is_mesh else "points",
+             culled=bool(do_cull), departures=[departure] if departure else [])
     return m

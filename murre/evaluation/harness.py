@@ -26,7 +26,7 @@ import numpy as np
 from murre.evaluation.common import EvaluationError
 
 __all__ = ["SceneSpec", "BENCHMARKS", "evaluate", "scene_specs", "prediction_path", "open_choices",
-           "prepare_scene", "reconstruct_scene", "to_plain"]
+           "config_departures", "prepare_scene", "reconstruct_scene", "to_plain"]
 
 
 @dataclass
@@ -216,7 +216,8 @@ def _scannet_score(cfg, spec, pred, ctx):
                                   mesh_space=p["mesh_space"], scale=spec.extra.get("scale"),
                                   offset=spec.extra.get("offset"), do_refuse=p["refuse"], voxel=p.get("voxel"),
                                   depth_trunc=p.get("depth_trunc"), cull_backfaces=p["cull_backfaces"],
-                                  threshold=p["threshold"], down_sample=p["down_sample"],
+                                  flip_faces=p.get("flip_faces", False), znear=p.get("znear", 0.05),
+                                  zfar=p.get("zfar", 100.0), threshold=p["threshold"], down_sample=p["down_sample"],
                                   frame_stride=p["monosdf_frame_stride"], monosdf_size=tuple(p["monosdf_size"]))
 
 
@@ -483,6 +484,38 @@ BENCHMARKS: dict[str, dict[str, Callable]] = {
 }
 
 
+def _same(a, b) -> bool:
+    if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)):
+        return (isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b)
+                and all(_same(x, y) for x, y in zip(a, b)))
+    if isinstance(a, bool) or isinstance(b, bool) or a is None or b is None:
+        return a is b or a == b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return bool(np.isclose(float(a), float(b), rtol=1e-9, atol=0.0))
+    return str(a) == str(b)
+
+
+def config_departures(cfg: dict) -> list[dict]:
+    """The settings that differ from the reference evaluation code's: ``benchmark.reference`` maps dotted
+    config keys to the reference's values; every key set otherwise is a departure."""
+    out = []
+    for k, ref in (cfg["benchmark"].get("reference") or {}).items():
+        v = _get(cfg, k)
+        if not _same(v, ref):
+            out.append({"what": f"`{k}` = {json.dumps(v, default=str)} (reference: {json.dumps(ref, default=str)})",
+                        "key": k, "value": v, "reference": ref, "scenes": None})
+    return out
+
+
+def _scene_departures(rows: list[dict], n_scored: int) -> list[dict]:
+    """Departures the scorers reported per scene (e.g. DTU point clouds culled), one entry each."""
+    by: dict[str, list[str]] = {}
+    for r in rows:
+        for d in r.get("departures") or []:
+            by.setdefault(d, []).append(r["label"])
+    return [{"what": d, "key": None, "scenes": None if len(labels) == n_scored else labels} for d, labels in by.items()]
+
+
 def open_choices(cfg: dict) -> dict:
     """``{dotted key: {value, note}}`` for every open protocol choice the benchmark config marks."""
     out = {}
@@ -570,7 +603,10 @@ def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> di
                 row["depth_source"] = rec["depth_source"]
             stage = "scoring"
             t0 = time.perf_counter()
-            row["metrics"] = BENCHMARKS[bench]["score"](cfg, spec, pred, ctx)
+            m = BENCHMARKS[bench]["score"](cfg, spec, pred, ctx)
+            row["departures"] = list(m.pop("departures", None) or [])
+            row["warnings"] = list(m.pop("warnings", None) or [])
+            row["metrics"] = m
             row["status"] = "ok"
         except EvaluationError as e:
             if cfg.get("missing", "error") != "skip":
@@ -584,7 +620,10 @@ def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> di
         rows.append(row)
         if verbose:
             v = (row.get("metrics") or {}).get(metric)
-            print(f"[{bench}] {spec.label}: {metric} = {v if v is None else round(v, 4)} ({row['status']})", flush=True)
+            name = f"{metric} ({cfg['benchmark']['unit']})" if cfg["benchmark"].get("unit") else metric
+            print(f"[{bench}] {spec.label}: {name} = {v if v is None else round(v, 4)} ({row['status']})", flush=True)
+            for w in row.get("warnings") or []:
+                print(f"[{bench}] {spec.label}: warning: {w}", flush=True)
 
     times = [r["timing"]["seconds_per_view"] for r in rows if r.get("timing")]
     ab = cfg.get("ablation") or {}
@@ -597,6 +636,7 @@ def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> di
         "scenes": rows,
         "average": _average(bench, rows, metric, paper, paper_cols, len(specs)),
         "open_choices": open_choices(cfg),
+        "departures": config_departures(cfg) + _scene_departures(rows, sum(r["status"] == "ok" for r in rows)),
         "protocol": cfg["benchmark"].get("protocol", {}),
         "geometry": cfg["benchmark"].get("geometry"),
         "run": bool(cfg.get("run")),

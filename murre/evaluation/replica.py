@@ -4,8 +4,8 @@
 
 1. :func:`cull_frustum` -- a vertex is visible if some trajectory pose sees it (z > 0, 0 < u < W,
    0 < v < H with the fixed 1200x680, f=600 camera); faces with no visible vertex are dropped.
-2. :func:`obb_crop` -- both meshes are expressed in the frame of the GT's oriented bounding box; the
-   reconstruction keeps the vertices strictly inside the GT's box enlarged 5 % about its centre (and the
+2. :func:`obb_crop` -- both meshes are expressed in the frame of the GT's oriented bounding box
+   (``trimesh.bounds.oriented_bounds``, as the reference); the reconstruction keeps the vertices strictly inside the GT's box enlarged 5 % about its centre (and the
    faces with all three vertices inside).
 3. 200,000 area-weighted random samples per surface (seeded), NN distances both ways, accuracy,
    completion, precision/recall (strict ``<`` 5 cm) and F-score.
@@ -26,7 +26,7 @@ import numpy as np
 from murre.evaluation.common import EvaluationError, Geometry, filter_faces, load_geometry, read_npz_cameras, read_traj
 from murre.evaluation.metrics import mesh_metrics, sample_mesh_points
 
-__all__ = ["REPLICA_CAMERA", "cull_frustum", "oriented_box", "obb_crop", "replica_metrics", "evaluate_replica_scene",
+__all__ = ["REPLICA_CAMERA", "OBB_METHODS", "cull_frustum", "oriented_box", "obb_crop", "replica_metrics", "evaluate_replica_scene",
            "normal_consistency"]
 
 #: NICE-SLAM Replica camera: W, H, fx, fy, cx, cy (integer pixel centres).
@@ -61,36 +61,49 @@ def cull_frustum(geom: Geometry, c2w: np.ndarray, camera=REPLICA_CAMERA) -> Geom
     return Geometry(geom.vertices[seen], None)
 
 
-def oriented_box(points: np.ndarray, method: str = "minimal_approx") -> np.ndarray:
+OBB_METHODS = ("trimesh", "minimal_approx", "pca", "aabb")
+
+
+def oriented_box(points: np.ndarray, method: str = "trimesh") -> np.ndarray:
     """4x4 transform moving ``points`` into the frame of their oriented bounding box (centred at 0).
 
-    ``method``: ``minimal_approx`` (Open3D's hull-face search, the closest to trimesh's
-    ``oriented_bounds`` used by the reference), ``minimal_jylanki`` (exact minimum volume), ``pca``, or
-    ``aabb`` (axis-aligned box).
+    ``method``: ``trimesh`` (``trimesh.bounds.oriented_bounds``, the reference's box), or, as departures,
+    ``minimal_approx`` (Open3D's hull-face approximation), ``pca`` (Open3D) or ``aabb`` (axis-aligned).
+    A box with a non-finite transform or without volume is an error (it would crop about the origin).
     """
-    import open3d as o3d
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    if method not in OBB_METHODS:
+        raise EvaluationError(f"obb_method must be one of {list(OBB_METHODS)}, got {method!r}")
+    if len(P) < 4:
+        raise EvaluationError(f"oriented bounding box ({method}): {len(P)} ground-truth vertices, at least 4 needed")
+    if method == "trimesh":
+        import trimesh
 
-    P = np.asarray(points, np.float64)
-    if method == "aabb":
+        T, _ = trimesh.bounds.oriented_bounds(P)
+        T = np.asarray(T, np.float64)
+    elif method == "aabb":
         T = np.eye(4)
         T[:3, 3] = -0.5 * (P.min(0) + P.max(0))
-        return T
-    methods = {"minimal_approx": o3d.t.geometry.MethodOBBCreate.MINIMAL_APPROX,
-               "minimal_jylanki": o3d.t.geometry.MethodOBBCreate.MINIMAL_JYLANKI,
-               "pca": o3d.t.geometry.MethodOBBCreate.PCA}
-    if method not in methods:
-        raise ValueError(f"obb method must be one of {sorted(methods) + ['aabb']}, got {method!r}")
-    box = o3d.t.geometry.OrientedBoundingBox.create_from_points(o3d.core.Tensor(P), robust=False,
-                                                                method=methods[method])
-    R = box.rotation.numpy().astype(np.float64)
-    c = box.center.numpy().astype(np.float64)
-    T = np.eye(4)
-    T[:3, :3] = R.T
-    T[:3, 3] = -R.T @ c
+    else:
+        import open3d as o3d
+
+        m = {"minimal_approx": o3d.t.geometry.MethodOBBCreate.MINIMAL_APPROX,
+             "pca": o3d.t.geometry.MethodOBBCreate.PCA}[method]
+        box = o3d.t.geometry.OrientedBoundingBox.create_from_points(o3d.core.Tensor(P), robust=False, method=m)
+        R = box.rotation.numpy().astype(np.float64)
+        c = box.center.numpy().astype(np.float64)
+        T = np.eye(4)
+        T[:3, :3] = R.T
+        T[:3, 3] = -R.T @ c
+    g = P @ T[:3, :3].T + T[:3, 3]
+    ext = g.max(0) - g.min(0)
+    if not (np.all(np.isfinite(T)) and np.all(ext > 0)):
+        raise EvaluationError(f"oriented bounding box ({method}) of the ground truth is empty or not finite "
+                              f"(extent {ext.tolist()})")
     return T
 
 
-def obb_crop(rec: Geometry, gt_vertices: np.ndarray, enlarge: float = 1.05, method: str = "minimal_approx") -> Geometry:
+def obb_crop(rec: Geometry, gt_vertices: np.ndarray, enlarge: float = 1.05, method: str = "trimesh") -> Geometry:
     """Keep the reconstruction inside the GT's oriented box enlarged by ``enlarge`` about its centre."""
     T = oriented_box(gt_vertices, method)
     g = gt_vertices @ T[:3, :3].T + T[:3, 3]
@@ -141,7 +154,7 @@ def normal_consistency(rec: Geometry, gt: Geometry, n: int, seed: int) -> dict:
 
 
 def replica_metrics(rec: Geometry, gt: Geometry, n_samples: int = 200_000, threshold: float = 0.05,
-                    obb_enlarge: float = 1.05, obb_method: str = "minimal_approx", seed: int = 0,
+                    obb_enlarge: float = 1.05, obb_method: str = "trimesh", seed: int = 0,
                     normals: bool = False) -> dict:
     """Metrics of a world-frame, already frustum-culled reconstruction against the culled GT mesh."""
     if obb_enlarge is not None and obb_enlarge > 0:
@@ -162,7 +175,7 @@ def replica_metrics(rec: Geometry, gt: Geometry, n_samples: int = 200_000, thres
 def evaluate_replica_scene(pred_path: Path | str, scan_dir: Path | str, gt_path: Path | str,
                            mesh_space: str = "world", camera=REPLICA_CAMERA, cull: bool = True,
                            n_samples: int = 200_000, threshold: float = 0.05, obb_enlarge: float = 1.05,
-                           obb_method: str = "minimal_approx", seed: int = 0, normals: bool = False,
+                           obb_method: str = "trimesh", seed: int = 0, normals: bool = False,
                            traj_file: str = "traj.txt") -> dict:
     """Cull, crop and score one scene.  ``mesh_space``: ``world`` (metres) or ``normalized`` (MonoSDF's
     frame; mapped with ``scale_mat_0`` of ``cameras.npz``)."""

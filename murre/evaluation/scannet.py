@@ -15,9 +15,12 @@ Then (both): the vertices of prediction and GT are voxel-down-sampled at 2 cm (v
 Open3D's ``voxel_down_sample``), NN distances both ways, accuracy / completeness / precision / recall
 (strict ``<`` 5 cm) / F-score.
 
-Depth is rendered by ray casting (Open3D ``RaycastingScene``) through the pixel centres; the z-depth of
-the first hit (0 where nothing is hit).  The reference renders with pyrender, which culls back faces;
-``cull_backfaces=True`` reproduces that (rays then pass through back-facing triangles).
+Depth is rendered by ray casting (Open3D ``RaycastingScene``) the way the references' renderer (pyrender,
+OpenGL) rasterises: rays through the OpenGL pixel centres, near/far clipping planes 0.05 / 100 (pyrender's
+defaults, in the units of the frame rendered in), back faces culled (``cull_backfaces=True``, the default:
+rays pass through triangles whose normal points away from the camera).  Culling needs meshes whose
+triangles face the cameras, as murre's TSDF meshes do (Open3D's marching cubes winds them towards the
+observed free space); ``flip_faces=True`` reverses a mesh wound the other way round.
 """
 from __future__ import annotations
 
@@ -68,79 +71,115 @@ def _scene(geom: Geometry):
     return scene
 
 
+def _face_normals(geom: Geometry) -> np.ndarray:
+    V, F = np.asarray(geom.vertices, np.float64), np.asarray(geom.faces, np.int64)
+    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+
+
 def render_depth(scene_or_geom, K: np.ndarray, c2w: np.ndarray, width: int, height: int,
-                 cull_backfaces: bool = False, geom: Geometry | None = None, max_passes: int = 8) -> np.ndarray:
-    """(H, W) float32 z-depth of the first hit through each pixel centre (0 = no hit); K with integer
-    pixel centres; c2w OpenCV axes."""
+                 cull_backfaces: bool = False, geom: Geometry | None = None, max_passes: int = 64,
+                 pixel_offset: float = 0.0, znear: float = 0.0, zfar: float = np.inf,
+                 stats: dict | None = None) -> np.ndarray:
+    """(H, W) float32 z-depth of the first hit through each pixel (0 = no hit); c2w OpenCV axes.
+
+    The ray of pixel (u, v) goes through ``(u + pixel_offset, v + pixel_offset)`` in K's coordinates:
+    0 for K with integer pixel centres; 0.5 is what an OpenGL renderer (pyrender) samples, its window
+    coordinate of pixel u being ``fx x / z + cx = u + 0.5``.  Hits nearer than ``znear`` are clipped
+    (the ray goes on behind them) and hits beyond ``zfar`` give no depth, as OpenGL's clipping planes.
+    ``cull_backfaces``: triangles whose normal (right-hand rule over the vertex order) points away from the
+    camera are invisible, as with OpenGL's default culling (front = counter-clockwise on screen).
+    ``stats`` (optional dict) accumulates ``rays_hit`` (rays whose first hit is in range) and
+    ``backface_first_hits`` (of those, the ones whose first hit is a back face).
+    """
     import open3d as o3d
 
+    if geom is None and isinstance(scene_or_geom, Geometry):
+        geom = scene_or_geom
     scene = _scene(scene_or_geom) if isinstance(scene_or_geom, Geometry) else scene_or_geom
     K = np.asarray(K, np.float64)
     c2w = np.asarray(c2w, np.float64)
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64) + pixel_offset,
+                       np.arange(height, dtype=np.float64) + pixel_offset)
     dirs_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
-    dirs = dirs_c @ c2w[:3, :3].T  # camera z component 1 -> t_hit is the z-depth
+    dirs = dirs_c @ c2w[:3, :3].T  # camera z component 1 -> t is the z-depth
     origin = np.broadcast_to(c2w[:3, 3], dirs.shape)
-    rays = np.concatenate([origin, dirs], 1).astype(np.float32)
-    ans = scene.cast_rays(o3d.core.Tensor(rays))
-    t = ans["t_hit"].numpy().astype(np.float64)
-    if cull_backfaces:
-        if geom is None and isinstance(scene_or_geom, Geometry):
-            geom = scene_or_geom
-        if geom is None:
-            raise ValueError("cull_backfaces needs the geometry (pass geom=)")
-        V, F = geom.vertices, geom.faces
-        fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-        total = np.zeros_like(t)
-        todo = np.arange(len(t))
-        prim = ans["primitive_ids"].numpy().astype(np.int64)
-        for _ in range(max_passes):
-            hit = np.isfinite(t[todo])
-            back = np.zeros(len(todo), bool)
-            back[hit] = np.einsum("ij,ij->i", fn[prim[todo][hit]], dirs[todo][hit]) > 0
-            total[todo[~back]] += np.where(hit[~back], t[todo][~back], np.inf)
-            todo_b = todo[back]
-            if len(todo_b) == 0:
-                todo = todo_b
-                break
-            # continue just behind the back face
-            step = t[todo_b] * (1 + 1e-5) + 1e-6
-            total[todo_b] += step
-            o = origin[todo_b] + dirs[todo_b] * step[:, None]
-            a2 = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, dirs[todo_b]], 1).astype(np.float32)))
-            t[todo_b] = a2["t_hit"].numpy()
-            prim[todo_b] = a2["primitive_ids"].numpy().astype(np.int64)
-            todo = todo_b
-        total[todo] = np.inf
-        t = total
-    depth = np.where(np.isfinite(t), t, 0.0).reshape(height, width)
-    return depth.astype(np.float32)
+    fn = _face_normals(geom) if geom is not None and (cull_backfaces or stats is not None) else None
+    if cull_backfaces and fn is None:
+        raise ValueError("cull_backfaces needs the geometry (pass geom=)")
+
+    def cast(idx: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        o = origin[idx] + dirs[idx] * start[:, None]
+        a = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, dirs[idx]], 1).astype(np.float32)))
+        return a["t_hit"].numpy().astype(np.float64), a["primitive_ids"].numpy().astype(np.int64)
+
+    n = len(dirs)
+    start = np.full(n, float(znear))  # where each ray (re)starts, in z-depth along it
+    depth = np.full(n, np.inf)
+    todo = np.arange(n)
+    first = True
+    for _ in range(max_passes if cull_backfaces else 1):
+        t, prim = cast(todo, start[todo])
+        hit = np.isfinite(t)
+        back = np.zeros(len(todo), bool)
+        if fn is not None:
+            back[hit] = np.einsum("ij,ij->i", fn[prim[hit]], dirs[todo][hit]) > 0
+        if first and stats is not None:
+            in_range = hit & (start[todo] + t <= zfar)
+            stats["rays_hit"] = stats.get("rays_hit", 0) + int(in_range.sum())
+            stats["backface_first_hits"] = stats.get("backface_first_hits", 0) + int((in_range & back).sum())
+            first = False
+        if not cull_backfaces:
+            back[:] = False
+        done = hit & ~back
+        depth[todo[done]] = start[todo[done]] + t[done]
+        # go on just behind a back face (relative + absolute step, so the same triangle is not hit again)
+        nxt = todo[back]
+        start[nxt] = start[nxt] + t[back] * (1 + 1e-5) + 1e-6
+        todo = nxt
+        if len(todo) == 0:
+            break
+    depth[depth > zfar] = np.inf
+    return np.where(np.isfinite(depth), depth, 0.0).reshape(height, width).astype(np.float32)
 
 
 def refuse(geom: Geometry, frames: Sequence[np.ndarray], K: np.ndarray, width: int, height: int,
-           voxel: float, sdf_trunc: float, depth_trunc: float, cull_backfaces: bool = False,
-           block_resolution: int = 16) -> Geometry:
+           voxel: float, sdf_trunc: float, depth_trunc: float, cull_backfaces: bool = True,
+           znear: float = 0.05, zfar: float = 100.0, block_resolution: int = 16,
+           stats: dict | None = None) -> Geometry:
     """Render ``geom`` at every c2w of ``frames`` and TSDF-fuse the depth maps; returns the fused mesh.
 
+    As the references: depth rendered the way pyrender renders it (rays through the pixel centres of an
+    OpenGL window, ``u + 0.5``; clipping planes ``znear``/``zfar``, pyrender's defaults 0.05 / 100 in the
+    frame's units; back faces culled unless ``cull_backfaces=False``), fused into a TSDF volume that takes
+    a voxel's depth from the pixel nearest to its projection (the legacy volume's ``int(u + 0.5)``).
     The references use Open3D's legacy ``ScalableTSDFVolume``, which integrates nothing in the Open3D
     build this project pins (0.20: every extraction is empty); the tensor ``VoxelBlockGrid`` implements
     the same volume (hashed blocks, truncated SDF averaged with unit weights, depth beyond ``depth_trunc``
-    ignored, marching cubes over the observed voxels).
+    ignored, marching cubes over the observed voxels).  It samples pixel ``floor(u)``, so it is given K
+    with the principal point moved by half a pixel: ``floor(u + 0.5)``, the legacy rounding.
+    ``stats`` (optional dict) receives ``frames_integrated`` and the counts of :func:`render_depth`.
     """
     import open3d as o3d
     import open3d.core as o3c
 
     if not geom.is_mesh:
         raise EvaluationError("ScanNet re-fusion needs a triangle mesh (got a point cloud); set refuse=false")
+    stats = {} if stats is None else stats
     scene = _scene(geom)
     mult = float(sdf_trunc) / float(voxel)
     vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32),
                                         attr_channels=((1), (1)), voxel_size=float(voxel),
                                         block_resolution=int(block_resolution), block_count=1024,  # grows on demand
                                         device=o3c.Device("CPU:0"))
-    Kt = o3c.Tensor(np.asarray(K, np.float64)[:3, :3].copy())
+    K = np.asarray(K, np.float64)[:3, :3]
+    K_round = K.copy()
+    K_round[0, 2] += 0.5
+    K_round[1, 2] += 0.5
+    Kt = o3c.Tensor(K_round)
+    stats["frames_integrated"] = 0
     for c2w in frames:
-        d = render_depth(scene, K, c2w, width, height, cull_backfaces=cull_backfaces, geom=geom)
+        d = render_depth(scene, K, c2w, width, height, cull_backfaces=cull_backfaces, geom=geom, pixel_offset=0.5,
+                         znear=znear, zfar=zfar, stats=stats)
         d[d > depth_trunc] = 0.0
         if not (d > 0).any():
             continue
@@ -148,6 +187,7 @@ def refuse(geom: Geometry, frames: Sequence[np.ndarray], K: np.ndarray, width: i
         ext = o3c.Tensor(np.linalg.inv(np.asarray(c2w, np.float64)))
         bc = vbg.compute_unique_block_coordinates(img, Kt, ext, 1.0, float(depth_trunc), mult)
         vbg.integrate(bc, img, Kt, ext, 1.0, float(depth_trunc), mult)
+        stats["frames_integrated"] += 1
     if vbg.hashmap().size() == 0:
         return Geometry(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
     m = vbg.extract_triangle_mesh(weight_threshold=0.5)  # observed voxels (unit weights)
@@ -246,27 +286,43 @@ def _read_scale_offset(scene_dir: Path, scale, offset) -> tuple[float, np.ndarra
     return float(scale), np.asarray(offset, np.float64)
 
 
+BACKFACE_WARNING = 0.5  # warn when more than this fraction of the rendered rays first hit a back face
+
+
 def evaluate_scannet_scene(pred_path: Path | str, scene_dir: Path | str, gt_path: Path | str,
                            preset: str = "manhattan", mesh_space: str = "normalized", scale: float | None = None,
                            offset=None, do_refuse: bool = True, voxel: float | None = None,
-                           depth_trunc: float | None = None, cull_backfaces: bool = False,
+                           depth_trunc: float | None = None, cull_backfaces: bool = True, flip_faces: bool = False,
+                           znear: float = 0.05, zfar: float = 100.0,
                            threshold: float = 0.05, down_sample: float = 0.02, frame_stride: int = 10,
                            monosdf_size: tuple[int, int] = (1296, 968), save_refused: Path | str | None = None) -> dict:
     """Score one scene with the ``manhattan`` or ``monosdf`` preset (see the module docstring).
 
     ``mesh_space``: ``normalized`` (the dataset's frame: Manhattan ``/scale + offset``, MonoSDF
-    ``scale_mat_0``) or ``world`` (metres).
+    ``scale_mat_0``) or ``world`` (metres).  ``cull_backfaces`` (the reference renderer's behaviour) needs
+    triangles that face the cameras; ``flip_faces`` reverses the winding of a mesh made the other way
+    round.  The result's ``backface_first_hit_fraction`` tells which way a mesh faces (a warning is added
+    when most rays first meet a back face).  Meshes are read as the references read them: the prediction
+    through ``trimesh.load`` (duplicate vertices merged; it matters only with ``do_refuse=False``), the
+    GT with Open3D (``manhattan``) or ``trimesh.load`` (``monosdf``, which also re-reads the re-fused mesh
+    with ``trimesh.load``).
     """
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     if mesh_space not in ("normalized", "world"):
         raise ValueError(f"mesh_space must be 'normalized' or 'world', got {mesh_space!r}")
+    from murre.evaluation.common import merge_duplicate_vertices
+
     P = PRESETS[preset]
     scene_dir = Path(scene_dir)
-    geom = load_geometry(pred_path)
+    geom = load_geometry(pred_path, merge_vertices=True)
+    if flip_faces and geom.is_mesh:
+        geom = Geometry(geom.vertices, geom.faces[:, [0, 2, 1]].copy())
     vox = P["voxel"] if voxel is None else float(voxel)
     dtr = P["depth_trunc"] if depth_trunc is None else float(depth_trunc)
-    info = {"preset": preset}
+    info: dict = {"preset": preset, "warnings": []}
+    stats: dict = {}
+    render = dict(cull_backfaces=cull_backfaces, znear=znear, zfar=zfar, stats=stats)
     if preset == "manhattan":
         s, o = _read_scale_offset(scene_dir, scale, offset)
         to_world = np.eye(4)
@@ -277,7 +333,7 @@ def evaluate_scannet_scene(pred_path: Path | str, scene_dir: Path | str, gt_path
         if do_refuse:
             fr = load_manhattan_frames(scene_dir)
             geom = refuse(geom, fr.c2w, fr.K, fr.width, fr.height, voxel=vox * s, sdf_trunc=P["trunc_factor"] * vox * s,
-                          depth_trunc=dtr, cull_backfaces=cull_backfaces)
+                          depth_trunc=dtr, **render)
             info["num_frames"] = len(fr.c2w)
         geom = geom.transformed(to_world)
     else:
@@ -288,13 +344,25 @@ def evaluate_scannet_scene(pred_path: Path | str, scene_dir: Path | str, gt_path
         if do_refuse:
             fr = load_monosdf_frames(scene_dir, stride=frame_stride, width=monosdf_size[0], height=monosdf_size[1])
             geom = refuse(geom, fr.c2w, fr.K, fr.width, fr.height, voxel=vox, sdf_trunc=P["trunc_factor"] * vox,
-                          depth_trunc=dtr, cull_backfaces=cull_backfaces)
+                          depth_trunc=dtr, **render)
+            geom = merge_duplicate_vertices(geom)  # the reference writes it and reads it back with trimesh.load
             info["num_frames"] = len(fr.c2w)
+    if do_refuse:
+        hits = stats.get("rays_hit", 0)
+        frac = stats.get("backface_first_hits", 0) / hits if hits else float("nan")
+        info["backface_first_hit_fraction"] = frac
+        if hits and frac > BACKFACE_WARNING:
+            how = "culled, as by the reference renderer" if cull_backfaces else "rendered anyway"
+            info["warnings"].append(
+                f"{100 * frac:.0f} % of the rendered rays first hit a back face ({how}): the mesh's triangles seem "
+                f"to face away from the cameras; if its winding is inverted, set benchmark.protocol.flip_faces=true")
+        if not geom.is_mesh or len(geom.vertices) == 0:
+            info["warnings"].append("the re-fused mesh is empty (nothing was rendered at the test views)")
     if save_refused is not None:
         from murre.evaluation.common import save_geometry
 
         save_geometry(save_refused, geom)
-    gt = load_geometry(gt_path)
+    gt = load_geometry(gt_path, merge_vertices=preset == "monosdf")
     m = scannet_prf(geom.vertices, gt.vertices, threshold=threshold, down_sample=down_sample)
     m.update(info)
     return m

@@ -11,15 +11,22 @@ from typing import Any, Sequence
 __all__ = ["fmt_value", "render_table", "write_csv", "benchmark_table", "write_benchmark_tables",
            "collect_sweep", "ablation_table", "write_ablation_tables"]
 
-# per-benchmark columns of our own metrics: (header, key, digits)
+# per-benchmark columns of our own metrics: (header, key, digits, unit).  The units are the paper's (DTU mm,
+# distances in m, ratios as fractions), not the reference scripts' printouts (cm and %).
 OUR_COLUMNS = {
-    "dtu": [("Acc", "accuracy", 2), ("Comp", "completeness", 2), ("Chamfer", "chamfer", 2)],
-    "replica": [("Acc", "accuracy", 4), ("Comp", "completion", 4), ("Prec", "precision", 3),
-                ("Recall", "recall", 3), ("F-score", "fscore", 3)],
-    "scannet": [("Acc", "accuracy", 4), ("Comp", "completeness", 4), ("Prec", "precision", 3),
-                ("Recall", "recall", 3), ("F-score", "fscore", 3)],
-    "waymo": [("AbsRel", "abs_rel", 3), ("delta1", "delta1", 3), ("RMSE", "rmse", 2), ("frames", "num_frames", 0)],
+    "dtu": [("Acc", "accuracy", 2, "mm"), ("Comp", "completeness", 2, "mm"), ("Chamfer", "chamfer", 2, "mm")],
+    "replica": [("Acc", "accuracy", 4, "m"), ("Comp", "completion", 4, "m"), ("Prec", "precision", 3, "fraction"),
+                ("Recall", "recall", 3, "fraction"), ("F-score", "fscore", 3, "fraction")],
+    "scannet": [("Acc", "accuracy", 4, "m"), ("Comp", "completeness", 4, "m"), ("Prec", "precision", 3, "fraction"),
+                ("Recall", "recall", 3, "fraction"), ("F-score", "fscore", 3, "fraction")],
+    "waymo": [("AbsRel", "abs_rel", 3, "fraction"), ("delta1", "delta1", 3, "fraction"), ("RMSE", "rmse", 2, "m"),
+              ("frames", "num_frames", 0, "count")],
 }
+
+
+def with_unit(header: str, unit: str | None) -> str:
+    """``"Chamfer (mm)"``; the header alone without a unit."""
+    return f"{header} ({unit})" if unit else header
 
 
 def fmt_value(v: Any, digits: int = 3) -> str:
@@ -63,36 +70,54 @@ def write_csv(path: Path | str, header: Sequence[str], rows: Sequence[Sequence[A
     return path
 
 
+def _row_departures(result: dict, row: dict | None) -> list[str]:
+    """The departures from the reference protocol that apply to one table row (``None``: the average)."""
+    out = []
+    for d in result.get("departures") or []:
+        scenes = d.get("scenes")
+        if row is None or scenes is None or row.get("label") in scenes:
+            out.append(d["what"])
+    return out
+
+
 def benchmark_table(result: dict) -> tuple[list[str], list[list[str]], list[list[Any]]]:
-    """(header, formatted rows, raw rows) of a benchmark result (see ``murre.evaluation.harness``)."""
+    """(header, formatted rows, raw rows) of a benchmark result (see ``murre.evaluation.harness``).
+
+    Every numeric column names its unit; the last column lists the departures from the reference
+    evaluation protocol that apply to the row ("reference" when none)."""
     bench = result["benchmark"]
     cols = OUR_COLUMNS[bench]
     main = result["metric"]
     paper_cols = result.get("paper_columns", [])
-    unit = f" ({result['unit']})" if result.get("unit") else ""
-    header = ["Scene"] + [f"{h}{unit if k == main else ''}" for h, k, _ in cols]
-    header += [f"paper {m}" for m in paper_cols] + ["ours - paper Murre"]
-    digits = dict((k, d) for _, k, d in cols)
+    main_unit = dict((k, u) for _, k, _, u in cols).get(main) or result.get("unit") or None
+    header = ["Scene"] + [with_unit(h, u) for h, _, _, u in cols]
+    header += [with_unit(f"paper {m}", main_unit) for m in paper_cols]
+    header += [with_unit("ours - paper Murre", main_unit), "protocol"]
+    digits = dict((k, d) for _, k, d, _ in cols)
     rows_f, rows_r = [], []
 
-    def add(label, metrics, paper, status=None):
-        raw = [label] + [metrics.get(k) if metrics else None for _, k, _ in cols]
+    def add(label, metrics, paper, status, deps):
+        raw = [label] + [metrics.get(k) if metrics else None for _, k, _, _ in cols]
         raw += [paper.get(m) for m in paper_cols]
         ours, ref = (metrics or {}).get(main), paper.get("Murre")
         delta = ours - ref if ours is not None and ref is not None else None
         raw.append(delta)
-        f = [label] + [fmt_value(v, d) for v, (_, _, d) in zip(raw[1:1 + len(cols)], cols)]
-        f += [fmt_value(v, digits[main]) for v in raw[1 + len(cols):-1]]
+        proto = "departures: " + "; ".join(deps) if deps else "reference"
+        raw.append(proto)
+        f = [label] + [fmt_value(v, c[2]) for v, c in zip(raw[1:1 + len(cols)], cols)]
+        f += [fmt_value(v, digits[main]) for v in raw[1 + len(cols):-2]]
         f.append(("+" if delta is not None and delta > 0 else "") + fmt_value(delta, digits[main]))
+        f.append("departures (see notes)" if deps else "reference")
         if status:
             f[1] = status
         rows_f.append(f)
         rows_r.append(raw)
 
     for r in result["scenes"]:
-        add(r["label"], r.get("metrics"), r.get("paper", {}), None if r["status"] == "ok" else r["status"])
+        add(r["label"], r.get("metrics"), r.get("paper", {}), None if r["status"] == "ok" else r["status"],
+            _row_departures(result, r))
     avg = result["average"]
-    add(avg["label"], avg.get("metrics"), avg.get("paper", {}))
+    add(avg["label"], avg.get("metrics"), avg.get("paper", {}), None, _row_departures(result, None))
     return header, rows_f, rows_r
 
 
@@ -103,6 +128,19 @@ def _notes(result: dict) -> list[str]:
     if "baseline" in (result.get("depth_sources") or []):
         lines.append("**BASELINE DEPTH**: some reconstructions used the KNN-densified SfM depth (no model.checkpoint), "
                      "not Murre; these numbers are not the method's.")
+    deps = result.get("departures") or []
+    if deps:
+        lines.append("**Departures from the reference evaluation protocol** (options set for this run; the numbers "
+                     "are not the reference protocol's):")
+        for d in deps:
+            where = "" if d.get("scenes") is None else f" (scenes: {', '.join(d['scenes'])})"
+            lines.append(f"- {d['what']}{where}")
+    else:
+        lines.append("Protocol: the reference evaluation code's (no departures).")
+    warns = [(r["label"], w) for r in result["scenes"] for w in (r.get("warnings") or [])]
+    if warns:
+        lines.append("Warnings:")
+        lines += [f"- {label}: {w}" for label, w in warns]
     avg = result["average"]
     if avg.get("note"):
         lines.append(avg["note"])
@@ -164,7 +202,9 @@ def ablation_table(results: Sequence[dict], paper_rows: Sequence[dict] | None = 
     paper = {r["variant"]: r for r in (paper_rows or [])}
     factors = [f for f in ABLATION_FACTORS if any(r.get("variant_settings", {}).get(f) is not None for r in results)]
     metric = results[0]["metric"] if results else "metric"
-    header = ["variant", "benchmark"] + factors + ["s / view", metric, "paper s / view", "paper F-score (Replica)"]
+    unit = (results[0].get("unit") or None) if results else None
+    header = ["variant", "benchmark"] + factors + ["time (s / view)", with_unit(metric, unit), "paper time (s / view)",
+                                                   "paper F-score on Replica (fraction)"]
     rows_f, rows_r = [], []
     for r in results:
         vs = r.get("variant_settings", {})
