@@ -106,7 +106,7 @@ def test_frustum_cull_and_obb_crop():
     floater = grid_plane(6, 7, 0, 1, 0.5, z=1.0)
     rec = Geometry(np.concatenate([room.vertices, floater.vertices]),
                    np.concatenate([room.faces, floater.faces + len(room.vertices)]))
-    for method in ("minimal_approx", "aabb", "pca"):
+    for method in ("trimesh", "minimal_approx", "aabb", "pca"):
         cropped = obb_crop(rec, room.vertices, 1.05, method)
         assert len(cropped.faces) == len(room.faces)
 
