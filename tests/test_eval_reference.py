@@ -192,7 +192,8 @@ def test_fused_tsdf_mesh_faces_the_cameras(tmp_path):
     from murre.fusion import FusionView, TsdfOptions, fuse_tsdf, scene_bounds
     from murre.synthetic import SyntheticSceneConfig, generate_scene
 
-    syn = generate_scene(tmp_path / "scene", SyntheticSceneConfig(seed=3, kind="room", num_views=6, width=96, height=72))
+    syn = generate_scene(tmp_path / "scene",
+                         SyntheticSceneConfig(seed=3, kind="room", num_views=6, width=96, height=72))
     views = []
     for v in syn.views:
         p = tmp_path / f"{v.name}.npy"
@@ -436,10 +437,10 @@ def test_every_table_column_names_its_unit():
     units = {"dtu": "mm", "replica": "fraction", "scannet": "fraction", "waymo": "m"}
     for bench, cols in OUR_COLUMNS.items():
         metric = {"dtu": "chamfer", "replica": "fscore", "scannet": "fscore", "waymo": "rmse"}[bench]
+        ones = {c[1]: 1.0 for c in cols}
         result = {"benchmark": bench, "metric": metric, "unit": units[bench], "paper_columns": ["Murre"],
-                  "scenes": [{"label": "a", "status": "ok", "metrics": {c[1]: 1.0 for c in cols}, "paper": {"Murre": 1}}],
-                  "average": {"label": "Average", "metrics": {c[1]: 1.0 for c in cols}, "paper": {"Murre": 1}},
-                  "departures": []}
+                  "scenes": [{"label": "a", "status": "ok", "metrics": ones, "paper": {"Murre": 1}}],
+                  "average": {"label": "Average", "metrics": ones, "paper": {"Murre": 1}}, "departures": []}
         header, _, raw = benchmark_table(result)
         assert header[0] == "Scene" and header[-1] == "protocol" and raw[0][-1] == "reference"
         for h in header[1:-1]:

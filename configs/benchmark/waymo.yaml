@@ -23,6 +23,7 @@ prepare:
 recon_overrides: []
 reference:                  # Murre's EVAL.md snippet; other values are named as departures
   benchmark.protocol.clip: 80.0
+  benchmark.protocol.gt_max_depth: null
 open_choices:
   benchmark.protocol.cameras: "the cameras Murre evaluated are unspecified (StreetSurf's paper: 3 frontal, its later configs: 5)"
   benchmark.protocol.lasers: "all five LiDARs or TOP only is unspecified"

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["Geometry", "load_geometry", "merge_duplicate_vertices", "save_geometry", "load_points", "apply_transform",
-           "similarity_from", "read_npz_cameras", "NpzCameras", "filter_faces", "read_matrix", "read_traj", "repo_data_dir",
-           "EvaluationError"]
+           "similarity_from", "read_npz_cameras", "NpzCameras", "filter_faces", "read_matrix", "read_traj",
+           "repo_data_dir", "EvaluationError"]
 
 
 class EvaluationError(RuntimeError):

@@ -5,8 +5,8 @@
 1. :func:`cull_frustum` -- a vertex is visible if some trajectory pose sees it (z > 0, 0 < u < W,
    0 < v < H with the fixed 1200x680, f=600 camera); faces with no visible vertex are dropped.
 2. :func:`obb_crop` -- both meshes are expressed in the frame of the GT's oriented bounding box
-   (``trimesh.bounds.oriented_bounds``, as the reference); the reconstruction keeps the vertices strictly inside the GT's box enlarged 5 % about its centre (and the
-   faces with all three vertices inside).
+   (``trimesh.bounds.oriented_bounds``, as the reference); the reconstruction keeps the vertices strictly
+   inside the GT's box enlarged 5 % about its centre (and the faces with all three vertices inside).
 3. 200,000 area-weighted random samples per surface (seeded), NN distances both ways, accuracy,
    completion, precision/recall (strict ``<`` 5 cm) and F-score.
 
@@ -26,8 +26,8 @@ import numpy as np
 from murre.evaluation.common import EvaluationError, Geometry, filter_faces, load_geometry, read_npz_cameras, read_traj
 from murre.evaluation.metrics import mesh_metrics, sample_mesh_points
 
-__all__ = ["REPLICA_CAMERA", "OBB_METHODS", "cull_frustum", "oriented_box", "obb_crop", "replica_metrics", "evaluate_replica_scene",
-           "normal_consistency"]
+__all__ = ["REPLICA_CAMERA", "OBB_METHODS", "cull_frustum", "oriented_box", "obb_crop", "replica_metrics",
+           "evaluate_replica_scene", "normal_consistency"]
 
 #: NICE-SLAM Replica camera: W, H, fx, fy, cx, cy (integer pixel centres).
 REPLICA_CAMERA = (1200, 680, 600.0, 600.0, 599.5, 339.5)

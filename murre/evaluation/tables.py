@@ -12,7 +12,7 @@ __all__ = ["fmt_value", "render_table", "write_csv", "benchmark_table", "write_b
            "collect_sweep", "ablation_table", "write_ablation_tables"]
 
 # per-benchmark columns of our own metrics: (header, key, digits, unit).  The units are the paper's (DTU mm,
-# distances in m, ratios as fractions), not the reference scripts' printouts (cm and %).
+# distances in m, ratios as fractions), not the Replica reference script's printout (cm and %).
 OUR_COLUMNS = {
     "dtu": [("Acc", "accuracy", 2, "mm"), ("Comp", "completeness", 2, "mm"), ("Chamfer", "chamfer", 2, "mm")],
     "replica": [("Acc", "accuracy", 4, "m"), ("Comp", "completion", 4, "m"), ("Prec", "precision", 3, "fraction"),
