@@ -79,7 +79,7 @@ def _face_normals(geom: Geometry) -> np.ndarray:
 def render_depth(scene_or_geom, K: np.ndarray, c2w: np.ndarray, width: int, height: int,
                  cull_backfaces: bool = False, geom: Geometry | None = None, max_passes: int = 64,
                  pixel_offset: float = 0.0, znear: float = 0.0, zfar: float = np.inf,
-                 stats: dict | None = None) -> np.ndarray:
+                 stats: dict | None = None, face_normals: np.ndarray | None = None) -> np.ndarray:
     """(H, W) float32 z-depth of the first hit through each pixel (0 = no hit); c2w OpenCV axes.
 
     The ray of pixel (u, v) goes through ``(u + pixel_offset, v + pixel_offset)`` in K's coordinates:
@@ -89,7 +89,8 @@ def render_depth(scene_or_geom, K: np.ndarray, c2w: np.ndarray, width: int, heig
     ``cull_backfaces``: triangles whose normal (right-hand rule over the vertex order) points away from the
     camera are invisible, as with OpenGL's default culling (front = counter-clockwise on screen).
     ``stats`` (optional dict) accumulates ``rays_hit`` (rays whose first hit is in range) and
-    ``backface_first_hits`` (of those, the ones whose first hit is a back face).
+    ``backface_first_hits`` (of those, the ones whose first hit is a back face).  ``face_normals``: the
+    geometry's (unnormalised) face normals, when the caller renders it many times.
     """
     import open3d as o3d
 
@@ -103,7 +104,9 @@ def render_depth(scene_or_geom, K: np.ndarray, c2w: np.ndarray, width: int, heig
     dirs_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
     dirs = dirs_c @ c2w[:3, :3].T  # camera z component 1 -> t is the z-depth
     origin = np.broadcast_to(c2w[:3, 3], dirs.shape)
-    fn = _face_normals(geom) if geom is not None and (cull_backfaces or stats is not None) else None
+    fn = face_normals
+    if fn is None and geom is not None and (cull_backfaces or stats is not None):
+        fn = _face_normals(geom)
     if cull_backfaces and fn is None:
         raise ValueError("cull_backfaces needs the geometry (pass geom=)")
 
@@ -177,9 +180,10 @@ def refuse(geom: Geometry, frames: Sequence[np.ndarray], K: np.ndarray, width: i
     K_round[1, 2] += 0.5
     Kt = o3c.Tensor(K_round)
     stats["frames_integrated"] = 0
+    fn = _face_normals(geom)
     for c2w in frames:
         d = render_depth(scene, K, c2w, width, height, cull_backfaces=cull_backfaces, geom=geom, pixel_offset=0.5,
-                         znear=znear, zfar=zfar, stats=stats)
+                         znear=znear, zfar=zfar, stats=stats, face_normals=fn)
         d[d > depth_trunc] = 0.0
         if not (d > 0).any():
             continue
