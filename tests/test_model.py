@@ -107,7 +107,7 @@ def test_codec_conventions(vae):
 
 def test_empty_embedding_round_trip(tmp_path):
     emb = encode_empty_prompt(build_tiny_tokenizer(tmp_path / "tok"), build_tiny_text_encoder(0))
-    assert emb.shape == (1, 8, 32) and emb.dtype == torch.float32
+    assert emb.shape == (1, 2, 32) and emb.dtype == torch.float32  # start + end tokens, unpadded
     save_empty_embedding(emb, tmp_path)
     torch.testing.assert_close(load_empty_embedding(tmp_path), emb)
     assert load_empty_embedding(tmp_path / "tok") is None

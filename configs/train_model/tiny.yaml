@@ -5,4 +5,4 @@ seed: ${seed}
 unet: null        # overrides of murre.model.tiny.tiny_unet_config
 vae: null         # overrides of murre.model.tiny.tiny_vae_config
 vae_path: null    # a diffusers AutoencoderKL folder (the fitted stand-in VAE)
-text_tokens: 8
+text_tokens: 2    # tokens of the random stand-in empty-prompt embedding (the real one: start + end)

@@ -11,4 +11,4 @@ unet:
   attention_head_dim: [4, 8, 8]
 vae: null
 vae_path: null   # filled in by the run with the fitted VAE
-text_tokens: 8
+text_tokens: 2

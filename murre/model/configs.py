@@ -11,7 +11,7 @@ __all__ = ["sd2_unet_config", "sd_vae_config", "ddim_scheduler_config", "SD2_CRO
            "SD2_TEXT_TOKENS"]
 
 SD2_CROSS_ATTENTION_DIM = 1024
-SD2_TEXT_TOKENS = 77
+SD2_TEXT_TOKENS = 2  # tokens of the empty-prompt embedding: start + end, unpadded (method.md section 5)
 SD_LATENT_CHANNELS = 4
 
 

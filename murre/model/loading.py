@@ -5,7 +5,8 @@ A Murre checkpoint is a diffusers pipeline folder::
     model_index.json          {"_class_name": "MurrePipeline", "unet": ["diffusers", "UNet2DConditionModel"], ...}
     unet/  vae/  scheduler/   (DDIMScheduler or LCMScheduler)
     text_encoder/ tokenizer/  (the authors' release; optional when the embedding below is stored)
-    empty_text_embedding.safetensors   (written by MurrePipeline.save_pretrained)
+    empty_text_embedding.safetensors   (written by MurrePipeline.save_pretrained: the unpadded (1, 2, dim)
+                                        embedding of ""; an older padded one is recomputed or refused)
 
 Nothing here touches the network (``local_files_only=True`` everywhere).  Weights are read from
 safetensors; pickle ``.bin`` files are refused unless ``allow_bin_weights=True``, and even then they
@@ -171,6 +172,22 @@ def _component_class(index: dict, name: str) -> str | None:
     return None
 
 
+def _stale_embedding(folder: Path, index: dict, embedding: torch.Tensor) -> None:
+    """A stored empty-prompt embedding padded to more than the 2 unpadded tokens (written by this project
+    before the fix, method.md section 5): recomputed from the folder's text encoder, else refused."""
+    from murre.model.text import EMBEDDING_FILE, EMPTY_PROMPT_TOKENS
+
+    path = folder / EMBEDDING_FILE
+    what = f"a padded {embedding.shape[1]}-token empty-prompt embedding, not the unpadded {EMPTY_PROMPT_TOKENS}-token one"
+    if any(_component_class(index, name) is None or not (folder / name).is_dir() for name in OPTIONAL):
+        raise CheckpointError(f"{path}: {what} (written by murre before the fix); delete it and add the Stable "
+                              f"Diffusion 2 text_encoder/ and tokenizer/ folders (listed in model_index.json) so "
+                              f"it is recomputed, or compute it with murre.model.text.encode_empty_prompt")
+    log.warning("%s: %s (written by murre before the fix); recomputing it from text_encoder/ and tokenizer/ "
+                "(save the pipeline again to update the file)", path, what)
+    return None
+
+
 def load_murre_parts(folder: Path | str, torch_dtype: torch.dtype | None = None, with_text_encoder: bool | None = None,
                      allow_bin_weights: bool = False) -> PipelineParts:
     """Read every component of a Murre checkpoint (released layout or ``save_pretrained`` output).
@@ -179,7 +196,7 @@ def load_murre_parts(folder: Path | str, torch_dtype: torch.dtype | None = None,
     """
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
-    from murre.model.text import load_empty_embedding
+    from murre.model.text import is_unpadded, load_empty_embedding
     from murre.model.unet import check_unet, input_layout
 
     folder = Path(folder)
@@ -206,6 +223,8 @@ def load_murre_parts(folder: Path | str, torch_dtype: torch.dtype | None = None,
         embedding = load_empty_embedding(folder)
     except ValueError as e:
         raise CheckpointError(str(e)) from None
+    if embedding is not None and not is_unpadded(embedding):
+        embedding = _stale_embedding(folder, index, embedding)
     want_text = embedding is None if with_text_encoder is None else with_text_encoder
     text_encoder = tokenizer = None
     if want_text:

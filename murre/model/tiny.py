@@ -144,6 +144,7 @@ def build_tiny_pipeline(seed: int = 0, tokenizer_dir: Path | str | None = None, 
     With ``tokenizer_dir`` the empty embedding is computed from a tiny text encoder + tokenizer (kept on
     the pipeline); without, a random embedding of the right shape is stored instead.
     """
+    from murre.model.text import EMPTY_PROMPT_TOKENS
     from murre.pipeline import MurrePipeline
 
     unet, vae = build_tiny_unet(seed), build_tiny_vae(seed)
@@ -151,7 +152,7 @@ def build_tiny_pipeline(seed: int = 0, tokenizer_dir: Path | str | None = None, 
         return MurrePipeline(unet=unet, vae=vae, scheduler=_scheduler(), text_encoder=build_tiny_text_encoder(seed),
                              tokenizer=build_tiny_tokenizer(tokenizer_dir), **config)
     g = torch.Generator().manual_seed(seed + 3)
-    emb = torch.randn((1, TINY_MAX_TOKENS, TINY_TEXT_DIM), generator=g)
+    emb = torch.randn((1, EMPTY_PROMPT_TOKENS, TINY_TEXT_DIM), generator=g)
     return MurrePipeline(unet=unet, vae=vae, scheduler=_scheduler(), empty_text_embedding=emb, **config)
 
 

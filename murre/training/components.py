@@ -77,9 +77,10 @@ def _merged(base: dict, overrides: dict | None) -> dict:
 
 
 def tiny(seed: int = 0, unet: dict | None = None, vae: dict | None = None, vae_path=None,
-         text_tokens: int = 8, prediction_type: str = "epsilon") -> Components:
+         text_tokens: int = 2, prediction_type: str = "epsilon") -> Components:
     """Tiny random UNet (``murre.model.tiny.tiny_unet_config`` + ``unet`` overrides) and VAE (random from
-    ``tiny_vae_config`` + ``vae`` overrides, or loaded from ``vae_path``)."""
+    ``tiny_vae_config`` + ``vae`` overrides, or loaded from ``vae_path``); a random (1, ``text_tokens``,
+    dim) stand-in for the empty-prompt embedding (2 tokens, like the real unpadded one)."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
     from murre.model.configs import ddim_scheduler_config

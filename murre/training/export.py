@@ -35,13 +35,21 @@ def pipeline_from_checkpoint(ckpt: dict | Path | str, weights: str = "auto", **p
     import diffusers
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
+    from murre.model.text import EMPTY_PROMPT_TOKENS, is_unpadded
     from murre.pipeline import MurrePipeline
 
+    where = "the checkpoint"
     if not isinstance(ckpt, dict):
+        where = str(ckpt)
         ckpt = load_training_checkpoint(ckpt)
     if weights not in ("auto", "ema", "raw"):
         raise ValueError("weights must be auto, ema or raw")
     meta = ckpt["murre"]
+    emb = meta["empty_text_embedding"]
+    if not is_unpadded(emb):
+        raise ValueError(f"{where}: its empty-prompt embedding has {emb.shape[1]} tokens, not the unpadded "
+                         f"{EMPTY_PROMPT_TOKENS} (trained by murre before the fix, method.md section 5); its UNet "
+                         f"learnt that padded embedding, which murre no longer loads: retrain it")
     state = ckpt["state_dict"]
     unet = UNet2DConditionModel.from_config(dict(meta["unet_config"]))
     prefix = meta.get("export_unet", "unet.")  # LCM distillation exports its target UNet
