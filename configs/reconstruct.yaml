@@ -18,6 +18,7 @@ progress: true        # progress bars
 conditioning:         # murre.reconstruct.ConditioningOptions (null: the checkpoint's / baseline's own)
   knn_k: null
   distance_map: null
+  keep_near_outliers: null
 
 hydra:
   run:

@@ -26,6 +26,7 @@ conditioning:
   k: 3
   use_distance: true
   max_depth: null
+  keep_near_outliers: false     # false: points at or below d_min are dropped, as the released checkpoint saw
 
 module_class: murre.training.module.MurreTrainingModule   # experiment=lcm: murre.training.lcm.MurreLCMModule
 module:

@@ -33,6 +33,7 @@ class BaselineOptions:
     min_track_length: int | None = None  # drop SfM points seen in fewer images
     min_points: int = 10  # views with fewer points get no depth
     max_depth: float | None = None  # clip the sparse depth before normalisation (SfM units)
+    keep_near_outliers: bool = False  # keep points at or below d_min (0.8 x P2); the release drops them
     uncertainty: str = "knn_spread"  # none | knn_spread
 
     def validate(self) -> None:
@@ -100,9 +101,10 @@ def baseline_depth(points, width: int, height: int, options: BaselineOptions | N
                            Alignment(method="none", num_points=n, num_inliers=n), {"total": time.perf_counter() - t0})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", EmptyConditioningWarning)
-        cond = build_conditioning(sparse, valid, k=opt.k, use_distance=False, max_depth=opt.max_depth)
+        cond = build_conditioning(sparse, valid, k=opt.k, use_distance=False, max_depth=opt.max_depth,
+                                  keep_near_outliers=opt.keep_near_outliers)
     depth = cond.normalization.denormalize(cond.dense).astype(np.float32)
-    unc = knn_spread(sparse, valid, opt.k) if opt.uncertainty == "knn_spread" else None
+    unc = knn_spread(sparse, cond.valid, opt.k) if opt.uncertainty == "knn_spread" else None  # the points used
     return DepthOutput(depth, unc, cond.normalization, Alignment(method="none", num_points=n, num_inliers=n),
                        {"total": time.perf_counter() - t0})
 

@@ -6,10 +6,11 @@ One implementation shared by training and inference (``../shared/docs/method.md`
   ``d_min = 0.8 * P2``, ``d_max = 1.2 * P98``; ``n = (clip(d, d_min, d_max) - d_min) / (d_max - d_min)``;
 * densify: every empty pixel gets the inverse-distance weighted mean of its ``k`` nearest valid pixels
   (Euclidean pixel distance); valid pixels keep their value;
-* distance map: Euclidean distance to the nearest valid pixel / sqrt(H^2 + W^2) * 10.
+* distance map: Euclidean distance to the nearest valid pixel / sqrt(H^2 + W^2) * 10;
+* near outliers: as in the release, a point whose normalised value is <= 0 (depth at or below d_min)
+  is then treated as empty (``keep_near_outliers=True``: kept, at 0).
 
-Validity is carried by a boolean mask, never by the value 0 (a valid point clipped to ``d_min``
-normalises to exactly 0 and stays valid).
+Validity is carried by a boolean mask, never by the value 0 (an empty pixel and a kept point at 0 differ).
 
 The KNN densification is exact and vectorised (:func:`knn_fill`).  Pixels are processed in square
 blocks of s px, grouped 2 x 2 into cells.  Each cell gathers the points of the cells around it into a
@@ -613,12 +614,17 @@ class Conditioning:
     dense: np.ndarray  # (H, W) float32 in [0, 1]: normalised, KNN-densified sparse depth
     distance: np.ndarray  # (H, W) float32: distance map
     sparse: np.ndarray  # (H, W) float32: normalised sparse depth (meaningful where valid)
-    valid: np.ndarray  # (H, W) bool: pixels with an SfM point
+    valid: np.ndarray  # (H, W) bool: pixels whose SfM point takes part in the conditioning
     normalization: Normalization
+    dropped: np.ndarray | None = None  # (H, W) bool: near outliers left out (n <= 0), see build_conditioning
 
     @property
     def num_points(self) -> int:
         return int(self.valid.sum())
+
+    @property
+    def num_dropped(self) -> int:
+        return 0 if self.dropped is None else int(self.dropped.sum())
 
 
 def build_conditioning(
@@ -630,6 +636,7 @@ def build_conditioning(
     normalization: Normalization | None = None,
     on_empty: str = "warn",
     precise_distance: bool = False,
+    keep_near_outliers: bool = False,
 ) -> Conditioning:
     """Normalise, densify and compute the distance map of one view's sparse depth.
 
@@ -637,10 +644,19 @@ def build_conditioning(
     densification (empty pixels stay 0, the paper's "k=0" ablation); ``use_distance=False`` gives a zero
     distance map.  ``normalization`` overrides the range (e.g. to reuse a view's range elsewhere).
     ``on_empty``: "warn" (constant map + :class:`EmptyConditioningWarning`) or "raise" (``ValueError``).
+
+    Near outliers, as the released checkpoint was trained and evaluated (method.md section 4): the range
+    comes from all valid points, but a point whose normalised value is <= 0 (depth at or below d_min =
+    0.8 x P2) is then treated as empty, like the release's clipped map: it takes part neither in the
+    densification nor in the distance map, and its pixel is densified from the others (``dropped`` marks
+    it; ``valid`` no longer does).  Points above d_max stay, at 1.  ``keep_near_outliers=True`` keeps
+    such points as valid points at 0 instead (this project's earlier rule; not what the release saw).
     """
     d = np.asarray(sparse_depth, dtype=np.float32)
     if d.ndim != 2:
         raise ValueError(f"sparse_depth must be (H, W), got shape {d.shape}")
+    if on_empty not in ("warn", "raise"):
+        raise ValueError(f"on_empty must be 'warn' or 'raise', got {on_empty!r}")
     if valid is None:
         valid = np.isfinite(d) & (d > 0)
         ys, xs = np.nonzero(valid)
@@ -653,27 +669,41 @@ def build_conditioning(
         pd = d[ys, xs]
         finite = np.isfinite(pd)
         if not finite.all():  # a non-finite depth is not a point
-            valid = valid.copy()
             valid[ys[~finite], xs[~finite]] = False
             ys, xs, pd = ys[finite], xs[finite], pd[finite]
     H, W = d.shape
     if max_depth is not None:
         pd = np.minimum(pd, np.float32(max_depth))
     norm = normalization or normalization_of_values(pd)
+    dropped = np.zeros((H, W), bool)
     if norm is None:
-        msg = "no valid sparse depth in this view: conditioning is constant"
-        if on_empty == "raise":
-            raise ValueError(msg)
-        if on_empty != "warn":
-            raise ValueError(f"on_empty must be 'warn' or 'raise', got {on_empty!r}")
-        warnings.warn(msg, EmptyConditioningWarning, stacklevel=2)
-        zeros = np.zeros((H, W), np.float32)
-        return Conditioning(zeros, zeros.copy(), zeros.copy(), valid, Normalization(0.0, 1.0))
+        return _empty_conditioning("no valid sparse depth in this view: conditioning is constant", on_empty,
+                                   valid, dropped, Normalization(0.0, 1.0))
     pn = norm.normalize(pd).astype(np.float32, copy=False)
+    if not keep_near_outliers:
+        near = pn <= 0  # the release's rule: a pixel whose normalised value is <= 0 is empty
+        if near.any():
+            dropped[ys[near], xs[near]] = True
+            valid[ys[near], xs[near]] = False
+            ys, xs, pn = ys[~near], xs[~near], pn[~near]
+            if xs.size == 0:  # (only with a given normalization: d_min < P2 keeps the bulk of the points)
+                return _empty_conditioning(f"all {int(near.sum())} sparse points lie at or below d_min = "
+                                           f"{norm.d_min:.6g}: conditioning is constant", on_empty, valid,
+                                           dropped, norm)
     sparse_n = np.zeros((H, W), np.float32)
     sparse_n[ys, xs] = pn
     # OpenCV releases the GIL: the distance map runs beside the densification.
     dist_job = _Background(distance_map, valid, precise=precise_distance) if use_distance else None
     dense = knn_fill(xs, ys, pn, (H, W), k=k) if k > 0 else sparse_n.copy()
     dist = dist_job.result() if dist_job is not None else np.zeros((H, W), np.float32)
-    return Conditioning(dense=dense, distance=dist, sparse=sparse_n, valid=valid, normalization=norm)
+    return Conditioning(dense=dense, distance=dist, sparse=sparse_n, valid=valid, normalization=norm,
+                        dropped=dropped)
+
+
+def _empty_conditioning(msg: str, on_empty: str, valid: np.ndarray, dropped: np.ndarray,
+                        norm: Normalization) -> Conditioning:
+    if on_empty == "raise":
+        raise ValueError(msg)
+    warnings.warn(msg, EmptyConditioningWarning, stacklevel=3)
+    zeros = np.zeros(valid.shape, np.float32)
+    return Conditioning(zeros, zeros.copy(), zeros.copy(), valid, norm, dropped)

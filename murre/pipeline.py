@@ -97,7 +97,12 @@ def unpad(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
 
 
 def _median(x: torch.Tensor) -> torch.Tensor:
-    """Median over dim 0; the mean of the two middle values for an even count (numpy's convention)."""
+    """Median over dim 0; the mean of the two middle values for an even count (numpy's convention).
+
+    The release takes ``torch.median``, the lower of the two middle values, for an even ensemble; odd
+    ensembles (the default 5) agree exactly.  The average is kept: it is symmetric, where the lower middle
+    leans an even ensemble towards nearer depth.
+    """
     n = x.shape[0]
     s = x.sort(dim=0).values
     return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
@@ -224,6 +229,7 @@ class MurrePipeline(DiffusionPipeline):
         default_alignment: str = "ransac",
         knn_k: int = 3,
         use_distance: bool = True,
+        keep_near_outliers: bool = False,
     ):
         super().__init__()
         self.layout = check_unet(unet, int(vae.config.latent_channels))
@@ -238,6 +244,7 @@ class MurrePipeline(DiffusionPipeline):
             default_alignment=default_alignment,
             knn_k=int(knn_k),
             use_distance=bool(use_distance),
+            keep_near_outliers=bool(keep_near_outliers),
         )
         if empty_text_embedding is None:
             if text_encoder is None or tokenizer is None:
@@ -445,7 +452,8 @@ class MurrePipeline(DiffusionPipeline):
                 sp, sp_valid = rasterize(*sparse_map_to_points(raw_map), W, H, w, h)
             raw = (raw_map, raw_map > 0) if match_input_resolution else (sp, sp_valid)
         cond = build_conditioning(sp, sp_valid, k=self.config.knn_k, use_distance=self.config.use_distance,
-                                  max_depth=max_depth)
+                                  max_depth=max_depth,
+                                  keep_near_outliers=bool(getattr(self.config, "keep_near_outliers", False)))
         target, target_valid = raw
         if max_depth is not None:  # depths clipped away by the conditioning cannot be predicted
             target_valid = target_valid & (target <= max_depth)

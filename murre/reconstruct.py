@@ -106,6 +106,7 @@ class FusionOptions:
 class ConditioningOptions:
     knn_k: int | None = None  # overrides the checkpoint's knn_k (murre) and baseline.k
     distance_map: bool | None = None  # overrides the checkpoint's use_distance (murre)
+    keep_near_outliers: bool | None = None  # overrides the checkpoint's keep_near_outliers and the baseline's
 
 
 @dataclass
@@ -427,6 +428,8 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
         pipe.register_to_config(knn_k=int(cond["knn_k"]))
     if cond.get("distance_map") is not None:
         pipe.register_to_config(use_distance=bool(cond["distance_map"]))
+    if cond.get("keep_near_outliers") is not None:
+        pipe.register_to_config(keep_near_outliers=bool(cond["keep_near_outliers"]))
     settings.update({k: v for k, v in kwargs.items() if isinstance(v, (int, float, str, bool, type(None)))})
     settings.update(seed=seed, scheduler=type(pipe.scheduler).__name__, dtype=str(pipe.unet.dtype),
                     checkpoint=str(mcfg.get("checkpoint")))
@@ -668,6 +671,8 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         b = asdict(opts.depth.baseline)
         if opts.conditioning.knn_k is not None:
             b["k"] = int(opts.conditioning.knn_k)
+        if opts.conditioning.keep_near_outliers is not None:
+            b["keep_near_outliers"] = bool(opts.conditioning.keep_near_outliers)
         src_fp = {"baseline": b}
     depth_fp = _hash([sfm_fp, source, opts.depth.min_points, src_fp])
     todo = [v for v in views if "depth" in opts.force or not _depth_done(work, v.name, depth_fp)]

@@ -82,22 +82,86 @@ def test_normalization_constants():
     assert m.d_max == pytest.approx(6.0)
 
 
-def test_validity_is_a_mask_not_zero():
+def _view_with_near_outlier():
     depth = np.zeros((20, 20), np.float32)
     valid = np.zeros((20, 20), bool)
-    depth[2, 2], valid[2, 2] = 0.1, True  # far below P2 * 0.8 after clipping -> normalises to 0
+    depth[2, 2], valid[2, 2] = 0.1, True  # far below 0.8 x P2 -> normalises to 0: a near outlier
     depth[15, 15], valid[15, 15] = 10.0, True
     rng = np.random.default_rng(0)
     for i in range(50):
         y, x = rng.integers(0, 20, 2)
         if not valid[y, x]:
             depth[y, x], valid[y, x] = rng.uniform(4, 6), True
-    c = build_conditioning(depth, valid)
-    assert c.valid[2, 2] and c.sparse[2, 2] == 0.0 and c.dense[2, 2] == 0.0
+    return depth, valid
+
+
+def test_validity_is_a_mask_not_zero():
+    """keep_near_outliers=True: a point clipped to d_min stays valid at 0 (not taken for an empty pixel)."""
+    depth, valid = _view_with_near_outlier()
+    c = build_conditioning(depth, valid, keep_near_outliers=True)
+    assert c.valid[2, 2] and c.sparse[2, 2] == 0.0 and c.dense[2, 2] == 0.0 and c.num_dropped == 0
     assert c.distance[2, 2] == 0.0
     # neighbours of the zero-valued valid point are pulled towards 0 by it (it was not treated as missing)
-    c2 = build_conditioning(np.where((np.arange(400).reshape(20, 20) == 42), 0, depth), None)
+    c2 = build_conditioning(np.where((np.arange(400).reshape(20, 20) == 42), 0, depth), None,
+                            keep_near_outliers=True)
     assert c.dense[2, 3] < c2.dense[2, 3]
+
+
+def test_near_outliers_are_dropped_like_the_release():
+    """Default (the release): the range comes from every point, then a point with n <= 0 is empty; points
+    above d_max stay, at 1.  Expected maps from plain numpy / scipy over the kept points."""
+    depth, valid = _view_with_near_outlier()
+    depth[17, 3], valid[17, 3] = 40.0, True  # far outlier: above 1.2 x P98
+    depth[9, 11], valid[9, 11] = 0.1, True  # a second near outlier
+    free = np.flatnonzero(~valid)[::7][:30]  # more bulk points: P2 lies just above the pair
+    depth.flat[free], valid.flat[free] = np.linspace(4.0, 6.0, free.size), True
+    vals = depth[valid].astype(np.float64)
+    lo, hi = 0.8 * np.percentile(vals, 2), 1.2 * np.percentile(vals, 98)
+    assert 0.1 < lo < 4.0 and 40.0 > hi  # the construction: 2 near points, 1 far point
+    n = (np.clip(depth.astype(np.float64), lo, hi) - lo) / (hi - lo)  # the whole map, empty pixels too
+    kept = n > 0
+    assert kept.sum() == valid.sum() - 2 and kept[17, 3] and n[17, 3] == 1.0
+
+    c = build_conditioning(depth, valid)
+    assert (c.normalization.d_min, c.normalization.d_max) == pytest.approx((lo, hi), rel=1e-12)
+    np.testing.assert_array_equal(c.valid, kept)
+    np.testing.assert_array_equal(c.dropped, valid & ~kept)
+    assert c.num_dropped == 2 and c.num_points == kept.sum()
+    assert c.sparse[2, 2] == 0.0 and c.sparse[17, 3] == pytest.approx(1.0, abs=1e-6)
+    # densification: IDW over the kept points' k = 3 nearest (pixels with a tie at the 3rd distance left out)
+    ys, xs = np.nonzero(kept)
+    gy, gx = np.mgrid[0:20, 0:20]
+    dist, idx = cKDTree(np.stack([xs, ys], 1)).query(np.stack([gx.ravel(), gy.ravel()], 1), k=4)
+    w = 1.0 / np.maximum(dist[:, :3], 1e-300)
+    expect = ((w * n[ys, xs][idx[:, :3]]).sum(1) / w.sum(1)).reshape(20, 20)
+    expect[kept] = n[kept]
+    ok = ~np.isclose(dist[:, 2], dist[:, 3]).reshape(20, 20)
+    assert ok[2, 2] and ok.mean() > 0.6
+    np.testing.assert_allclose(c.dense[ok], expect[ok], atol=1e-6)
+    assert 0 < c.dense[2, 2] < 1  # the dropped pixel is filled from the kept points
+    # distance map: to the nearest KEPT point (exact Euclidean with precise_distance)
+    from scipy.ndimage import distance_transform_edt
+    edt = distance_transform_edt(~kept) / math.hypot(20, 20) * 10
+    np.testing.assert_allclose(build_conditioning(depth, valid, precise_distance=True).distance, edt, atol=1e-4)
+    assert c.distance[2, 2] > 0 and np.all(c.distance[kept] == 0)
+    # keep_near_outliers: every point valid; the near ones at 0
+    kept_all = build_conditioning(depth, valid, keep_near_outliers=True)
+    np.testing.assert_array_equal(kept_all.valid, valid)
+    assert kept_all.num_dropped == 0 and kept_all.sparse[2, 2] == 0.0 and kept_all.distance[2, 2] == 0.0
+
+
+def test_point_exactly_at_d_min_is_dropped():
+    depth = np.zeros((6, 8), np.float32)
+    depth[1, 1], depth[4, 6], depth[2, 5] = 1.0, 2.0, 3.0
+    c = build_conditioning(depth, normalization=Normalization(1.0, 3.0))
+    assert c.dropped[1, 1] and not c.valid[1, 1] and c.num_points == 2
+    # every point at or below a given d_min: constant conditioning, like a view without points
+    with pytest.warns(EmptyConditioningWarning, match="at or below d_min"):
+        e = build_conditioning(depth, normalization=Normalization(5.0, 6.0))
+    assert e.num_points == 0 and e.num_dropped == 3 and np.all(e.dense == 0)
+    assert e.normalization == Normalization(5.0, 6.0)
+    with pytest.raises(ValueError, match="at or below d_min"):
+        build_conditioning(depth, normalization=Normalization(5.0, 6.0), on_empty="raise")
 
 
 def test_distance_map_definition():

@@ -8,4 +8,5 @@ baseline:             # murre.baseline.BaselineOptions (the source without a che
   min_track_length: null        # drop SfM points seen in fewer images
   min_points: 10                # (overridden by depth.min_points)
   max_depth: null               # clip the sparse depth before normalisation (SfM units)
+  keep_near_outliers: false     # keep points at or below d_min = 0.8 x P2 (the release drops them)
   uncertainty: knn_spread       # none | knn_spread (weighted std of the k neighbours' depths)

@@ -146,6 +146,7 @@ class MurreTrainingModule(pl.LightningModule):
             unet=self.unet, vae=self.vae, scheduler=DDIMScheduler.from_config(sched_cfg),
             empty_text_embedding=self.empty_text_embedding.detach().cpu(),
             knn_k=int(self.conditioning.get("k", 3)), use_distance=bool(self.conditioning.get("use_distance", True)),
+            keep_near_outliers=bool(self.conditioning.get("keep_near_outliers", False)),
             **defaults)
         self.ema: EMA | None = None
         self._ema_state_to_load: dict | None = None
@@ -381,6 +382,11 @@ class MurreTrainingModule(pl.LightningModule):
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
+        stored = checkpoint.get("state_dict", {}).get("empty_text_embedding")
+        if stored is not None and tuple(stored.shape) != tuple(self.empty_text_embedding.shape):
+            raise ValueError(f"the checkpoint's empty-prompt embedding is {tuple(stored.shape)}, this run's is "
+                             f"{tuple(self.empty_text_embedding.shape)}: a run started before the unpadded 2-token "
+                             f"embedding (method.md section 5) cannot be resumed; start it again")
         if checkpoint.get("murre_ema") is not None:
             self._ema_state_to_load = checkpoint["murre_ema"]
             if self.ema is not None:
