@@ -452,8 +452,7 @@ class MurrePipeline(DiffusionPipeline):
                 sp, sp_valid = rasterize(*sparse_map_to_points(raw_map), W, H, w, h)
             raw = (raw_map, raw_map > 0) if match_input_resolution else (sp, sp_valid)
         cond = build_conditioning(sp, sp_valid, k=self.config.knn_k, use_distance=self.config.use_distance,
-                                  max_depth=max_depth,
-                                  keep_near_outliers=bool(getattr(self.config, "keep_near_outliers", False)))
+                                  max_depth=max_depth, keep_near_outliers=self.config.keep_near_outliers)
         target, target_valid = raw
         if max_depth is not None:  # depths clipped away by the conditioning cannot be predicted
             target_valid = target_valid & (target <= max_depth)

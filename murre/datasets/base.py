@@ -186,7 +186,8 @@ def make_sample(
 
     ``image`` (H0, W0, 3) in [0, 1], ``depth`` (H0, W0) planar depth, ``points`` at (W0, H0);
     ``resolution`` (H, W).  ``conditioning``: keyword arguments of :func:`build_conditioning` (``k``,
-    ``use_distance``, ``max_depth``, ``keep_near_outliers``).  ``augmentation=None`` (validation): no flip, no dropout, centre crop.
+    ``use_distance``, ``max_depth``, ``keep_near_outliers``).  ``augmentation=None`` (validation): no flip,
+    no dropout, centre crop.
     Raises :class:`SampleError` when the frame has fewer than ``min_points`` points or too little valid GT.
     """
     H, W = int(resolution[0]), int(resolution[1])

@@ -178,7 +178,8 @@ def _stale_embedding(folder: Path, index: dict, embedding: torch.Tensor) -> None
     from murre.model.text import EMBEDDING_FILE, EMPTY_PROMPT_TOKENS
 
     path = folder / EMBEDDING_FILE
-    what = f"a padded {embedding.shape[1]}-token empty-prompt embedding, not the unpadded {EMPTY_PROMPT_TOKENS}-token one"
+    what = (f"a padded {embedding.shape[1]}-token empty-prompt embedding, not the unpadded "
+            f"{EMPTY_PROMPT_TOKENS}-token one")
     if any(_component_class(index, name) is None or not (folder / name).is_dir() for name in OPTIONAL):
         raise CheckpointError(f"{path}: {what} (written by murre before the fix); delete it and add the Stable "
                               f"Diffusion 2 text_encoder/ and tokenizer/ folders (listed in model_index.json) so "
