@@ -98,6 +98,7 @@ def test_train_model_configs_instantiate(tmp_path):
         comps = instantiate(compose(_base(tmp_path, f"train_model={option}", *extra)).model)
         assert comps.unet.config.in_channels == 13 and comps.unet.conv_in.in_channels == 13
         assert comps.empty_text_embedding.shape[-1] == comps.unet.config.cross_attention_dim
+        assert comps.empty_text_embedding.shape[:2] == (1, 2)  # start + end token (sd2: the real one, unpadded)
     import os
 
     os.environ["MURRE_CHECKPOINT"] = str(rel)
