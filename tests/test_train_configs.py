@@ -60,7 +60,7 @@ def test_data_configs_instantiate(tmp_path, data):
     cfg = compose(_base(tmp_path, f"data={data}"))
     dm = instantiate(cfg.data)
     assert dm.train_entries and all(hasattr(e["source"], "frames") for e in dm.train_entries.values())
-    assert dm.conditioning == {"k": 3, "use_distance": True, "max_depth": None}
+    assert dm.conditioning == {"k": 3, "use_distance": True, "max_depth": None, "keep_near_outliers": False}
 
 
 @pytest.mark.parametrize("trainer", _options("trainer"))
@@ -98,6 +98,7 @@ def test_train_model_configs_instantiate(tmp_path):
         comps = instantiate(compose(_base(tmp_path, f"train_model={option}", *extra)).model)
         assert comps.unet.config.in_channels == 13 and comps.unet.conv_in.in_channels == 13
         assert comps.empty_text_embedding.shape[-1] == comps.unet.config.cross_attention_dim
+        assert comps.empty_text_embedding.shape[:2] == (1, 2)  # start + end token (sd2: the real one, unpadded)
     import os
 
     os.environ["MURRE_CHECKPOINT"] = str(rel)
