@@ -127,3 +127,20 @@ def test_tiny_lcm_student_one_step_moves_towards_the_teachers_many_step_output(d
     assert again == folder and (folder / "model_index.json").stat().st_mtime_ns == stamp
     info = json.loads((folder.parent / "teacher.json").read_text())
     assert "experiment=debug" in info["command"] and "trainer.max_steps=60" in info["command"]
+
+
+def test_a_hydra_built_tiny_unet_keeps_a_checkpoint_that_loads_weights_only(tmp_path):
+    """train_model=tiny_fitted_vae (experiment=tiny_synthetic, the LCM teacher) passes its UNet overrides as
+    OmegaConf lists; they must reach the UNet config (and the checkpoint metadata) as plain lists, or
+    ``torch.load(weights_only=True)`` (export, ``train_model=murre``, ``teacher.checkpoint=``) refuses the file."""
+    from hydra.utils import instantiate
+
+    from murre.training.module import MurreTrainingModule
+
+    cfg = compose(["train_model=tiny_fitted_vae", f"paths.output_dir={tmp_path}"])
+    comps = instantiate(cfg.model)
+    assert list(comps.unet.config.block_out_channels) == [64, 128, 128]
+    meta = MurreTrainingModule(comps).murre_metadata()
+    torch.save({"murre": meta}, tmp_path / "m.ckpt")
+    back = torch.load(tmp_path / "m.ckpt", map_location="cpu", weights_only=True)
+    assert list(back["murre"]["unet_config"]["down_block_types"])[-1] == "CrossAttnDownBlock2D"

@@ -70,6 +70,10 @@ def random_sd2(seed: int = 0, prediction_type: str = "epsilon") -> Components:
 
 
 def _merged(base: dict, overrides: dict | None) -> dict:
+    from omegaconf import DictConfig, OmegaConf
+
+    if isinstance(overrides, DictConfig):  # from Hydra: plain lists, so the checkpoint's configs load weights_only
+        overrides = OmegaConf.to_container(overrides, resolve=True)
     cfg = copy.deepcopy(base)
     for k, v in (overrides or {}).items():
         cfg[k] = tuple(v) if isinstance(v, list) else v
