@@ -10,8 +10,10 @@ shapes one view of ``--height`` x ``--width`` with ``--ensemble`` members gives:
 
 Variants (combine with ``+``): ``eager`` (float32, contiguous), ``cl`` (channels-last weights and
 activations), ``compile`` (``torch.compile``, inductor C++ backend), ``freeze`` (inductor freezing:
-weights folded and pre-packed for oneDNN, needs ``compile``), ``math`` (SDPA math kernel instead of the
-default CPU flash kernel), ``bf16`` (bfloat16 weights and activations).  Calls of all variants are
+weights folded and pre-packed for oneDNN, needs ``compile``), ``jit`` (TorchScript trace + freeze with
+oneDNN graph fusion, ``torch.jit.enable_onednn_fusion``: the other way to fuse convolutions with their
+element-wise neighbours; excludes ``compile``), ``math`` (SDPA math kernel instead of the default CPU flash
+kernel), ``bf16`` (bfloat16 weights and activations).  Calls of all variants are
 interleaved, repeat after repeat, so load from other processes affects them alike; the table gives the
 median (fastest in brackets) and, for compiled variants, the compile time of the first call.
 
@@ -38,7 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-OPTIONS = ("eager", "cl", "compile", "freeze", "math", "bf16")
+OPTIONS = ("eager", "cl", "compile", "freeze", "jit", "math", "bf16")
 
 
 def parse_variant(v: str) -> dict:
@@ -48,6 +50,8 @@ def parse_variant(v: str) -> dict:
         raise ValueError(f"variant {v!r}: unknown options {sorted(unknown)} (use {', '.join(OPTIONS)})")
     if "freeze" in parts and "compile" not in parts:
         raise ValueError(f"variant {v!r}: freeze needs compile")
+    if "jit" in parts and "compile" in parts:
+        raise ValueError(f"variant {v!r}: jit and compile exclude each other")
     return {o: o in parts for o in OPTIONS}
 
 
@@ -57,6 +61,18 @@ def sdpa_context(math: bool):
     from torch.nn.attention import SDPBackend, sdpa_kernel
 
     return sdpa_kernel([SDPBackend.MATH])
+
+
+class _Traced(torch.nn.Module):
+    """A phase function as a module (for ``torch.jit.trace``; the model is a submodule, so freezing folds it)."""
+
+    def __init__(self, module: torch.nn.Module, fn_of_module):
+        super().__init__()
+        self.model = module
+        self._fn = fn_of_module(module)
+
+    def forward(self, *xs):
+        return self._fn(*xs)
 
 
 class Variant:
@@ -79,12 +95,24 @@ class Variant:
         if self.opts["compile"]:
             fn = torch.compile(fn, options={"freezing": True} if self.opts["freeze"] else None)
         self.fn = fn
+        self.fn_of_module = fn_of_module
+        self.traced: dict = {}
         self.compile_s: float | None = None
 
     def __call__(self, *xs):
         xs = [x.to(self.dtype).contiguous(memory_format=self.fmt) if x.dim() == 4 else x.to(self.dtype) for x in xs]
         with sdpa_context(self.opts["math"]):
-            return self.fn(*xs)
+            if not self.opts["jit"]:
+                return self.fn(*xs)
+            key = tuple(tuple(x.shape) for x in xs)
+            if key not in self.traced:  # TorchScript trace + freeze, oneDNN graph fusion on
+                torch.jit.enable_onednn_fusion(True)
+                with torch.no_grad():
+                    self.traced[key] = torch.jit.freeze(
+                        torch.jit.trace(_Traced(self.module, self.fn_of_module).eval(), tuple(xs), check_trace=False))
+                    for _ in range(2):  # the profiling executor optimises after two runs
+                        self.traced[key](*xs)
+            return self.traced[key](*xs)
 
 
 def time_variants(variants: list[Variant], inputs: tuple, repeats: int, log) -> dict[str, list[float]]:
@@ -93,7 +121,7 @@ def time_variants(variants: list[Variant], inputs: tuple, repeats: int, log) -> 
         t0 = time.perf_counter()
         v(*inputs)
         first = time.perf_counter() - t0
-        if v.opts["compile"]:
+        if v.opts["compile"] or v.opts["jit"]:
             t0 = time.perf_counter()
             v(*inputs)
             v.compile_s = first - (time.perf_counter() - t0)
@@ -124,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--tiny", action="store_true", help="tiny random models (smoke test of the script)")
-    ap.add_argument("--text-tokens", type=int, default=None, help="empty-prompt tokens (default: 77 SD2, 8 tiny)")
+    ap.add_argument("--text-tokens", type=int, default=None, help="empty-prompt tokens (default: 2, the unpadded empty prompt; 8 tiny)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     for v in args.variants:

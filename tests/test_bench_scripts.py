@@ -73,11 +73,12 @@ def test_bench_inference_reference_matches_ours_on_tiny_models(one_thread, capsy
 def test_bench_cpu_options_runs_every_variant_kind(one_thread, capsys):
     bench = _script("bench_cpu_options")
     rc = bench.main(["--tiny", "--height", "16", "--width", "16", "--ensemble", "2", "--repeats", "1", "--threads", "1",
-                     "--variants", "eager", "cl", "math+cl", "bf16"])
+                     "--variants", "eager", "cl", "math+cl", "cl+jit", "bf16"])
     out = capsys.readouterr().out
     assert rc == 0
     for phase in ("encode", "unet", "decode"):
         assert f"| {phase} | 1 | eager |" in out and f"| {phase} | 1 | math+cl |" in out
+        assert f"| {phase} | 1 | cl+jit |" in out
     assert "| decode | 2 | bf16 |" in out
 
 
