@@ -194,8 +194,9 @@ def parse_config(c: str) -> tuple[int, int, str]:
 
 
 def run_config(pipe, ref, img, sparse, steps, ensemble, batch, seed, device, repeats: int = 3,
-               scheduler: str = "ddim", reference: bool = True) -> tuple[list[Row], tuple[float, float] | None]:
-    """FLOPs counted on eager fp32 runs of both algorithms, one warm-up call each (compiles ours when it
+               scheduler: str = "ddim", reference: bool = True,
+               flops: bool = True) -> tuple[list[Row], tuple[float, float] | None]:
+    """FLOPs counted on eager fp32 runs of both algorithms (unless ``flops`` is false), one warm-up call each (compiles ours when it
     is compiled), then ``repeats`` rounds of (ours, reference), interleaved so both sample the same load on
     a shared machine; each method's median wall time is reported, with the phase times of that run."""
     H, W = sparse.shape
@@ -211,7 +212,7 @@ def run_config(pipe, ref, img, sparse, steps, ensemble, batch, seed, device, rep
     if reference:
         methods["reference"] = (lambda: reference_predict(ref, img, sparse, steps, ensemble, noise, device), ref)
         flop_fns["reference"] = methods["reference"][0]
-    flops = {name: count_flops(fn)[0] for name, fn in flop_fns.items()}
+    flops = {name: count_flops(fn)[0] if flops else float("nan") for name, fn in flop_fns.items()}
     first = {}
     for name, (fn, _) in methods.items():
         t0 = time.perf_counter()
@@ -262,10 +263,12 @@ def format_table(rows: list[Row], header: str) -> str:
             ours = r
         speed = f"{r.wall / ours.wall:.2f}" if r.method == "reference" and ours is not None else ""
         psi = "n/a" if t.get("psi") is None else f"{t['psi']:.0f}"
+        gflop, tflops = ("n/a", "n/a") if not np.isfinite(r.flops) else (f"{r.flops / 1e9:.0f}",
+                                                                        f"{r.flops / r.wall / 1e12:.3f}")
         lines.append(f"| {r.method} | {r.scheduler} | {r.steps} | {r.ensemble} | {r.batch} | {r.runtime} "
                      f"| {t.get('prepare', 0):.2f} | {t.get('encode', 0):.2f} | {t.get('denoise', 0):.2f} "
                      f"| {t.get('decode', 0):.2f} | {r.wall:.2f} | {r.first:.1f} | {r.peak / 2**30:.2f} "
-                     f"| {r.flops / 1e9:.0f} | {r.flops / r.wall / 1e12:.3f} | {speed} | {psi} |")
+                     f"| {gflop} | {tflops} | {speed} | {psi} |")
     return "\n".join(lines)
 
 
@@ -309,6 +312,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per method and config (median kept)")
     ap.add_argument("--keep-denormals", action="store_true",
                     help="do not flush denormals (random weights make many; slows fp32 CPU convs several-fold)")
+    ap.add_argument("--no-flops", action="store_true",
+                    help="skip the FLOP count (one extra eager run per method; FLOPs depend on the sizes only)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
@@ -355,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
         for steps, ens, sched in configs:
             batch = args.batch_size or ens
             got, diff = run_config(pipe, ref, img, sparse, steps, ens, batch, args.seed, device, args.repeats,
-                                   sched, reference=not args.no_reference)
+                                   sched, reference=not args.no_reference, flops=not args.no_flops)
             rows += got
             diffs.append((steps, ens, sched, diff))
             msg = f"  {got[0].runtime}, {steps} steps x {ens} ({sched}): ours {got[0].wall:.2f} s"
