@@ -342,8 +342,8 @@ class MurrePipeline(DiffusionPipeline):
         from murre.model.runtime import runtime_plan
 
         plan = runtime_plan(device, dtype, channels_last, compile, decode_batch_size)
-        fmt = torch.channels_last if plan.channels_last else torch.contiguous_format
-        for module in (self.unet, self.vae):
+        for module, cl in ((self.unet, plan.channels_last), (self.vae, plan.vae_memory_format_channels_last)):
+            fmt = torch.channels_last if cl else torch.contiguous_format
             if getattr(module, "_keep_in_fp32_modules", None):
                 module.to(device=plan.device, dtype=plan.dtype)
             else:  # plain cast: diffusers' ModelMixin.to warns spuriously about an empty fp32-module list

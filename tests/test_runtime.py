@@ -68,3 +68,41 @@ def test_cpu_info_without_proc_cpuinfo_uses_torch_probes(monkeypatch):
         assert info.kind == "avx2" and "avx2" in info.flags and not info.amx_bf16
     finally:
         detect_cpu.cache_clear()
+
+
+def test_runtime_plan_per_cpu_kind(fake_cpu):
+    """The measured per-kind choices (docs/reconstruct.md, "CPU speed"): AMX: bf16, channels-last throughout;
+    AVX-512 / AVX2 without AMX: fp32, the VAE channels-last, the UNet contiguous, the decoder one member at a
+    time; explicit arguments win."""
+    amx = runtime_plan("cpu", "auto", cpu=fake_cpu("Intel(R) Xeon(R) Platinum 8480+", SPR_FLAGS))
+    assert amx.dtype == torch.bfloat16 and amx.channels_last and amx.vae_memory_format_channels_last
+    assert amx.decode_batch_size is None and not amx.compile and amx.cpu_kind == "amx"
+    for info in (fake_cpu("AMD EPYC 7B13", EPYC_FLAGS, aten="AVX2"), fake_cpu("Xeon", SKX_FLAGS),
+                 fake_cpu("Xeon", SKX_FLAGS, aten="AVX2", onednn="AVX2")):
+        plan = runtime_plan("cpu", "auto", cpu=info)
+        assert plan.dtype == torch.float32 and not plan.channels_last and plan.vae_memory_format_channels_last
+        assert plan.decode_batch_size == 1 and not plan.compile
+        assert "UNet contiguous, VAE channels-last" in plan.describe() and "decoder batch 1" in plan.describe()
+    info = fake_cpu("AMD EPYC 7B13", EPYC_FLAGS, aten="AVX2")
+    both = runtime_plan("cpu", "auto", channels_last=True, decode_batch_size=3, cpu=info)
+    assert both.channels_last and both.vae_memory_format_channels_last and both.decode_batch_size == 3
+    assert runtime_plan("cpu", "bf16", cpu=info).decode_batch_size is None  # the fp32 measurement only
+    with pytest.raises(ValueError, match="decode_batch_size"):
+        runtime_plan("cpu", "fp32", decode_batch_size=0, cpu=info)
+
+
+def test_set_runtime_gives_each_module_its_memory_format(fake_cpu):
+    from murre.pipeline import MurrePipeline
+    from murre.training.components import tiny
+
+    fake_cpu("AMD EPYC 7B13", EPYC_FLAGS, aten="AVX2")
+    c = tiny(0)
+    from diffusers import DDIMScheduler
+
+    pipe = MurrePipeline(unet=c.unet, vae=c.vae, scheduler=DDIMScheduler(**c.scheduler_config),
+                         empty_text_embedding=c.empty_text_embedding).set_runtime("cpu", "auto")
+    is_cl = lambda w: w.is_contiguous(memory_format=torch.channels_last) and not w.is_contiguous()  # noqa: E731
+    assert not is_cl(pipe.unet.conv_in.weight) and is_cl(pipe.vae.decoder.conv_in.weight)
+    assert pipe.runtime_plan.decode_batch_size == 1
+    pipe.set_runtime("cpu", "fp32", channels_last=True)
+    assert is_cl(pipe.unet.conv_in.weight) and is_cl(pipe.vae.encoder.conv_in.weight)

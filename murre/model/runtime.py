@@ -5,7 +5,9 @@ Defaults (``dtype="auto"``, ``channels_last=None``):
 * CPU with AMX-BF16 (Intel Sapphire Rapids and later): bfloat16 weights and activations, channels-last
   memory format (measured on a 2-core AMX CPU, full-size SD2 UNet at 384x512: one step 3.5 s fp32,
   1.2 s bf16 + channels-last; VAE decoder 12.3 s -> 2.8 s);
-* other CPUs: float32, contiguous;
+* other CPUs (AVX-512 without AMX, AVX2 only): float32; the VAE channels-last, the UNet contiguous, the
+  decoder one member at a time (the per-phase profile of ``scripts/bench_cpu_options.py``, docs/reconstruct.md
+  section "CPU speed");
 * CUDA: bfloat16 where the GPU supports it, else float16; contiguous;
 * MPS: float16.
 
@@ -29,10 +31,12 @@ DTYPE_NAMES: dict[str, torch.dtype] = {
     "bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
 }
 
-# Per-CPU choices for float32 (measured with scripts/bench_cpu_options.py; docs/inference-speed.md).
-CHANNELS_LAST_FP32_KINDS: tuple[str, ...] = ("avx512", "avx2")
+# Per-CPU choices for float32, per module (measured with scripts/bench_cpu_options.py, per phase, on an AVX-512
+# Xeon natively and restricted to AVX2; docs/reconstruct.md, section "CPU speed").
+UNET_CHANNELS_LAST_FP32_KINDS: tuple[str, ...] = ()
+VAE_CHANNELS_LAST_FP32_KINDS: tuple[str, ...] = ("avx512", "avx2")
 COMPILE_FP32_KINDS: tuple[str, ...] = ()
-CPU_DECODE_BATCH_SIZE: int | None = None
+CPU_DECODE_BATCH_SIZE: dict[str, int] = {"avx512": 1, "avx2": 1}
 
 
 # oneDNN ISA names ($ONEDNN_MAX_CPU_ISA / $DNNL_MAX_CPU_ISA) in increasing order; see oneDNN's docs.
@@ -197,14 +201,18 @@ def resolve_dtype(dtype: str | torch.dtype | None, device: torch.device, cpu: Cp
         raise ValueError(f"unknown dtype {dtype!r}; use one of auto, {', '.join(sorted(set(DTYPE_NAMES)))}") from None
 
 
-def default_channels_last(device: torch.device, dtype: torch.dtype, cpu: CpuInfo | None = None) -> bool:
-    """Channels-last: see :func:`runtime_plan` (measured per CPU kind)."""
+def default_channels_last(device: torch.device, dtype: torch.dtype, cpu: CpuInfo | None = None,
+                          module: str = "unet") -> bool:
+    """Channels-last for ``module`` (``"unet"`` or ``"vae"``): see :func:`runtime_plan` (measured per CPU kind)."""
+    if module not in ("unet", "vae"):
+        raise ValueError(f"module must be 'unet' or 'vae', got {module!r}")
     if device.type != "cpu":
         return False
     kind = (cpu or detect_cpu()).kind
     if dtype == torch.bfloat16:
         return kind == "amx"
-    return dtype == torch.float32 and kind in CHANNELS_LAST_FP32_KINDS
+    kinds = UNET_CHANNELS_LAST_FP32_KINDS if module == "unet" else VAE_CHANNELS_LAST_FP32_KINDS
+    return dtype == torch.float32 and kind in kinds
 
 
 def default_compile(device: torch.device, dtype: torch.dtype, cpu: CpuInfo | None = None) -> bool:
@@ -214,14 +222,15 @@ def default_compile(device: torch.device, dtype: torch.dtype, cpu: CpuInfo | Non
 
 def default_decode_batch_size(device: torch.device, dtype: torch.dtype, cpu: CpuInfo | None = None) -> int | None:
     """Members per VAE-decoder call (``None``: the pipeline's batch size): see :func:`runtime_plan`."""
-    if device.type != "cpu":
+    if device.type != "cpu" or dtype != torch.float32:
         return None
-    return CPU_DECODE_BATCH_SIZE
+    return CPU_DECODE_BATCH_SIZE.get((cpu or detect_cpu()).kind)
 
 
 @dataclass(frozen=True)
 class RuntimePlan:
-    """How the depth model runs: device, dtype, memory format, compilation, decoder batch."""
+    """How the depth model runs: device, dtype, memory format (``channels_last``: the UNet's;
+    ``vae_channels_last``: the VAE's, None = the same), compilation, decoder batch."""
 
     device: torch.device
     dtype: torch.dtype
@@ -229,10 +238,18 @@ class RuntimePlan:
     compile: bool
     decode_batch_size: int | None
     cpu_kind: str | None = None
+    vae_channels_last: bool | None = None
+
+    @property
+    def vae_memory_format_channels_last(self) -> bool:
+        return self.channels_last if self.vae_channels_last is None else self.vae_channels_last
 
     def describe(self) -> str:
-        parts = [str(self.device), str(self.dtype).replace("torch.", ""),
-                 "channels-last" if self.channels_last else "contiguous"]
+        fmt = lambda cl: "channels-last" if cl else "contiguous"  # noqa: E731
+        vae_cl = self.vae_memory_format_channels_last
+        layout = fmt(self.channels_last) if vae_cl == self.channels_last else \
+            f"UNet {fmt(self.channels_last)}, VAE {fmt(vae_cl)}"
+        parts = [str(self.device), str(self.dtype).replace("torch.", ""), layout]
         if self.compile:
             parts.append("torch.compile")
         if self.decode_batch_size is not None:
@@ -246,13 +263,16 @@ def runtime_plan(device: str | torch.device | None = None, dtype: str | torch.dt
                  channels_last: bool | None = None, compile: bool | None = None,
                  decode_batch_size: int | None = None, cpu: CpuInfo | None = None) -> RuntimePlan:
     """Resolve every ``None``/``"auto"`` choice for ``device`` (and, on a CPU, its :class:`CpuInfo`,
-    detected unless given).  Explicit arguments always win."""
+    detected unless given).  Explicit arguments always win (``channels_last`` given: for both modules)."""
     dev = resolve_device(device)
     info = (cpu or detect_cpu()) if dev.type == "cpu" else None
     dt = resolve_dtype(dtype, dev, info)
-    cl = default_channels_last(dev, dt, info) if channels_last is None else bool(channels_last)
+    if channels_last is None:
+        cl, vae_cl = default_channels_last(dev, dt, info, "unet"), default_channels_last(dev, dt, info, "vae")
+    else:
+        cl = vae_cl = bool(channels_last)
     comp = default_compile(dev, dt, info) if compile is None else bool(compile)
     dbs = default_decode_batch_size(dev, dt, info) if decode_batch_size is None else int(decode_batch_size)
     if dbs is not None and dbs < 1:
         raise ValueError(f"decode_batch_size must be >= 1, got {dbs}")
-    return RuntimePlan(dev, dt, cl, comp, dbs, info.kind if info is not None else None)
+    return RuntimePlan(dev, dt, cl, comp, dbs, info.kind if info is not None else None, vae_cl)
