@@ -20,7 +20,7 @@ module_class: murre.training.lcm.MurreLCMModule
 teacher:
   checkpoint: null
   experiment: tiny_synthetic
-  overrides: ["trainer.max_steps=750", "trainer.max_time=null", "vae_fit.max_seconds=null", "validate_before_training=false",
+  overrides: ["trainer.max_steps=350", "trainer.max_time=null", "vae_fit.max_seconds=null", "validate_before_training=false",
               "logger=csv"]
   cache_dir: ${paths.cache_dir}/teacher
 
