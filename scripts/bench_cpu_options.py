@@ -149,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ensemble", type=int, default=3)
     ap.add_argument("--variants", nargs="+", default=["eager", "cl", "compile", "compile+cl", "compile+cl+freeze"])
     ap.add_argument("--phases", nargs="+", default=["encode", "unet", "decode"], choices=["encode", "unet", "decode"])
+    ap.add_argument("--batches", nargs="+", default=["1", "E"], choices=["1", "E"],
+                    help="which call shapes to time: one member (1) and/or the whole ensemble (E)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--tiny", action="store_true", help="tiny random models (smoke test of the script)")
@@ -201,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
             cache: dict = {}
             variants = [Variant(v, base, fn_of, cache) for v in args.variants]
             for batch, inputs in shapes:
+                if ("1" if batch == 1 else "E") not in args.batches and not (batch == 1 and E == 1):
+                    continue
                 log(f"  batch {batch}, input {tuple(inputs[0].shape)}")
                 times = time_variants(variants, inputs, args.repeats, log)
                 for v in variants:
