@@ -7,7 +7,7 @@ Defaults (``dtype="auto"``, ``channels_last=None``):
   1.2 s bf16 + channels-last; VAE decoder 12.3 s -> 2.8 s);
 * other CPUs (AVX-512 without AMX, AVX2 only): float32; the VAE channels-last, the UNet contiguous, the
   decoder one member at a time (the per-phase profile of ``scripts/bench_cpu_options.py``, docs/reconstruct.md
-  section "CPU speed");
+  section "Inference speed on CPUs");
 * CUDA: bfloat16 where the GPU supports it, else float16; contiguous;
 * MPS: float16.
 
@@ -32,7 +32,7 @@ DTYPE_NAMES: dict[str, torch.dtype] = {
 }
 
 # Per-CPU choices for float32, per module (measured with scripts/bench_cpu_options.py, per phase, on an AVX-512
-# Xeon natively and restricted to AVX2; docs/reconstruct.md, section "CPU speed").
+# Xeon natively and restricted to AVX2; docs/reconstruct.md, section "Inference speed on CPUs").
 UNET_CHANNELS_LAST_FP32_KINDS: tuple[str, ...] = ()
 VAE_CHANNELS_LAST_FP32_KINDS: tuple[str, ...] = ("avx512", "avx2")
 COMPILE_FP32_KINDS: tuple[str, ...] = ()
