@@ -105,14 +105,18 @@ class Variant:
             if not self.opts["jit"]:
                 return self.fn(*xs)
             key = tuple(tuple(x.shape) for x in xs)
-            if key not in self.traced:  # TorchScript trace + freeze, oneDNN graph fusion on
-                torch.jit.enable_onednn_fusion(True)
-                with torch.no_grad():
-                    self.traced[key] = torch.jit.freeze(
-                        torch.jit.trace(_Traced(self.module, self.fn_of_module).eval(), tuple(xs), check_trace=False))
-                    for _ in range(2):  # the profiling executor optimises after two runs
-                        self.traced[key](*xs)
-            return self.traced[key](*xs)
+            before = torch.jit.onednn_fusion_enabled()
+            torch.jit.enable_onednn_fusion(True)  # a process-wide switch: on for this call only
+            try:
+                if key not in self.traced:  # TorchScript trace + freeze, oneDNN graph fusion on
+                    with torch.no_grad():
+                        self.traced[key] = torch.jit.freeze(torch.jit.trace(
+                            _Traced(self.module, self.fn_of_module).eval(), tuple(xs), check_trace=False))
+                        for _ in range(2):  # the profiling executor optimises after two runs
+                            self.traced[key](*xs)
+                return self.traced[key](*xs)
+            finally:
+                torch.jit.enable_onednn_fusion(before)
 
 
 def time_variants(variants: list[Variant], inputs: tuple, repeats: int, log) -> dict[str, list[float]]:

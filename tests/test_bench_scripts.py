@@ -80,6 +80,7 @@ def test_bench_cpu_options_runs_every_variant_kind(one_thread, capsys):
         assert f"| {phase} | 1 | eager |" in out and f"| {phase} | 1 | math+cl |" in out
         assert f"| {phase} | 1 | cl+jit |" in out
     assert "| decode | 2 | bf16 |" in out
+    assert not torch.jit.onednn_fusion_enabled()  # the jit variant leaves the process-wide switch as it was
 
 
 def test_bench_gpu_script_cpu_parts():
