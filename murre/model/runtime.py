@@ -32,7 +32,8 @@ DTYPE_NAMES: dict[str, torch.dtype] = {
 }
 
 # Per-CPU choices for float32, per module (measured with scripts/bench_cpu_options.py, per phase, on an AVX-512
-# Xeon natively and restricted to AVX2; docs/reconstruct.md, section "Inference speed on CPUs").
+# Xeon without AMX; the AVX2 path takes the same choices, not yet profiled separately: docs/reconstruct.md,
+# section "Inference speed on CPUs").
 UNET_CHANNELS_LAST_FP32_KINDS: tuple[str, ...] = ()
 VAE_CHANNELS_LAST_FP32_KINDS: tuple[str, ...] = ("avx512", "avx2")
 COMPILE_FP32_KINDS: tuple[str, ...] = ()
