@@ -15,6 +15,7 @@ scene: ???            # the scene folder (images/ [+ sparse/0]); the positional 
 work_dir: null        # outputs and caches; null: <scene>/murre
 force: []             # stages to recompute: sfm, depth, fusion, evaluation, report, or [all]
 progress: true        # progress bars
+deterministic: false  # true: byte-identical reruns (one SfM thread, deterministic torch; slower SfM)
 conditioning:         # murre.reconstruct.ConditioningOptions (null: the checkpoint's / baseline's own)
   knn_k: null
   distance_map: null

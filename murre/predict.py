@@ -9,14 +9,20 @@ Per view ``<name>`` (names keep their sub-folders, like ``murre.sparse.sparse_pa
     OUT/depth/<name>.json             scale, normalisation, alignment, settings, timings; written last,
                                       so its presence marks the view as finished
 
-Every file is written to a temporary sibling and renamed into place (``os.replace``), so an interrupted
-run never leaves a half-written file, and a rerun skips the finished views.
+Every file is written to a temporary sibling and renamed into place (:mod:`murre.io.atomic`), so an
+interrupted run never leaves a half-written file.  The sidecar records the depth source's fingerprint
+(checkpoint files and every option that changes the result, :func:`source_fingerprint`) and each
+array file's size and hash: a rerun skips a view only when both still match, so depth from another
+checkpoint or other settings, or a file replaced or truncated since, is recomputed.
+
+A prediction that is not finite everywhere (corrupt weights, an overflow) is an error naming the
+checkpoint (:class:`NonFiniteDepthError`), raised before anything of that batch is written: good depth
+on disk is never replaced by NaN.
 """
 from __future__ import annotations
 
+import hashlib
 import json
-import os
-import tempfile
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -24,11 +30,31 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from murre.io.atomic import atomic_write, file_record, record_matches
+from murre.scene import SceneError
+
 __all__ = ["DepthFiles", "depth_files", "is_finished", "depth_to_png16", "colorize_depth", "write_depth_outputs",
            "load_depth", "view_generator", "predict_scene", "SceneSummary", "pipeline_from_config",
-           "PREDICT_KEYS"]
+           "PREDICT_KEYS", "NonFiniteDepthError", "check_finite_outputs", "checkpoint_identity",
+           "source_fingerprint", "validate_model_config", "check_checkpoint", "capped_size", "resize_view",
+           "DEFAULT_MAX_RESOLUTION"]
 
 PNG16_MAX = 65535
+#: default cap on the longer side of a depth map (px): the model predicts at its processing resolution
+#: (768 for the release) and upsamples, so larger maps only cost time, memory and disk
+DEFAULT_MAX_RESOLUTION = 2048
+
+
+class NonFiniteDepthError(SceneError):
+    """A depth prediction has NaN/inf values (one line naming the checkpoint and the view)."""
+
+
+def capped_size(width: int, height: int, max_resolution: int | None) -> tuple[int, int]:
+    """(w, h) with the longer side at most ``max_resolution`` (aspect kept, rounded); 0/None: unchanged."""
+    if not max_resolution or max(width, height) <= max_resolution:
+        return int(width), int(height)
+    s = max_resolution / max(width, height)
+    return max(1, int(round(width * s))), max(1, int(round(height * s)))
 
 
 @dataclass(frozen=True)
@@ -47,29 +73,39 @@ def depth_files(work_dir: Path | str, name: str) -> DepthFiles:
                       meta=Path(f"{base}.json"))
 
 
-def is_finished(work_dir: Path | str, name: str) -> bool:
-    f = depth_files(work_dir, name)
-    return f.meta.is_file() and f.depth.is_file()
-
-
-def _atomic(path: Path, write: Callable[[str], None]) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
+def _read_meta(path: Path) -> dict | None:
     try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def is_finished(work_dir: Path | str, name: str, fingerprint: str | None = None) -> bool:
+    """Whether view ``name`` has finished depth files.
+
+    Without ``fingerprint``: its sidecar and depth map exist (what fusion and the report need).  With it:
+    the sidecar carries that source fingerprint and every array file is still the one it recorded (size,
+    then hash when the mtime moved), so depth from another source or a replaced/truncated file is not.
+    """
+    f = depth_files(work_dir, name)
+    if not (f.meta.is_file() and f.depth.is_file()):
+        return False
+    if fingerprint is None:
+        return True
+    meta = _read_meta(f.meta)
+    if not meta or meta.get("settings", {}).get("fingerprint") != fingerprint:
+        return False
+    files = meta.get("files") or {}
+    if not record_matches(f.depth, files.get("depth")):
+        return False
+    return not meta.get("has_uncertainty") or record_matches(f.uncertainty, files.get("uncertainty"))
 
 
 def _save_npy(path: Path, arr: np.ndarray) -> Path:
     def w(tmp):
         with open(tmp, "wb") as f:
             np.save(f, arr)
-    return _atomic(path, w)
+    return atomic_write(path, w)
 
 
 def _save_png(path: Path, img: np.ndarray) -> Path:
@@ -78,7 +114,27 @@ def _save_png(path: Path, img: np.ndarray) -> Path:
     def w(tmp):
         if not cv2.imwrite(tmp, img):
             raise OSError(f"{path}: cannot write PNG")
-    return _atomic(path, w)
+    return atomic_write(path, w)
+
+
+def _nonfinite_fraction(a) -> float:
+    a = np.asarray(a)
+    return float((~np.isfinite(a)).mean()) if a.size else 0.0
+
+
+def check_finite_outputs(outputs: Sequence, names: Sequence[str], source: str) -> None:
+    """Raise :class:`NonFiniteDepthError` naming ``source`` (the checkpoint) when any output's depth or
+    uncertainty has NaN/inf values.  Called before a batch is written, so nothing of it is."""
+    for n, out in zip(names, outputs):
+        bad = _nonfinite_fraction(out.depth)
+        unc = getattr(out, "uncertainty", None)
+        bad_u = _nonfinite_fraction(unc) if unc is not None else 0.0
+        if bad > 0 or bad_u > 0:
+            what = f"{100 * bad:.0f} % of the depth" if bad > 0 else f"{100 * bad_u:.0f} % of the uncertainty"
+            raise NonFiniteDepthError(
+                f"{source}: the model predicted non-finite values (NaN/inf) for view {n!r} ({what}); the "
+                f"checkpoint's weights are probably corrupt. No depth was written for this batch; existing "
+                f"depth files are kept")
 
 
 def depth_to_png16(depth: np.ndarray) -> tuple[np.ndarray, float]:
@@ -110,12 +166,18 @@ def colorize_depth(depth: np.ndarray, cmap: str = "Spectral") -> np.ndarray:
 
 
 def write_depth_outputs(work_dir: Path | str, name: str, output, settings: dict | None = None) -> DepthFiles:
-    """Write one view's files (see module docstring); the JSON sidecar last."""
+    """Write one view's files (see module docstring); the JSON sidecar last.
+
+    Non-finite depth or uncertainty is refused (:class:`NonFiniteDepthError`) before any file is written."""
     f = depth_files(work_dir, name)
     depth = np.asarray(output.depth, dtype=np.float32)
+    check_finite_outputs([output], [name], str((settings or {}).get("checkpoint") or (settings or {}).get("source")
+                                               or "depth source"))
     _save_npy(f.depth, depth)
+    files = {"depth": file_record(f.depth)}
     if output.uncertainty is not None:
         _save_npy(f.uncertainty, np.asarray(output.uncertainty, dtype=np.float32))
+        files["uncertainty"] = file_record(f.uncertainty)
     elif f.uncertainty.exists():  # a stale file from an earlier ensemble run would mislead
         f.uncertainty.unlink()
     png16, scale = depth_to_png16(depth)
@@ -132,9 +194,10 @@ def write_depth_outputs(work_dir: Path | str, name: str, output, settings: dict 
         "alignment": asdict(output.alignment),
         "has_uncertainty": output.uncertainty is not None,
         "settings": settings or {},
+        "files": files,
         "timings": output.timings,
     }
-    _atomic(f.meta, lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2)))
+    atomic_write(f.meta, lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2)))
     return f
 
 
@@ -154,26 +217,62 @@ def view_generator(seed: int, name: str, device: str = "cpu"):
 class SceneSummary:
     predicted: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
+    capped: list[str] = field(default_factory=list)  # views whose depth was computed at a capped size
 
 
 def _load_image(path: Path) -> np.ndarray:
-    """RGB uint8 on COLMAP's pixel grid (EXIF ignored; grayscale/RGBA/16-bit handled): see ``murre.vis.read_rgb``."""
-    from murre.vis import read_rgb
+    """RGB uint8 on COLMAP's pixel grid (EXIF ignored; grayscale/RGBA/16-bit handled): see ``murre.vis.read_rgb``.
+    A truncated JPEG/PNG is refused (:func:`murre.vis.verify_image`)."""
+    from murre.vis import read_rgb, verify_image
 
     if not path.is_file():
         raise FileNotFoundError(f"{path}: image not found")
+    verify_image(path)
     return read_rgb(path)
+
+
+def _hash(obj) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def checkpoint_identity(path: Path | str) -> dict:
+    """The checkpoint folder's resolved path and a hash of its weight/config files' sizes and mtimes:
+    replacing, editing or re-exporting a file changes it."""
+    p = Path(path).expanduser()
+    if not p.is_dir():
+        raise SceneError(f"{p}: model.checkpoint is not a folder")
+    files = {}
+    for q in sorted(p.rglob("*")):
+        if q.is_file() and q.suffix in (".json", ".safetensors", ".bin", ".pt", ".txt"):
+            st = q.stat()
+            files[q.relative_to(p).as_posix()] = [st.st_size, st.st_mtime_ns]
+    return {"path": str(p.resolve()), "files": _hash(files)}
+
+
+def source_fingerprint(pipe, checkpoint: Path | str | None, settings: dict) -> str:
+    """Fingerprint of a Murre depth source: the checkpoint's identity, the pipeline's conditioning
+    settings and ``settings`` (steps, ensemble, resolution, seed, scheduler, dtype, ...)."""
+    cfg = getattr(pipe, "config", None)
+    cond = {k: cfg.get(k) for k in ("knn_k", "use_distance") if hasattr(cfg, "get")} if cfg is not None else {}
+    ident = checkpoint_identity(checkpoint) if checkpoint is not None else None
+    return _hash({"checkpoint": ident, "conditioning": cond, "settings": settings})
 
 
 def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequence[str],
                   views_per_batch: int = 4, overwrite: bool = False, seed: int = 0, progress: bool = True,
-                  **predict_kwargs) -> SceneSummary:
+                  checkpoint: Path | str | None = None, max_resolution: int | None = None,
+                  log: Callable[[str], None] | None = None, **predict_kwargs) -> SceneSummary:
     """Predict and write depth for ``names`` (images under ``image_dir``, points from
-    ``work_dir/sparse/<name>.npz``); finished views are skipped unless ``overwrite``.
+    ``work_dir/sparse/<name>.npz``).
 
-    ``views_per_batch`` views are loaded and passed to ``pipe.predict_views`` together (their UNet/VAE
-    calls are batched, ``batch_size`` items at a time).  ``predict_kwargs`` go to ``predict_views``
-    (num_inference_steps, ensemble_size, processing_resolution, alignment, max_depth, batch_size, ...).
+    A view is skipped when its files are finished *for this source* (``checkpoint``'s identity and
+    every setting, see :func:`source_fingerprint`) unless ``overwrite``.  ``views_per_batch`` views are
+    loaded and passed to ``pipe.predict_views`` together (their UNet/VAE calls are batched,
+    ``batch_size`` items at a time).  ``max_resolution`` caps the longer side of the depth maps (the
+    image is downscaled first; ``None``/0: the image's size).  ``predict_kwargs`` go to
+    ``predict_views`` (num_inference_steps, ensemble_size, processing_resolution, alignment, max_depth,
+    batch_size, ...).  Non-finite predictions raise :class:`NonFiniteDepthError` before the batch is
+    written.
     """
     from tqdm.auto import tqdm
 
@@ -186,26 +285,53 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
     if missing:
         more = f" (+{len(missing) - 3} more)" if len(missing) > 3 else ""
         raise FileNotFoundError(f"sparse points missing for {len(missing)} view(s): {', '.join(missing[:3])}{more}")
+    settings = {k: v for k, v in predict_kwargs.items()
+                if k != "show_progress_bar" and isinstance(v, (int, float, str, bool, type(None)))}
+    settings.update(seed=seed, scheduler=type(pipe.scheduler).__name__, dtype=str(pipe.unet.dtype),
+                    max_resolution=int(max_resolution or 0))
+    source = str(checkpoint) if checkpoint is not None else "the model"
+    fp = source_fingerprint(pipe, checkpoint, settings)
+    settings.update(source="murre", fingerprint=fp, checkpoint=None if checkpoint is None else str(checkpoint))
     summary = SceneSummary()
     todo = []
     for n in names:
-        (todo if overwrite or not is_finished(work_dir, n) else summary.skipped).append(n)
-    settings = {k: v for k, v in predict_kwargs.items()
-                if k != "show_progress_bar" and isinstance(v, (int, float, str, bool, type(None)))}
-    settings.update(seed=seed, scheduler=type(pipe.scheduler).__name__, dtype=str(pipe.unet.dtype))
+        (todo if overwrite or not is_finished(work_dir, n, fp) else summary.skipped).append(n)
+    capped = []
     bar = tqdm(total=len(names), initial=len(summary.skipped), desc="depth", unit="view", disable=not progress)
     for s in range(0, len(todo), views_per_batch):
         batch = todo[s:s + views_per_batch]
-        images = [_load_image(image_dir / n) for n in batch]
-        points = [load_view_points(sparse_path(work_dir, n)) for n in batch]
+        images, points = [], []
+        for n in batch:
+            img, vp = _load_image(image_dir / n), load_view_points(sparse_path(work_dir, n))
+            h, w = img.shape[:2]
+            w2, h2 = capped_size(w, h, max_resolution)
+            if (w2, h2) != (w, h):
+                img, vp = resize_view(img, vp, w2, h2)
+                capped.append(f"{n!r} {w}x{h} -> {w2}x{h2}")
+            images.append(img)
+            points.append(vp)
         outputs = pipe.predict_views(images, points, generator=[view_generator(seed, n) for n in batch],
                                      **{"show_progress_bar": False, **predict_kwargs})
+        check_finite_outputs(outputs, batch, source)
         for n, out in zip(batch, outputs):
             write_depth_outputs(work_dir, n, out, settings)
             summary.predicted.append(n)
         bar.update(len(batch))
     bar.close()
+    if capped and log is not None:
+        log(f"[depth] {len(capped)} view(s) larger than max_resolution={max_resolution} px: depth at the capped "
+            f"size (e.g. {capped[0]})")
+    summary.capped = capped
     return summary
+
+
+def resize_view(image: np.ndarray, points, width: int, height: int):
+    """(image, ViewPoints) at (width, height): INTER_AREA for the image; the points' continuous pixel
+    positions scale exactly (COLMAP's convention, see :mod:`murre.sparse`)."""
+    import cv2
+
+    img = cv2.resize(image, (int(width), int(height)), interpolation=cv2.INTER_AREA)
+    return img, points.scaled(int(width), int(height))
 
 
 PREDICT_KEYS = ("num_inference_steps", "ensemble_size", "processing_resolution", "match_input_resolution",
@@ -221,9 +347,7 @@ def pipeline_from_config(cfg) -> tuple:
     from murre.pipeline import MurrePipeline
 
     cfg = dict(cfg)
-    unknown = sorted(set(cfg) - set(PREDICT_KEYS) - set(_RUNTIME_KEYS))
-    if unknown:
-        raise ValueError(f"unknown model config keys: {', '.join(unknown)}")
+    validate_model_config(cfg)
     if not cfg.get("checkpoint"):
         raise ValueError("model config: checkpoint is not set (a local Murre checkpoint folder)")
     pipe = MurrePipeline.from_pretrained(cfg["checkpoint"], device=cfg.get("device"), dtype=cfg.get("dtype", "auto"),
@@ -232,3 +356,87 @@ def pipeline_from_config(cfg) -> tuple:
         pipe.set_scheduler(cfg["scheduler"])
     kwargs = {k: cfg[k] for k in PREDICT_KEYS if cfg.get(k) is not None}
     return pipe, kwargs
+
+
+_DTYPES = ("auto", "fp32", "float32", "fp16", "float16", "half", "bf16", "bfloat16")
+
+
+def validate_model_config(cfg: dict, where: str = "model") -> None:
+    """Types and ranges of the model group's keys (``configs/model/murre.yaml``); raises ``ValueError``
+    naming the key.  Called before any stage runs, so a typo does not surface after SfM."""
+    from murre.align import ALIGNMENT_METHODS
+
+    def is_int(v):
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    def want(key, ok, what):
+        if key in cfg and not ok(cfg[key]):
+            raise ValueError(f"{where}.{key} must be {what}, got {cfg[key]!r}")
+
+    unknown = sorted(set(cfg) - set(PREDICT_KEYS) - set(_RUNTIME_KEYS))
+    if unknown:
+        raise ValueError(f"unknown config key(s) {', '.join(f'{where}.{k}' for k in unknown)}")
+    opt = lambda f: (lambda v: v is None or f(v))  # noqa: E731
+    want("checkpoint", opt(lambda v: isinstance(v, (str, Path)) and str(v) != ""), "a folder path or null")
+    want("device", opt(lambda v: isinstance(v, str)), "auto, cpu, cuda, cuda:N or mps")
+    want("dtype", opt(lambda v: v in _DTYPES), f"one of {', '.join(_DTYPES)}")
+    want("channels_last", opt(lambda v: isinstance(v, bool)), "true, false or null")
+    want("scheduler", opt(lambda v: v in ("ddim", "lcm")), "ddim, lcm or null")
+    want("views_per_batch", opt(lambda v: is_int(v) and v >= 1), "an integer >= 1")
+    want("seed", opt(lambda v: is_int(v) and v >= 0), "an integer >= 0")
+    want("num_inference_steps", opt(lambda v: is_int(v) and v >= 1), "an integer >= 1 or null")
+    want("ensemble_size", opt(lambda v: is_int(v) and v >= 1), "an integer >= 1 or null")
+    want("processing_resolution", opt(lambda v: is_int(v) and v >= 0), "an integer >= 0 (0: native) or null")
+    want("match_input_resolution", opt(lambda v: isinstance(v, bool)), "true or false")
+    want("alignment", opt(lambda v: v in ALIGNMENT_METHODS), f"one of {', '.join(ALIGNMENT_METHODS)} or null")
+    want("max_depth", opt(lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
+                          and np.isfinite(v)), "a positive number or null")
+    want("batch_size", opt(lambda v: is_int(v) and v >= 1), "an integer >= 1 or null")
+
+
+def _safetensors_complete(path: Path) -> str | None:
+    """None when ``path``'s header parses and the file holds exactly the data it announces, else why not."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(8)
+            if len(head) < 8:
+                return "file is too short for a safetensors header"
+            n = int.from_bytes(head, "little")
+            if n <= 0 or n > size - 8:
+                return "header length is out of range"
+            header = json.loads(f.read(n))
+        end = max((int(v["data_offsets"][1]) for k, v in header.items() if k != "__metadata__"), default=0)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return f"unreadable header ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+    if size != 8 + n + end:
+        return f"truncated or padded: {size} bytes, the header announces {8 + n + end}"
+    return None
+
+
+def check_checkpoint(path: Path | str) -> Path:
+    """A quick structural check of a Murre checkpoint folder (no weights are loaded): it exists, is not
+    empty, has a Murre ``model_index.json``, ``unet/`` and ``vae/`` with a config and complete
+    safetensors weights, and a scheduler config.  Raises :class:`SceneError` naming what is wrong."""
+    from murre.model.loading import CheckpointError, _check_weights, read_model_index
+
+    folder = Path(path).expanduser()
+    if folder.is_dir() and not any(folder.iterdir()):
+        raise SceneError(f"{folder}: model.checkpoint folder is empty (a Murre checkpoint is a diffusers "
+                         f"pipeline folder: model_index.json, unet/, vae/, scheduler/)")
+    try:
+        read_model_index(folder)
+        for part in ("unet", "vae"):
+            sub = folder / part
+            if not (sub / "config.json").is_file():
+                raise CheckpointError(f"{sub}: no config.json")
+            _check_weights(sub, ("diffusion_pytorch_model",), allow_bin_weights=False)
+            for w in sorted(sub.glob("*.safetensors")):
+                why = _safetensors_complete(w)
+                if why:
+                    raise CheckpointError(f"{w}: {why}")
+        if not (folder / "scheduler" / "scheduler_config.json").is_file():
+            raise CheckpointError(f"{folder / 'scheduler'}: no scheduler_config.json")
+    except CheckpointError as e:
+        raise SceneError(str(e)) from None
+    return folder

@@ -35,11 +35,12 @@ import os
 import shutil
 import socket
 import sys
-import tempfile
 import time
+import types
+import typing
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence, Union
 
 import numpy as np
 
@@ -47,6 +48,9 @@ from murre.baseline import BaselineOptions
 from murre.fusion.evaluate import EvaluationOptions
 from murre.fusion.points import PointFusionOptions
 from murre.fusion.tsdf import TsdfOptions
+from murre.io.atomic import (OUTPUT_ERRNOS, OutputError, atomic_json, check_free_space, ensure_dir,
+                             file_record, is_writable_dir, os_error_message, record_matches)
+from murre.predict import DEFAULT_MAX_RESOLUTION
 from murre.report import ReportOptions
 from murre.scene import SceneError
 from murre.sfm import SfmOptions
@@ -59,7 +63,7 @@ STAGES = ("sfm", "depth", "fusion", "evaluation", "report")
 DEPTH_SOURCES = ("auto", "murre", "baseline")
 FUSION_METHODS = ("both", "tsdf", "points")
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: stage records carry their outputs' size/mtime/hash
 
 
 class ConfigError(SceneError):
@@ -76,6 +80,7 @@ class DepthOptions:
     source: str = "auto"  # auto (murre when model.checkpoint is set, else baseline) | murre | baseline
     num_processes: int = 1  # >1: views sharded across spawned processes (one GPU each when available)
     min_points: int = 10  # views with fewer SfM points get no depth (both sources)
+    max_resolution: int = DEFAULT_MAX_RESOLUTION  # longer side of a depth map (px); larger images are downscaled; 0: no cap
     baseline: BaselineOptions = field(default_factory=BaselineOptions)
 
     def validate(self) -> None:
@@ -83,6 +88,10 @@ class DepthOptions:
             raise ConfigError(f"depth.source must be one of {DEPTH_SOURCES}, got {self.source!r}")
         if self.num_processes < 1:
             raise ConfigError(f"depth.num_processes must be >= 1, got {self.num_processes}")
+        if self.min_points < 1:
+            raise ConfigError(f"depth.min_points must be >= 1, got {self.min_points}")
+        if self.max_resolution < 0 or 0 < self.max_resolution < 16:
+            raise ConfigError(f"depth.max_resolution must be 0 (no cap) or >= 16 px, got {self.max_resolution}")
         self.baseline.validate()
 
 
@@ -90,6 +99,7 @@ class DepthOptions:
 class FusionOptions:
     method: str = "both"  # both | tsdf (mesh.ply) | points (points.ply)
     neighbors: str = "shared_points"  # point fusion neighbours: shared_points (SfM covisibility) | distance
+    max_resolution: int = DEFAULT_MAX_RESOLUTION  # depth maps with a longer side above this are read downscaled; 0: no cap
     tsdf: TsdfOptions = field(default_factory=TsdfOptions)
     points: PointFusionOptions = field(default_factory=PointFusionOptions)
 
@@ -98,6 +108,8 @@ class FusionOptions:
             raise ConfigError(f"fusion.method must be one of {FUSION_METHODS}, got {self.method!r}")
         if self.neighbors not in ("shared_points", "distance"):
             raise ConfigError(f"fusion.neighbors must be shared_points or distance, got {self.neighbors!r}")
+        if self.max_resolution < 0 or 0 < self.max_resolution < 16:
+            raise ConfigError(f"fusion.max_resolution must be 0 (no cap) or >= 16 px, got {self.max_resolution}")
         self.tsdf.validate()
         self.points.validate()
 
@@ -112,8 +124,9 @@ class ConditioningOptions:
 class RunOptions:
     scene: str | None = None
     work_dir: str | None = None
-    force: list = field(default_factory=list)
+    force: list | str = field(default_factory=list)
     progress: bool = True
+    deterministic: bool = False  # byte-identical reruns: one SfM thread, deterministic torch, canonical mesh order
     sfm: SfmOptions = field(default_factory=SfmOptions)
     depth: DepthOptions = field(default_factory=DepthOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
@@ -123,22 +136,78 @@ class RunOptions:
     model: dict = field(default_factory=dict)
 
 
+_TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list",
+               dict: "a mapping", type(None): "null"}
+
+
+def _type_words(tp) -> str:
+    if typing.get_origin(tp) in (Union, types.UnionType):
+        return " or ".join(_type_words(a) for a in typing.get_args(tp))
+    return _TYPE_WORDS.get(typing.get_origin(tp) or tp, getattr(tp, "__name__", str(tp)))
+
+
+def _coerce(value, tp, key: str):
+    """``value`` checked against the field's annotation ``tp`` (ints are accepted for floats, tuples for
+    lists); raises ConfigError naming the key.  This is the one place config *types* are checked; each
+    options class's ``validate()`` checks ranges and choices."""
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, key)
+            except ConfigError:
+                pass
+    elif tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    elif (origin or tp) is list:
+        if isinstance(value, (list, tuple)):
+            return list(value)
+    elif (origin or tp) is dict:
+        if isinstance(value, Mapping):
+            return dict(value)
+    else:
+        return value
+    raise ConfigError(f"{key} must be {_type_words(tp)}, got {value!r}")
+
+
 def _build(cls, data: Mapping | None, where: str):
-    """Instantiate dataclass ``cls`` from a mapping, recursively; unknown keys raise ConfigError."""
+    """Instantiate dataclass ``cls`` from a mapping, recursively; unknown keys and values of the wrong
+    type raise ConfigError naming the key."""
+    if data is not None and not isinstance(data, Mapping):
+        raise ConfigError(f"{where or 'the config'} must be a mapping of options, got {data!r}")
     data = dict(data or {})
     names = {f.name: f for f in fields(cls)}
     unknown = sorted(set(data) - set(names))
     if unknown:
         raise ConfigError(f"unknown config key(s) {', '.join(f'{where}.{k}' if where else k for k in unknown)} "
                           f"(known: {', '.join(names)})")
+    hints = typing.get_type_hints(cls)
     kwargs = {}
     defaults = cls()
     for k, v in data.items():
         cur = getattr(defaults, k)
+        key = f"{where}.{k}" if where else k
         if is_dataclass(cur):
-            kwargs[k] = _build(type(cur), v, f"{where}.{k}" if where else k)
+            kwargs[k] = _build(type(cur), v, key)
         else:
-            kwargs[k] = list(v) if isinstance(v, tuple) else v
+            kwargs[k] = _coerce(v, hints.get(k, Any), key)
     return cls(**kwargs)
 
 
@@ -178,28 +247,16 @@ def options_from_config(cfg) -> RunOptions:
         raise ConfigError(f"force: unknown stage(s) {', '.join(bad)} (stages: {', '.join(STAGES)}, all)")
     opts.force = force
     try:
-        opts.sfm.validate()
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-    try:
-        opts.depth.validate()
-        opts.fusion.validate()
+        for part in (opts.sfm, opts.depth, opts.fusion, opts.evaluation, opts.report):
+            part.validate()
+        from murre.predict import validate_model_config
+
+        validate_model_config(opts.model)
     except ConfigError:
         raise
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    _check_model_keys(opts.model)
     return opts
-
-
-def _check_model_keys(model: dict) -> None:
-    try:
-        from murre.predict import _RUNTIME_KEYS, PREDICT_KEYS
-    except ImportError:  # pragma: no cover - older predict module
-        return
-    unknown = sorted(set(model) - set(PREDICT_KEYS) - set(_RUNTIME_KEYS))
-    if unknown:
-        raise ConfigError(f"unknown config key(s) {', '.join('model.' + k for k in unknown)}")
 
 
 def load_config(overrides: Sequence[str] = (), config_dir: Path | str | None = None, config_name: str = "reconstruct"):
@@ -228,15 +285,7 @@ def _hash(obj) -> str:
 
 
 def _atomic_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".json", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1, sort_keys=True, default=str)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_json(path, obj)
 
 
 def _read_json(path: Path) -> dict | None:
@@ -255,12 +304,16 @@ def shard(items: Sequence, rank: int, world: int) -> list:
 
 class _Lock:
     """``WORK/.lock`` with the owner's pid: a second run on the same folder stops with a one-line error;
-    the lock of a run that died (its pid is gone) is taken over."""
+    the lock of a run that died (its pid is gone) is taken over.  While held, the release is registered
+    with :mod:`murre.signals`, so even a stop that cannot unwind (a long native call) removes it."""
 
     def __init__(self, work: Path):
         self.path = work / ".lock"
+        self._unregister = None
 
     def acquire(self) -> None:
+        from murre import signals
+
         me = {"pid": os.getpid(), "host": socket.gethostname()}
         if self.path.exists():
             other = _read_json(self.path) or {}
@@ -268,11 +321,18 @@ class _Lock:
             if other.get("host") == me["host"] and isinstance(pid, int) and pid != os.getpid() and _alive(pid):
                 raise SceneError(f"{self.path}: another reconstruction (pid {pid}) is running on this folder")
         _atomic_json(self.path, me)
+        self._unregister = signals.on_terminate(self.release)
 
     def release(self) -> None:
+        if self._unregister is not None:
+            self._unregister()
+            self._unregister = None
         other = _read_json(self.path) or {}
         if other.get("pid") == os.getpid() and self.path.exists():
-            self.path.unlink()
+            try:
+                self.path.unlink()
+            except OSError:
+                pass
 
 
 def _alive(pid: int) -> bool:
@@ -320,41 +380,10 @@ class ReconstructionResult:
 
 
 # ------------------------------------------------------------------------------------------ depth stage
-def _checkpoint_identity(path: str) -> dict:
-    p = Path(path).expanduser()
-    if not p.is_dir():
-        raise ConfigError(f"{p}: model.checkpoint is not a folder")
-    files = {}
-    for q in sorted(p.rglob("*")):
-        if q.is_file() and q.suffix in (".json", ".safetensors", ".bin", ".pt", ".txt"):
-            st = q.stat()
-            files[q.relative_to(p).as_posix()] = [st.st_size, st.st_mtime_ns]
-    return {"path": str(p.resolve()), "files": _hash(files)}
-
-
 def _depth_done(work: Path, name: str, fp: str) -> bool:
-    from murre.predict import depth_files
+    from murre.predict import is_finished
 
-    f = depth_files(work, name)
-    if not (f.meta.is_file() and f.depth.is_file()):
-        return False
-    meta = _read_json(f.meta)
-    if not meta or meta.get("settings", {}).get("fingerprint") != fp:
-        return False
-    return _npy_complete(f.depth) and (not meta.get("has_uncertainty") or _npy_complete(f.uncertainty))
-
-
-def _npy_complete(path: Path) -> bool:
-    """The .npy header is readable and the file holds exactly the array it announces (cheap: header only)."""
-    try:
-        with open(path, "rb") as fh:
-            version = np.lib.format.read_magic(fh)
-            reader = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-            shape, _, dtype = reader(fh)
-            start = fh.tell()
-        return path.stat().st_size == start + int(np.prod(shape)) * np.dtype(dtype).itemsize
-    except (OSError, ValueError, EOFError):
-        return False
+    return is_finished(work, name, fp)
 
 
 def _empty_output(note: str, shape: tuple[int, int]):
@@ -374,12 +403,18 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
     from murre.predict import write_depth_outputs
     from murre.sparse import load_view_points, sparse_path
 
+    from murre.predict import capped_size
+
     work, image_dir = Path(job["work_dir"]), Path(job["image_dir"])
     sizes = {n: tuple(s) for n, s in job["sizes"].items()}
-    settings = {"source": job["source"], "fingerprint": job["fingerprint"]}
+    cap = int(job.get("max_resolution") or 0)
+    out_sizes = {n: capped_size(w, h, cap) for n, (w, h) in sizes.items()}  # the depth maps' (w, h)
+    settings = {"source": job["source"], "fingerprint": job["fingerprint"], "max_resolution": cap}
     min_points = int(job["min_points"])
     progress = job["progress"]
     notes = []
+    if job.get("deterministic"):
+        _deterministic_torch(int((job.get("model") or {}).get("seed") or 0))
 
     def points_of(n):
         p = sparse_path(work, n)
@@ -394,7 +429,7 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
         bopt.min_points = min_points
         for n in tqdm(names, desc=f"depth (baseline){f' [{position}]' if position else ''}", unit="view",
                       disable=not progress, position=position, leave=False):
-            w, h = sizes[n]
+            w, h = out_sizes[n]
             out = baseline_depth(points_of(n), w, h, bopt)
             s = {**settings, **asdict(bopt)}
             if out.note:
@@ -405,8 +440,8 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
         return notes
 
     # Murre
-    from murre.predict import pipeline_from_config, view_generator
-    from murre.vis import read_rgb
+    from murre.predict import check_finite_outputs, pipeline_from_config, resize_view, view_generator
+    from murre.vis import read_rgb, verify_image
 
     mcfg = dict(job["model"])
     if device is not None:
@@ -437,26 +472,31 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
         for n in names[s:s + vpb]:
             vp = points_of(n)
             w, h = sizes[n]
+            w2, h2 = out_sizes[n]
             if len(vp) < min_points:
                 note = f"only {len(vp)} SfM point(s) (< min_points={min_points}): no depth"
                 notes.append(f"warning: view {n!r}: {note}")
                 log(notes[-1])
-                write_depth_outputs(work, n, _empty_output(note, (h, w)), {**settings, "note": note})
+                write_depth_outputs(work, n, _empty_output(note, (h2, w2)), {**settings, "note": note})
                 bar.update(1)
                 continue
             try:
+                verify_image(image_dir / n)
                 img = read_rgb(image_dir / n)
             except ValueError as e:
                 raise SceneError(str(e)) from None
             if img.shape[:2] != (h, w):
                 raise SceneError(f"{image_dir / n}: image is {img.shape[1]}x{img.shape[0]} but its SfM camera is "
                                  f"{w}x{h}")
+            if (w2, h2) != (w, h):
+                img, vp = resize_view(img, vp, w2, h2)
             batch.append(n)
             images.append(img)
             points.append(vp)
         if batch:
             outs = pipe.predict_views(images, points, generator=[view_generator(seed, n) for n in batch],
                                       show_progress_bar=False, **kwargs)
+            check_finite_outputs(outs, batch, str(mcfg.get("checkpoint")))
             for n, out in zip(batch, outs):
                 write_depth_outputs(work, n, out, settings)
             bar.update(len(batch))
@@ -464,8 +504,52 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
     return notes
 
 
-def _depth_worker(rank: int, world: int, job: dict, names: list, device: str | None, queue) -> None:
+def _deterministic_torch(seed: int) -> None:
+    """What ``deterministic=true`` pins in a depth process: torch's deterministic algorithms (an error
+    rather than a nondeterministic kernel), cuDNN's, cuBLAS's workspace, and the global seeds (the
+    per-view noise is already seeded from the view's name)."""
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    import torch
+
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2 ** 32)
+    torch.use_deterministic_algorithms(True, warn_only=False)
+    if hasattr(torch.backends, "cudnn"):
+        torch.backends.cudnn.deterministic = True
+        torch.backends.cudnn.benchmark = False
+
+
+def _die_with_parent(parent: int) -> None:
+    """A spawned worker must not outlive its parent (``kill -9`` of the parent would leave it running):
+    on Linux the kernel sends it SIGKILL when the parent dies (``PR_SET_PDEATHSIG``); everywhere a daemon
+    thread also checks the parent pid once a second."""
+    import threading
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            import signal as _signal
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(_signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # pragma: no cover - no prctl
+            pass
+    if os.getppid() != parent:  # the parent died before the line above
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(1)
+    threading.Thread(target=watch, name="murre-parent-watch", daemon=True).start()
+
+
+def _depth_worker(rank: int, world: int, job: dict, names: list, device: str | None, queue,
+                  parent: int | None = None) -> None:
     """Entry point of a spawned depth process."""
+    if parent is not None:
+        _die_with_parent(parent)
     try:
         notes = _run_depth_views(job, names, device=device, position=rank, log=lambda s: None)
         queue.put((rank, "ok", notes))
@@ -499,15 +583,24 @@ def _run_sharded(job: dict, names: list, world: int, log) -> list[str]:
     queue = ctx.SimpleQueue()
     devices = _worker_devices(job, world)
     procs = []
-    for r in range(world):
-        p = ctx.Process(target=_depth_worker, args=(r, world, job, shard(names, r, world), devices[r], queue),
-                        name=f"murre-depth-{r}")
-        p.start()
-        procs.append(p)
-    log(f"[depth] {len(names)} views sharded across {world} processes"
-        + (f" on {', '.join(d for d in devices if d)}" if any(devices) else ""))
-    for p in procs:
-        p.join()
+    try:
+        for r in range(world):
+            p = ctx.Process(target=_depth_worker, args=(r, world, job, shard(names, r, world), devices[r], queue,
+                                                        os.getpid()), name=f"murre-depth-{r}", daemon=True)
+            p.start()
+            procs.append(p)
+        log(f"[depth] {len(names)} views sharded across {world} processes"
+            + (f" on {', '.join(d for d in devices if d)}" if any(devices) else ""))
+        for p in procs:
+            p.join()
+    finally:  # an interrupt (Ctrl-C, SIGTERM) stops the workers too
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
     results = {}
     while not queue.empty():
         r, status, payload = queue.get()
@@ -536,25 +629,56 @@ class _Run:
         self.stages: dict[str, dict] = {}
         self.invalid = False
         self.log_file = None
+        self.readonly = False  # the work folder cannot be written: only finished stages can be reused
 
     def log(self, msg: str) -> None:
         self._log(msg)
         if self.log_file is not None:
-            self.log_file.write(msg + "\n")
-            self.log_file.flush()
+            try:
+                self.log_file.write(msg + "\n")
+                self.log_file.flush()
+            except OSError as e:
+                f, self.log_file = self.log_file, None
+                raise OutputError(os_error_message(e, Path(f.name))) from None
+
+    def _rel(self, path: Path) -> str:
+        try:
+            return Path(path).relative_to(self.work).as_posix()
+        except ValueError:
+            return str(path)
 
     def fresh(self, stage: str, fp: str, *outputs: Path) -> bool:
+        """Whether ``stage`` can be reused: same fingerprint, finished, and every output still the file the
+        stage recorded (size, then hash when the mtime moved): a replaced, truncated or emptied output,
+        or one another run left half-way, makes the stage run again."""
         p = self.prev_stages.get(stage, {})
-        ok = (stage not in self.opts.force and p.get("fingerprint") == fp and p.get("finished")
-              and all(o.exists() for o in outputs))
-        return bool(ok)
+        ok = stage not in self.opts.force and p.get("fingerprint") == fp and bool(p.get("finished"))
+        if ok:
+            recs = p.get("outputs") or {}
+            for o in outputs:
+                if not record_matches(o, recs.get(self._rel(o))):
+                    self.log(f"[{stage}] {o} is not the file this stage wrote "
+                             f"({'missing' if not Path(o).exists() else 'replaced, truncated or emptied since'}): "
+                             f"running the stage again")
+                    ok = False
+                    break
+        if not ok:
+            self.require_writable(stage)
+        return ok
 
-    def done(self, stage: str, fp: str, seconds: float, cached: bool, **extra) -> None:
+    def require_writable(self, stage: str) -> None:
+        if self.readonly:
+            raise OutputError(f"{self.work}: the work folder is read-only but the {stage} stage has to run "
+                              f"(not finished, options or inputs changed); use a writable work_dir=PATH")
+
+    def done(self, stage: str, fp: str, seconds: float, cached: bool, outputs: Sequence[Path] = (), **extra) -> None:
         prev = self.prev_stages.get(stage, {})
         rec = {"fingerprint": fp, "seconds": prev.get("seconds", seconds) if cached else seconds, "cached": cached,
                "finished": True, **({k: v for k, v in prev.items() if k not in ("fingerprint", "seconds", "cached",
                                                                                   "finished")} if cached else {}),
                **extra}
+        if not cached:
+            rec["outputs"] = {self._rel(o): file_record(o) for o in outputs if Path(o).is_file()}
         if cached:
             rec["wall_seconds"] = seconds
         self.stages[stage] = rec
@@ -562,6 +686,9 @@ class _Run:
 
     def save(self, **extra) -> None:
         import murre
+
+        if self.readonly:
+            return
 
         versions = {"murre": murre.__version__, "python": sys.version.split()[0]}
         for mod in ("numpy", "open3d", "pycolmap", "torch"):
@@ -609,20 +736,36 @@ def reconstruct(scene_dir: Path | str | None = None, cfg=None, *, overrides: Seq
     if not scene.is_dir():
         raise SceneError(f"{scene}: scene folder does not exist")
     run = _Run(scene, opts, log)
-    run.work.mkdir(parents=True, exist_ok=True)
-    lock = _Lock(run.work)
-    lock.acquire()
     try:
-        run.log_file = open(run.work / "reconstruct.log", "a", encoding="utf-8")
-        run.log(f"==== murre reconstruct {time.strftime('%Y-%m-%d %H:%M:%S')}: {scene} -> {run.work}")
-        n = _cleanup_leftovers(run.work)
-        if n:
-            run.log(f"[reconstruct] removed {n} temporary file(s) left by an interrupted run")
-        return _reconstruct(run)
-    finally:
-        if run.log_file is not None:
-            run.log_file.close()
-        lock.release()
+        if run.work.is_dir() and not is_writable_dir(run.work):
+            run.readonly = True  # a finished run still gives its summary
+            run.log(f"[reconstruct] {run.work} is read-only: finished stages are reused and nothing is written "
+                    f"(no lock, log or run.json)")
+            return _reconstruct(run)
+        ensure_dir(run.work)
+        lock = _Lock(run.work)
+        lock.acquire()
+        try:
+            try:
+                run.log_file = open(run.work / "reconstruct.log", "a", encoding="utf-8")
+            except OSError as e:
+                raise OutputError(os_error_message(e, run.work / "reconstruct.log")) from None
+            run.log(f"==== murre reconstruct {time.strftime('%Y-%m-%d %H:%M:%S')}: {scene} -> {run.work}")
+            n = _cleanup_leftovers(run.work)
+            if n:
+                run.log(f"[reconstruct] removed {n} temporary file(s) left by an interrupted run")
+            return _reconstruct(run)
+        finally:
+            if run.log_file is not None:
+                try:
+                    run.log_file.close()
+                except OSError:
+                    pass
+            lock.release()
+    except OSError as e:  # disk full, read-only, permissions: one line naming the path and the cause
+        if e.errno in OUTPUT_ERRNOS and not isinstance(e, FileNotFoundError):
+            raise OutputError(os_error_message(e)) from None
+        raise
 
 
 def _reconstruct(run: _Run) -> ReconstructionResult:
@@ -631,6 +774,8 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
     from murre.scene import load_scene, views_from_reconstruction
     from murre.sfm import run_sfm
 
+    from murre.predict import checkpoint_identity, check_checkpoint
+
     opts, work, log = run.opts, run.work, run.log
     source = _resolve_source(opts)
     if source == "baseline":
@@ -638,11 +783,20 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         log(bar)
         log("WARNING: " + BASELINE_NOTE)
         log(bar)
+    else:  # before any stage: a missing or broken checkpoint must not surface after minutes of SfM
+        check_checkpoint(opts.model["checkpoint"])
+    if opts.deterministic:
+        if opts.sfm.num_threads != 1:
+            log(f"[reconstruct] deterministic=true: sfm.num_threads={opts.sfm.num_threads} -> 1, deterministic "
+                f"torch algorithms, canonical mesh order")
+        opts.sfm.num_threads = 1
     t_total = time.perf_counter()
 
     # 1-2. SfM + sparse depth
     t0 = time.perf_counter()
     scene = load_scene(run.scene_dir, work)
+    if run.readonly and not (work / "sfm" / "summary.json").is_file():
+        run.require_writable("sfm")
     sfm = run_sfm(scene, opts.sfm, work_dir=work, force="sfm" in opts.force, log=log)
     rec = sfm.reconstruction
     views = views_from_reconstruction(rec)
@@ -662,24 +816,38 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
     t0 = time.perf_counter()
     if source == "murre":
         mdl = {k: v for k, v in opts.model.items() if k not in ("views_per_batch", "device", "channels_last")}
-        src_fp = {"model": mdl, "checkpoint": _checkpoint_identity(str(opts.model["checkpoint"])),
+        src_fp = {"model": mdl, "checkpoint": checkpoint_identity(str(opts.model["checkpoint"])),
                   "conditioning": asdict(opts.conditioning)}
     else:
         b = asdict(opts.depth.baseline)
         if opts.conditioning.knn_k is not None:
             b["k"] = int(opts.conditioning.knn_k)
         src_fp = {"baseline": b}
-    depth_fp = _hash([sfm_fp, source, opts.depth.min_points, src_fp])
+    cap = int(opts.depth.max_resolution)
+    depth_fp = _hash([sfm_fp, source, opts.depth.min_points, src_fp] + ([cap] if cap else []))
     todo = [v for v in views if "depth" in opts.force or not _depth_done(work, v.name, depth_fp)]
     job = {
         "work_dir": str(work), "image_dir": str(sfm.image_dir), "source": source, "fingerprint": depth_fp,
         "min_points": opts.depth.min_points, "progress": bool(opts.progress),
-        "sizes": {v.name: [v.width, v.height] for v in views},
+        "sizes": {v.name: [v.width, v.height] for v in views}, "max_resolution": cap,
         "baseline": src_fp.get("baseline", asdict(opts.depth.baseline)), "model": dict(opts.model),
-        "conditioning": asdict(opts.conditioning),
+        "conditioning": asdict(opts.conditioning), "deterministic": bool(opts.deterministic),
     }
+    capped = [v for v in views if cap and max(v.width, v.height) > cap]
+    if capped:
+        from murre.predict import capped_size
+
+        big = max(capped, key=lambda v: v.width * v.height)
+        log(f"[depth] {len(capped)} view(s) larger than depth.max_resolution={cap} px are computed downscaled, e.g. "
+            f"{big.name!r} {big.width}x{big.height} -> {'x'.join(map(str, capped_size(big.width, big.height, cap)))} "
+            f"(depth.max_resolution=0 keeps the full size)")
     if todo:
+        run.require_writable("depth")
         names = [v.name for v in todo]
+        from murre.predict import capped_size
+
+        need = sum(13 * np.prod(capped_size(v.width, v.height, cap)) for v in todo)  # npy + uncertainty + PNGs
+        check_free_space(work / "depth", int(need), f"the depth maps of {len(todo)} view(s)")
         log(f"[depth] {source}: {len(names)} view(s) to compute, {len(views) - len(names)} finished")
         world = min(opts.depth.num_processes, len(names))
         if world > 1:
@@ -703,7 +871,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
     t0 = time.perf_counter()
     depth_stats = [(v.name, depth_files(work, v.name).depth.stat().st_mtime_ns, depth_files(work, v.name).depth.stat().st_size)
                    for v in views]
-    fus_fp = _hash([depth_fp, depth_stats, asdict(opts.fusion)])
+    fus_fp = _hash([depth_fp, depth_stats, asdict(opts.fusion)] + (["deterministic"] if opts.deterministic else []))
     mesh_path, points_path = work / "mesh.ply", work / "points.ply"
     want = [p for p, on in ((mesh_path, opts.fusion.method in ("both", "tsdf")),
                             (points_path, opts.fusion.method in ("both", "points"))) if on]
@@ -711,11 +879,11 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
     if run.fresh("fusion", fus_fp, *want):
         run.done("fusion", fus_fp, time.perf_counter() - t0, True)
     else:
-        fusion_stats = fuse_work_dir(work, opts.fusion, log, bool(opts.progress))
+        fusion_stats = fuse_work_dir(work, opts.fusion, log, bool(opts.progress), deterministic=opts.deterministic)
         for p in (mesh_path, points_path):
             if p not in want and p.exists():
                 p.unlink()
-        run.done("fusion", fus_fp, time.perf_counter() - t0, False, stats=fusion_stats)
+        run.done("fusion", fus_fp, time.perf_counter() - t0, False, outputs=want, stats=fusion_stats)
 
     # 6. evaluation
     t0 = time.perf_counter()
@@ -725,7 +893,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
     eval_fp = _hash([fus_fp, asdict(opts.evaluation), gt_stats, str(gt.depth_dir)])
     metrics_path = work / "metrics.json"
     if not (opts.evaluation.enabled and gt.any):
-        if metrics_path.exists():
+        if metrics_path.exists() and not run.readonly:
             metrics_path.unlink()
         run.done("evaluation", eval_fp, time.perf_counter() - t0, False, skipped="no ground truth" if not gt.any else "disabled")
     elif run.fresh("evaluation", eval_fp, metrics_path):
@@ -738,7 +906,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
                                           points_path if points_path in want else None, log=log)
         if metrics is not None:
             write_metrics(metrics_path, metrics)
-        run.done("evaluation", eval_fp, time.perf_counter() - t0, False)
+        run.done("evaluation", eval_fp, time.perf_counter() - t0, False, outputs=[metrics_path])
 
     # 7. report
     report_path = work / "report.html" if opts.report.enabled else None
@@ -761,7 +929,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
                          gt_scale=sim.scale if sim is not None else None,
                          gt_depth_scale=opts.evaluation.gt_depth_scale, options=opts.report, log=log,
                          progress=bool(opts.progress))
-            run.done("report", rep_fp, time.perf_counter() - t0, False)
+            run.done("report", rep_fp, time.perf_counter() - t0, False, outputs=[report_path])
 
     summary = {"scene": str(run.scene_dir), "work_dir": str(work), "depth_source": source,
                "registered": len(views), "images": len(scene.image_names), "unregistered": unregistered,
@@ -777,12 +945,15 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
 
 
 def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, log: Callable[[str], None] = print,
-                  progress: bool = True) -> dict:
+                  progress: bool = True, deterministic: bool = False) -> dict:
     """Fuse the depth maps of a work folder into ``mesh.ply`` / ``points.ply`` there; returns the stats.
 
-    The views are the SfM model's registered views with a finished depth map, in the SfM frame."""
+    The views are the SfM model's registered views with a finished depth map, in the SfM frame.  Depth
+    maps larger than ``options.max_resolution`` are read downscaled; the fused points are voxel-downsampled
+    to the TSDF voxel unless ``points.keep_all``.  ``deterministic``: the mesh's vertices and triangles in
+    a canonical order (Open3D's parallel block allocation varies between runs)."""
     from murre.fusion.points import fuse_points, neighbors_by_distance, neighbors_from_point_ids
-    from murre.fusion.tsdf import fuse_tsdf
+    from murre.fusion.tsdf import fuse_tsdf, resolve_geometry
     from murre.fusion.views import fusion_views, scene_bounds, sfm_points
     from murre.sparse import load_view_points, sparse_path
 
@@ -794,11 +965,19 @@ def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, lo
         raise
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    fviews = fusion_views(work, log=log)
+    fviews = fusion_views(work, log=log, max_resolution=fo.max_resolution)
+    big = [v for v in fviews if v.capped_size() is not None]
+    if big:
+        v = big[0]
+        log(f"[fusion] {len(big)} depth map(s) larger than fusion.max_resolution={fo.max_resolution} px are read "
+            f"downscaled, e.g. {v.name!r} {v.depth_size[0]}x{v.depth_size[1]} -> "
+            f"{'x'.join(map(str, v.capped_size()))} (fusion.max_resolution=0 keeps the full size)")
     bounds = scene_bounds(sfm_points(work))
     stats = {}
     if fo.method in ("both", "tsdf"):
         mesh = fuse_tsdf(fviews, bounds, fo.tsdf, log=log, progress=progress)
+        if deterministic:
+            mesh = mesh.canonical()
         mesh.write(work / "mesh.ply")
         stats["tsdf"] = mesh.stats
     if fo.method in ("both", "points"):
@@ -812,8 +991,11 @@ def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, lo
                 ids[v.name] = vp.point3D_id if vp is not None and vp.point3D_id is not None else np.zeros(0, np.int64)
             shared = neighbors_from_point_ids(ids, k)
             nb = {n: (shared.get(n) or nb[n]) for n in nb}
+        voxel = None
+        if not fo.points.keep_all:
+            voxel = fo.points.voxel_size or resolve_geometry(fviews, bounds, fo.tsdf).voxel_size
         res = fuse_points(fviews, work / "points.ply", fo.points, neighbors=nb, scene_diagonal=bounds.diagonal,
-                          log=log, progress=progress)
+                          log=log, progress=progress, voxel_size=voxel)
         stats["points"] = res.stats
     return stats
 

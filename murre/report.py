@@ -30,6 +30,14 @@ class ReportOptions:
     embed_images: bool = False
     jpeg_quality: int = 85
 
+    def validate(self) -> None:
+        if self.max_views is not None and self.max_views < 1:
+            raise ValueError(f"report.max_views must be >= 1 or null, got {self.max_views!r}")
+        if self.thumb_width < 16:
+            raise ValueError(f"report.thumb_width must be >= 16, got {self.thumb_width!r}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"report.jpeg_quality must be in [1, 100], got {self.jpeg_quality!r}")
+
 
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:24px;color:#222;background:#fafafa}

@@ -111,20 +111,15 @@ def reconstruction_from_views(views: Sequence[KnownView]):
 
 def write_model(rec, model_dir: Path | str, text: bool = False) -> Path:
     """Write a reconstruction atomically (to a temporary sibling, then rename)."""
-    import shutil
-    import tempfile
+    from murre.io.atomic import OutputError, atomic_dir
 
     model_dir = Path(model_dir)
-    model_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{model_dir.name}.", dir=model_dir.parent))
-    try:
-        (rec.write_text if text else rec.write_binary)(str(tmp))
-        if model_dir.exists():
-            shutil.rmtree(model_dir)
-        tmp.rename(model_dir)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+    with atomic_dir(model_dir) as tmp:
+        try:
+            (rec.write_text if text else rec.write_binary)(str(tmp))
+        except (RuntimeError, ValueError) as e:  # pycolmap reports I/O failures as generic errors
+            raise OutputError(f"{model_dir}: cannot write the COLMAP model "
+                              f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
     return model_dir
 
 
@@ -146,29 +141,99 @@ def find_model_dir(scene_dir: Path | str) -> Path | None:
     return None
 
 
+def _text_model_duplicates(model_dir: Path) -> None:
+    """Duplicate camera / image ids or image names in a text model, named with the file and line (pycolmap
+    stops on them with a bare ``Check failed: inserted``)."""
+    for fname, what in (("cameras.txt", "camera"), ("images.txt", "image")):
+        path = model_dir / fname
+        if not path.is_file():
+            continue
+        ids: dict[str, int] = {}
+        names: dict[str, int] = {}
+        points_line = False
+        for no, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            t = line.strip()
+            if points_line:  # COLMAP reads the line after an image line as its POINTS2D, even when empty
+                points_line = False
+                continue
+            if not t or t.startswith("#"):
+                continue
+            points_line = what == "image"
+            tok = t.split()
+            if tok[0] in ids:
+                raise SceneError(f"{path}: line {no}: {what} id {tok[0]} appears twice (first on line {ids[tok[0]]})")
+            ids[tok[0]] = no
+            if what == "image" and len(tok) >= 10:
+                name = " ".join(tok[9:])
+                if name in names:
+                    raise SceneError(f"{path}: line {no}: image {name!r} appears twice (first on line {names[name]})")
+                names[name] = no
+
+
+def validate_known_model(rec, model_dir: Path | str) -> None:
+    """Known cameras must make sense before SfM uses them: positive sizes and focal lengths, finite
+    parameters and poses, a principal point near the image; each problem names the camera or image."""
+    model_dir = Path(model_dir)
+    for cid, cam in rec.cameras.items():
+        where = f"{model_dir}: camera {cid} ({cam.model.name} {cam.width}x{cam.height})"
+        if cam.width <= 0 or cam.height <= 0:
+            raise SceneError(f"{where}: image size must be positive")
+        params = np.asarray(cam.params, np.float64)
+        if not np.isfinite(params).all():
+            raise SceneError(f"{where}: parameters are not finite ({params.tolist()})")
+        focal = [params[i] for i in cam.focal_length_idxs()]
+        if any(f <= 0 for f in focal):
+            raise SceneError(f"{where}: focal length must be positive, got {', '.join(f'{f:g}' for f in focal)}")
+        pp = [params[i] for i in cam.principal_point_idxs()]
+        if len(pp) == 2 and not (-cam.width <= pp[0] <= 2 * cam.width and -cam.height <= pp[1] <= 2 * cam.height):
+            raise SceneError(f"{where}: principal point ({pp[0]:g}, {pp[1]:g}) is far outside the image")
+    names: dict[str, int] = {}
+    for iid, img in rec.images.items():
+        if img.camera_id not in rec.cameras:
+            raise SceneError(f"{model_dir}: image {img.name!r} (id {iid}) uses camera {img.camera_id}, which the "
+                             f"model does not define")
+        if img.name in names:
+            raise SceneError(f"{model_dir}: image {img.name!r} appears twice (ids {names[img.name]} and {iid})")
+        names[img.name] = iid
+        if img.has_pose and not np.isfinite(np.asarray(img.cam_from_world().matrix())).all():
+            raise SceneError(f"{model_dir}: image {img.name!r} (id {iid}) has a non-finite pose")
+
+
 def read_model(model_dir: Path | str):
     import pycolmap
 
     model_dir = Path(model_dir)
     if not _is_model_dir(model_dir):
         raise SceneError(f"{model_dir}: no COLMAP model (cameras.bin or cameras.txt) found")
+    _text_model_duplicates(model_dir)
     try:
         return pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # pycolmap raises generic errors on corrupt files
-        raise SceneError(f"{model_dir}: cannot read COLMAP model ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if "inserted" in msg:
+            msg = f"duplicate camera, image or point id ({msg})"
+        raise SceneError(f"{model_dir}: cannot read COLMAP model ({msg})") from None
 
 
 def list_images(image_dir: Path | str) -> list[str]:
     """Relative image names (posix, sorted) under ``image_dir``, recursively."""
+    import os
+
     image_dir = Path(image_dir)
     if not image_dir.is_dir():
         raise SceneError(f"{image_dir}: image folder does not exist")
-    names = sorted(
-        p.relative_to(image_dir).as_posix()
-        for p in image_dir.rglob("*")
-        if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".")
-    )
-    return names
+
+    def unreadable(e: OSError) -> None:  # os.walk would skip an unreadable sub-folder silently
+        raise SceneError(f"{e.filename}: cannot read folder ({e.strerror or type(e).__name__})")
+
+    names = []
+    for root, dirs, files in os.walk(image_dir, onerror=unreadable, followlinks=True):
+        dirs.sort()
+        for f in files:
+            p = Path(root) / f
+            if p.suffix.lower() in IMAGE_EXTENSIONS and not f.startswith(".") and p.is_file():
+                names.append(p.relative_to(image_dir).as_posix())
+    return sorted(names)
 
 
 @dataclass
@@ -220,7 +285,11 @@ class Scene:
         return self.known_model_dir is not None
 
     def known_reconstruction(self):
-        return read_model(self.known_model_dir) if self.known_model_dir else None
+        if not self.known_model_dir:
+            return None
+        rec = read_model(self.known_model_dir)
+        validate_known_model(rec, self.known_model_dir)
+        return rec
 
 
 def load_scene(scene_dir: Path | str, work_dir: Path | str | None = None) -> Scene:

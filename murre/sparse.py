@@ -12,8 +12,6 @@ resolution: with COLMAP's pixel convention a continuous position scales exactly 
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,6 +56,12 @@ class ViewPoints:
         return ViewPoints(self.name, self.width, self.height, self.u[keep], self.v[keep], self.z[keep],
                           self.error[keep], self.track[keep],
                           None if self.point3D_id is None else self.point3D_id[keep])
+
+    def scaled(self, width: int, height: int) -> "ViewPoints":
+        """The same points for the image resized to (width, height): positions scale exactly."""
+        sx, sy = width / self.width, height / self.height
+        return ViewPoints(self.name, int(width), int(height), self.u * sx, self.v * sy, self.z, self.error,
+                          self.track, self.point3D_id)
 
     def rasterize(self, width: int | None = None, height: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(depth (H, W) float32 with 0 where empty, valid (H, W) bool) at the given resolution."""
@@ -122,19 +126,13 @@ def sparse_path(work_dir: Path | str, name: str) -> Path:
 
 def save_view_points(vp: ViewPoints, path: Path | str) -> Path:
     """Atomic write (temporary file + rename), so an interrupted run never leaves a half file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".npz", dir=path.parent)
-    os.close(fd)
-    try:
+    from murre.io.atomic import atomic_write
+
+    def write(tmp: str) -> None:
         np.savez(tmp, name=np.array(vp.name), size=np.array([vp.width, vp.height]), u=vp.u, v=vp.v,
                  z=vp.z, error=vp.error, track=vp.track,
                  point3D_id=vp.point3D_id if vp.point3D_id is not None else np.zeros(0, np.int64))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return atomic_write(Path(path), write, suffix=".npz")
 
 
 def load_view_points(path: Path | str) -> ViewPoints:

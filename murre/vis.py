@@ -40,23 +40,48 @@ def draw_points(image: np.ndarray, u: np.ndarray, v: np.ndarray, values: np.ndar
 
 def save_rgb(path: Path | str, rgb: np.ndarray) -> Path:
     """Write an RGB uint8 image atomically (PNG/JPEG by extension)."""
-    import os
-    import tempfile
-
     import cv2
 
+    from murre.io.atomic import atomic_write
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
+
+    def write(tmp: str) -> None:
         if not cv2.imwrite(tmp, cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)):
             raise OSError(f"{path}: cannot write image")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return atomic_write(path, write)
+
+
+_JPEG_MAGIC = b"\xff\xd8\xff"
+
+
+def verify_image(path: Path | str) -> None:
+    """Raise ``ValueError`` naming the file when it cannot be read (permissions) or is a truncated JPEG.
+
+    OpenCV decodes a truncated JPEG without an error: libjpeg fills the missing rows with grey and prints a
+    warning that names no file.  A JPEG (by content, whatever its extension) is therefore decoded once
+    with Pillow, which reports the truncation (at 1/8 scale where the file allows: the entropy-coded data
+    is read in full either way).  Other formats are left to the decoder (OpenCV refuses truncated PNGs).
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(3)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read image ({e.strerror or type(e).__name__})") from None
+    if head != _JPEG_MAGIC:
+        return
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            im.draft(im.mode, (max(1, im.size[0] // 8), max(1, im.size[1] // 8)))
+            im.load()
+    except OSError as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if "truncated" in msg:
+            raise ValueError(f"{path}: truncated JPEG (the file ends before the image data does; {msg})") from None
+        raise ValueError(f"{path}: cannot decode JPEG ({msg})") from None
 
 
 def read_rgb(path: Path | str) -> np.ndarray:

@@ -164,17 +164,25 @@ def test_view_without_sfm_points(awkward):
 
 
 def test_nan_in_a_depth_file(awkward, tmp_path):
+    """fuse.py / fuse_work_dir read depth files as they are: NaN is missing depth, with a warning naming
+    the file.  reconstruct notices that the file is not the one its depth stage wrote and recomputes it."""
+    from murre.reconstruct import FusionOptions, fuse_work_dir
+
     scene, res, logs, views = awkward
     work = tmp_path / "w"
     shutil.copytree(res.work_dir, work)
+    reconstruct(scene, load_config(FAST + [f"work_dir={work}", "report.enabled=false"]), log=lambda s: None)
     p = work / "depth" / f"{views[7].name}.npy"
-    d = np.load(p)
+    good = np.load(p)
+    d = good.copy()
     d[::2] = np.nan
     np.save(p, d)
     logs = []
-    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "report.enabled=false"]), log=logs.append)
-    assert not out.stages["fusion"]["cached"]  # the changed depth file is fused again
+    fuse_work_dir(work, FusionOptions(method="tsdf"), log=logs.append, progress=False)
     assert any(str(p) in line and "NaN" in line for line in logs)
+    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "report.enabled=false"]), log=logs.append)
+    assert out.stages["depth"]["computed"] == 1 and not out.stages["fusion"]["cached"]
+    assert np.array_equal(np.load(p), good)  # the edited file was replaced by the stage's own result
     assert out.mesh_path is not None
 
 

@@ -1,6 +1,7 @@
 # murre.reconstruct.FusionOptions
 method: both               # both | tsdf (mesh.ply) | points (points.ply)
 neighbors: shared_points   # point fusion neighbours: shared_points (SfM covisibility) | distance
+max_resolution: 2048       # depth maps with a longer side above this are read downscaled (logged); 0: no cap
 tsdf:                      # murre.fusion.tsdf.TsdfOptions (sizes in scene units or derived from the extent)
   voxel_size: null             # scene units; null: robust SfM-point diagonal / voxel_divisions
   voxel_divisions: 512         # the release's res / 512
@@ -30,3 +31,5 @@ points:                    # murre.fusion.points.PointFusionOptions
   stride: 1
   average: true
   cache_size: 16
+  keep_all: false              # false: one point per voxel (the mean), voxel = voxel_size
+  voxel_size: null             # scene units; null: the TSDF voxel

@@ -50,6 +50,25 @@ class EvaluationOptions:
     max_distance: float | None = None  # distances are capped here (GT units); None: 10 x the largest threshold
     seed: int = 0
 
+    def validate(self) -> None:
+        def positive(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and np.isfinite(v)
+
+        if not positive(self.gt_depth_scale):
+            raise ValueError(f"evaluation.gt_depth_scale must be a positive number, got {self.gt_depth_scale!r}")
+        if not all(positive(t) for t in self.thresholds):
+            raise ValueError(f"evaluation.thresholds must be positive numbers, got {self.thresholds!r}")
+        if not positive(self.threshold_fraction):
+            raise ValueError(f"evaluation.threshold_fraction must be a positive number, got {self.threshold_fraction!r}")
+        if self.num_samples < 1:
+            raise ValueError(f"evaluation.num_samples must be >= 1, got {self.num_samples!r}")
+        for name in ("crop_margin", "max_distance"):
+            v = getattr(self, name)
+            if v is not None and not (positive(v) or v == 0):
+                raise ValueError(f"evaluation.{name} must be a number >= 0 or null, got {v!r}")
+        if not positive(self.visibility_tolerance):
+            raise ValueError(f"evaluation.visibility_tolerance must be a positive number, got {self.visibility_tolerance!r}")
+
 
 @dataclass
 class GroundTruth:

@@ -12,6 +12,10 @@ Neighbours: the views sharing most SfM points with ``i`` (``neighbors`` mapping,
 :func:`neighbors_from_point_ids`), else the nearest camera centres among views looking the same way.
 Streaming: only the reference view and a small LRU cache of neighbour depth maps are in memory, and the
 points go straight to disk (:class:`murre.fusion.ply.PointStreamWriter`).
+
+Voxel downsampling (``voxel_size``; the reconstruction passes the TSDF voxel unless ``keep_all``): the
+points are merged per voxel (mean position and colour) as they stream in, so the cloud has the mesh's
+resolution instead of one point per consistent pixel (a 6 MP view gives millions).
 """
 from __future__ import annotations
 
@@ -27,7 +31,7 @@ from murre.fusion.views import FusionView
 from murre.scene import SceneError
 
 __all__ = ["PointFusionOptions", "FusedPoints", "fuse_points", "neighbors_from_point_ids", "neighbors_by_distance",
-           "consistency_counts"]
+           "consistency_counts", "VoxelMerge"]
 
 
 @dataclass
@@ -41,6 +45,8 @@ class PointFusionOptions:
     stride: int = 1  # every stride-th pixel (both axes) of a reference view
     average: bool = True
     cache_size: int = 16  # neighbour depth maps held at once
+    keep_all: bool = False  # false: one point per voxel (mean), at voxel_size
+    voxel_size: float | None = None  # scene units; None: the TSDF voxel
 
     def validate(self) -> None:
         if self.num_neighbors < 1:
@@ -51,6 +57,14 @@ class PointFusionOptions:
             raise ValueError(f"points stride must be >= 1, got {self.stride}")
         if self.cache_size < 1:
             raise ValueError(f"points cache_size must be >= 1, got {self.cache_size}")
+        for name in ("max_reprojection_px", "max_relative_depth", "depth_max_factor"):
+            v = getattr(self, name)
+            if not (v > 0 and np.isfinite(v)):
+                raise ValueError(f"points {name} must be a positive number, got {v!r}")
+        for name in ("depth_max", "voxel_size"):
+            v = getattr(self, name)
+            if v is not None and not (v > 0 and np.isfinite(v)):
+                raise ValueError(f"points {name} must be a positive number or null, got {v!r}")
 
 
 @dataclass
@@ -151,10 +165,71 @@ def consistency_counts(ref: FusionView, ref_depth: np.ndarray, rows: np.ndarray,
     return X, count, acc
 
 
+class VoxelMerge:
+    """Running per-voxel means of streamed points and colours (``add`` in any order; ``result`` sorted by
+    voxel, so the output does not depend on how the points were batched)."""
+
+    def __init__(self, voxel_size: float, buffer: int = 1 << 21):
+        if not voxel_size > 0:
+            raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+        self.voxel = float(voxel_size)
+        self.keys = np.zeros((0, 3), np.int64)
+        self.sums = np.zeros((0, 6), np.float64)
+        self.count = np.zeros(0, np.float64)
+        self.added = 0
+        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
+        self._n_pending = 0
+        self._buffer = int(buffer)
+
+    def add(self, points: np.ndarray, colors: np.ndarray) -> None:
+        P = np.asarray(points, np.float64).reshape(-1, 3)
+        if len(P) == 0:
+            return
+        self._pending.append((P, np.asarray(colors, np.float64).reshape(-1, 3)))
+        self._n_pending += len(P)
+        self.added += len(P)
+        if self._n_pending >= max(self._buffer, len(self.keys)):
+            self._merge()
+
+    def _merge(self) -> None:
+        if not self._pending:
+            return
+        P = np.concatenate([p for p, _ in self._pending])
+        C = np.concatenate([c for _, c in self._pending])
+        self._pending, self._n_pending = [], 0
+        keys = np.concatenate([self.keys, np.floor(P / self.voxel).astype(np.int64)])
+        vals = np.concatenate([self.sums, np.concatenate([P, C], 1)])
+        cnt = np.concatenate([self.count, np.ones(len(P))])
+        lo = keys.min(0)
+        span = keys.max(0) - lo
+        if (span < (1 << 21)).all():  # one int64 per voxel: a much faster unique than rows
+            k = keys - lo
+            packed = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+            up, inv = np.unique(packed, return_inverse=True)
+            m = (1 << 21) - 1
+            uk = np.stack([up >> 42, (up >> 21) & m, up & m], 1) + lo
+        else:
+            uk, inv = np.unique(keys, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        self.keys = uk
+        self.sums = np.stack([np.bincount(inv, weights=vals[:, j], minlength=len(uk)) for j in range(6)], 1)
+        self.count = np.bincount(inv, weights=cnt, minlength=len(uk))
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """(points (M, 3), colours (M, 3)): one per occupied voxel, the mean of its points."""
+        self._merge()
+        mean = self.sums / np.maximum(self.count, 1)[:, None]
+        return mean[:, :3], mean[:, 3:]
+
+
 def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: PointFusionOptions | None = None,
                 neighbors: Mapping[str, Sequence[str]] | None = None, scene_diagonal: float | None = None,
-                log: Callable[[str], None] = print, progress: bool = True) -> FusedPoints:
-    """Fuse the views into a coloured point cloud written to ``out_path`` (binary PLY, atomically)."""
+                log: Callable[[str], None] = print, progress: bool = True,
+                voxel_size: float | None = None) -> FusedPoints:
+    """Fuse the views into a coloured point cloud written to ``out_path`` (binary PLY, atomically).
+
+    ``voxel_size``: merge the points per voxel of that size (see the module docstring); None: every
+    consistent pixel is a point."""
     from tqdm.auto import tqdm
 
     from murre.fusion.ply import PointStreamWriter
@@ -185,6 +260,7 @@ def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: Poin
         return d
 
     total_px = kept = 0
+    merge = VoxelMerge(voxel_size) if voxel_size else None
     with PointStreamWriter(out_path, colors=True) as writer:
         for ref in tqdm(views, desc="point fusion", unit="view", disable=not progress, leave=False):
             D = ref.load_depth(log)
@@ -207,11 +283,22 @@ def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: Poin
             P = acc[keep] / (count[keep] + 1)[:, None] if opt.average else X[keep]
             color = ref.load_color(w, h)
             C = color[rows[keep], cols[keep]] if color is not None else np.full((int(keep.sum()), 3), 0.5)
-            writer.add(P, C)
+            if merge is not None:
+                merge.add(P, C)
+            else:
+                writer.add(P, C)
             kept += int(keep.sum())
-    stats = {"method": "points", "views": len(views), "pixels": int(total_px), "points": int(kept),
-             "kept_fraction": kept / max(total_px, 1), "depth_max": depth_max,
-             "seconds": time.perf_counter() - t0, "options": asdict(opt)}
+        written = kept
+        if merge is not None:
+            P, C = merge.result()
+            writer.add(P, C)
+            written = len(P)
+    stats = {"method": "points", "views": len(views), "pixels": int(total_px), "consistent": int(kept),
+             "points": int(written), "voxel_size": voxel_size, "kept_fraction": kept / max(total_px, 1),
+             "depth_max": depth_max, "seconds": time.perf_counter() - t0, "options": asdict(opt)}
     log(f"[fusion] points: {kept} of {total_px} pixels consistent in >= {opt.min_consistent} views "
         f"({100 * stats['kept_fraction']:.1f} %) in {stats['seconds']:.1f} s")
-    return FusedPoints(Path(out_path), kept, stats)
+    if merge is not None:
+        log(f"[fusion] points voxel-downsampled to {voxel_size:.4g} (the TSDF voxel unless points.voxel_size is "
+            f"set): {kept} -> {written} points (points.keep_all=true keeps every consistent pixel)")
+    return FusedPoints(Path(out_path), written, stats)

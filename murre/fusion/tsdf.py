@@ -21,6 +21,13 @@ blocks exceed ``max_blocks`` (default: from ``max_memory_gb``) the scene is spli
 (k-d splits of the block set) fused one after the other, each with a one-block margin so the marching
 cubes triangles of neighbouring chunks meet exactly (duplicate border vertices are merged).
 
+Open3D's limit: ``extract_triangle_mesh`` indexes a ``(blocks, r, r, r, 4)`` int32 scratch array with
+32-bit byte offsets (``index_t = int`` in its kernels), so a grid with more than
+``2^31 / (16 r^3)`` active blocks (32,768 at the default ``r = 16``) crashes with SIGSEGV.  Measured
+with Open3D 0.20: 32,768 blocks of 16^3 mesh, 32,769 crash; 4,096 / 4,097 at 32^3.  Every grid here,
+margin included, holds at most :data:`OPEN3D_SAFE_FRACTION` of that (:func:`max_grid_blocks`),
+whatever ``max_memory_gb`` / ``max_blocks`` allow.
+
 Floater removal generalises the release's: a mesh vertex integrated from fewer than ``floater_min_weight``
 views (its TSDF weight without per-pixel weights; with them, a separate per-voxel view count)
 although more than ``floater_min_views`` views see it (it projects inside that view's image, in front of
@@ -41,9 +48,22 @@ from murre.fusion.views import Bounds, FusionView
 from murre.scene import SceneError
 
 __all__ = ["TsdfOptions", "TsdfGeometry", "FusedMesh", "resolve_geometry", "fuse_tsdf", "resolve_device",
-           "BYTES_PER_VOXEL"]
+           "BYTES_PER_VOXEL", "open3d_block_limit", "max_grid_blocks", "plan_chunks", "OPEN3D_SAFE_FRACTION"]
 
 BYTES_PER_VOXEL = 4 + 4 + 12  # tsdf, weight, colour (float32)
+#: share of Open3D's hard limit a grid may use (headroom for other 32-bit offsets in other Open3D versions)
+OPEN3D_SAFE_FRACTION = 7 / 8
+
+
+def open3d_block_limit(block_resolution: int) -> int:
+    """Most active blocks Open3D's marching cubes survives: ``blocks * r^3 * 16 bytes <= 2^31`` (its int32
+    scratch array is addressed with 32-bit byte offsets; see the module docstring)."""
+    return 2 ** 31 // (16 * int(block_resolution) ** 3)
+
+
+def max_grid_blocks(block_resolution: int) -> int:
+    """Most blocks one grid of this module holds (margin included): safely under :func:`open3d_block_limit`."""
+    return int(OPEN3D_SAFE_FRACTION * open3d_block_limit(block_resolution))
 
 
 @dataclass
@@ -80,12 +100,31 @@ class TsdfOptions:
             raise ValueError(f"fusion block_resolution must be 4, 8, 16 or 32, got {self.block_resolution}")
         if self.max_blocks is not None and self.max_blocks < 1:
             raise ValueError(f"fusion max_blocks must be >= 1 or null, got {self.max_blocks}")
+        if not (self.max_memory_gb > 0 and math.isfinite(self.max_memory_gb)):
+            raise ValueError(f"fusion max_memory_gb must be a positive number, got {self.max_memory_gb!r}")
+        for name in ("depth_max_factor", "uncertainty_scale"):
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"fusion {name} must be a positive number, got {v!r}")
+        for name in ("min_voxel_footprint", "weight_threshold", "floater_min_weight"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"fusion {name} must be a number >= 0, got {v!r}")
+        if not 0 <= self.min_pixel_weight <= 1:
+            raise ValueError(f"fusion min_pixel_weight must be in [0, 1], got {self.min_pixel_weight!r}")
+        for name in ("floater_min_views", "min_component_triangles"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"fusion {name} must be >= 0, got {getattr(self, name)!r}")
 
     def blocks_per_chunk(self) -> int:
+        """Blocks one grid may hold: ``max_blocks`` or what ``max_memory_gb`` allows, never more than
+        :func:`max_grid_blocks` (Open3D's int32 limit)."""
         if self.max_blocks is not None:
-            return int(self.max_blocks)
-        per_block = (BYTES_PER_VOXEL + 4 * self.uncertainty_weights) * self.block_resolution ** 3 + 64
-        return max(1, int(self.max_memory_gb * 2 ** 30 / per_block))
+            want = int(self.max_blocks)
+        else:
+            per_block = (BYTES_PER_VOXEL + 4 * self.uncertainty_weights) * self.block_resolution ** 3 + 64
+            want = max(1, int(self.max_memory_gb * 2 ** 30 / per_block))
+        return min(want, max_grid_blocks(self.block_resolution))
 
 
 @dataclass(frozen=True)
@@ -111,6 +150,23 @@ class FusedMesh:
         from murre.fusion.ply import write_mesh_ply
 
         write_mesh_ply(path, self.vertices, self.triangles, self.colors, self.normals)
+
+    def canonical(self) -> "FusedMesh":
+        """The same mesh with vertices sorted by position and triangles by their (rotated) vertex indices:
+        Open3D's parallel block allocation orders the marching-cubes output differently between runs."""
+        V, F = self.vertices, self.triangles
+        if len(V) == 0:
+            return self
+        order = np.lexsort((V[:, 2], V[:, 1], V[:, 0]))
+        rank = np.empty(len(V), np.int64)
+        rank[order] = np.arange(len(V))
+        T = rank[F] if len(F) else np.zeros((0, 3), np.int64)
+        if len(T):  # rotate each triangle to start at its smallest index (orientation kept), then sort
+            r = np.argmin(T, axis=1)
+            T = np.stack([T[np.arange(len(T)), (r + k) % 3] for k in range(3)], 1)
+            T = T[np.lexsort((T[:, 2], T[:, 1], T[:, 0]))]
+        pick = lambda a: None if a is None else a[order]  # noqa: E731
+        return FusedMesh(V[order], T.astype(np.int32), pick(self.colors), pick(self.normals), dict(self.stats))
 
 
 def resolve_device(name: str | None = "auto"):
@@ -164,6 +220,13 @@ def _keys(blocks: np.ndarray) -> np.ndarray:
     return (b[:, 0] << 42) | (b[:, 1] << 21) | b[:, 2]
 
 
+def _unkeys(keys: np.ndarray) -> np.ndarray:
+    """(N, 3) int32 block coordinates of :func:`_keys` keys."""
+    off, m = 1 << 20, (1 << 21) - 1
+    k = np.asarray(keys, np.int64)
+    return np.stack([(k >> 42) - off, ((k >> 21) & m) - off, (k & m) - off], 1).astype(np.int32)
+
+
 def _isin_sorted(keys: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
     if len(sorted_keys) == 0:
         return np.zeros(len(keys), bool)
@@ -196,6 +259,30 @@ def _dilate(blocks: np.ndarray) -> np.ndarray:
     offs = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), -1).reshape(-1, 3)
     d = (blocks[:, None, :] + offs[None]).reshape(-1, 3)
     return np.unique(d, axis=0)
+
+
+def plan_chunks(blocks: np.ndarray, max_blocks: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Spatial chunks of a block set: ``(core blocks, sorted keys of the blocks its grid holds)``.
+
+    One chunk holds every block when they fit; otherwise each core is a k-d part and its grid also
+    holds the touched blocks one block around it (the margin marching cubes needs).  Every grid holds
+    at most ``max_blocks`` blocks, margin included: a part whose margin pushes it over is split again."""
+    all_keys = np.sort(_keys(blocks))
+    if len(blocks) <= max_blocks:
+        return [(blocks, all_keys)]
+    out, todo = [], [(blocks, max_blocks)]
+    while todo:
+        part, target = todo.pop()
+        for core in _split_blocks(part, max(1, target)):
+            allowed = np.sort(_keys(_dilate(core)))
+            allowed = allowed[_isin_sorted(allowed, all_keys)]
+            if len(allowed) <= max_blocks:
+                out.append((core, allowed))
+            elif len(core) == 1:  # cannot happen for max_blocks >= 27 (a block and its 26 neighbours)
+                raise SceneError(f"TSDF fusion: chunks of {max_blocks} blocks are too small for a one-block margin")
+            else:
+                todo.append((core, max(1, int(len(core) * max_blocks / len(allowed) * 0.9))))
+    return out
 
 
 class _Grid:
@@ -440,11 +527,13 @@ def fuse_tsdf(views: Sequence[FusionView], bounds: Bounds, options: TsdfOptions 
     del probe
     if len(all_keys) == 0:
         raise SceneError("TSDF fusion: no valid depth in any view")
-    off = 1 << 20
-    blocks = np.stack([(all_keys >> 42) - off, ((all_keys >> 21) & ((1 << 21) - 1)) - off,
-                       (all_keys & ((1 << 21) - 1)) - off], 1).astype(np.int32)
+    blocks = _unkeys(all_keys)
     per_chunk = opt.blocks_per_chunk()
-    chunks = [blocks] if len(blocks) <= per_chunk else _split_blocks(blocks, max(1, per_chunk))
+    want = opt.max_blocks if opt.max_blocks is not None else None
+    if want is not None and want > per_chunk:
+        log(f"[fusion] max_blocks={want} is above what Open3D can mesh in one grid at block_resolution "
+            f"{opt.block_resolution}: chunks of at most {per_chunk} blocks")
+    chunks = plan_chunks(blocks, max(27, per_chunk))  # (a block and its 26 neighbours: the smallest chunk)
     t_plan = time.perf_counter() - t_start
     if len(chunks) > 1:
         log(f"[fusion] {len(blocks)} blocks exceed {per_chunk} per chunk: fusing {len(chunks)} spatial chunks")
@@ -452,12 +541,9 @@ def fuse_tsdf(views: Sequence[FusionView], bounds: Bounds, options: TsdfOptions 
     parts = []
     removed_floaters = 0
     n_views_integrated = 0
-    for ci, core in enumerate(chunks):
+    for ci, (core, allowed_keys) in enumerate(chunks):
         single = len(chunks) == 1
-        allowed = blocks if single else _dilate(core)
-        allowed_keys = np.sort(_keys(allowed))
-        if not single:
-            allowed_keys = allowed_keys[_isin_sorted(allowed_keys, all_keys)]
+        allowed = _unkeys(allowed_keys)
         lo, hi = allowed.min(0), allowed.max(0)
         grid = _Grid(geom, opt, device, len(allowed_keys) + 16, with_count=opt.uncertainty_weights)
         desc = "tsdf" if single else f"tsdf chunk {ci + 1}/{len(chunks)}"

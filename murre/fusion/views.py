@@ -55,6 +55,37 @@ class FusionView:
     depth_path: Path
     image_path: Path | None = None
     uncertainty_path: Path | None = None
+    max_resolution: int = 0  # depth (and uncertainty) maps with a longer side above this are read downscaled
+
+    @property
+    def depth_size(self) -> tuple[int, int]:
+        """(width, height) of the depth file (its header only)."""
+        try:
+            shape = np.load(self.depth_path, mmap_mode="r", allow_pickle=False).shape
+        except (OSError, ValueError) as e:
+            raise SceneError(f"{self.depth_path}: cannot read depth map ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        return int(shape[1]), int(shape[0])
+
+    def capped_size(self, shape: tuple[int, int] | None = None) -> tuple[int, int] | None:
+        """(w, h) the maps are read at when ``max_resolution`` caps them (None: read as they are).
+        ``shape``: the map's (H, W) when already known."""
+        w, h = (shape[1], shape[0]) if shape is not None else self.depth_size
+        if not self.max_resolution or max(w, h) <= self.max_resolution:
+            return None
+        s = self.max_resolution / max(w, h)
+        return max(1, int(round(w * s))), max(1, int(round(h * s)))
+
+    def _cap(self, d: np.ndarray) -> np.ndarray:
+        """Nearest-neighbour downscale to :meth:`capped_size` (the pixel whose centre is nearest each new
+        pixel's centre: no depth is invented across discontinuities); K follows via :meth:`K_at`."""
+        size = self.capped_size(d.shape)
+        if size is None:
+            return d
+        w2, h2 = size
+        h, w = d.shape
+        rows = np.minimum(((np.arange(h2) + 0.5) * h / h2).astype(np.int64), h - 1)
+        cols = np.minimum(((np.arange(w2) + 0.5) * w / w2).astype(np.int64), w - 1)
+        return np.ascontiguousarray(d[rows[:, None], cols[None, :]])
 
     @property
     def center(self) -> np.ndarray:
@@ -75,12 +106,12 @@ class FusionView:
         return K
 
     def load_depth(self, log: Callable[[str], None] | None = None) -> np.ndarray:
-        return read_depth_file(self.depth_path, log)
+        return self._cap(read_depth_file(self.depth_path, log))
 
     def load_uncertainty(self, shape: tuple[int, int], log: Callable[[str], None] | None = None) -> np.ndarray | None:
         if self.uncertainty_path is None or not Path(self.uncertainty_path).is_file():
             return None
-        u = read_depth_file(self.uncertainty_path, log, what="uncertainty map")
+        u = self._cap(read_depth_file(self.uncertainty_path, log, what="uncertainty map"))
         if u.shape != shape:
             raise SceneError(f"{self.uncertainty_path}: uncertainty map is {u.shape[1]}x{u.shape[0]} but its depth map "
                              f"is {shape[1]}x{shape[0]}")
@@ -104,10 +135,11 @@ class FusionView:
 
 
 def fusion_views(work_dir: Path | str, names: Sequence[str] | None = None, log: Callable[[str], None] = print,
-                 require_all: bool = False) -> list[FusionView]:
+                 require_all: bool = False, max_resolution: int = 0) -> list[FusionView]:
     """The registered views of the SfM model in ``work_dir`` that have a finished depth map.
 
     Views without depth are left out with one log line (or raise with ``require_all``).
+    ``max_resolution``: see :attr:`FusionView.max_resolution`.
     """
     from murre.predict import depth_files, is_finished
     from murre.scene import views_from_reconstruction
@@ -126,7 +158,8 @@ def fusion_views(work_dir: Path | str, names: Sequence[str] | None = None, log: 
             continue
         out.append(FusionView(name=v.name, width=v.width, height=v.height, K=v.K, cam_from_world=v.cam_from_world,
                               depth_path=f.depth, image_path=Path(res.image_dir) / v.name,
-                              uncertainty_path=f.uncertainty if f.uncertainty.is_file() else None))
+                              uncertainty_path=f.uncertainty if f.uncertainty.is_file() else None,
+                              max_resolution=int(max_resolution or 0)))
     if missing:
         msg = (f"{len(missing)} of {len(views)} registered view(s) have no depth map in {Path(work_dir) / 'depth'} "
                f"(e.g. {missing[0]!r})")

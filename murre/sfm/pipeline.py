@@ -57,6 +57,15 @@ class SfmOptions:
     num_threads: int = -1
 
     def validate(self) -> None:
+        for name, lo in (("max_num_features", 1), ("max_image_size", 16), ("sequential_overlap", 1),
+                         ("spatial_max_neighbors", 1), ("min_num_matches", 1), ("abs_pose_min_num_inliers", 1),
+                         ("seed", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"sfm.{name} must be an integer >= {lo}, got {v!r}")
+        if isinstance(self.num_threads, bool) or not isinstance(self.num_threads, int) or not (
+                self.num_threads == -1 or self.num_threads >= 1):
+            raise ValueError(f"sfm.num_threads must be -1 (all cores) or an integer >= 1, got {self.num_threads!r}")
         if self.matcher not in MATCHERS:
             raise ValueError(f"sfm.matcher must be one of {MATCHERS}, got {self.matcher!r}")
         if self.mapper not in MAPPERS:
@@ -81,11 +90,27 @@ class SfmResult:
 
 
 def _atomic_write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".json", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-    os.replace(tmp, path)
+    from murre.io.atomic import atomic_json
+
+    atomic_json(path, obj, indent=2, sort_keys=True)
+
+
+def check_free_space_for_sfm(work: Path, sizes: dict[str, tuple[int, int]], options: "SfmOptions",
+                             matcher: str) -> None:
+    """Stop with a one-line error before COLMAP runs out of disk: COLMAP aborts the process (SQLite "disk
+    is full", a native stack dump) instead of raising.  The estimate bounds the database: every image's
+    keypoints and descriptors (at most ``max_num_features``, 152 bytes each) plus the matched pairs'
+    matches and inlier matches (a quarter of the features, 8 bytes each, twice), times 1.5 for SQLite's
+    journal, plus the undistorted images when some camera is distorted."""
+    from murre.io.atomic import check_free_space
+
+    feats = [min(options.max_num_features, max(64, w * h // 64)) for w, h in sizes.values()]
+    n = len(feats)
+    pairs = {"exhaustive": n * (n - 1) // 2, "sequential": n * options.sequential_overlap,
+             "spatial": n * options.spatial_max_neighbors}.get(matcher, n * (n - 1) // 2)
+    per_pair = 2 * 8 * (min(feats) // 4 if feats else 0)
+    need = int(1.5 * (sum(feats) * 152 + pairs * per_pair)) + sum(w * h * 3 for w, h in sizes.values())
+    check_free_space(work, need, "SfM (the COLMAP database and model)")
 
 
 def _hash(obj) -> str:
@@ -100,6 +125,8 @@ def check_images(image_dir: Path, names: list[str], known: dict | None = None) -
     """
     import cv2
 
+    from murre.vis import verify_image
+
     sizes = {}
     for n in names:
         p = image_dir / n
@@ -110,6 +137,10 @@ def check_images(image_dir: Path, names: list[str], known: dict | None = None) -
             continue
         if st.st_size == 0:
             raise SceneError(f"{p}: image file is empty (0 bytes)")
+        try:
+            verify_image(p)  # unreadable files, truncated JPEGs (which OpenCV decodes with a grey tail)
+        except ValueError as e:
+            raise SceneError(str(e)) from None
         img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
         if img is None or img.size == 0:
             raise SceneError(f"{p}: cannot decode image (corrupt or unsupported format)")
@@ -238,6 +269,7 @@ def run_sfm(
         for p in (db, Path(str(db) + "-wal"), Path(str(db) + "-shm")):
             if p.exists():
                 p.unlink()
+        check_free_space_for_sfm(work, sizes, options, resolve_matcher(options.matcher, len(names)))
         if known is not None:
             seed_database_from_model(db, known)
         extract_features(db, image_dir, names, sizes, camera_model=options.camera_model, camera_mode=options.camera_mode,
@@ -325,10 +357,21 @@ def run_sfm(
         "stages": timings,
         "options": o,
     }
-    _atomic_write_json(sfm / "summary.json", summary)
+    prev_summary = _read_json_or_none(sfm / "summary.json")
+    computed = any(not t.get("cached") for t in timings.values())
+    if computed or prev_summary is None or {k: v for k, v in prev_summary.items() if k != "stages"} != \
+            json.loads(json.dumps({k: v for k, v in summary.items() if k != "stages"})):
+        _atomic_write_json(sfm / "summary.json", summary)  # (not rewritten by a fully cached run)
     result.summary = summary
     log(format_summary(summary))
     return result
+
+
+def _read_json_or_none(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def _check_database(db: Path, names: list[str], image_dir: Path) -> None:
@@ -358,7 +401,10 @@ def _clear_matches(db: Path) -> None:
 def _undistort(model_dir: Path, image_dir: Path, out_dir: Path) -> None:
     import pycolmap
 
+    from murre.io.atomic import apply_default_mode
+
     tmp = Path(tempfile.mkdtemp(prefix=".tmp_und_", dir=out_dir.parent))
+    apply_default_mode(tmp, directory=True)  # mkdtemp makes it 0700
     try:
         pycolmap.undistort_images(str(tmp), str(model_dir), str(image_dir))
         if out_dir.exists():
