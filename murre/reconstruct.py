@@ -126,7 +126,7 @@ class RunOptions:
     work_dir: str | None = None
     force: list | str = field(default_factory=list)
     progress: bool = True
-    deterministic: bool = False  # byte-identical reruns: one SfM thread, deterministic torch, canonical mesh order
+    deterministic: bool = False  # byte-identical reruns: one SfM thread, deterministic torch algorithms
     sfm: SfmOptions = field(default_factory=SfmOptions)
     depth: DepthOptions = field(default_factory=DepthOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
@@ -413,7 +413,7 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
     min_points = int(job["min_points"])
     progress = job["progress"]
     notes = []
-    if job.get("deterministic"):
+    if job.get("deterministic") and job["source"] == "murre":  # (the baseline is numpy: nothing to pin)
         _deterministic_torch(int((job.get("model") or {}).get("seed") or 0))
 
     def points_of(n):
@@ -787,8 +787,8 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         check_checkpoint(opts.model["checkpoint"])
     if opts.deterministic:
         if opts.sfm.num_threads != 1:
-            log(f"[reconstruct] deterministic=true: sfm.num_threads={opts.sfm.num_threads} -> 1, deterministic "
-                f"torch algorithms, canonical mesh order")
+            log(f"[reconstruct] deterministic=true: sfm.num_threads={opts.sfm.num_threads} -> 1 and deterministic "
+                f"torch algorithms")
         opts.sfm.num_threads = 1
     t_total = time.perf_counter()
 
@@ -871,7 +871,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
     t0 = time.perf_counter()
     depth_stats = [(v.name, depth_files(work, v.name).depth.stat().st_mtime_ns, depth_files(work, v.name).depth.stat().st_size)
                    for v in views]
-    fus_fp = _hash([depth_fp, depth_stats, asdict(opts.fusion)] + (["deterministic"] if opts.deterministic else []))
+    fus_fp = _hash([depth_fp, depth_stats, asdict(opts.fusion)])
     mesh_path, points_path = work / "mesh.ply", work / "points.ply"
     want = [p for p, on in ((mesh_path, opts.fusion.method in ("both", "tsdf")),
                             (points_path, opts.fusion.method in ("both", "points"))) if on]
@@ -879,7 +879,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
     if run.fresh("fusion", fus_fp, *want):
         run.done("fusion", fus_fp, time.perf_counter() - t0, True)
     else:
-        fusion_stats = fuse_work_dir(work, opts.fusion, log, bool(opts.progress), deterministic=opts.deterministic)
+        fusion_stats = fuse_work_dir(work, opts.fusion, log, bool(opts.progress))
         for p in (mesh_path, points_path):
             if p not in want and p.exists():
                 p.unlink()
@@ -945,13 +945,12 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
 
 
 def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, log: Callable[[str], None] = print,
-                  progress: bool = True, deterministic: bool = False) -> dict:
+                  progress: bool = True) -> dict:
     """Fuse the depth maps of a work folder into ``mesh.ply`` / ``points.ply`` there; returns the stats.
 
     The views are the SfM model's registered views with a finished depth map, in the SfM frame.  Depth
     maps larger than ``options.max_resolution`` are read downscaled; the fused points are voxel-downsampled
-    to the TSDF voxel unless ``points.keep_all``.  ``deterministic``: the mesh's vertices and triangles in
-    a canonical order (Open3D's parallel block allocation varies between runs)."""
+    to the TSDF voxel unless ``points.keep_all``."""
     from murre.fusion.points import fuse_points, neighbors_by_distance, neighbors_from_point_ids
     from murre.fusion.tsdf import fuse_tsdf, resolve_geometry
     from murre.fusion.views import fusion_views, scene_bounds, sfm_points
@@ -976,8 +975,6 @@ def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, lo
     stats = {}
     if fo.method in ("both", "tsdf"):
         mesh = fuse_tsdf(fviews, bounds, fo.tsdf, log=log, progress=progress)
-        if deterministic:
-            mesh = mesh.canonical()
         mesh.write(work / "mesh.ply")
         stats["tsdf"] = mesh.stats
     if fo.method in ("both", "points"):

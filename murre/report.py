@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import base64
 import html
-import os
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -145,9 +144,14 @@ def write_report(out_path: Path | str, *, work_dir: Path | str, scene_dir: Path 
     work_dir = Path(work_dir)
     image_dir = load_sfm(work_dir).image_dir
     folder = out_path.parent / "report_files"
-    tmp_folder = Path(tempfile.mkdtemp(prefix=".tmp_report_files.", dir=out_path.parent))
+    from murre.io.atomic import OutputError, apply_default_mode, atomic_open, os_error_message
+
     try:
-        os.chmod(tmp_folder, 0o755)
+        tmp_folder = Path(tempfile.mkdtemp(prefix=".tmp_report_files.", dir=out_path.parent))
+    except OSError as e:
+        raise OutputError(os_error_message(e, folder, "cannot write")) from None
+    try:
+        apply_default_mode(tmp_folder, directory=True)
         assets = _Assets(tmp_folder, opt.embed_images, opt.jpeg_quality, opt.thumb_width, folder.name)
         parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{_esc(title)}</title>"
                  f"<style>{_CSS}</style><script>{_JS}</script></head><body>",
@@ -251,10 +255,8 @@ def write_report(out_path: Path | str, *, work_dir: Path | str, scene_dir: Path 
             tmp_folder.rename(folder)
         elif folder.exists():
             shutil.rmtree(folder)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".html", dir=out_path.parent)
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+        with atomic_open(out_path, "w", encoding="utf-8") as fh:
             fh.write("\n".join(parts))
-        os.replace(tmp, out_path)
     finally:
         if tmp_folder.exists():
             shutil.rmtree(tmp_folder, ignore_errors=True)

@@ -93,4 +93,7 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    from murre import signals
+
+    with signals.cli("no figures were printed"):
+        main()

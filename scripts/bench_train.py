@@ -200,5 +200,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from murre import signals
+
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
-    sys.exit(main())
+    with signals.cli("rerun the benchmark"):
+        sys.exit(main())

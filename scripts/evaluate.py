@@ -21,8 +21,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 @hydra.main(version_base="1.3", config_path="../configs", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
+    from omegaconf import OmegaConf
+
     from murre.evaluation.common import EvaluationError
 
+    if not cfg.get("collect") and (OmegaConf.is_missing(cfg, "data_root") or not cfg.data_root):
+        print(f"error: data_root is not set: pass data_root=DIR, the {cfg.benchmark.name} dataset folder "
+              f"(layouts: docs/evaluation.md)", file=sys.stderr)
+        raise SystemExit(2)
+    if not cfg.get("collect") and not Path(str(cfg.data_root)).is_dir():
+        print(f"error: {cfg.data_root}: data_root does not exist (the {cfg.benchmark.name} dataset folder)",
+              file=sys.stderr)
+        raise SystemExit(2)
     try:
         if cfg.get("collect"):
             from murre.evaluation.hydra_callbacks import write_sweep_table
@@ -40,4 +50,7 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from murre import signals
+
+    with signals.cli("finished scenes are kept; rerun to resume"):
+        main()

@@ -41,4 +41,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from murre import signals
+
+    with signals.cli("nothing was written; rerun to export"):
+        sys.exit(main())

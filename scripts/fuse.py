@@ -10,7 +10,6 @@ arbitrary when the poses were unknown).  Bad input stops with a one-line error a
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from pathlib import Path
 
@@ -23,7 +22,9 @@ def main(argv=None) -> int:
     from murre.fusion.points import PointFusionOptions
     from murre.fusion.tsdf import TsdfOptions
 
-    t, p = TsdfOptions(), PointFusionOptions()
+    from murre.reconstruct import FusionOptions
+
+    t, p, f = TsdfOptions(), PointFusionOptions(), FusionOptions()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene_dir", type=Path)
     ap.add_argument("--work-dir", type=Path, help="default: SCENE_DIR/murre")
@@ -43,16 +44,20 @@ def main(argv=None) -> int:
     g.add_argument("--device", default=t.device, help="auto | cpu | cuda | cuda:N")
     g.add_argument("--max-blocks", type=int, help="voxel blocks per spatial chunk (default: from --max-memory-gb)")
     g.add_argument("--max-memory-gb", type=float, default=t.max_memory_gb)
+    ap.add_argument("--max-resolution", type=int, default=f.max_resolution,
+                    help="read depth maps with a longer side above this downscaled (0: full size)")
     g = ap.add_argument_group("point cloud")
     g.add_argument("--num-neighbors", type=int, default=p.num_neighbors)
     g.add_argument("--min-consistent", type=int, default=p.min_consistent)
     g.add_argument("--max-reprojection-px", type=float, default=p.max_reprojection_px)
     g.add_argument("--max-relative-depth", type=float, default=p.max_relative_depth)
     g.add_argument("--stride", type=int, default=p.stride)
+    g.add_argument("--keep-all-points", action="store_true",
+                   help="every consistent pixel (default: one point per TSDF voxel)")
+    g.add_argument("--points-voxel-size", type=float, help="voxel of the point downsampling (default: the TSDF voxel)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     a = ap.parse_args(argv)
 
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     from murre.reconstruct import FusionOptions, fuse_work_dir
     from murre.scene import SceneError
 
@@ -64,12 +69,13 @@ def main(argv=None) -> int:
                        device=a.device, max_blocks=a.max_blocks, max_memory_gb=a.max_memory_gb)
     pts = PointFusionOptions(num_neighbors=a.num_neighbors, min_consistent=a.min_consistent,
                              max_reprojection_px=a.max_reprojection_px, max_relative_depth=a.max_relative_depth,
-                             stride=a.stride)
+                             stride=a.stride, keep_all=a.keep_all_points, voxel_size=a.points_voxel_size)
     work = a.work_dir or a.scene_dir / "murre"
     try:
         if not a.scene_dir.is_dir():
             raise SceneError(f"{a.scene_dir}: scene folder does not exist")
-        stats = fuse_work_dir(work, FusionOptions(method=a.method, tsdf=tsdf, points=pts), progress=not a.quiet)
+        stats = fuse_work_dir(work, FusionOptions(method=a.method, max_resolution=a.max_resolution, tsdf=tsdf,
+                                                  points=pts), progress=not a.quiet)
     except (SceneError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -80,4 +86,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from murre import signals
+
+    with signals.cli("the outputs are written atomically; rerun to fuse again"):
+        sys.exit(main())

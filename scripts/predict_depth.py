@@ -4,6 +4,10 @@ Images come from the SfM stage's pinhole/undistorted image folder (``murre.sfm.l
 per-view points from ``WORK/sparse/<name>.npz``.  ``--image-dir`` skips the SfM lookup: the views are then
 the ``.npz`` files under ``WORK/sparse``.
 
+A view is skipped only when its depth was written by the same checkpoint (its files' sizes and mtimes)
+with the same settings; anything else is recomputed.  A prediction with NaN/inf values (corrupt weights)
+stops the run with an error naming the checkpoint, before that batch is written (exit code 2).
+
 Example:
     python scripts/predict_depth.py /data/scene --checkpoint /models/murre --steps 10 --ensemble 5
 """
@@ -38,6 +42,8 @@ def _views_from_sparse(work_dir: Path) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from murre.predict import DEFAULT_MAX_RESOLUTION
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene_dir", type=Path, help="scene folder")
     ap.add_argument("--work-dir", type=Path, help="work folder (default SCENE_DIR/murre)")
@@ -52,6 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-depth", type=float, help="clip sparse depth at this value before normalisation")
     ap.add_argument("--batch-size", type=int, help="(view, member) items per UNet/VAE call (default: ensemble)")
     ap.add_argument("--views-per-batch", type=int, default=4, help="views loaded and predicted together")
+    ap.add_argument("--max-resolution", type=int, default=DEFAULT_MAX_RESOLUTION,
+                    help="longer side of the depth maps; larger images are downscaled first (0: full size)")
     ap.add_argument("--scheduler", choices=["ddim", "lcm"], help="override the checkpoint's scheduler")
     ap.add_argument("--dtype", default="auto", help="auto | fp32 | fp16 | bf16 (auto: bf16 on AMX CPUs)")
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N | mps")
@@ -62,6 +70,14 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.checkpoint is None:
         ap.error("--checkpoint is required (or set MURRE_CHECKPOINT)")
+    from murre.predict import check_checkpoint
+    from murre.scene import SceneError
+
+    try:  # before anything else: a missing or broken checkpoint is found at once
+        check_checkpoint(args.checkpoint)
+    except SceneError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     work_dir = args.work_dir or args.scene_dir / "murre"
     if args.image_dir is not None:
         image_dir, names = args.image_dir, _views_from_sparse(work_dir)
@@ -90,13 +106,20 @@ def main(argv: list[str] | None = None) -> int:
                                     max_depth=args.max_depth, batch_size=args.batch_size).items() if v is not None}
     try:
         summary = predict_scene(pipe, work_dir, image_dir, names, views_per_batch=args.views_per_batch,
-                                overwrite=args.overwrite, seed=args.seed, progress=not args.quiet, **kwargs)
+                                overwrite=args.overwrite, seed=args.seed, progress=not args.quiet,
+                                checkpoint=args.checkpoint, max_resolution=args.max_resolution, log=print, **kwargs)
+    except SceneError as e:  # non-finite predictions, unwritable outputs, truncated images
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}")
-    print(f"predicted {len(summary.predicted)} view(s), skipped {len(summary.skipped)} finished; "
-          f"depth in {work_dir / 'depth'}")
+    print(f"predicted {len(summary.predicted)} view(s), skipped {len(summary.skipped)} finished with this "
+          f"checkpoint and settings; depth in {work_dir / 'depth'}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from murre import signals
+
+    with signals.cli("finished views are kept; rerun to resume"):
+        sys.exit(main())

@@ -58,4 +58,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from murre import signals
+
+    with signals.cli("prepared scenes are kept; rerun to resume"):
+        sys.exit(main())

@@ -35,11 +35,9 @@ def _rewrite_argv(argv: list[str]) -> list[str]:
 
 
 def main() -> None:
-    import signal
-
     import hydra
 
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run the clean-up (lock, temporary files)
+    from murre import signals
 
     @hydra.main(config_path=str(REPO / "configs"), config_name="reconstruct", version_base=None)
     def _app(cfg) -> None:
@@ -51,12 +49,10 @@ def main() -> None:
         except SceneError as e:
             print(f"error: {e}", file=sys.stderr)
             sys.exit(2)
-        except KeyboardInterrupt:
-            print("error: interrupted (finished stages and views are kept; rerun to resume)", file=sys.stderr)
-            sys.exit(130)
 
     sys.argv = [sys.argv[0]] + _rewrite_argv(sys.argv[1:])
-    _app()
+    with signals.cli():  # SIGTERM/SIGHUP/Ctrl-C: the lock is released, exit 128 + signal with one line
+        _app()
 
 
 if __name__ == "__main__":

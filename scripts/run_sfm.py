@@ -37,4 +37,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from murre import signals
+
+    with signals.cli("finished SfM stages are kept; rerun to resume"):
+        sys.exit(main())

@@ -24,6 +24,17 @@ from murre.training.config import register_resolvers  # noqa: E402
 register_resolvers()
 
 
+def _data_error(e: BaseException):
+    """The :class:`murre.datasets.base.DataError` behind ``e`` (Hydra wraps what a constructor raises)."""
+    from murre.datasets.base import DataError
+
+    while e is not None:
+        if isinstance(e, DataError):
+            return e
+        e = e.__cause__ or e.__context__
+    return None
+
+
 @hydra.main(config_path=str(REPO / "configs"), config_name="train", version_base="1.3")
 def main(cfg) -> None:
     from murre.training.run import NonFiniteLossError, run
@@ -33,7 +44,16 @@ def main(cfg) -> None:
     except NonFiniteLossError as e:
         print(f"error: {e}", file=sys.stderr, flush=True)
         sys.exit(1)
+    except Exception as e:  # noqa: BLE001 - data problems become one line; anything else is a bug
+        de = _data_error(e)
+        if de is None:
+            raise
+        print(f"error: {str(de).splitlines()[0]}", file=sys.stderr, flush=True)
+        sys.exit(2)
 
 
 if __name__ == "__main__":
-    main()
+    from murre import signals
+
+    with signals.cli("the last checkpoint is kept; resume with ckpt_path=.../last.ckpt"):
+        main()

@@ -30,7 +30,8 @@ from murre.conditioning import build_conditioning
 from murre.datasets.augmentation import AugmentationConfig, color_jitter, drop_points, hflip
 from murre.sparse import ViewPoints
 
-__all__ = ["FrameRef", "FrameSource", "SampleError", "make_sample", "FrameDataset", "read_split_file",
+__all__ = ["FrameRef", "FrameSource", "SampleError", "DataError", "MISSING_SCENES", "make_sample", "FrameDataset",
+           "read_split_file",
            "read_rgb", "fit_geometry", "GT_SCALES"]
 
 log = logging.getLogger(__name__)
@@ -53,6 +54,27 @@ class FrameRef:
     @property
     def key(self) -> str:
         return f"{self.scene}/{self.name}"
+
+
+class DataError(ValueError):
+    """Training/validation data is missing or unusable (one line naming the folder or file)."""
+
+
+#: what a source does with a scene its split names but the data folder lacks
+MISSING_SCENES = ("error", "skip")
+
+
+def check_missing_scenes(source: str, missing: Sequence[str], where, mode: str) -> None:
+    """Raise :class:`DataError` (``mode="error"``) or log (``"skip"``) the scenes a split names that do
+    not exist under ``where``."""
+    if not missing:
+        return
+    more = f" (+{len(missing) - 3} more)" if len(missing) > 3 else ""
+    msg = f"{where}: {len(missing)} scene(s) of the {source} split do not exist: {', '.join(missing[:3])}{more}"
+    if mode == "skip":
+        log.warning("%s; skipped (missing_scenes=skip)", msg)
+        return
+    raise DataError(msg + " (set missing_scenes: skip on the source to leave them out)")
 
 
 class FrameSource:
@@ -107,12 +129,18 @@ def read_split_file(path, comment: str = "#") -> list[list[str]]:
 
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"{p}: split file not found")
+        raise DataError(f"{p}: split file not found")
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise DataError(f"{p}: cannot read split file ({e.strerror or type(e).__name__})") from None
     rows = []
-    for line in p.read_text().splitlines():
+    for line in text.splitlines():
         line = line.split(comment, 1)[0].strip()
         if line:
             rows.append(line.split())
+    if not rows:
+        raise DataError(f"{p}: split file lists nothing (empty or only comments)")
     return rows
 
 

@@ -27,7 +27,7 @@ import pytorch_lightning as pl
 import torch
 from torch.utils.data import DataLoader, Sampler
 
-from murre.datasets.base import FrameDataset
+from murre.datasets.base import DataError, FrameDataset, FrameSource
 from murre.datasets.sampler import MixtureBatchSampler, MixtureDataset
 
 __all__ = ["MurreDataModule", "ValBatchSampler", "worker_init"]
@@ -81,7 +81,7 @@ class MurreDataModule(pl.LightningDataModule):
                  pin_memory: bool = False, persistent_workers: bool = False, prefetch_factor: int | None = None):
         super().__init__()
         if not train:
-            raise ValueError("data.train needs at least one source")
+            raise DataError("data.train needs at least one source")
         self.train_entries = {k: self._entry(k, v) for k, v in dict(train).items()}
         self.val_entries = {k: self._entry(k, v) for k, v in dict(val or {}).items()}
         self.resolution = tuple(int(x) for x in resolution)
@@ -103,10 +103,14 @@ class MurreDataModule(pl.LightningDataModule):
     def _entry(name: str, v) -> dict:
         v = dict(v)
         if "source" not in v:
-            raise ValueError(f"data entry {name!r} has no 'source'")
+            raise DataError(f"data entry {name!r} has no 'source'")
         unknown = set(v) - ENTRY_KEYS
         if unknown:
-            raise ValueError(f"data entry {name!r}: unknown keys {sorted(unknown)} (allowed: {sorted(ENTRY_KEYS)})")
+            raise DataError(f"data entry {name!r}: unknown keys {sorted(unknown)} (allowed: {sorted(ENTRY_KEYS)})")
+        if not isinstance(v["source"], FrameSource):
+            raise DataError(f"data entry {name!r}: its source is not a frame source (no _target_): an experiment's "
+                            f"data overrides probably name an entry this data config does not have (experiment=debug "
+                            f"and tiny_synthetic expect data=synthetic)")
         return v
 
     # -- preparation --------------------------------------------------------------------------
@@ -140,9 +144,14 @@ class MurreDataModule(pl.LightningDataModule):
             for name, ds in zip(self.train_entries, self.train_sets):
                 log.info("train source %s: %d frames at %s", name, len(ds), ds.resolution)
             if sum(len(d) for d in self.train_sets) == 0:
-                raise RuntimeError("no training frames: " + ", ".join(
-                    f"{n}: {type(e['source']).__name__} at {getattr(e['source'], 'root', '?')}"
-                    for n, e in self.train_entries.items()) + " (prepare the data with scripts/prepare_training_data.py)")
+                def why(e) -> str:
+                    root = getattr(e["source"], "root", None)
+                    if root is not None and not root.exists():
+                        return f"{root}: folder does not exist"
+                    return f"{root}: no usable frames" if root is not None else f"{e['source'].name}: no usable frames"
+                raise DataError("no training frames: " + "; ".join(
+                    f"data.train.{n} ({type(e['source']).__name__}) {why(e)}" for n, e in self.train_entries.items())
+                    + " (a folder of the data, or run scripts/prepare_training_data.py first)")
 
     def _rank_world(self) -> tuple[int, int]:
         t = getattr(self, "trainer", None)

@@ -53,7 +53,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.datasets.base import FrameRef, FrameSource, SampleError, read_split_file
+from murre.datasets.base import (MISSING_SCENES, DataError, FrameRef, FrameSource, SampleError,
+                                 check_missing_scenes, read_split_file)
 from murre.datasets.scene_folder import prepare_scene
 from murre.sparse import ViewPoints, load_view_points, sparse_path
 
@@ -154,8 +155,11 @@ class HypersimSource(FrameSource):
 
     def __init__(self, root, prepared_root, split_file=None, split_csv=None, camera_csv=None,
                  skip_non_pinhole: bool = True, sfm: dict | None = None, name: str = "hypersim",
-                 require_points: bool = True, keep_prepared_images: bool = False):
+                 require_points: bool = True, keep_prepared_images: bool = False, missing_scenes: str = "error"):
         super().__init__()
+        if missing_scenes not in MISSING_SCENES:
+            raise DataError(f"{name}: missing_scenes must be one of {MISSING_SCENES}, got {missing_scenes!r}")
+        self.missing_scenes = missing_scenes
         self.root = Path(root)
         self.prepared_root = Path(prepared_root)
         self.split_file = split_file
@@ -194,7 +198,7 @@ class HypersimSource(FrameSource):
 
     def _official(self, partition: str) -> list[tuple[str, str, int]]:
         if not self.split_csv.is_file():
-            raise FileNotFoundError(f"{self.split_csv}: the official split file is needed for '@official:{partition}' "
+            raise DataError(f"{self.split_csv}: the official split file is needed for '@official:{partition}' "
                                     f"(download it from the Hypersim repository, evermotion_dataset/analysis/)")
         out = []
         with open(self.split_csv, newline="") as f:
@@ -229,6 +233,11 @@ class HypersimSource(FrameSource):
             rows = read_split_file(self.split_file)
         include: list[tuple[str, str, int]] = []
         exclude: set = set()
+        if self.split_file is not None and not self.root.is_dir():
+            raise DataError(f"{self.root}: Hypersim folder does not exist (paths.hypersim / $HYPERSIM_ROOT)")
+        named = sorted({r[0].lstrip("-") for r in rows if not r[0].lstrip("-").startswith("@")})
+        check_missing_scenes("hypersim", [n for n in named if not (self.root / n).is_dir()], self.root,
+                             self.missing_scenes)
         for row in rows:
             neg = row[0].startswith("-")
             tok = [row[0].lstrip("-")] + row[1:]

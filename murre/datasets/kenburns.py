@@ -29,7 +29,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.datasets.base import FrameRef, FrameSource, read_rgb, read_split_file
+from murre.datasets.base import (MISSING_SCENES, DataError, FrameRef, FrameSource, check_missing_scenes,
+                                 read_rgb, read_split_file)
 from murre.datasets.exr import read_exr_channel
 from murre.datasets.scene_folder import PREP_FILE, prepare_scene
 from murre.sparse import ViewPoints, load_view_points, sparse_path
@@ -57,8 +58,12 @@ class KenBurnsSource(FrameSource):
 
     def __init__(self, root, prepared_root, split_file=None, sequences: Sequence[str] | None = None,
                  views: Sequence[str] = KENBURNS_VIEWS, sfm: dict | None = None, invalid_above: float | None = None,
-                 min_registered_fraction: float = 0.0, name: str = "kenburns", require_points: bool = True):
+                 min_registered_fraction: float = 0.0, name: str = "kenburns", require_points: bool = True,
+                 missing_scenes: str = "error"):
         super().__init__()
+        if missing_scenes not in MISSING_SCENES:
+            raise DataError(f"{name}: missing_scenes must be one of {MISSING_SCENES}, got {missing_scenes!r}")
+        self.missing_scenes = missing_scenes
         self.root = Path(root)
         self.prepared_root = Path(prepared_root)
         if split_file is not None and sequences is not None:
@@ -113,6 +118,11 @@ class KenBurnsSource(FrameSource):
 
     def list_frames(self) -> list[FrameRef]:
         frames = []
+        if self._sequences is not None:
+            if not self.root.is_dir():
+                raise DataError(f"{self.root}: 3D Ken Burns folder does not exist (paths.kenburns / $KENBURNS_ROOT)")
+            check_missing_scenes("3D Ken Burns", [q for q in self._sequences if not (self.root / q).is_dir()],
+                                 self.root, self.missing_scenes)
         for seq in self.sequences():
             d = self.root / seq
             if not d.is_dir() or not self._usable(seq):

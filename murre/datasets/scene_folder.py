@@ -18,15 +18,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.datasets.base import FrameRef, FrameSource, read_rgb, read_split_file
+from murre.datasets.base import (MISSING_SCENES, DataError, FrameRef, FrameSource, check_missing_scenes,
+                                 read_rgb, read_split_file)
 from murre.sparse import ViewPoints, load_view_points, sparse_path
 
 __all__ = ["SceneFolderSource", "prepare_scene", "PREP_FILE", "PREP_FAILED_FILE", "atomic_write_json"]
@@ -37,11 +36,9 @@ PREP_VERSION = 1
 
 
 def atomic_write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".json", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True, default=str)
-    os.replace(tmp, path)
+    from murre.io.atomic import atomic_json
+
+    atomic_json(path, obj, indent=2)
 
 
 def _fingerprint(obj) -> str:
@@ -104,8 +101,11 @@ class SceneFolderSource(FrameSource):
 
     def __init__(self, root, scenes: Sequence[str] | None = None, split_file=None, name: str = "scenes",
                  depth_dir: str = "depth", work_dir_name: str = "murre", gt_scale: str = "none",
-                 sfm: dict | None = None, require_points: bool = True):
+                 sfm: dict | None = None, require_points: bool = True, missing_scenes: str = "error"):
         super().__init__()
+        if missing_scenes not in MISSING_SCENES:
+            raise DataError(f"{name}: missing_scenes must be one of {MISSING_SCENES}, got {missing_scenes!r}")
+        self.missing_scenes = missing_scenes
         self.root = Path(root)
         self.name = name
         self.depth_dir = depth_dir
@@ -159,6 +159,11 @@ class SceneFolderSource(FrameSource):
         from murre.scene import list_images
 
         frames = []
+        if self._scene_names is not None:
+            if not self.root.is_dir():
+                raise DataError(f"{self.root}: scene root does not exist (paths.scenes / $MURRE_SCENES)")
+            check_missing_scenes(self.name, [s for s in self._scene_names if not (self.root / s / "images").is_dir()],
+                                 self.root, self.missing_scenes)
         for sd in self.scene_dirs():
             if not (sd / "images").is_dir():
                 continue

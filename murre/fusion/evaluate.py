@@ -20,7 +20,6 @@ accuracy / completeness / precision / recall / F-score at each threshold (GT uni
 """
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -337,11 +336,6 @@ def evaluate_reconstruction(scene_dir: Path | str, work_dir: Path | str, opt: Ev
 
 
 def write_metrics(path: Path, metrics: dict) -> None:
-    import os
-    import tempfile
+    from murre.io.atomic import atomic_json
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".json", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(metrics, f, indent=1, default=float)
-    os.replace(tmp, path)
+    atomic_json(path, metrics, indent=1, sort_keys=False, default=float)

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from murre.io.atomic import OutputError, atomic_open, ensure_dir, os_error_message
+
 __all__ = ["write_mesh_ply", "write_points_ply", "PointStreamWriter", "read_mesh_ply", "read_points_ply"]
 
 _VERTEX_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
@@ -57,12 +59,6 @@ def _vertex_records(points, normals=None, colors=None) -> np.ndarray:
     return rec
 
 
-def _atomic_open(path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp_{path.name}.", suffix=".ply", dir=path.parent)
-    return os.fdopen(fd, "wb"), tmp
-
-
 def write_mesh_ply(path: Path | str, vertices, triangles, colors=None, normals=None) -> Path:
     """Binary PLY triangle mesh (colors: (V, 3) uint8 or float in [0, 1])."""
     path = Path(path)
@@ -71,16 +67,10 @@ def write_mesh_ply(path: Path | str, vertices, triangles, colors=None, normals=N
     faces = np.empty(len(F), np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
     faces["n"] = 3
     faces["i"] = F
-    f, tmp = _atomic_open(path)
-    try:
-        with f:
-            f.write(_header(len(V), normals is not None, colors is not None, len(F)))
-            f.write(V.tobytes())
-            f.write(faces.tobytes())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_open(path, "wb") as f:
+        f.write(_header(len(V), normals is not None, colors is not None, len(F)))
+        f.write(V.tobytes())
+        f.write(faces.tobytes())
     return path
 
 
@@ -100,8 +90,11 @@ class PointStreamWriter:
         self.path = Path(path)
         self.colors, self.normals = colors, normals
         self.count = 0
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, self._body = tempfile.mkstemp(prefix=f".tmp_{self.path.name}.", suffix=".body", dir=self.path.parent)
+        ensure_dir(self.path.parent)
+        try:
+            fd, self._body = tempfile.mkstemp(prefix=f".tmp_{self.path.name}.", suffix=".body", dir=self.path.parent)
+        except OSError as e:
+            raise OutputError(os_error_message(e, self.path, "cannot write")) from None
         self._f = os.fdopen(fd, "wb")
 
     def add(self, points, colors=None, normals=None) -> None:
@@ -113,27 +106,33 @@ class PointStreamWriter:
         if self.normals and normals is None:
             raise ValueError("this writer stores normals: pass normals")
         rec = _vertex_records(P, normals if self.normals else None, colors if self.colors else None)
-        self._f.write(rec.tobytes())
+        try:
+            self._f.write(rec.tobytes())
+        except OSError as e:
+            raise OutputError(os_error_message(e, self.path, "cannot write")) from None
         self.count += len(P)
 
     def close(self) -> Path:
-        self._f.close()
-        f, tmp = _atomic_open(self.path)
         try:
-            with f:
+            try:
+                self._f.close()
+            except OSError as e:
+                raise OutputError(os_error_message(e, self.path, "cannot write")) from None
+            with atomic_open(self.path, "wb") as f:
                 f.write(_header(self.count, self.normals, self.colors))
                 with open(self._body, "rb") as b:
                     shutil.copyfileobj(b, f, 1 << 22)
-            os.replace(tmp, self.path)
         finally:
-            for p in (tmp, self._body):
-                if os.path.exists(p):
-                    os.unlink(p)
+            if os.path.exists(self._body):
+                os.unlink(self._body)
         return self.path
 
     def abort(self) -> None:
         if not self._f.closed:
-            self._f.close()
+            try:
+                self._f.close()
+            except OSError:  # e.g. the disk is full: the body is discarded anyway
+                pass
         if os.path.exists(self._body):
             os.unlink(self._body)
 

@@ -28,6 +28,9 @@ with Open3D 0.20: 32,768 blocks of 16^3 mesh, 32,769 crash; 4,096 / 4,097 at 32^
 margin included, holds at most :data:`OPEN3D_SAFE_FRACTION` of that (:func:`max_grid_blocks`),
 whatever ``max_memory_gb`` / ``max_blocks`` allow.
 
+The mesh comes in a canonical order (vertices sorted by position, triangles by vertex index): Open3D's
+parallel block allocation orders its marching-cubes output differently on every run.
+
 Floater removal generalises the release's: a mesh vertex integrated from fewer than ``floater_min_weight``
 views (its TSDF weight without per-pixel weights; with them, a separate per-voxel view count)
 although more than ``floater_min_views`` views see it (it projects inside that view's image, in front of
@@ -604,4 +607,4 @@ def fuse_tsdf(views: Sequence[FusionView], bounds: Bounds, options: TsdfOptions 
         log("warning: TSDF fusion produced an empty mesh")
     log(f"[fusion] mesh: {len(V)} vertices, {len(F)} triangles ({removed_floaters} floater vertices removed) "
         f"in {stats['seconds']:.1f} s")
-    return FusedMesh(V, F, C, N, stats)
+    return FusedMesh(V, F, C, N, stats).canonical()  # the same bytes for the same depth, run after run
