@@ -889,8 +889,14 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
     t0 = time.perf_counter()
     gt = find_ground_truth(run.scene_dir, opts.evaluation)
     metrics = None
-    gt_stats = [(str(p), p.stat().st_mtime_ns) for p in (gt.mesh, gt.cameras) if p is not None]
-    eval_fp = _hash([fus_fp, asdict(opts.evaluation), gt_stats, str(gt.depth_dir)])
+    def where(p):  # relative to the scene when inside it: a moved scene folder keeps its cache
+        try:
+            return Path(p).resolve().relative_to(run.scene_dir.resolve()).as_posix()
+        except ValueError:
+            return str(p)
+
+    gt_stats = [(where(p), p.stat().st_mtime_ns) for p in (gt.mesh, gt.cameras) if p is not None]
+    eval_fp = _hash([fus_fp, asdict(opts.evaluation), gt_stats, where(gt.depth_dir) if gt.depth_dir else None])
     metrics_path = work / "metrics.json"
     if not (opts.evaluation.enabled and gt.any):
         if metrics_path.exists() and not run.readonly:

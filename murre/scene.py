@@ -174,8 +174,13 @@ def validate_known_model(rec, model_dir: Path | str) -> None:
     """Known cameras must make sense before SfM uses them: positive sizes and focal lengths, finite
     parameters and poses, a principal point near the image; each problem names the camera or image."""
     model_dir = Path(model_dir)
+    users: dict[int, list[str]] = {}
+    for img in rec.images.values():
+        users.setdefault(int(img.camera_id), []).append(img.name)
     for cid, cam in rec.cameras.items():
-        where = f"{model_dir}: camera {cid} ({cam.model.name} {cam.width}x{cam.height})"
+        names = sorted(users.get(int(cid), []))
+        used = (f", used by {names[0]!r}" + (f" and {len(names) - 1} more" if len(names) > 1 else "")) if names else ""
+        where = f"{model_dir}: camera {cid} ({cam.model.name} {cam.width}x{cam.height}{used})"
         if cam.width <= 0 or cam.height <= 0:
             raise SceneError(f"{where}: image size must be positive")
         params = np.asarray(cam.params, np.float64)

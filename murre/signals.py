@@ -42,7 +42,15 @@ class Terminated(KeyboardInterrupt):
 
 
 def _import_native_handlers() -> None:
-    """Import the libraries that install native signal handlers on import, so ours come last and win."""
+    """Import the libraries that install native signal handlers on import, so ours come last and win.
+
+    OpenCV goes first: with pycolmap's system ``libz`` loaded before OpenCV's bundled libpng, every
+    ``cv2.imwrite`` of a PNG aborts in ``deflateEnd`` ("free(): invalid pointer"; measured with
+    opencv-python-headless 4.x and pycolmap 4.0 wheels)."""
+    try:
+        import cv2  # noqa: F401
+    except ImportError:  # pragma: no cover - OpenCV is a dependency
+        pass
     try:
         import pycolmap  # noqa: F401  (glog's InstallFailureSignalHandler runs on import)
     except ImportError:  # pragma: no cover - pycolmap is a dependency

@@ -243,3 +243,87 @@ def test_zero_byte_or_corrupt_image(tmp_path, content):
         cv2.imwrite(str(tmp_path / "images" / f"ok_{i}.png"), img)
     (tmp_path / "images" / "bad one.png").write_bytes(content)
     _one_line_error(_cli(tmp_path, "progress=false"), "bad one.png")
+
+
+def _jpeg_scene(tmp_path, n=3):
+    rng = np.random.default_rng(0)
+    (tmp_path / "images").mkdir()
+    for i in range(n):
+        img = cv2.GaussianBlur((rng.random((120, 160, 3)) * 255).astype(np.uint8), (5, 5), 2)
+        cv2.imwrite(str(tmp_path / "images" / f"v{i}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return tmp_path / "images"
+
+
+def test_truncated_jpeg(tmp_path):
+    """OpenCV decodes a truncated JPEG with a grey tail and a warning naming no file: refused, named."""
+    images = _jpeg_scene(tmp_path)
+    bad = images / "v1.jpg"
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
+    assert cv2.imread(str(bad)) is not None  # (what made it pass before)
+    _one_line_error(_cli(tmp_path, "progress=false"), f"{bad}: truncated JPEG")
+
+
+def test_jpeg_with_trailing_data_is_fine(tmp_path):
+    """Bytes after the end-of-image marker (phones append motion-photo data) do not make a JPEG truncated."""
+    from murre.vis import verify_image
+
+    images = _jpeg_scene(tmp_path, 1)
+    p = images / "v0.jpg"
+    p.write_bytes(p.read_bytes() + b"\x00MOTIONPHOTO" * 500)
+    verify_image(p)
+    png = tmp_path / "x.png"  # a truncated PNG OpenCV refuses itself
+    cv2.imwrite(str(png), np.zeros((64, 64, 3), np.uint8) + 7)
+    png.write_bytes(png.read_bytes()[:60])
+    with pytest.raises(SceneError, match="cannot decode"):
+        from murre.sfm.pipeline import check_images
+
+        check_images(tmp_path, ["x.png"])
+
+
+def _known_text_scene(tmp_path, n=3):
+    """A tiny scene with a known-camera text model (PINHOLE, one camera per image)."""
+    rng = np.random.default_rng(1)
+    (tmp_path / "images").mkdir()
+    views = []
+    for i in range(n):
+        cv2.imwrite(str(tmp_path / "images" / f"v{i}.png"), (rng.random((48, 64, 3)) * 255).astype(np.uint8))
+        K = np.array([[60.0 + i, 0, 32], [0, 60.0 + i, 24], [0, 0, 1]])
+        T = np.eye(4)[:3]
+        T[0, 3] = 0.1 * i
+        views.append(KnownView(f"v{i}.png", 64, 48, K, T))
+    write_known_model(tmp_path, views, text=True)
+    return tmp_path / "sparse" / "0"
+
+
+def test_known_camera_with_negative_focal_length(tmp_path):
+    """Used to surface as "no verified matches" after feature extraction and matching."""
+    from murre.sfm import SfmOptions, run_sfm
+
+    model = _known_text_scene(tmp_path)
+    lines = (model / "cameras.txt").read_text().splitlines()
+    i = next(k for k, line in enumerate(lines) if line.startswith("2 "))
+    tok = lines[i].split()
+    tok[4] = str(-float(tok[4]))
+    lines[i] = " ".join(tok)
+    (model / "cameras.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(SceneError) as e:
+        run_sfm(tmp_path, SfmOptions(), log=lambda s: None)
+    msg = str(e.value)
+    assert "camera 2" in msg and "'v1.png'" in msg and "focal length must be positive" in msg, msg
+    assert not (tmp_path / "murre" / "sfm" / "database.db").exists()  # found before any SfM work
+
+
+def test_known_model_with_a_duplicated_image_id(tmp_path):
+    """pycolmap stops on it with a bare "Check failed: inserted"."""
+    from murre.scene import load_scene
+
+    model = _known_text_scene(tmp_path)
+    lines = (model / "images.txt").read_text().splitlines()
+    data = [k for k, line in enumerate(lines) if line and not line.startswith("#")]
+    first, second = data[0], data[2]  # image lines (each is followed by its POINTS2D line)
+    tok = lines[second].split()
+    tok[0] = lines[first].split()[0]
+    lines[second] = " ".join(tok)
+    (model / "images.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(SceneError, match=rf"images.txt: line {second + 1}: image id 1 appears twice \(first on line {first + 1}\)"):
+        load_scene(tmp_path).known_reconstruction()

@@ -80,6 +80,41 @@ def test_model_group_and_bad_keys():
         options_from_config(load_config(["scene=/x", "depth.source=magic"]))
 
 
+@pytest.mark.parametrize("override, message", [
+    ("fusion.tsdf.voxel_size=abc", "fusion.tsdf.voxel_size must be a number or null, got 'abc'"),
+    ("progress=maybe", "progress must be true or false, got 'maybe'"),
+    ("depth.min_points=-5", "depth.min_points must be >= 1, got -5"),
+    ("depth.min_points=2.5", "depth.min_points must be an integer, got 2.5"),
+    ("sfm.max_image_size=0", "sfm.max_image_size must be an integer >= 16, got 0"),
+    ("sfm.num_threads=0", "sfm.num_threads must be -1"),
+    ("fusion.tsdf.max_memory_gb=-1", "fusion max_memory_gb must be a positive number"),
+    ("fusion.points.max_relative_depth=0", "points max_relative_depth must be a positive number"),
+    ("evaluation.num_samples=0", "evaluation.num_samples must be >= 1"),
+    ("report.jpeg_quality=101", "report.jpeg_quality must be in [1, 100]"),
+    ("model.num_inference_steps=ten", "model.num_inference_steps must be an integer >= 1 or null, got 'ten'"),
+    ("model.scheduler=euler", "model.scheduler must be ddim, lcm or null"),
+    ("deterministic=yes", "deterministic must be true or false"),
+    ("fusion.tsdf=3", "fusion.tsdf must be a mapping"),
+])
+def test_config_types_and_ranges(override, message):
+    """Wrong types are named with their key (they used to be TypeError tracebacks, or passed)."""
+    from murre.reconstruct import ConfigError
+
+    with pytest.raises(ConfigError) as e:
+        options_from_config(load_config(["scene=/x", override]))
+    assert message in str(e.value) and len(str(e.value).splitlines()) == 1
+    # ints are accepted where numbers are expected
+    assert options_from_config(load_config(["scene=/x", "fusion.tsdf.voxel_size=1"])).fusion.tsdf.voxel_size == 1.0
+
+
+def test_cli_type_error_is_one_line(tmp_path):
+    (tmp_path / "images").mkdir()
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "reconstruct.py"), str(tmp_path),
+                        "fusion.tsdf.voxel_size=abc"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert r.stderr.strip() == "error: fusion.tsdf.voxel_size must be a number or null, got 'abc'"
+
+
 def test_shard_is_a_partition():
     items = [f"v{i}" for i in range(11)]
     parts = [shard(items, r, 3) for r in range(3)]
@@ -193,6 +228,169 @@ def test_murre_source_with_tiny_checkpoint(done, tmp_path):
     meta = json.loads(next((work / "depth").glob("*.png.json")).read_text())
     assert meta["settings"]["source"] == "murre" and meta["has_uncertainty"]
     assert out.mesh_path is not None
+
+
+@pytest.mark.parametrize("case", ["missing", "empty", "no_unet", "truncated_weights"])
+def test_checkpoint_is_checked_before_any_stage(done, tmp_path, case):
+    """A bad model.checkpoint used to surface after SfM (minutes on real scenes)."""
+    from murre.model.tiny import save_tiny_release
+    from murre.scene import SceneError
+
+    scene, res, _ = done
+    ckpt = tmp_path / "ckpt"
+    if case == "empty":
+        ckpt.mkdir()
+    elif case != "missing":
+        save_tiny_release(ckpt)
+        if case == "no_unet":
+            shutil.rmtree(ckpt / "unet")
+        else:
+            w = next((ckpt / "unet").glob("*.safetensors"))
+            w.write_bytes(w.read_bytes()[: w.stat().st_size - 1000])
+    work = tmp_path / "w"
+    t0 = __import__("time").perf_counter()
+    with pytest.raises(SceneError) as e:
+        reconstruct(scene, load_config(FAST + [f"work_dir={work}", f"model.checkpoint={ckpt}"]), log=_quiet)
+    assert str(ckpt) in str(e.value) and len(str(e.value).splitlines()) == 1
+    want = {"missing": "does not exist", "empty": "is empty", "no_unet": "unet", "truncated_weights": "truncated"}[case]
+    assert want in str(e.value)
+    assert not (work / "sfm").exists()  # no stage ran
+    assert __import__("time").perf_counter() - t0 < 30
+
+
+def _load_script(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"_script_{name}", REPO / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _nan_weights(ckpt: Path) -> None:
+    """Corrupt the UNet weights as a bad copy would: the second half of the data bytes, header intact."""
+    w = next((ckpt / "unet").glob("*.safetensors"))
+    b = bytearray(w.read_bytes())
+    start = 8 + int.from_bytes(b[:8], "little")
+    half = start + (len(b) - start) // 2
+    b[half:] = b"\xff" * (len(b) - half)
+    w.write_bytes(bytes(b))
+
+
+def test_predict_depth_source_and_nonfinite_weights(done, tmp_path, capsys):
+    """predict_depth.py: a second run with other settings or another checkpoint recomputes (it used to say
+    "skipped N finished"); NaN weights stop the run naming the checkpoint, and the good depth stays."""
+    from murre.model.tiny import save_tiny_release
+
+    scene, res, _ = done
+    work = _copy_work(done, tmp_path / "w")
+    a = save_tiny_release(tmp_path / "a", default_denoising_steps=1, default_ensemble_size=1)
+    b = save_tiny_release(tmp_path / "b", seed=1, default_denoising_steps=1, default_ensemble_size=1)
+    pd = _load_script("predict_depth")
+    base = [str(scene), "--work-dir", str(work), "--image-dir", str(scene / "images"), "--processing-resolution",
+            "32", "--dtype", "fp32", "--quiet"]
+
+    def run(*args):
+        rc = pd.main(base + list(args))
+        return rc, capsys.readouterr()
+
+    rc, out = run("--checkpoint", str(a))
+    assert rc == 0 and "predicted 6 view(s), skipped 0" in out.out
+    rc, out = run("--checkpoint", str(a))
+    assert "predicted 0 view(s), skipped 6" in out.out
+    rc, out = run("--checkpoint", str(a), "--ensemble", "2", "--steps", "2")
+    assert "predicted 6 view(s), skipped 0" in out.out  # other settings: recomputed
+    rc, out = run("--checkpoint", str(b), "--ensemble", "2", "--steps", "2")
+    assert "predicted 6 view(s), skipped 0" in out.out  # another checkpoint: recomputed
+    good = {p.name: p.read_bytes() for p in (work / "depth").iterdir()}
+    _nan_weights(b)
+    for extra in ((), ("--overwrite",)):
+        rc, out = run("--checkpoint", str(b), "--ensemble", "2", "--steps", "2", *extra)
+        last = out.err.strip().splitlines()[-1]  # (after the loaders' progress bars)
+        assert rc == 2 and last.startswith(f"error: {b}: the model predicted non-finite values"), out.err
+        assert "Traceback" not in out.err
+        assert {p.name: p.read_bytes() for p in (work / "depth").iterdir()} == good  # nothing replaced
+
+
+def test_nonfinite_weights_in_reconstruct(done, tmp_path):
+    from murre.model.tiny import save_tiny_release
+    from murre.predict import NonFiniteDepthError
+
+    scene, res, _ = done
+    ckpt = save_tiny_release(tmp_path / "bad", default_denoising_steps=1, default_ensemble_size=1)
+    _nan_weights(ckpt)
+    work = _copy_work(done, tmp_path / "w")
+    before = {p.name: p.read_bytes() for p in (work / "depth").iterdir()}
+    with pytest.raises(NonFiniteDepthError, match=str(ckpt)):
+        reconstruct(scene, load_config(FAST + [f"work_dir={work}", f"model.checkpoint={ckpt}", "model.dtype=fp32",
+                                               "model.processing_resolution=32"]), log=_quiet)
+    assert {p.name: p.read_bytes() for p in (work / "depth").iterdir()} == before
+    assert not (work / ".lock").exists()
+
+
+def test_workers_die_with_their_parent(done, tmp_path):
+    """kill -9 of reconstruct.py with depth.num_processes=2 used to leave both workers running."""
+    import os
+    import signal
+    import time
+
+    from murre.model.tiny import save_tiny_release
+
+    scene, res, _ = done
+    ckpt = save_tiny_release(tmp_path / "tiny", default_denoising_steps=1, default_ensemble_size=1)
+    work = _copy_work(done, tmp_path / "w")
+    p = subprocess.Popen([sys.executable, str(REPO / "scripts" / "reconstruct.py"), str(scene), f"work_dir={work}",
+                          f"model.checkpoint={ckpt}", "model.dtype=fp32", "model.processing_resolution=32",
+                          "depth.num_processes=2", *FAST], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def stat(pid):
+        try:
+            rest = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return rest[0], int(rest[1])  # state, ppid
+        except (OSError, IndexError):
+            return None, None
+
+    def workers_of(ppid):
+        out = []
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit() and stat(d.name)[1] == ppid:
+                try:
+                    if b"spawn_main" in (d / "cmdline").read_bytes():
+                        out.append(int(d.name))
+                except OSError:
+                    pass
+        return out
+
+    def alive(pid):  # an orphan that exited may linger as a zombie until init reaps it
+        state, _ = stat(pid)
+        return state is not None and state not in ("Z", "X")
+
+    def loaded_torch(pid):  # torch is first imported by the depth work itself, after the worker's set-up
+        try:
+            return "libtorch_cpu" in Path(f"/proc/{pid}/maps").read_text()
+        except OSError:
+            return False
+
+    try:
+        t0 = time.time()
+        workers = []
+        while len(workers) < 2 or not all(loaded_torch(w) for w in workers):
+            assert p.poll() is None, p.stderr.read()[-2000:]
+            assert time.time() - t0 < 240, "the workers never started"
+            time.sleep(0.1)
+            workers = workers_of(p.pid)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)
+        deadline = time.time() + 3
+        while time.time() < deadline and any(alive(w) for w in workers):
+            time.sleep(0.1)
+        left = [w for w in workers if alive(w)]
+        for w in left:
+            os.kill(w, signal.SIGKILL)
+        assert not left, "workers outlived their parent"
+    finally:
+        if p.poll() is None:
+            p.kill()
 
 
 def test_cli_and_fuse_script(done, tmp_path):

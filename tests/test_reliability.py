@@ -1,0 +1,562 @@
+"""Reliability: stale caches, signals, disk full, read-only folders, permissions, resolution caps, the TSDF
+grid limit, umask and deterministic runs.
+
+The signal, disk-full and permission cases run the real command line in a subprocess: disk full on a small
+tmpfs and read-only folders through a read-only bind mount, both inside a private mount namespace
+(``unshare -m``, root only), and unreadable files as user ``nobody`` (root ignores file permissions).
+Each skips cleanly where the machine does not allow it.
+"""
+from __future__ import annotations
+
+import ast
+import json
+import os
+import shlex
+import shutil
+import signal
+import stat
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from murre.reconstruct import load_config, reconstruct
+from murre.synthetic import SyntheticSceneConfig, generate_scene
+
+REPO = Path(__file__).resolve().parents[1]
+FAST = ["fusion=coarse", "evaluation.num_samples=20000", "report.enabled=false", "progress=false"]
+ENV = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+       "PYTHONDONTWRITEBYTECODE": "1"}
+
+
+def _cli(*args, timeout=300, **kw):
+    return subprocess.run([sys.executable, str(REPO / "scripts" / "reconstruct.py"), *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout, env=ENV, **kw)
+
+
+def _one_line_error(r, *needles, rc=2):
+    err = r.stderr.strip()
+    assert r.returncode == rc, (r.returncode, err[-3000:])
+    last = err.splitlines()[-1] if err else ""
+    assert last.startswith("error:") and "Traceback" not in err and "*** " not in err, err[-3000:]
+    for n in needles:
+        assert n in last, (n, last)
+    return last
+
+
+# ------------------------------------------------------------------------------------------ sandboxes
+def _namespaces_ok() -> bool:
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        return False
+    d = tempfile.mkdtemp()
+    try:
+        r = subprocess.run(["unshare", "-m", "sh", "-c", f"mount -t tmpfs -o size=16k tmpfs {shlex.quote(d)}"],
+                           capture_output=True, timeout=30)
+        return r.returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+NAMESPACES = _namespaces_ok()
+needs_mounts = pytest.mark.skipif(not NAMESPACES, reason="needs root and mount namespaces (unshare -m) for tmpfs / "
+                                                         "read-only bind mounts")
+
+
+def _ns_run(setup: list[str], argv: list[str], timeout: int = 300):
+    """``argv`` in a private mount namespace after the shell commands ``setup`` (mounts vanish with it)."""
+    script = " && ".join(setup + ["exec " + " ".join(shlex.quote(str(a)) for a in argv)])
+    return subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=timeout,
+                          env=ENV)
+
+
+def _ro_bind(path: Path) -> list[str]:
+    q = shlex.quote(str(path))
+    return [f"mount --bind {q} {q}", f"mount -o remount,bind,ro {q}"]
+
+
+AS_NOBODY = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"]
+
+
+def _nobody_ok() -> bool:
+    """Root can run Python as user nobody, for whom a mode-0 file is unreadable."""
+    if os.geteuid() != 0 or shutil.which("setpriv") is None:
+        return False
+    d = Path(tempfile.mkdtemp())
+    try:
+        os.chmod(d, 0o755)
+        (d / "secret").write_text("x")
+        os.chmod(d / "secret", 0)
+        code = f"import murre\ntry:\n    open({str(d / 'secret')!r})\nexcept PermissionError:\n    print('denied')"
+        r = subprocess.run(AS_NOBODY + [sys.executable, "-c", code], capture_output=True, text=True, env=ENV,
+                           cwd="/", timeout=120)
+        return r.returncode == 0 and "denied" in r.stdout
+    except (OSError, subprocess.SubprocessError):
+        return False
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+needs_nobody = pytest.mark.skipif(not _nobody_ok(), reason="needs root and setpriv to run the command as user nobody")
+
+
+@pytest.fixture
+def world_tmp():
+    """A temporary folder every user can enter (pytest's own are 0700)."""
+    d = Path(tempfile.mkdtemp(prefix="murre_rel_"))
+    os.chmod(d, 0o755)
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------------------ a finished run
+def _scene(root: Path, seed: int = 2, n: int = 6, known: bool = True, **kw) -> Path:
+    scene = root / "scene"
+    generate_scene(scene, SyntheticSceneConfig(seed=seed, kind="object", num_views=n, width=224, height=168,
+                                               write_known_cameras=known, **kw))
+    return scene
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """A small scene with known cameras, reconstructed once (work folder inside the scene)."""
+    root = tmp_path_factory.mktemp("finished")
+    scene = _scene(root)
+    res = reconstruct(scene, load_config(FAST), log=lambda s: None)
+    return scene, res
+
+
+def _copy_scene(finished, dst: Path) -> Path:
+    scene, _ = finished
+    shutil.copytree(scene, dst, symlinks=True)  # copy2: mtimes kept, the cache stays valid
+    return dst
+
+
+# ------------------------------------------------------------------------------------------ 1. stale outputs
+@pytest.mark.parametrize("damage", ["replaced", "truncated", "emptied"])
+def test_cached_stage_whose_output_changed_runs_again(finished, tmp_path, damage):
+    """An interrupted run of other fusion options leaves its own mesh.ply; a truncated or zero-byte output
+    must not be reported as cached either."""
+    import open3d as o3d
+
+    scene = _copy_scene(finished, tmp_path / "scene")
+    work = scene / "murre"
+    mesh = work / "mesh.ply"
+    if damage == "replaced":  # what `fusion=default` interrupted during point fusion leaves behind
+        from murre.reconstruct import FusionOptions, fuse_work_dir
+        from murre.fusion.tsdf import TsdfOptions
+
+        fuse_work_dir(work, FusionOptions(method="tsdf", tsdf=TsdfOptions(voxel_divisions=64)), log=lambda s: None,
+                      progress=False)
+        target = mesh
+    elif damage == "truncated":
+        target = mesh
+        target.write_bytes(target.read_bytes()[: target.stat().st_size // 2])
+    else:
+        target = work / "points.ply"
+        target.write_bytes(b"")
+    logs = []
+    out = reconstruct(scene, load_config(FAST), log=logs.append)
+    assert not out.stages["fusion"]["cached"], out.stages["fusion"]
+    assert any(str(target) in line and "not the file this stage wrote" in line for line in logs)
+    assert out.stages["sfm"]["cached"] and out.stages["depth"]["cached"]
+    m = o3d.io.read_triangle_mesh(str(mesh))
+    assert len(m.vertices) == out.summary["fusion"]["tsdf"]["vertices"]  # the summary describes the file on disk
+    again = reconstruct(scene, load_config(FAST), log=lambda s: None)
+    assert all(s["cached"] for s in again.stages.values())
+
+
+# ------------------------------------------------------------------------------------------ 5. TSDF grid limit
+def test_open3d_block_limit_and_chunk_sizes():
+    from murre.fusion.tsdf import TsdfOptions, max_grid_blocks, open3d_block_limit
+
+    # blocks * r^3 voxels * 16 bytes (4 int32 channels of the marching-cubes scratch) must stay <= 2^31
+    assert open3d_block_limit(16) == 32768 and open3d_block_limit(32) == 4096 and open3d_block_limit(8) == 262144
+    for r in (4, 8, 16, 32):
+        assert max_grid_blocks(r) * r ** 3 * 16 < 2 ** 31
+        for gb in (0.5, 4.0, 64.0):
+            for weighted in (False, True):
+                assert TsdfOptions(block_resolution=r, max_memory_gb=gb, uncertainty_weights=weighted
+                                   ).blocks_per_chunk() <= max_grid_blocks(r)
+    assert TsdfOptions(max_blocks=10 ** 6).blocks_per_chunk() == max_grid_blocks(16)
+    # the default 4 GB used to allow 43,662 blocks of 16^3 per chunk: beyond the limit
+    assert TsdfOptions().blocks_per_chunk() < 32768
+
+
+def test_chunk_plan_margin_included_never_exceeds_the_limit():
+    from murre.fusion.tsdf import _keys, plan_chunks
+
+    rng = np.random.default_rng(0)
+    # a surface-like block set: a wavy sheet, two blocks thick, plus scattered floaters
+    x, y = np.meshgrid(np.arange(60), np.arange(40), indexing="ij")
+    z = np.round(6 * np.sin(x / 7.0) + 4 * np.cos(y / 5.0)).astype(int)
+    sheet = np.concatenate([np.stack([x, y, z + d], -1).reshape(-1, 3) for d in (0, 1)])
+    blocks = np.unique(np.concatenate([sheet, rng.integers(-20, 80, (300, 3))]), axis=0).astype(np.int32)
+    for limit in (100, 640, len(blocks) - 1):
+        chunks = plan_chunks(blocks, limit)
+        assert max(len(allowed) for _, allowed in chunks) <= limit
+        cores = np.concatenate([c for c, _ in chunks])
+        assert len(cores) == len(blocks) and len(np.unique(_keys(cores))) == len(blocks)  # a partition
+        for core, allowed in chunks:  # every grid holds its core
+            assert np.isin(_keys(core), allowed).all()
+    (core, allowed), = plan_chunks(blocks, len(blocks))
+    assert len(core) == len(allowed) == len(blocks)
+    cube = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)  # the smallest chunks
+    assert max(len(a) for _, a in plan_chunks(cube, 27)) <= 27
+
+
+def test_fusion_grids_stay_under_the_limit(monkeypatch):
+    """With the limit made small, every Open3D grid fuse_tsdf builds holds at most that many blocks when it
+    is meshed, and the chunked mesh is the single-volume mesh."""
+    import murre.fusion.tsdf as tsdf
+    from murre.fusion import FusionView, TsdfOptions, fuse_tsdf, scene_bounds
+
+    root = Path(tempfile.mkdtemp())
+    try:
+        syn = generate_scene(root / "s", SyntheticSceneConfig(seed=4, kind="room", num_views=4, width=64, height=48))
+        views = [FusionView(v.name, v.width, v.height, v.K, v.cam_from_world, syn.depth_path(v.name),
+                            syn.image_path(v.name)) for v in syn.views]
+        import open3d as o3d
+
+        V = np.asarray(o3d.io.read_triangle_mesh(str(syn.mesh_path)).vertices)
+        bounds = scene_bounds(V, 0.0, 0.0)
+        opt = dict(voxel_size=0.08, uncertainty_weights=False, floater_min_weight=0.0)
+        single = fuse_tsdf(views, bounds, TsdfOptions(**opt), log=lambda s: None, progress=False)
+        n = single.stats["blocks"]
+        limit = max(27, n // 4)
+        sizes = []
+        real_extract = tsdf._Grid.extract
+
+        def spy(self):
+            sizes.append(int(self.vbg.hashmap().size()))
+            return real_extract(self)
+
+        monkeypatch.setattr(tsdf, "max_grid_blocks", lambda r: limit)
+        monkeypatch.setattr(tsdf._Grid, "extract", spy)
+        chunked = fuse_tsdf(views, bounds, TsdfOptions(**opt), log=lambda s: None, progress=False)
+        assert chunked.stats["chunks"] > 1 and sizes and max(sizes) <= limit, (sizes, limit)
+        assert len(chunked.vertices) == len(single.vertices)
+        assert np.allclose(chunked.vertices, single.vertices, atol=1e-5)  # canonical order: same arrays
+        assert np.array_equal(chunked.triangles, single.triangles)
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_open3d_meshes_a_grid_at_the_limit():
+    """The boundary itself, in a subprocess (past it Open3D dies with SIGSEGV): a grid with exactly
+    open3d_block_limit(16) active blocks is meshed (about 4.5 GB; chunks are kept at 7/8 of it)."""
+    code = """
+import numpy as np, open3d as o3d, open3d.core as o3c
+from murre.fusion.tsdf import open3d_block_limit
+n = open3d_block_limit(16)
+vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32,) * 3,
+                                    attr_channels=((1), (1), (3)), voxel_size=0.01, block_resolution=16,
+                                    block_count=n, device=o3c.Device("CPU:0"))
+side = int(np.ceil(n ** (1 / 3)))
+g = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n].astype(np.int32)
+vbg.hashmap().activate(o3c.Tensor(g))
+assert vbg.hashmap().size() == n
+vbg.extract_triangle_mesh(weight_threshold=0.5)
+print("meshed", n)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=ENV)
+    assert r.returncode == 0 and "meshed 32768" in r.stdout, (r.returncode, r.stderr[-2000:])
+
+
+# ------------------------------------------------------------------------------------------ 6. signals
+def _start(args, **kw):
+    return subprocess.Popen([sys.executable, str(REPO / "scripts" / "reconstruct.py"), *map(str, args)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**ENV, **kw.pop("env", {})},
+                            **kw)
+
+
+def _wait_for(p, needle: str, timeout: float = 120) -> None:
+    t0 = time.time()
+    for line in p.stdout:
+        if needle in line:
+            return
+        if time.time() - t0 > timeout:
+            break
+    p.kill()
+    raise AssertionError(f"{needle!r} never logged: {p.stderr.read()[-2000:]}")
+
+
+def test_sigterm_during_sfm_releases_the_lock(tmp_path):
+    """pycolmap's glog handler used to win: a native stack dump, death by signal, the lock left behind."""
+    scene = _scene(tmp_path, seed=3, n=6, known=True)
+    work = tmp_path / "work"
+    p = _start([scene, f"work_dir={work}", *FAST])
+    _wait_for(p, "[sfm] matching")
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 143, (p.returncode, err[-3000:])
+    assert "SIGTERM received" not in err and "Traceback" not in err, err[-3000:]
+    assert err.strip().splitlines()[-1] == ("error: interrupted by SIGTERM (finished stages and views are kept; "
+                                            "rerun to resume)")
+    assert not (work / ".lock").exists()
+    assert not list(work.glob(".tmp_*"))
+
+
+def test_sigterm_during_a_long_native_call(tmp_path):
+    """COLMAP's feature extraction only stops between images: after the grace period the watchdog removes
+    the lock and exits (143) with one line, instead of waiting for the extraction to finish."""
+    rng = np.random.default_rng(0)
+    (tmp_path / "s" / "images").mkdir(parents=True)
+    for i in range(4):  # large noise images: seconds of SIFT each, on one thread
+        img = cv2.GaussianBlur((rng.random((1600, 2000)) * 255).astype(np.uint8), (5, 5), 1.5)
+        cv2.imwrite(str(tmp_path / "s" / "images" / f"{i}.png"), img)
+    work = tmp_path / "work"
+    p = _start([tmp_path / "s", f"work_dir={work}", "sfm.num_threads=1", "sfm.max_num_features=30000", *FAST],
+               env={"MURRE_TERM_GRACE": "1"})
+    _wait_for(p, "[sfm] extracting")
+    time.sleep(1.0)
+    t0 = time.time()
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=120)
+    assert time.time() - t0 < 8, "the process waited for the native call"
+    assert p.returncode == 143 and "SIGTERM received" not in err, (p.returncode, err[-3000:])
+    assert "interrupted by SIGTERM" in err.strip().splitlines()[-1]
+    assert not (work / ".lock").exists()
+
+
+def test_every_entry_point_installs_the_handlers():
+    """Each script runs its main inside murre.signals.cli() (which installs the handlers after pycolmap)."""
+    missing = []
+    for path in sorted((REPO / "scripts").glob("*.py")):
+        tree = ast.parse(path.read_text())
+        calls = [c for c in ast.walk(tree) if isinstance(c, ast.Call)
+                 and ast.unparse(c.func) in ("signals.cli", "murre.signals.cli")]
+        if not calls or not any(isinstance(n, ast.If) and "__main__" in ast.unparse(n.test) for n in tree.body):
+            missing.append(path.name)
+    assert not missing, missing
+
+
+def test_signal_handlers_win_over_glog(tmp_path):
+    code = ("from murre import signals; signals.install(); import pycolmap, open3d, signal, os, time\n"
+            "import cv2, numpy as np\n"  # (pycolmap's libz loaded before OpenCV's libpng broke PNG writing)
+            f"assert cv2.imwrite({str(tmp_path / 'x.png')!r}, np.zeros((64, 64), np.uint8))\n"
+            "assert signals.installed()\n"
+            "try:\n    os.kill(os.getpid(), signal.SIGTERM); time.sleep(5)\n"
+            "except signals.Terminated as e:\n    print('terminated', e.signum)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=ENV)
+    assert r.returncode == 0 and "terminated 15" in r.stdout and "SIGTERM received" not in r.stderr, r.stderr[-2000:]
+
+
+# ------------------------------------------------------------------------------------------ 8. disk full
+@needs_mounts
+def test_disk_full_before_sfm(tmp_path):
+    """COLMAP aborts the process on a full disk (SQLite "disk is full", a native stack dump): the space is
+    checked first."""
+    scene = _scene(tmp_path, seed=3, n=6, known=True)
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    r = _ns_run([f"mount -t tmpfs -o size=256k tmpfs {shlex.quote(str(mnt))}"],
+                [sys.executable, REPO / "scripts" / "reconstruct.py", scene, f"work_dir={mnt}/w", *FAST])
+    _one_line_error(r, f"{mnt}/w", "not enough free space", "SfM")
+
+
+@needs_mounts
+def test_disk_full_while_fusing(finished, tmp_path):
+    scene = _copy_scene(finished, tmp_path / "scene")
+    src = scene / "murre"
+    for p in ("mesh.ply", "points.ply", "metrics.json", "report.html"):
+        (src / p).unlink(missing_ok=True)
+    shutil.rmtree(src / "report_files", ignore_errors=True)
+    used = sum(-(-p.stat().st_size // 4096) * 4096 for p in src.rglob("*") if p.is_file())
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    q = shlex.quote
+    r = _ns_run([f"mount -t tmpfs -o size={used + 96 * 1024} tmpfs {q(str(mnt))}", f"cp -a {q(str(src))} {q(str(mnt))}/w"],
+                [sys.executable, REPO / "scripts" / "reconstruct.py", scene, f"work_dir={mnt}/w", *FAST])
+    _one_line_error(r, "No space left on device", f"{mnt}/w/")
+
+
+@needs_mounts
+def test_read_only_folders(finished, tmp_path):
+    """A finished run in a read-only scene folder still prints its summary; one that must recompute, or a
+    read-only scene without a work folder, stops with one line."""
+    scene = _copy_scene(finished, tmp_path / "scene")
+    args = [sys.executable, REPO / "scripts" / "reconstruct.py", scene, *FAST]
+    r = _ns_run(_ro_bind(scene), args)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "read-only" in r.stdout and "outputs:" in r.stdout and "Traceback" not in r.stderr
+    assert "(cached)" in r.stdout.split("time:")[-1]
+    r = _ns_run(_ro_bind(scene), args + ["force=[fusion]"])
+    _one_line_error(r, str(scene / "murre"), "read-only", "fusion")
+    bare = tmp_path / "bare"
+    shutil.copytree(scene / "images", bare / "images")
+    r = _ns_run(_ro_bind(bare), [sys.executable, REPO / "scripts" / "reconstruct.py", bare, *FAST])
+    _one_line_error(r, str(bare / "murre"), "Read-only file system", "work_dir=")
+
+
+# ------------------------------------------------------------------------------------------ permissions
+@needs_nobody
+@pytest.mark.parametrize("what", ["file", "folder"])
+def test_unreadable_image_or_folder(world_tmp, what):
+    """As user nobody: an unreadable image is not "corrupt", and an unreadable sub-folder is not skipped."""
+    scene = world_tmp / "s"
+    rng = np.random.default_rng(0)
+    (scene / "images" / "sub").mkdir(parents=True)
+    for i in range(3):
+        cv2.imwrite(str(scene / "images" / f"{i}.png"), (rng.random((48, 64, 3)) * 255).astype(np.uint8))
+    cv2.imwrite(str(scene / "images" / "sub" / "x.png"), (rng.random((48, 64, 3)) * 255).astype(np.uint8))
+    bad = scene / "images" / ("1.png" if what == "file" else "sub")
+    for p in [scene, *scene.rglob("*")]:
+        os.chmod(p, 0o755 if p.is_dir() else 0o644)
+    work = world_tmp / "work"
+    work.mkdir()
+    os.chmod(work, 0o777)
+    os.chmod(bad, 0)
+    env = {**ENV, "HOME": str(work), "MPLCONFIGDIR": str(work / "mpl")}
+    r = subprocess.run(AS_NOBODY + [sys.executable, str(REPO / "scripts" / "reconstruct.py"), str(scene),
+                                    f"work_dir={work}/w", *FAST], capture_output=True, text=True, timeout=300, env=env,
+                       cwd=str(world_tmp))
+    _one_line_error(r, str(bad), "Permission denied")
+
+
+# ------------------------------------------------------------------------------------------ 12. caps
+def test_resolution_caps_and_voxel_downsampled_points(tmp_path):
+    """One view 3x larger than the others: its depth is computed at depth.max_resolution (logged), and
+    the fused points are one per TSDF voxel unless points.keep_all."""
+    from murre.reconstruct import FusionOptions, fuse_work_dir
+    from murre.scene import KnownView, write_known_model
+
+    scene = tmp_path / "scene"
+    syn = generate_scene(scene, SyntheticSceneConfig(seed=2, kind="object", num_views=6, width=224, height=168))
+    views = []
+    for i, v in enumerate(syn.views):
+        K, w, h = v.K.copy(), v.width, v.height
+        if i == 2:
+            w, h = 2 * v.width, 2 * v.height
+            img = cv2.imread(str(scene / "images" / v.name))
+            cv2.imwrite(str(scene / "images" / v.name), cv2.resize(img, (w, h), interpolation=cv2.INTER_CUBIC))
+            K[:2] *= 2  # COLMAP convention: K scales exactly with the image
+        views.append(KnownView(v.name, w, h, K, v.cam_from_world))
+    write_known_model(scene, views)
+    logs = []
+    res = reconstruct(scene, load_config(FAST + ["depth.max_resolution=320"]), log=logs.append)
+    big = views[2].name
+    meta = json.loads((res.work_dir / "depth" / f"{big}.json").read_text())
+    assert (meta["width"], meta["height"]) == (320, 240) and np.load(res.work_dir / "depth" / f"{big}.npy").shape == (240, 320)
+    small = json.loads((res.work_dir / "depth" / f"{views[0].name}.json").read_text())
+    assert (small["width"], small["height"]) == (224, 168)
+    assert any("depth.max_resolution=320" in line and big in line and "448x336 -> 320x240" in line for line in logs)
+    assert res.metrics["depth"]["views"][big]["abs_rel"] < 0.3  # the downscaled depth still fits its view
+
+    pts = res.summary["fusion"]["points"]
+    voxel = res.summary["fusion"]["tsdf"]["voxel_size"]
+    assert pts["voxel_size"] == pytest.approx(voxel) and pts["points"] < pts["consistent"]
+    from murre.fusion.ply import read_points_ply
+
+    P, _ = read_points_ply(res.work_dir / "points.ply")
+    assert len(P) == pts["points"]
+    cells = np.floor(P / voxel).astype(np.int64)  # each mean lies in its own voxel
+    assert len(np.unique(cells, axis=0)) == len(P)
+    from murre.fusion.points import PointFusionOptions
+
+    keep_all = FusionOptions(method="points", points=PointFusionOptions(stride=2, keep_all=True))
+    stats = fuse_work_dir(res.work_dir, keep_all, log=lambda s: None, progress=False)
+    assert stats["points"]["points"] == stats["points"]["consistent"] > pts["points"]
+
+
+def test_fusion_reads_large_depth_maps_downscaled(tmp_path):
+    """A depth file larger than fusion.max_resolution is read nearest-neighbour downscaled (K follows)."""
+    from murre.fusion.views import FusionView
+
+    d = np.arange(400 * 300, dtype=np.float32).reshape(300, 400) + 1
+    np.save(tmp_path / "d.npy", d)
+    K = np.array([[300.0, 0, 200], [0, 300, 150], [0, 0, 1]])
+    v = FusionView("a", 400, 300, K, np.eye(4)[:3], tmp_path / "d.npy", max_resolution=200)
+    got = v.load_depth()
+    assert got.shape == (150, 200) and v.capped_size() == (200, 150)
+    rows, cols = np.arange(150) * 2 + 1, np.arange(200) * 2 + 1  # the pixel whose centre is nearest
+    assert np.array_equal(got, d[rows[:, None], cols[None, :]])
+    assert np.allclose(v.K_at(200, 150)[:2], K[:2] / 2)
+    assert FusionView("a", 400, 300, K, np.eye(4)[:3], tmp_path / "d.npy", max_resolution=0).load_depth().shape == (300, 400)
+
+
+# ------------------------------------------------------------------------------------------ 13-14.
+@pytest.mark.slow
+def test_umask_and_deterministic_runs(tmp_path):
+    """Two runs from scratch with deterministic=true write byte-identical data files; outputs follow the
+    umask (tempfile would make them 0600)."""
+    import hashlib
+
+    scene = _scene(tmp_path, seed=3, n=8, known=False, arc_deg=120.0)  # unknown poses: incremental mapping
+    args = [scene, "deterministic=true", "report.enabled=false", "evaluation.enabled=false", "fusion=coarse",
+            "progress=false"]
+    r1 = _cli(*args, f"work_dir={tmp_path / 'a'}", preexec_fn=lambda: os.umask(0o027))
+    assert r1.returncode == 0, r1.stderr[-3000:]
+    r2 = _cli(*args, f"work_dir={tmp_path / 'b'}")
+    assert r2.returncode == 0, r2.stderr[-3000:]
+
+    def digest(work: Path) -> dict:
+        return {p.relative_to(work).as_posix(): hashlib.sha1(p.read_bytes()).hexdigest() for p in sorted(work.rglob("*"))
+                if p.is_file() and p.suffix in (".npy", ".png", ".ply", ".bin", ".npz")}
+
+    a, b = digest(tmp_path / "a"), digest(tmp_path / "b")
+    assert len(a) > 20 and a == b, sorted(k for k in a if a[k] != b.get(k))
+    modes = {p.relative_to(tmp_path / "a").as_posix(): stat.S_IMODE(p.stat().st_mode)
+             for p in [tmp_path / "a", *(tmp_path / "a").rglob("*")]}
+    bad = {k: oct(m) for k, m in modes.items() if m != (0o750 if (tmp_path / "a" / k).is_dir() else 0o640)}
+    assert not bad, bad
+
+
+# ------------------------------------------------------------------------------------------ 11. evaluate / train
+def test_evaluate_without_data_root(tmp_path):
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "evaluate.py"), "benchmark=replica",
+                        f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, timeout=300, env=ENV,
+                       cwd=str(tmp_path))
+    _one_line_error(r, "data_root is not set", "data_root=DIR")
+
+
+def test_train_data_errors(tmp_path):
+    """Missing or empty data folders, an empty split file, a split naming a missing scene, and an
+    experiment's data overrides on another data config are DataErrors with one line."""
+    from hydra.errors import InstantiationException
+    from hydra.utils import instantiate
+
+    from murre.datasets.base import DataError
+    from murre.datasets.scene_folder import SceneFolderSource
+    from murre.training.config import CONFIG_DIR, register_resolvers
+
+    register_resolvers()
+    from hydra import compose, initialize_config_dir
+
+    def dm(*over):
+        with initialize_config_dir(str(CONFIG_DIR), version_base="1.3"):
+            cfg = compose("train", overrides=["paths.output_dir=" + str(tmp_path / "o"), *over])
+        try:
+            d = instantiate(cfg.data)
+        except InstantiationException as e:  # what a constructor raised (train.py reports the same)
+            raise e.__cause__ from None
+        d.setup("fit")
+        return d
+
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DataError, match=r"nowhere: folder does not exist"):
+        dm("data=scene_folder", f"paths.scenes={tmp_path / 'nowhere'}")
+    with pytest.raises(DataError, match=r"empty: no usable frames"):
+        dm("data=scene_folder", f"paths.scenes={tmp_path / 'empty'}")
+    (tmp_path / "split.txt").write_text("# nothing\n\n")
+    with pytest.raises(DataError, match=r"split.txt: split file lists nothing"):
+        dm("data=scene_folder", f"paths.scenes={tmp_path / 'empty'}",
+           f"data.train.scenes.source.split_file={tmp_path / 'split.txt'}")
+    scene = _scene(tmp_path, seed=1, n=2, known=True)
+    (tmp_path / "split2.txt").write_text("scene\nno_such_scene\n")
+    src = SceneFolderSource(tmp_path, split_file=tmp_path / "split2.txt")
+    with pytest.raises(DataError, match=r"1 scene\(s\) of the scenes split do not exist: no_such_scene"):
+        src.list_frames()
+    SceneFolderSource(tmp_path, split_file=tmp_path / "split2.txt", missing_scenes="skip").list_frames()
+    assert scene.is_dir()
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "train.py"), "experiment=debug", "data=hypersim",
+                        "logger=none", f"paths.log_dir={tmp_path / 'logs'}"], capture_output=True, text=True,
+                       timeout=300, env=ENV, cwd=str(tmp_path))
+    _one_line_error(r, "data entry 'synthetic'", "experiment=debug")
