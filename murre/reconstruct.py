@@ -400,10 +400,8 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
     """Depth for ``names`` (a shard); ``job`` holds plain values only (it crosses process boundaries)."""
     from tqdm.auto import tqdm
 
-    from murre.predict import write_depth_outputs
+    from murre.predict import capped_size, write_depth_outputs
     from murre.sparse import load_view_points, sparse_path
-
-    from murre.predict import capped_size
 
     work, image_dir = Path(job["work_dir"]), Path(job["image_dir"])
     sizes = {n: tuple(s) for n, s in job["sizes"].items()}
@@ -774,7 +772,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
     from murre.scene import load_scene, views_from_reconstruction
     from murre.sfm import run_sfm
 
-    from murre.predict import checkpoint_identity, check_checkpoint
+    from murre.predict import capped_size, check_checkpoint, checkpoint_identity
 
     opts, work, log = run.opts, run.work, run.log
     source = _resolve_source(opts)
@@ -824,7 +822,10 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
             b["k"] = int(opts.conditioning.knn_k)
         src_fp = {"baseline": b}
     cap = int(opts.depth.max_resolution)
-    depth_fp = _hash([sfm_fp, source, opts.depth.min_points, src_fp] + ([cap] if cap else []))
+    capped = [v for v in views if cap and max(v.width, v.height) > cap]
+    # the cap changes the depth of the views it shrinks only: their sizes are in the fingerprint
+    depth_fp = _hash([sfm_fp, source, opts.depth.min_points, src_fp]
+                     + ([{v.name: capped_size(v.width, v.height, cap) for v in capped}] if capped else []))
     todo = [v for v in views if "depth" in opts.force or not _depth_done(work, v.name, depth_fp)]
     job = {
         "work_dir": str(work), "image_dir": str(sfm.image_dir), "source": source, "fingerprint": depth_fp,
@@ -833,10 +834,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         "baseline": src_fp.get("baseline", asdict(opts.depth.baseline)), "model": dict(opts.model),
         "conditioning": asdict(opts.conditioning), "deterministic": bool(opts.deterministic),
     }
-    capped = [v for v in views if cap and max(v.width, v.height) > cap]
     if capped:
-        from murre.predict import capped_size
-
         big = max(capped, key=lambda v: v.width * v.height)
         log(f"[depth] {len(capped)} view(s) larger than depth.max_resolution={cap} px are computed downscaled, e.g. "
             f"{big.name!r} {big.width}x{big.height} -> {'x'.join(map(str, capped_size(big.width, big.height, cap)))} "
@@ -844,8 +842,6 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
     if todo:
         run.require_writable("depth")
         names = [v.name for v in todo]
-        from murre.predict import capped_size
-
         need = sum(13 * np.prod(capped_size(v.width, v.height, cap)) for v in todo)  # npy + uncertainty + PNGs
         check_free_space(work / "depth", int(need), f"the depth maps of {len(todo)} view(s)")
         log(f"[depth] {source}: {len(names)} view(s) to compute, {len(views) - len(names)} finished")
@@ -889,6 +885,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
     t0 = time.perf_counter()
     gt = find_ground_truth(run.scene_dir, opts.evaluation)
     metrics = None
+
     def where(p):  # relative to the scene when inside it: a moved scene folder keeps its cache
         try:
             return Path(p).resolve().relative_to(run.scene_dir.resolve()).as_posix()

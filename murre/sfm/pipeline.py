@@ -249,6 +249,8 @@ def run_sfm(
               and all(p.exists() for p in outputs))
         if not ok:
             invalid = True
+            if not os.access(sfm, os.W_OK):  # COLMAP would abort on a read-only database
+                raise SfmError(f"{sfm}: read-only, but the SfM {stage} stage has to run; use a writable work folder")
         return ok
 
     def done(stage: str, seconds: float) -> None:
