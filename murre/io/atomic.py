@@ -201,12 +201,8 @@ def check_free_space(path: Path | str, needed_bytes: int, what: str) -> None:
     except OSError:
         return
     if free < needed_bytes:
-        raise OutputError(f"{path}: not enough free space for {what} ({errno_name(errno.ENOSPC)}: "
-                          f"{_mb(free)} free, about {_mb(needed_bytes)} needed)")
-
-
-def errno_name(code: int) -> str:
-    return os.strerror(code)
+        raise OutputError(f"{path}: not enough free space for {what}: {_mb(free)} free, about "
+                          f"{_mb(needed_bytes)} needed (free some space or use another work_dir=PATH)")
 
 
 def _mb(n: int) -> str:

@@ -95,21 +95,24 @@ def _atomic_write_json(path: Path, obj) -> None:
     atomic_json(path, obj, indent=2, sort_keys=True)
 
 
-def check_free_space_for_sfm(work: Path, sizes: dict[str, tuple[int, int]], options: "SfmOptions",
-                             matcher: str) -> None:
+def check_free_space_for_sfm(work: Path, image_stats: dict[str, list], options: "SfmOptions", matcher: str,
+                             undistort: bool) -> None:
     """Stop with a one-line error before COLMAP runs out of disk: COLMAP aborts the process (SQLite "disk
     is full", a native stack dump) instead of raising.  The estimate bounds the database: every image's
-    keypoints and descriptors (at most ``max_num_features``, 152 bytes each) plus the matched pairs'
-    matches and inlier matches (a quarter of the features, 8 bytes each, twice), times 1.5 for SQLite's
-    journal, plus the undistorted images when some camera is distorted."""
+    keypoints and descriptors (at most ``max_num_features``, and about one per 64 pixels; 152 bytes
+    each) plus the matched pairs' matches and inlier matches (a quarter of the features, 8 bytes each,
+    twice), times 1.5 for SQLite's journal; plus, when a camera may be distorted, the undistorted images
+    (written in the input format: 1.2 x the input files)."""
     from murre.io.atomic import check_free_space
 
-    feats = [min(options.max_num_features, max(64, w * h // 64)) for w, h in sizes.values()]
+    feats = [min(options.max_num_features, max(64, w * h // 64)) for w, h, *_ in image_stats.values()]
     n = len(feats)
     pairs = {"exhaustive": n * (n - 1) // 2, "sequential": n * options.sequential_overlap,
              "spatial": n * options.spatial_max_neighbors}.get(matcher, n * (n - 1) // 2)
     per_pair = 2 * 8 * (min(feats) // 4 if feats else 0)
-    need = int(1.5 * (sum(feats) * 152 + pairs * per_pair)) + sum(w * h * 3 for w, h in sizes.values())
+    need = int(1.5 * (sum(feats) * 152 + pairs * per_pair))
+    if undistort:
+        need += int(1.2 * sum(st[3] for st in image_stats.values()))
     check_free_space(work, need, "SfM (the COLMAP database and model)")
 
 
@@ -271,7 +274,10 @@ def run_sfm(
         for p in (db, Path(str(db) + "-wal"), Path(str(db) + "-shm")):
             if p.exists():
                 p.unlink()
-        check_free_space_for_sfm(work, sizes, options, resolve_matcher(options.matcher, len(names)))
+        may_undistort = options.undistort and (
+            any(c.model.name not in PINHOLE_MODELS for c in known.cameras.values()) if known is not None
+            else options.camera_model not in PINHOLE_MODELS)
+        check_free_space_for_sfm(work, image_stats, options, matcher, may_undistort)
         if known is not None:
             seed_database_from_model(db, known)
         extract_features(db, image_dir, names, sizes, camera_model=options.camera_model, camera_mode=options.camera_mode,
