@@ -19,6 +19,7 @@ deterministic: false  # true: byte-identical reruns (one SfM thread, determinist
 conditioning:         # murre.reconstruct.ConditioningOptions (null: the checkpoint's / baseline's own)
   knn_k: null
   distance_map: null
+  keep_near_outliers: null
 
 hydra:
   run:
