@@ -93,6 +93,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("case", choices=["caps", "deterministic"])
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--scenes", nargs="+", choices=["mixed", "large"], default=["mixed", "large"],
+                    help="caps: which scenes (default both)")
     ap.add_argument("--keep", type=Path, help="build the scenes here (kept) instead of a temporary folder")
     a = ap.parse_args(argv)
     import platform
@@ -107,7 +109,7 @@ def main(argv=None) -> int:
     tmp = Path(a.keep or tempfile.mkdtemp(prefix="bench_reconstruct_"))
     tmp.mkdir(parents=True, exist_ok=True)
     if a.case == "caps":
-        cases = [(mode, label, ov) for mode in ("mixed", "large")
+        cases = [(mode, label, ov) for mode in a.scenes
                  for label, ov in (("capped (default)", []), ("uncapped", UNCAPPED))]
     else:
         cases = [("demo", label, ov) for label, ov in (("default threads", []), ("deterministic=true", ["deterministic=true"]))]
