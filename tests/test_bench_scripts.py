@@ -26,9 +26,14 @@ def _script(name: str):
 
 @pytest.fixture
 def one_thread():
+    """The scripts' main() sets process-wide state (threads, flushed denormals, dynamo's shape policy):
+    put it back for the tests that follow."""
     n = torch.get_num_threads()
+    dyn = torch._dynamo.config.automatic_dynamic_shapes
     yield
     torch.set_num_threads(n)
+    torch.set_flush_denormal(False)
+    torch._dynamo.config.automatic_dynamic_shapes = dyn
 
 
 def test_release_conditioning_drops_points_at_or_below_d_min():
