@@ -63,3 +63,7 @@ hydra:
     dir: multirun/eval_${benchmark.name}/${now:%Y-%m-%d_%H-%M-%S}
   job:
     chdir: false
+  callbacks:
+    benchmark_table:       # a sweep over scenes (-m scenes=a,b,c; any launcher) ends with one merged table
+      _target_: murre.evaluation.hydra_callbacks.BenchmarkTable
+      plots: ${plots}

@@ -26,7 +26,7 @@ import numpy as np
 from murre.evaluation.common import EvaluationError
 
 __all__ = ["SceneSpec", "BENCHMARKS", "evaluate", "scene_specs", "prediction_path", "open_choices",
-           "config_departures", "prepare_scene", "reconstruct_scene", "to_plain"]
+           "config_departures", "prepare_scene", "reconstruct_scene", "to_plain", "merge_results"]
 
 
 @dataclass
@@ -153,6 +153,8 @@ def _waymo_specs(cfg, keys):
 def scene_specs(cfg: dict) -> list[SceneSpec]:
     b = cfg["benchmark"]
     keys = cfg.get("scenes") or b["scenes"]
+    if isinstance(keys, (int, float)) and not isinstance(keys, bool):  # one scene per sweep job: scenes=3
+        keys = [keys]
     if isinstance(keys, str):
         keys = [s for s in re.split(r"[,\s]+", keys) if s]
     return BENCHMARKS[b["name"]]["specs"](cfg, list(keys))
@@ -662,6 +664,43 @@ def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> di
         print(text_report(result), flush=True)
         print(f"written: {', '.join(str(v) for v in paths.values())}", flush=True)
     return result
+
+
+def merge_results(results: list[dict]) -> dict:
+    """One benchmark result from the results of sweep jobs that each scored some scenes of the same benchmark
+    (and variant), e.g. ``scripts/evaluate.py -m scenes=a,b,c`` with one scene per job: the scene rows in job
+    order, the average and the per-scene departures recomputed over all of them (as one run would)."""
+    from murre.evaluation.paper import paper_table
+
+    if not results:
+        raise EvaluationError("no results to merge")
+    first = results[0]
+    bench = first["benchmark"]
+    for r in results[1:]:
+        if (r["benchmark"], r.get("variant"), r["metric"]) != (bench, first.get("variant"), first["metric"]):
+            raise EvaluationError(f"{r.get('_path', '?')}: cannot merge {r['benchmark']}/{r.get('variant')} with "
+                                  f"{bench}/{first.get('variant')}")
+    rows = [row for r in results for row in r["scenes"]]
+    labels = [row["label"] for row in rows]
+    dup = sorted({x for x in labels if labels.count(x) > 1})
+    if dup:
+        raise EvaluationError(f"scene(s) {', '.join(dup)} scored by more than one job of the sweep")
+    paper = paper_table(bench)
+    cols = list(first.get("paper_columns") or [])
+    n_ok = sum(r["status"] == "ok" for r in rows)
+    times = [row["timing"]["seconds_per_view"] for row in rows if (row.get("timing") or {}).get("seconds_per_view")]
+    merged = {k: v for k, v in first.items() if not k.startswith("_")}
+    merged.update(
+        scenes=rows,
+        average=_average(bench, rows, first["metric"], paper, cols, len(rows)),
+        departures=[d for d in first.get("departures") or [] if d.get("key") is not None] + _scene_departures(rows, n_ok),
+        timing={"seconds_per_view": float(np.mean(times))} if times else {},
+        depth_sources=sorted({row["depth_source"] for row in rows if row.get("depth_source")}),
+        wall_s=float(sum(r.get("wall_s", 0.0) for r in results)),
+        merged_jobs=[r.get("_path") for r in results],
+    )
+    merged.pop("outputs", None)
+    return merged
 
 
 def _json_default(o):

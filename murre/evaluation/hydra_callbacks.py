@@ -9,7 +9,7 @@ try:
 except ImportError:  # pragma: no cover
     Callback = object  # type: ignore[misc,assignment]
 
-__all__ = ["AblationTable", "write_sweep_table"]
+__all__ = ["AblationTable", "BenchmarkTable", "write_sweep_table", "write_merged_tables"]
 
 
 def write_sweep_table(sweep_dir: Path | str, name: str = "ablation") -> dict | None:
@@ -34,3 +34,48 @@ class AblationTable(Callback):
 
     def on_multirun_end(self, config: Any, **kwargs: Any) -> None:
         write_sweep_table(config.hydra.sweep.dir, self.name)
+
+
+def write_merged_tables(sweep_dir: Path | str, plots: bool = True) -> dict[str, dict] | None:
+    """Merge the jobs of a sweep that scored different scenes of one benchmark (and variant) into one table:
+    ``<stem>.md/.csv/_results.json`` in ``sweep_dir`` (stem: ``<benchmark>[_<variant>]``).  Groups of one
+    job (an ablation sweep: one job per variant) are left to :class:`AblationTable`.  Same result with any
+    Hydra launcher (basic, submitit_local, submitit_slurm): it reads the jobs' ``results.json`` files."""
+    import json
+
+    from murre.evaluation.harness import _json_default, merge_results
+    from murre.evaluation.tables import collect_sweep, text_report, write_benchmark_tables
+
+    groups: dict[tuple, list[dict]] = {}
+    for r in collect_sweep(sweep_dir):
+        if "merged_jobs" in r:  # an earlier merge written into the sweep folder
+            continue
+        groups.setdefault((r["benchmark"], r.get("variant")), []).append(r)
+    out = {}
+    for (bench, variant), results in groups.items():
+        if len(results) < 2:
+            continue
+        merged = merge_results(results)
+        stem = bench if variant is None else f"{bench}_{variant}"
+        paths = write_benchmark_tables(merged, sweep_dir, stem)
+        if plots:
+            from murre.evaluation.plots import scene_bar_chart
+
+            paths["bars"] = scene_bar_chart(merged, Path(sweep_dir) / f"{stem}_bars.png")
+        res_path = Path(sweep_dir) / f"{stem}_results.json"
+        res_path.write_text(json.dumps(merged, indent=2, default=_json_default))
+        paths["results"] = res_path
+        print(text_report(merged), flush=True)
+        print(f"merged {len(results)} jobs: {', '.join(str(p) for p in paths.values())}", flush=True)
+        out[stem] = paths
+    return out or None
+
+
+class BenchmarkTable(Callback):
+    """At the end of a sweep over scenes (``-m scenes=a,b,c``), one table for all of them."""
+
+    def __init__(self, plots: bool = True) -> None:
+        self.plots = plots
+
+    def on_multirun_end(self, config: Any, **kwargs: Any) -> None:
+        write_merged_tables(config.hydra.sweep.dir, self.plots)
