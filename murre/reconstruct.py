@@ -21,8 +21,10 @@ half-written is ever read back; leftovers of a run that died are removed at the 
 
 Depth sources: ``model.checkpoint=PATH`` runs the Murre pipeline (``murre.predict.pipeline_from_config``);
 without a checkpoint the KNN-densified SfM depth baseline (:mod:`murre.baseline`) runs, and the log,
-the summary and the report say so.  ``depth.num_processes > 1`` shards the views across that many
-spawned processes (one GPU each when there are enough GPUs).
+the summary and the report say so.  Under ``accelerate launch`` / ``torchrun`` the depth stage runs on every
+rank (views split with accelerate's state, :mod:`murre.distributed`); rank 0 runs SfM before and fusion
+after the barriers.  ``depth.num_processes > 1`` without a launcher spawns that many local processes that
+run the same code (one GPU each when there are enough GPUs).
 
 Configuration: ``configs/reconstruct.yaml`` (Hydra) or any mapping with the same keys;
 :func:`load_config` composes it with overrides.
@@ -74,7 +76,7 @@ class DepthStageError(SceneError):
 @dataclass
 class DepthOptions:
     source: str = "auto"  # auto (murre when model.checkpoint is set, else baseline) | murre | baseline
-    num_processes: int = 1  # >1: views sharded across spawned processes (one GPU each when available)
+    num_processes: int = 1  # >1 without a launcher: views split across spawned processes (one GPU each when available)
     min_points: int = 10  # views with fewer SfM points get no depth (both sources)
     baseline: BaselineOptions = field(default_factory=BaselineOptions)
 
@@ -467,17 +469,35 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
     return notes
 
 
-def _depth_worker(rank: int, world: int, job: dict, names: list, device: str | None, queue) -> None:
-    """Entry point of a spawned depth process."""
-    try:
-        notes = _run_depth_views(job, names, device=device, position=rank, log=lambda s: None)
-        queue.put((rank, "ok", notes))
-    except SceneError as e:
-        queue.put((rank, "error", str(e)))
-        sys.exit(1)
-    except BaseException as e:  # noqa: BLE001 - reported to the parent as one line
-        queue.put((rank, "error", f"depth worker {rank}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"))
-        sys.exit(1)
+def _job_path(work: Path) -> Path:
+    return work / ".depth_job.json"
+
+
+def _run_share(group, job: dict, names: list, log, device: str | None = None) -> list[str]:
+    """One rank's share of ``names`` (accelerate's split), then the barrier every rank reaches when all
+    views are written.  The same code for launched ranks and the spawned local fallback."""
+    mine = group.split(names)
+    log(f"[depth] rank {group.rank}/{group.world}: {len(mine)} view(s)")
+    dev = device if device is not None else (group.device if job["source"] == "murre" and
+                                             str(job["model"].get("device") or "auto") in ("auto", "cuda") else None)
+    notes = _run_depth_views(job, mine, device=dev, position=group.rank, log=log) if mine else []
+    group.barrier()
+    return notes
+
+
+def _spawned_share(group, job: dict, names: list, devices: list) -> list[str]:
+    return _run_share(group, job, names, lambda s: None, device=devices[group.rank])
+
+
+def _depth_follower(scene: Path, opts: RunOptions, group, log) -> None:
+    """A rank other than 0 of a launched run: wait for rank 0's SfM and job, write this rank's views, reach
+    the barrier, done (rank 0 fuses, evaluates and reports)."""
+    work = Path(opts.work_dir) if opts.work_dir else scene / "murre"
+    group.barrier()  # rank 0 finished SfM and wrote the job
+    doc = _read_json(_job_path(work))
+    if not doc:
+        raise DepthStageError(f"{_job_path(work)}: the depth job of rank 0 is missing or unreadable")
+    _run_share(group, doc["job"], doc["names"], lambda s: log(f"[rank {group.rank}] {s}"))
 
 
 def _worker_devices(job: dict, world: int) -> list[str | None]:
@@ -496,31 +516,18 @@ def _worker_devices(job: dict, world: int) -> list[str | None]:
 
 
 def _run_sharded(job: dict, names: list, world: int, log) -> list[str]:
-    import multiprocessing as mp
+    """The local fallback without a launcher (``depth.num_processes=N``): N spawned processes form a gloo
+    group and run :func:`_run_share`, the code of launched ranks."""
+    from murre.distributed import spawn_group
 
-    ctx = mp.get_context("spawn")
-    queue = ctx.SimpleQueue()
     devices = _worker_devices(job, world)
-    procs = []
-    for r in range(world):
-        p = ctx.Process(target=_depth_worker, args=(r, world, job, shard(names, r, world), devices[r], queue),
-                        name=f"murre-depth-{r}")
-        p.start()
-        procs.append(p)
-    log(f"[depth] {len(names)} views sharded across {world} processes"
+    log(f"[depth] {len(names)} views split across {world} spawned processes"
         + (f" on {', '.join(d for d in devices if d)}" if any(devices) else ""))
-    for p in procs:
-        p.join()
-    results = {}
-    while not queue.empty():
-        r, status, payload = queue.get()
-        results[r] = (status, payload)
-    notes: list[str] = []
-    for r, p in enumerate(procs):
-        status, payload = results.get(r, ("error", f"depth worker {r} died (exit code {p.exitcode})"))
-        if status != "ok":
-            raise DepthStageError(payload)
-        notes += payload
+    try:
+        results = spawn_group(world, _spawned_share, job, names, devices)
+    except RuntimeError as e:
+        raise DepthStageError(str(e)) from None
+    notes = [n for r in results for n in r]
     for n in notes:
         log(n)
     return notes
@@ -539,6 +546,7 @@ class _Run:
         self.stages: dict[str, dict] = {}
         self.invalid = False
         self.log_file = None
+        self.group = None  # murre.distributed.ViewGroup of a launched run (rank 0 here)
 
     def log(self, msg: str) -> None:
         self._log(msg)
@@ -611,7 +619,13 @@ def reconstruct(scene_dir: Path | str | None = None, cfg=None, *, overrides: Seq
     scene = Path(opts.scene)
     if not scene.is_dir():
         raise SceneError(f"{scene}: scene folder does not exist")
+    from murre.distributed import view_group
+
+    group = view_group()
+    if group is not None and not group.is_main:
+        return _depth_follower(scene, opts, group, log)  # type: ignore[return-value]
     run = _Run(scene, opts, log)
+    run.group = group
     run.work.mkdir(parents=True, exist_ok=True)
     lock = _Lock(run.work)
     lock.acquire()
@@ -683,9 +697,16 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         "baseline": src_fp.get("baseline", asdict(opts.depth.baseline)), "model": dict(opts.model),
         "conditioning": asdict(opts.conditioning),
     }
-    if todo:
-        names = [v.name for v in todo]
+    names = [v.name for v in todo]
+    if names:
         log(f"[depth] {source}: {len(names)} view(s) to compute, {len(views) - len(names)} finished")
+    if run.group is not None:  # launched (accelerate launch / torchrun): every rank takes its share
+        _atomic_json(_job_path(work), {"job": job, "names": names})
+        run.group.barrier()  # the other ranks read the job
+        log(f"[depth] {len(names)} view(s) split across {run.group.world} processes (accelerate)")
+        _run_share(run.group, job, names, log)
+        _job_path(work).unlink(missing_ok=True)
+    elif names:
         world = min(opts.depth.num_processes, len(names))
         if world > 1:
             _run_sharded(job, names, world, log)

@@ -6,6 +6,11 @@ the ``.npz`` files under ``WORK/sparse``.
 
 Example:
     python scripts/predict_depth.py /data/scene --checkpoint /models/murre --steps 10 --ensemble 5
+
+Across processes and nodes (one per GPU; the views are split with accelerate's state, each process writes
+its own views, finished views are skipped on a rerun):
+    accelerate launch --multi_gpu --num_processes 8 scripts/predict_depth.py /data/scene --checkpoint /models/murre
+    torchrun --nproc-per-node 8 scripts/predict_depth.py /data/scene --checkpoint /models/murre
 """
 from __future__ import annotations
 
@@ -75,12 +80,23 @@ def main(argv: list[str] | None = None) -> int:
     if not names:
         raise SystemExit(f"error: no views to predict in {work_dir}")
 
+    from murre.distributed import view_group
     from murre.model.loading import CheckpointError
     from murre.pipeline import MurrePipeline
-    from murre.predict import predict_scene
+    from murre.predict import is_finished, predict_scene
 
+    group = view_group()
+    all_names = list(names)
+    device = args.device
+    if group is not None:
+        # every rank lists the unfinished views before any rank writes one, then takes its share
+        todo = [n for n in names if args.overwrite or not is_finished(work_dir, n)]
+        group.barrier()
+        names = group.split(todo)
+        if group.device is not None and device in ("auto", "cuda"):
+            device = group.device  # cuda:<local rank>
     try:
-        pipe = MurrePipeline.from_pretrained(args.checkpoint, device=args.device, dtype=args.dtype)
+        pipe = MurrePipeline.from_pretrained(args.checkpoint, device=device, dtype=args.dtype)
     except (CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}")
     if args.scheduler:
@@ -93,6 +109,14 @@ def main(argv: list[str] | None = None) -> int:
                                 overwrite=args.overwrite, seed=args.seed, progress=not args.quiet, **kwargs)
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}")
+    if group is not None:
+        print(f"[rank {group.rank}/{group.world}] predicted {len(summary.predicted)} view(s)", flush=True)
+        group.barrier()  # every rank's views are written
+        if not group.is_main:
+            return 0
+        done = sum(is_finished(work_dir, n) for n in all_names)
+        print(f"{done} of {len(all_names)} view(s) finished across {group.world} processes; depth in {work_dir / 'depth'}")
+        return 0 if done == len(all_names) else 1
     print(f"predicted {len(summary.predicted)} view(s), skipped {len(summary.skipped)} finished; "
           f"depth in {work_dir / 'depth'}")
     return 0

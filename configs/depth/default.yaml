@@ -1,6 +1,6 @@
 # murre.reconstruct.DepthOptions
 source: auto          # auto: Murre when model.checkpoint is set, else the KNN baseline | murre | baseline
-num_processes: 1      # > 1: views sharded across spawned processes (one GPU each when there are GPUs)
+num_processes: 1      # > 1 without a launcher: views split across spawned processes (one GPU each when there are GPUs)
 min_points: 10        # views with fewer SfM points get no depth (logged, shown in the report)
 baseline:             # murre.baseline.BaselineOptions (the source without a checkpoint)
   k: 3                          # KNN densification neighbours (the release's k; 0: sparse depth only)

@@ -1,0 +1,139 @@
+"""The depth stage across processes on accelerate's state: 2 CPU processes under ``accelerate launch`` (gloo)
+write files byte-identical to one process, rank 0 fuses after the barrier, a killed rank's run resumes; the
+same for scripts/predict_depth.py with a tiny Murre checkpoint."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from murre.reconstruct import load_config, reconstruct
+from murre.synthetic import SyntheticSceneConfig, generate_scene
+
+REPO = Path(__file__).resolve().parents[1]
+FAST = ["progress=false", "report.enabled=false", "evaluation.enabled=false", "fusion=coarse", "fusion.method=points"]
+ACCELERATE = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
+              "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no"]
+
+
+def _port() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return str(s.getsockname()[1])
+
+
+def _launch(script, *args, timeout=300):
+    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+           "CUDA_VISIBLE_DEVICES": "", "OMP_NUM_THREADS": "1"}
+    cmd = ACCELERATE + ["--main_process_port", _port(), str(script), *map(str, args)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+@pytest.fixture(scope="module")
+def single(tmp_path_factory):
+    """A synthetic scene reconstructed by one process (no launcher): the reference files."""
+    scene = tmp_path_factory.mktemp("dist") / "scene"
+    generate_scene(scene, SyntheticSceneConfig(seed=2, kind="object", num_views=6, width=224, height=168,
+                                               write_known_cameras=True))
+    reconstruct(scene, load_config(FAST), log=lambda s: None)
+    return scene
+
+
+def _copy_scene(scene: Path, dst: Path) -> Path:
+    shutil.copytree(scene, dst)
+    return dst
+
+
+def _same_depth_files(a: Path, b: Path) -> int:
+    """Every file of two depth folders byte-identical (JSON sidecars: all but the timings); returns the count."""
+    fa = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file() and not p.name.startswith("."))
+    fb = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file() and not p.name.startswith("."))
+    assert fa == fb
+    for rel in fa:
+        if rel.suffix == ".json":
+            ja, jb = json.loads((a / rel).read_text()), json.loads((b / rel).read_text())
+            ja.pop("timings"), jb.pop("timings")
+            assert ja == jb, rel
+        else:
+            assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    return len(fa)
+
+
+KILL_RANK1 = '''
+import os, runpy, signal, sys
+import murre.predict as P
+real, n = P.write_depth_outputs, [0]
+def write(*a, **k):
+    if os.environ.get("RANK") == "1" and n[0] == 1:
+        os.kill(os.getpid(), signal.SIGKILL)  # rank 1 dies after its first view
+    n[0] += 1
+    return real(*a, **k)
+P.write_depth_outputs = write
+sys.argv = [sys.argv[1]] + sys.argv[2:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+'''
+
+
+def test_two_processes_resume_a_killed_rank_and_match_one(single, tmp_path):
+    scene = _copy_scene(single, tmp_path / "scene")
+    shutil.rmtree(scene / "murre" / "depth")
+    wrapper = tmp_path / "kill_rank1.py"
+    wrapper.write_text(KILL_RANK1)
+    p = _launch(wrapper, REPO / "scripts" / "reconstruct.py", scene, *FAST)
+    assert p.returncode != 0
+    finished = sorted((scene / "murre" / "depth").glob("*.json"))
+    assert 1 <= len(finished) < 6, [f.name for f in finished]
+    # the rerun (2 processes again) takes over the dead run's lock, computes only the missing views, and
+    # every file equals the one-process run's; rank 0 fuses after the barrier
+    p = _launch(REPO / "scripts" / "reconstruct.py", scene, *FAST)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    out, todo = p.stdout, 6 - len(finished)
+    assert f"{todo} view(s) to compute, {len(finished)} finished" in out
+    assert f"[depth] {todo} view(s) split across 2 processes (accelerate)" in out
+    assert f"[depth] rank 0/2: {(todo + 1) // 2} view(s)" in out and f"[rank 1] [depth] rank 1/2: {todo // 2} view(s)" in out
+    assert out.count("murre reconstruct:") == 1  # one summary: rank 0 fused and reported, rank 1 only depth
+    assert _same_depth_files(single / "murre" / "depth", scene / "murre" / "depth") >= 6 * 4
+    w = scene / "murre"
+    assert (w / "points.ply").stat().st_mtime >= max(f.stat().st_mtime for f in (w / "depth").glob("*.json"))
+    assert not (w / ".depth_job.json").exists() and not (w / ".lock").exists()
+
+
+def _predict_main():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("predict_depth_cli", REPO / "scripts" / "predict_depth.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main
+
+
+def test_predict_depth_script_across_processes(single, tmp_path):
+    from murre.model.tiny import save_tiny_release
+
+    ckpt = save_tiny_release(tmp_path / "tiny", default_denoising_steps=1, default_ensemble_size=2)
+    # one view per batch: a view's numbers then do not depend on which views share its UNet batch
+    args = ["--checkpoint", ckpt, "--processing-resolution", "32", "--dtype", "fp32", "--device", "cpu", "--quiet",
+            "--views-per-batch", "1"]
+    one = _copy_scene(single, tmp_path / "one")
+    two = _copy_scene(single, tmp_path / "two")
+    for s in (one, two):
+        shutil.rmtree(s / "murre" / "depth")
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the launched processes (OMP_NUM_THREADS=1): CPU kernels' sums depend on it
+    try:
+        assert _predict_main()([str(one), *map(str, args)]) == 0  # one process, no launcher
+    finally:
+        torch.set_num_threads(threads)
+    p = _launch(REPO / "scripts" / "predict_depth.py", two, *args)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "[rank 0/2] predicted 3 view(s)" in p.stdout and "[rank 1/2] predicted 3 view(s)" in p.stdout
+    assert "6 of 6 view(s) finished across 2 processes" in p.stdout
+    _same_depth_files(one / "murre" / "depth", two / "murre" / "depth")
