@@ -36,6 +36,22 @@ def _copy(work, dst):
 
 
 def _cli(*args):
+    """scripts/export.py's main in this process (the subprocess test below covers the real command line)."""
+    import contextlib
+    import importlib.util
+    import io
+    import types
+
+    spec = importlib.util.spec_from_file_location("export_cli", REPO / "scripts" / "export.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        rc = mod.main([str(a) for a in args])
+    return types.SimpleNamespace(returncode=rc, stderr=err.getvalue())
+
+
+def _cli_process(*args):
     return subprocess.run([sys.executable, str(REPO / "scripts" / "export.py"), *map(str, args)],
                           capture_output=True, text=True, timeout=300)
 
@@ -242,7 +258,7 @@ def test_errors_are_one_line_and_exports_atomic(work, tmp_path, monkeypatch):
 
     w = _copy(work, tmp_path / "w")
     (w / "metrics.json").unlink()
-    p = _cli(w, "--format", "nerfstudio", "--frame", "metric")
+    p = _cli_process(w, "--format", "nerfstudio", "--frame", "metric")
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "metrics.json" in p.stderr, p.stderr
     p = _cli(tmp_path / "nowhere", "--format", "depth")
     assert p.returncode == 2 and "does not exist" in p.stderr
