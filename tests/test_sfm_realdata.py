@@ -1,4 +1,14 @@
-"""SfM on real captures in ../shared/data (skipped when absent)."""
+"""SfM on real captures in ../shared/data (skipped when absent); run with -s for the figures.
+
+Targets (issue 16): DTU scan24 restricted to views 22/25/28 with known poses: >= 1000 triangulated points
+per view with sfm.matcher=dense, >= 100 with SIFT, mean reprojection error <= 1 px; fountain_small: median
+relative error of the sparse depth vs the sensor depth <= 2 % with both; the synthetic scenes' error
+distribution with both.
+"""
+import os
+import platform
+import time
+
 import cv2
 import numpy as np
 import pytest
@@ -43,9 +53,10 @@ def test_fountain_triangulation_from_known_poses(fountain):
         g = gt > 0
         absrel.append(np.mean(np.abs(dense[g] - gt[g]) / gt[g]))
     px, med, ar = float(np.mean(px)), float(np.median(np.concatenate(rel))), float(np.mean(absrel))
-    print(f"fountain: {px:.0f} sparse px/view, median rel. error {100 * med:.2f} %, densified AbsRel {ar:.3f}")
+    print(f"\nfountain (SIFT defaults): {px:.0f} sparse px/view, median rel. error {100 * med:.2f} %, "
+          f"densified AbsRel {ar:.3f}; {_seconds_per_view(res):.2f} s/view on {_cpu()}")
     assert px >= 1000
-    assert med <= 0.03
+    assert med <= 0.02
     assert ar <= 0.08
 
 
@@ -90,3 +101,135 @@ def test_middlebury_temple_from_images_alone(tmp_path):
     print(f"temple: {len(names)}/16 registered, median camera-centre error {100 * rel:.2f} % of the ring radius")
     assert len(names) >= 13
     assert rel <= 0.02
+
+
+# ------------------------------------------------------------------------------------------ issue 16
+def _cpu() -> str:
+    model, flags = platform.processor() or "?", set()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+            elif line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return (f"{model} ({'AMX' if 'amx_tile' in flags else 'no AMX'}, "
+            f"{'AVX-512' if 'avx512f' in flags else 'no AVX-512'}, {os.cpu_count()} CPUs)")
+
+
+def _seconds_per_view(res) -> float:
+    return float(res.summary["seconds_per_view"])
+
+
+def _sparse_vs_depth(work_dir, names, depth_of) -> tuple[np.ndarray, float]:
+    """Relative errors of the rasterised sparse depth against a reference depth, and sparse px per view."""
+    rel, px = [], []
+    for name in names:
+        d, m = load_view_points(sparse_path(work_dir, name)).rasterize()
+        g = depth_of(name)
+        px.append(m.sum())
+        m &= g > 0
+        rel.append(np.abs(d[m] - g[m]) / g[m])
+    return np.concatenate(rel), float(np.mean(px))
+
+
+def _distribution(rel: np.ndarray) -> str:
+    p = np.percentile(rel, [50, 90, 99]) * 100
+    return f"median {p[0]:.2f} %, p90 {p[1]:.2f} %, p99 {p[2]:.2f} %, > 5 %: {100 * np.mean(rel > 0.05):.2f} % of pixels"
+
+
+def _run(scene, work, **kw):
+    t0 = time.perf_counter()
+    res = run_sfm(scene, SfmOptions(**kw), work_dir=work, log=lambda s: None)
+    return res, time.perf_counter() - t0
+
+
+def test_fountain_dense_matcher(fountain, tmp_path):
+    src, scene, sift = fountain
+    res, _ = _run(scene, tmp_path / "dense", matcher="dense")
+    names = sorted(p.name for p in (src / "image").iterdir())
+    depth = dict(zip(names, sorted((src / "depth").iterdir())))
+    rel, px = _sparse_vs_depth(res.work_dir, names,
+                               lambda n: cv2.imread(str(depth[n]), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0)
+    rel_s, px_s = _sparse_vs_depth(sift.work_dir, names,
+                                   lambda n: cv2.imread(str(depth[n]), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000)
+    st = res.summary["stages"]["matching"]["stats"]
+    print(f"\nfountain dense: {px:.0f} sparse px/view ({st['pairs']} pairs), {_distribution(rel)}; "
+          f"{_seconds_per_view(res):.2f} s/view on {_cpu()}")
+    print(f"fountain SIFT:  {px_s:.0f} sparse px/view, {_distribution(rel_s)}; {_seconds_per_view(sift):.2f} s/view")
+    assert res.summary["reconstruction"]["registered_images"] == 33
+    assert np.median(rel) <= 0.02
+    assert px >= 2 * px_s
+
+
+@pytest.fixture(scope="module")
+def dtu3(tmp_path_factory):
+    """DTU scan24 (MonoSDF crops), the paper's 3 views 22/25/28, imported as a new user would."""
+    from murre.io.importers import import_cameras, populate_scene_images
+    from murre.scene import write_known_model
+
+    src = shared_dataset("dtu_scan24_monosdf")
+    scene = tmp_path_factory.mktemp("dtu24")
+    views = import_cameras("monosdf", src / "cameras.npz", image_dir=src, source_size=(1600, 1200))
+    names = sorted(v.name for v in views)
+    keep = [names[i] for i in (22, 25, 28)]
+    views = [v for v in views if v.name in keep]
+    write_known_model(scene, views)
+    populate_scene_images(scene, views, src)
+    sift, t_sift = _run(scene, scene / "murre_sift")
+    dense, t_dense = _run(scene, scene / "murre_dense", matcher="dense")
+    return keep, sift, dense
+
+
+def test_dtu_three_views_point_targets(dtu3):
+    names, sift, dense = dtu3
+    for label, res, target in (("SIFT", sift, 100), ("dense", dense, 1000)):
+        r = res.summary["reconstruction"]
+        per_view = [len(load_view_points(sparse_path(res.work_dir, n))) for n in names]
+        print(f"\nDTU scan24 views 22/25/28, {label}: {r['points']} points, {r['mean_observations_per_image']:.0f} per "
+              f"view ({', '.join(map(str, per_view))}), mean track {r['mean_track_length']:.2f}, reprojection error "
+              f"{r['mean_reprojection_error']:.3f} px; {_seconds_per_view(res):.2f} s/view on {_cpu()}")
+        assert r["registered_images"] == 3
+        assert r["mean_observations_per_image"] >= target
+        assert min(per_view) > 0
+        assert r["mean_reprojection_error"] <= 1.0
+
+
+def test_dtu_sift_and_dense_depths_agree(dtu3):
+    """No ground truth in the MonoSDF crops: the two independent matchers must agree where both have points."""
+    from scipy.spatial import cKDTree
+
+    names, sift, dense = dtu3
+    rel = []
+    for n in names:
+        s = load_view_points(sparse_path(sift.work_dir, n))
+        d = load_view_points(sparse_path(dense.work_dir, n))
+        dist, idx = cKDTree(np.c_[d.u, d.v]).query(np.c_[s.u, s.v], k=4, distance_upper_bound=4.0)
+        ok = np.isfinite(dist).all(1)
+        ref = np.median(d.z[np.where(ok[:, None], idx, 0)], axis=1)[ok]
+        rel.append(np.abs(s.z[ok] - ref) / ref)
+    rel = np.concatenate(rel)
+    print(f"\nDTU SIFT vs dense depth at {len(rel)} shared points: {_distribution(rel)}")
+    assert len(rel) >= 50
+    assert np.median(rel) < 0.01 and np.mean(rel > 0.05) < 0.05
+
+
+@pytest.mark.parametrize("kind, views, arc", [("object", 8, 360.0), ("object", 3, 105.0)])
+def test_synthetic_error_distribution_both_modes(tmp_path, kind, views, arc):
+    """murre.synthetic scenes with exact depth: the error distribution of the sparse points, SIFT and dense."""
+    from murre.synthetic import SyntheticSceneConfig, generate_scene
+
+    syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=3 if views > 3 else 7, kind=kind, num_views=views,
+                                                              arc_deg=arc, write_known_cameras=True))
+    names = [v.name for v in syn.views]
+    out = {}
+    for mode, kw in (("SIFT", {}), ("dense", {"matcher": "dense"})):
+        res, _ = _run(syn.root, tmp_path / mode, **kw)
+        rel, px = _sparse_vs_depth(res.work_dir, names, syn.load_depth)
+        out[mode] = (rel, px)
+        print(f"\nsynthetic {kind}, {views} views, {mode}: {px:.0f} sparse px/view, {_distribution(rel)}; "
+              f"{_seconds_per_view(res):.2f} s/view")
+    for rel, _ in out.values():
+        assert np.median(rel) < 0.01 and np.mean(rel > 0.05) < 0.02
+    assert out["dense"][1] > 2 * out["SIFT"][1]

@@ -8,6 +8,11 @@ from typing import Sequence
 import numpy as np
 
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
+SPARSE_VIEWS = 5  # known-pose scenes with at most this many images get the sparse-view SIFT settings ("auto")
+SPARSE_VIEW_FEATURES = 32768
+DEFAULT_FEATURES = 8192
+SPARSE_VIEW_RATIO = 0.9
+DEFAULT_RATIO = 0.8
 # "auto": one shared camera per (sub-folder, image size) group -- the usual case of one physical camera per
 # folder, without assuming that all images share one camera.  The other modes are COLMAP's.
 
@@ -44,6 +49,22 @@ def seed_database_from_model(database: Path | str, rec) -> None:
         db.close()
 
 
+def resolve_sift_settings(max_num_features: int | str, affine_shape: bool | str, max_ratio: float | str,
+                          num_images: int, known_poses: bool) -> tuple[int, bool, float]:
+    """(features per image, affine shape + domain-size pooling, ratio-test threshold) of a scene.
+
+    ``auto`` sizes them to the image count when the poses are known: with few views every point counts,
+    baselines are wide and matching is cheap (few pairs), so <= SPARSE_VIEWS known-pose images get 32768
+    affine-covariant, domain-size-pooled SIFT features matched with a ratio test of 0.9 (on DTU scan24's 3
+    views: 14 -> 106 points per view); other scenes keep COLMAP's 8192 plain SIFT features and 0.8 (the
+    affine / domain-size-pooled extraction costs 4-7x per image and buys little once views are dense)."""
+    sparse = known_poses and num_images <= SPARSE_VIEWS
+    n = (SPARSE_VIEW_FEATURES if sparse else DEFAULT_FEATURES) if max_num_features == "auto" else int(max_num_features)
+    a = sparse if affine_shape == "auto" else bool(affine_shape)
+    r = (SPARSE_VIEW_RATIO if sparse else DEFAULT_RATIO) if max_ratio == "auto" else float(max_ratio)
+    return n, a, r
+
+
 def camera_groups(image_names: Sequence[str], sizes: dict[str, tuple[int, int]]) -> list[list[str]]:
     """Images that share a camera in ``auto`` mode: same sub-folder and same size."""
     groups: dict[tuple, list[str]] = {}
@@ -63,8 +84,12 @@ def extract_features(
     max_num_features: int = 8192,
     max_image_size: int = 3200,
     num_threads: int = -1,
+    affine_shape: bool = False,
 ) -> None:
-    """SIFT features for ``image_names``; images already in the database keep their camera."""
+    """SIFT features for ``image_names``; images already in the database keep their camera.
+
+    ``affine_shape``: affine-covariant keypoints with domain-size pooling (slower, more matches across wide
+    baselines)."""
     import pycolmap
 
     _quiet_colmap()
@@ -78,6 +103,8 @@ def extract_features(
     opts.num_threads = num_threads
     opts.max_image_size = max_image_size
     opts.sift.max_num_features = max_num_features
+    opts.sift.estimate_affine_shape = bool(affine_shape)
+    opts.sift.domain_size_pooling = bool(affine_shape)
     if camera_mode == "auto":
         if sizes is None:
             raise ValueError("camera_mode 'auto' needs the image sizes")

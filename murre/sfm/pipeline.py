@@ -26,13 +26,16 @@ from typing import Callable
 import numpy as np
 
 from murre.scene import Scene, SceneError, load_scene, read_model, write_model
-from murre.sfm.features import CAMERA_MODES, extract_features, seed_database_from_model
-from murre.sfm.matching import MATCHERS, match_features, resolve_matcher
+from murre.sfm.dense import DenseOptions
+from murre.sfm.features import CAMERA_MODES, extract_features, resolve_sift_settings, seed_database_from_model
+from murre.sfm.learned import LoftrOptions
+from murre.sfm.matching import DETECTOR_FREE_MATCHERS, MATCHERS, match_features, resolve_matcher
 from murre.sfm.reconstruction import MAPPERS, map_unknown, triangulate_known
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
-CACHE_VERSION = 2  # bump when a stage changes what it computes, so old caches are not reused
+CACHE_VERSION = 3  # bump when a stage changes what it computes, so old caches are not reused
 STAGES = ("features", "matching", "reconstruction", "undistortion", "sparse")
+VERIFICATIONS = ("auto", "ransac", "known_poses")
 
 
 class SfmError(SceneError):
@@ -41,24 +44,51 @@ class SfmError(SceneError):
 
 @dataclass
 class SfmOptions:
-    matcher: str = "auto"  # auto | exhaustive | sequential | spatial
+    # auto | exhaustive | sequential | spatial (SIFT) | dense | loftr (detector-free, known cameras only)
+    matcher: str = "auto"
     mapper: str = "incremental"  # incremental | global (unknown poses only)
     camera_model: str = "SIMPLE_RADIAL"  # for images without known cameras
     camera_mode: str = "auto"  # auto | single | per_folder | per_image
-    max_num_features: int = 8192
+    # SIFT settings; "auto" sizes them to the image count: known poses and <= 5 images get 32768 features,
+    # affine shape + domain-size pooling and a ratio test of 0.9, everything else 8192, plain SIFT, 0.8
+    max_num_features: int | str = "auto"
+    affine_shape: bool | str = "auto"
+    max_ratio: float | str = "auto"  # Lowe's ratio test
     max_image_size: int = 3200
     sequential_overlap: int = 10
     spatial_max_neighbors: int = 20  # spatial matcher: nearest cameras by position prior (known poses)
     min_num_matches: int = 15  # verified matches for a pair to count (COLMAP default 15)
     abs_pose_min_num_inliers: int = 15  # to register an image (COLMAP: 30; 15 registers weakly textured views)
     use_known_poses: bool = True  # triangulate from sparse/ when the scene has it
+    # SIFT with RANSAC verification: re-match along the verified two-view geometry (COLMAP guided matching);
+    # off: measured, it adds outliers along the epipolar lines (fountain p90 6.4 -> 8.1 %) at 7x the matching time
+    guided_matching: bool = False
+    max_epipolar_error: float = 4.0  # SIFT: two-view verification inlier threshold (px; COLMAP default 4)
+    verification: str = "auto"  # SIFT: ransac | known_poses (epipolar check against the known cameras) | auto
+    two_view_tracks: bool = True  # known poses: keep points seen by two images only (COLMAP drops them)
     undistort: bool = True
     seed: int = 0
     num_threads: int = -1
+    dense: DenseOptions = field(default_factory=DenseOptions)  # matcher=dense (pairs also for loftr)
+    loftr: LoftrOptions = field(default_factory=LoftrOptions)  # matcher=loftr
 
     def validate(self) -> None:
         if self.matcher not in MATCHERS:
             raise ValueError(f"sfm.matcher must be one of {MATCHERS}, got {self.matcher!r}")
+        if not (self.max_num_features == "auto" or (isinstance(self.max_num_features, int)
+                                                    and not isinstance(self.max_num_features, bool)
+                                                    and self.max_num_features > 0)):
+            raise ValueError(f"sfm.max_num_features must be a positive integer or 'auto', got "
+                             f"{self.max_num_features!r}")
+        if self.verification not in VERIFICATIONS:
+            raise ValueError(f"sfm.verification must be one of {VERIFICATIONS}, got {self.verification!r}")
+        if not (self.affine_shape == "auto" or isinstance(self.affine_shape, bool)):
+            raise ValueError(f"sfm.affine_shape must be true, false or 'auto', got {self.affine_shape!r}")
+        if not (self.max_ratio == "auto" or (isinstance(self.max_ratio, (int, float))
+                                             and not isinstance(self.max_ratio, bool) and 0 < self.max_ratio <= 1)):
+            raise ValueError(f"sfm.max_ratio must be in (0, 1] or 'auto', got {self.max_ratio!r}")
+        self.dense.validate()
+        self.loftr.validate()
         if self.mapper not in MAPPERS:
             raise ValueError(f"sfm.mapper must be one of {MAPPERS}, got {self.mapper!r}")
         if self.camera_mode not in CAMERA_MODES:
@@ -142,9 +172,10 @@ def format_summary(summary: dict) -> str:
         f"SfM ({summary['mode']}): {r['registered_images']}/{r['total_images']} images registered, "
         f"{r['points']} points, mean track length {r['mean_track_length']:.2f}, "
         f"mean reprojection error {r['mean_reprojection_error']:.3f} px, "
-        f"{r['mean_observations_per_image']:.0f} observations per image",
+        f"{r['mean_observations_per_image']:.0f} observations per image ({summary.get('matcher', '?')} matcher)",
         "  time per stage: " + ", ".join(
-            f"{k} {v['seconds']:.1f}s{' (cached)' if v.get('cached') else ''}" for k, v in summary["stages"].items()),
+            f"{k} {v['seconds']:.1f}s{' (cached)' if v.get('cached') else ''}" for k, v in summary["stages"].items())
+        + (f" ({summary['seconds_per_view']:.2f} s per view)" if "seconds_per_view" in summary else ""),
     ]
     if summary.get("undistorted"):
         lines.append("  cameras with distortion were undistorted to pinhole images")
@@ -185,6 +216,11 @@ def run_sfm(
         names = sorted(model_names)
     if len(names) < 2:
         raise SfmError(f"{image_dir}: SfM needs at least 2 images, found {len(names)}")
+    detector_free = options.matcher in DETECTOR_FREE_MATCHERS
+    if detector_free and known is None:
+        why = "use_known_poses is off" if scene.has_known_poses else f"{scene.root} has no sparse/0 model"
+        raise SfmError(f"{scene.root}: sfm.matcher={options.matcher} needs known cameras ({why}); use a SIFT "
+                       f"matcher (auto, exhaustive, sequential) to estimate the poses")
     state_path = sfm / "state.json"
     state = {} if force or not state_path.exists() else json.loads(state_path.read_text())
     sizes = check_images(image_dir, names, state.get("images"))
@@ -200,13 +236,30 @@ def run_sfm(
     timings: dict[str, dict] = {}
     fp: dict[str, str] = {}
     o = asdict(options)
+    num_features, affine, ratio = resolve_sift_settings(options.max_num_features, options.affine_shape,
+                                                        options.max_ratio, len(names), known is not None)
+    sift = None if detector_free else {
+        **{k: o[k] for k in ("camera_model", "camera_mode", "max_image_size")},
+        "max_num_features": num_features, "affine_shape": affine}
     fp["features"] = _hash({"v": CACHE_VERSION, "names": names, "images": image_stats,
-                            "known": _known_model_fingerprint(known) if known is not None else None,
-                            "opts": {k: o[k] for k in ("camera_model", "camera_mode", "max_num_features", "max_image_size")}})
+                            "known": _known_model_fingerprint(known) if known is not None else None, "opts": sift})
     matcher = resolve_matcher(options.matcher, len(names))
-    fp["matching"] = _hash([fp["features"], matcher, options.sequential_overlap, options.spatial_max_neighbors])
+    verification = options.verification
+    if verification == "auto":
+        verification = "known_poses" if known is not None else "ransac"
+    if verification == "known_poses" and known is None:
+        raise SfmError(f"{scene.root}: sfm.verification=known_poses needs known cameras (sparse/0)")
+    if matcher == "dense":
+        match_opts = o["dense"]
+    elif matcher == "loftr":
+        match_opts = {"dense": o["dense"], "loftr": {**o["loftr"], "weights": _weights_fingerprint(options.loftr)}}
+    else:
+        match_opts = [options.sequential_overlap, options.spatial_max_neighbors, options.guided_matching,
+                      options.max_epipolar_error, ratio, verification]
+    fp["matching"] = _hash([fp["features"], matcher, match_opts])
     fp["reconstruction"] = _hash([fp["matching"], options.mapper if known is None else "triangulate", options.seed,
-                                  options.min_num_matches, options.abs_pose_min_num_inliers])
+                                  options.min_num_matches, options.abs_pose_min_num_inliers,
+                                  options.two_view_tracks if known is not None else None])
     fp["undistortion"] = _hash([fp["reconstruction"], options.undistort])
     fp["sparse"] = _hash([fp["undistortion"], 1])
 
@@ -220,13 +273,14 @@ def run_sfm(
             invalid = True
         return ok
 
-    def done(stage: str, seconds: float) -> None:
-        stages_state[stage] = {"fingerprint": fp[stage], "seconds": seconds}
+    def done(stage: str, seconds: float, stats: dict | None = None) -> None:
+        stages_state[stage] = {"fingerprint": fp[stage], "seconds": seconds, **({"stats": stats} if stats else {})}
         _atomic_write_json(state_path, {"stages": stages_state, "images": image_stats})
-        timings[stage] = {"seconds": seconds}
+        timings[stage] = {"seconds": seconds, **({"stats": stats} if stats else {})}
 
     def reuse(stage: str) -> None:
-        timings[stage] = {"seconds": stages_state[stage]["seconds"], "cached": True}
+        st = stages_state[stage]
+        timings[stage] = {"seconds": st["seconds"], "cached": True, **({"stats": st["stats"]} if "stats" in st else {})}
 
     db = sfm / "database.db"
     # 1. features
@@ -234,16 +288,21 @@ def run_sfm(
         reuse("features")
     else:
         t0 = time.perf_counter()
-        log(f"[sfm] extracting SIFT features from {len(names)} images")
         for p in (db, Path(str(db) + "-wal"), Path(str(db) + "-shm")):
             if p.exists():
                 p.unlink()
         if known is not None:
             seed_database_from_model(db, known)
-        extract_features(db, image_dir, names, sizes, camera_model=options.camera_model, camera_mode=options.camera_mode,
-                         max_num_features=options.max_num_features, max_image_size=options.max_image_size,
-                         num_threads=options.num_threads)
-        _check_database(db, names, image_dir)
+        if detector_free:
+            log(f"[sfm] {len(names)} known cameras in the database (the {matcher} matcher makes its own keypoints)")
+        else:
+            log(f"[sfm] extracting SIFT features from {len(names)} images ({num_features} per image"
+                f"{', affine shape' if affine else ''})")
+            extract_features(db, image_dir, names, sizes, camera_model=options.camera_model,
+                             camera_mode=options.camera_mode, max_num_features=num_features,
+                             max_image_size=options.max_image_size, num_threads=options.num_threads,
+                             affine_shape=affine)
+            _check_database(db, names, image_dir)
         done("features", time.perf_counter() - t0)
 
     # 2. matching
@@ -251,13 +310,27 @@ def run_sfm(
         reuse("matching")
     else:
         t0 = time.perf_counter()
-        log(f"[sfm] matching features ({matcher})")
         _clear_matches(db)
-        if matcher == "spatial" and known is None:
-            raise SfmError(f"{scene.root}: the spatial matcher needs known camera positions (sparse/0)")
-        match_features(db, matcher, num_threads=options.num_threads, sequential_overlap=options.sequential_overlap,
-                       spatial_max_neighbors=options.spatial_max_neighbors, spatial_max_distance=1e12)
-        done("matching", time.perf_counter() - t0)
+        stats = None
+        if detector_free:
+            from murre.sfm.correspondences import match_detector_free
+
+            stats = match_detector_free(known, image_dir, db, matcher, options.dense, options.loftr,
+                                        num_threads=options.num_threads, log=log)
+            if stats["verified_matches"] == 0:
+                raise SfmError(f"{image_dir}: sfm.matcher={matcher} found no correspondence consistent with the "
+                               f"known poses in {stats['pairs']} view pairs")
+        else:
+            log(f"[sfm] matching features ({matcher}, ratio {ratio:g}{', guided' if options.guided_matching else ''}, "
+                f"{'verified against the known poses' if verification == 'known_poses' else 'RANSAC verification'})")
+            if matcher == "spatial" and known is None:
+                raise SfmError(f"{scene.root}: the spatial matcher needs known camera positions (sparse/0)")
+            match_features(db, matcher, num_threads=options.num_threads,
+                           sequential_overlap=options.sequential_overlap,
+                           spatial_max_neighbors=options.spatial_max_neighbors, spatial_max_distance=1e12,
+                           guided_matching=options.guided_matching, max_error=options.max_epipolar_error,
+                           max_ratio=ratio, known_rec=known if verification == "known_poses" else None)
+        done("matching", time.perf_counter() - t0, stats)
 
     # 3. triangulation / mapping
     raw_dir = sfm / "reconstruction"
@@ -269,7 +342,7 @@ def run_sfm(
         with tempfile.TemporaryDirectory(dir=sfm, prefix=".tmp_rec_") as tmp:
             if known is not None:
                 log("[sfm] triangulating points from the known poses")
-                rec = triangulate_known(known, db, image_dir, tmp)
+                rec = triangulate_known(known, db, image_dir, tmp, two_view_tracks=options.two_view_tracks)
             else:
                 log(f"[sfm] {options.mapper} mapping")
                 rec = map_unknown(db, image_dir, Path(tmp) / "models", options.mapper, options.seed,
@@ -319,6 +392,7 @@ def run_sfm(
     summary = {
         "mode": "triangulation from known poses" if known is not None else f"{options.mapper} mapping",
         "matcher": matcher,
+        "seconds_per_view": sum(t["seconds"] for t in timings.values()) / len(names),
         "image_dir": os.path.relpath(final_image_dir, work),
         "undistorted": bool(needs_undistort),
         "reconstruction": _reconstruction_summary(final, len(scene.image_names)),
@@ -329,6 +403,20 @@ def run_sfm(
     result.summary = summary
     log(format_summary(summary))
     return result
+
+
+def _weights_fingerprint(opts: LoftrOptions):
+    """The LoFTR weight file with its size and mtime (a replaced file re-runs the matching)."""
+    from murre.sfm.learned import LearnedMatcherError, find_weights
+
+    if not opts.weights:
+        return None
+    try:
+        p = find_weights(opts.weights)
+    except LearnedMatcherError:
+        return str(opts.weights)  # the matching stage reports the problem
+    st = p.stat()
+    return [str(p.resolve()), st.st_size, st.st_mtime_ns]
 
 
 def _check_database(db: Path, names: list[str], image_dir: Path) -> None:

@@ -9,16 +9,22 @@ from typing import Sequence
 MAPPERS = ("incremental", "global")
 
 
-def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, out_dir: Path | str):
-    """Triangulate points from the database's verified matches with the poses of ``known_rec`` kept fixed."""
+def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, out_dir: Path | str,
+                      two_view_tracks: bool = True):
+    """Triangulate points from the database's verified matches with the poses of ``known_rec`` kept fixed.
+
+    ``two_view_tracks``: keep points observed by two images only (COLMAP ignores such tracks by default,
+    which leaves sparse view sets with almost no points)."""
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rec = pycolmap.Reconstruction(known_rec)  # copy: the caller's model stays point-free
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.triangulation.ignore_two_view_tracks = not two_view_tracks
     return pycolmap.triangulate_points(rec, str(database), str(image_dir), str(out_dir),
-                                       clear_points=True, refine_intrinsics=False)
+                                       clear_points=True, options=opts, refine_intrinsics=False)
 
 
 def map_unknown(database: Path | str, image_dir: Path | str, out_dir: Path | str,
