@@ -432,3 +432,19 @@ def test_two_view_tracks_keep_sparse_view_points(tmp_path):
     assert n_kept > 2 * max(n_dropped, 1)
     rel, _ = _gt_rel_errors(syn, kept)
     assert np.median(rel) < 0.01 and np.mean(rel > 0.05) < 0.01  # the extra points are not outliers
+
+
+def test_dtu_benchmark_triangulates_with_the_dense_matcher():
+    """benchmark=dtu reconstructs with sfm.matcher=dense (the paper's detector-free triangulation mode)."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from murre.evaluation.harness import open_choices, recon_overrides
+    from murre.reconstruct import load_config, options_from_config
+
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base="1.3"):
+        cfg = compose("evaluate", overrides=["benchmark=dtu", "data_root=/data", "scene_root=s", "out_dir=o"])
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    run = options_from_config(load_config(recon_overrides(plain) + ["scene=/x"]))
+    assert run.sfm.matcher == "dense"
+    assert "sfm.matcher=dense" in open_choices(plain)["benchmark.recon_overrides"]["note"]

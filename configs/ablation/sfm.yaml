@@ -1,8 +1,9 @@
 # @package _global_
 # SfM source (murre_paper.tex tab:ablation-sfm: COLMAP 0.645, DF-SfM LoFTR 0.853, DF-SfM DKM 0.842).
-# Here the SfM is pycolmap; the variants pick its matcher.  The paper's detector-free matchers need weights
-# this project cannot download: a variant names the value passed as recon.keys.sfm (default sfm.matcher);
-# add variants for other SfM sources the reconstruction supports.
+# Here the SfM is pycolmap; the variants pick its matcher (the value passed as recon.keys.sfm, default
+# sfm.matcher): SIFT (colmap, colmap_sequential) or the detector-free dense matcher for known cameras (dense:
+# rectified SGBM, no learned weights).  LoFTR (the paper's DF-SfM matcher) needs its weights on disk; run it
+# outside the sweep with recon.settings.sfm=loftr "recon.overrides=[sfm.loftr.weights=/models/loftr]".
 #   python scripts/evaluate.py ablation=sfm benchmark=replica data_root=DIR run=true
 ablation:
   name: sfm
@@ -11,12 +12,13 @@ ablation:
   variants:
     colmap: {sfm: exhaustive}
     colmap_sequential: {sfm: sequential}
+    dense: {sfm: dense}
 work_name: murre_${ablation.variant}
 hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      ablation.variant: colmap,colmap_sequential
+      ablation.variant: colmap,colmap_sequential,dense
   sweep:
     dir: multirun/eval_${benchmark.name}_${ablation.name}/${now:%Y-%m-%d_%H-%M-%S}
   callbacks:

@@ -21,11 +21,12 @@ prepare:                    # run=true: the murre scene of a scan
   link_mode: link
 # run=true: the reconstruction's DTU route (configs/fusion/dtu.yaml: consistency-checked point cloud only), with
 # 3 views a pixel can agree with at most 2 others (min_consistent 1 here), and a depth cut-off well beyond the
-# camera distance (the default, 1 x the SfM-point diagonal, is nearer than DTU's cameras)
-recon_overrides: [fusion=dtu, fusion.points.min_consistent=1, fusion.points.depth_max_factor=10]
+# camera distance (the default, 1 x the SfM-point diagonal, is nearer than DTU's cameras); SfM points from the
+# dense detector-free matcher triangulated from the known cameras (the paper's DF-SfM triangulation mode)
+recon_overrides: [fusion=dtu, fusion.points.min_consistent=1, fusion.points.depth_max_factor=10, sfm.matcher=dense]
 open_choices:
   benchmark.geometry: "the paper does not say whether DTU was scored on a TSDF mesh or a fused point cloud; the DTU figure caption says depth maps were fused with Fusibile, so the default scores the fused point cloud (eval_protocols.md 3.4)"
   benchmark.protocol.mesh_space: "Murre's units / frame on DTU are unspecified (issue #27 unanswered); reconstructions of scenes prepared by run=true are in the normalised frame"
   benchmark.prepare.images: "Murre's DTU input resolution (processing_res) is unspecified; default: the full-resolution images"
-  benchmark.recon_overrides: "Murre's DTU fusion parameters (Fusibile consistency, TSDF res, depth_max) are unspecified (issue #27)"
+  benchmark.recon_overrides: "Murre's DTU fusion parameters (Fusibile consistency, TSDF res, depth_max) are unspecified (issue #27); SfM: the paper triangulates DTU's known cameras with DF-SfM (LoFTR matches), whose weights cannot be downloaded here, so sfm.matcher=dense (rectified SGBM, left-right checked) stands in (sfm.matcher=loftr with sfm.loftr.weights=DIR where LoFTR weights exist locally)"
   seed: "the reference's down-sampling shuffle is unseeded; ours is seeded"
