@@ -119,6 +119,19 @@ def test_sgbm_recovers_known_disparities_of_any_sign(d_true, lo, num):
     assert abs(np.nanmedian(d) - d_true) < 0.1
 
 
+def test_disparity_range_drops_small_islands_only():
+    from murre.sfm.dense import disparity_range
+
+    rng = np.random.default_rng(0)
+    body = rng.uniform(-200, -40, 9200)
+    island = rng.uniform(330, 370, 800)  # 8 % far from the body: a repeated-texture false match
+    lo, num = disparity_range(np.r_[body, island], width=500)
+    assert -230 < lo < -200 and -40 < lo + num < 0  # body +- 10 % and 8 px
+    background = rng.uniform(330, 370, 4000)  # 30 %: a real second surface, kept
+    lo, num = disparity_range(np.r_[body, background], width=500)
+    assert lo < -200 and lo + num > 370
+
+
 def test_left_right_check_drops_inconsistent_pixels():
     dl = np.full((1, 8), 2.0)
     dr = np.full((1, 8), 2.0)

@@ -333,12 +333,32 @@ def stereo_disparities(left: np.ndarray, right: np.ndarray, valid_left: np.ndarr
     good = good[np.isfinite(good)]
     if good.size < 50:
         return None
-    p_lo, p_hi = np.percentile(good, [0.5, 99.5]) * c
-    margin = max(8.0, 0.1 * (p_hi - p_lo))
-    lo = int(np.floor(p_lo - margin))
-    num = int(np.ceil(p_hi + margin - lo))
+    lo, num = disparity_range(good * c, w)
     dl, dr = both(left, right, valid_left, valid_right, lo, num, opts)
     return lr_check(dl, dr, -1.0, opts.lr_max_diff), lr_check(dr, dl, 1.0, opts.lr_max_diff)
+
+
+def disparity_range(d: np.ndarray, width: int, min_margin: float = 8.0) -> tuple[int, int]:
+    """(min disparity, number of disparities) covering the coarse disparities ``d`` (full-resolution px).
+
+    The range spans the percentiles 0.5 / 99.5, widened by 10 % and ``min_margin`` px.  A tail cluster
+    separated from the main body by an empty gap wider than 4 % of the image width and holding under 10 %
+    of the pixels is left out: such islands are mostly repeated texture matched at the wrong period, and
+    they would multiply the cost of the fine pass (which scales with the range)."""
+    v = np.sort(np.asarray(d, np.float64).ravel())
+    n = len(v)
+    gaps = np.flatnonzero(np.diff(v) > 0.04 * width)  # v[g] and v[g + 1] are separated
+    lo_i, hi_i = 0, n
+    for g in gaps[::-1]:  # from the top: drop small upper islands
+        if n - (g + 1) < 0.1 * n and g + 1 < hi_i:
+            hi_i = g + 1
+    for g in gaps:  # from the bottom
+        if g + 1 < 0.1 * n and g + 1 > lo_i:
+            lo_i = g + 1
+    p_lo, p_hi = np.percentile(v[lo_i:hi_i], [0.5, 99.5])
+    margin = max(min_margin, 0.1 * (p_hi - p_lo))
+    lo = int(np.floor(p_lo - margin))
+    return lo, int(np.ceil(p_hi + margin - lo))
 
 
 def sample_disparity(disp: np.ndarray, uv: np.ndarray, max_spread: float) -> np.ndarray:
@@ -352,8 +372,9 @@ def sample_disparity(disp: np.ndarray, uv: np.ndarray, max_spread: float) -> np.
     ok &= (x0 >= 0) & (x0 < w - 1) & (y0 >= 0) & (y0 < h - 1)
     x0, y0 = np.where(ok, x0, 0), np.where(ok, y0, 0)
     q = np.stack([disp[y0, x0], disp[y0, x0 + 1], disp[y0 + 1, x0], disp[y0 + 1, x0 + 1]], 1)
+    spread = q.max(1) - q.min(1)  # NaN when a neighbour is invalid
     with np.errstate(invalid="ignore"):
-        ok &= np.isfinite(q).all(1) & (np.nanmax(np.where(ok[:, None], q, 0), 1) - np.nanmin(np.where(ok[:, None], q, 0), 1) <= max_spread)
+        ok &= np.isfinite(spread) & (spread <= max_spread)
     fx, fy = x - x0, y - y0
     d = (q[:, 0] * (1 - fx) * (1 - fy) + q[:, 1] * fx * (1 - fy) + q[:, 2] * (1 - fx) * fy + q[:, 3] * fx * fy)
     return np.where(ok, d, np.nan)
