@@ -141,7 +141,7 @@ def match_detector_free(known_rec, image_dir: Path | str, database: Path | str, 
     elif matcher == "loftr":
         from murre.sfm.learned import learned_pair_matches
 
-        grids, pms, stats = learned_pair_matches(known_rec, image_dir, pairs, loftr_opts, read_gray, log)
+        grids, pms, stats = learned_pair_matches(known_rec, pairs, loftr_opts, read_gray, log)
     else:
         raise ValueError(f"detector-free matcher must be dense or loftr, got {matcher!r}")
     keypoints, matches = assemble(grids, pms)

@@ -70,28 +70,38 @@ def _centers_axes(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return centers, R[:, 2, :]  # optical axes in world coordinates
 
 
+BLOCK = 512  # rows of the (N, N) pair computations per block: memory stays O(BLOCK * N) for large scenes
+
+
 def fixation_depths(poses: np.ndarray) -> np.ndarray:
     """Per camera, the median distance along its optical axis to the point nearest to each other camera's
     optical axis (where the views converge); cameras whose axes meet no other axis in front of both get
     5 x the median distance to their nearest camera.  Scale-free: nothing assumes metres."""
     C, a = _centers_axes(np.asarray(poses, np.float64))
     n = len(C)
-    # closest points of the lines C_i + s a_i and C_j + t a_j
-    w = C[:, None, :] - C[None, :, :]  # C_i - C_j
-    b = np.einsum("ik,jk->ij", a, a)
-    d = np.einsum("ijk,ik->ij", w, a)
-    e = np.einsum("ijk,jk->ij", w, a)
-    den = 1.0 - b ** 2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = (b * e - d) / den
-        t = (e - b * d) / den
-    ok = (den > np.sin(np.deg2rad(1.0)) ** 2) & (s > 0) & (t > 0) & ~np.eye(n, dtype=bool)
-    s = np.where(ok, s, np.nan)
-    dist = np.linalg.norm(w, axis=2) + np.diag(np.full(n, np.inf))
-    fallback = 5.0 * np.median(dist.min(axis=1)) if n > 1 else 1.0
-    with np.errstate(all="ignore"):
-        depth = np.nanmedian(np.where(ok.any(axis=1)[:, None], s, 0.0), axis=1)
-    return np.where(ok.any(axis=1) & np.isfinite(depth) & (depth > 0), depth, fallback)
+    depth = np.full(n, np.nan)
+    nearest = np.full(n, np.inf)
+    for r0 in range(0, n, BLOCK):  # closest points of the lines C_i + s a_i and C_j + t a_j
+        rows = np.arange(r0, min(n, r0 + BLOCK))
+        w = C[rows, None, :] - C[None, :, :]  # C_i - C_j
+        b = a[rows] @ a.T
+        d = np.einsum("ijk,ik->ij", w, a[rows])
+        e = np.einsum("ijk,jk->ij", w, a)
+        den = 1.0 - b ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (b * e - d) / den
+            t = (e - b * d) / den
+        ok = (den > np.sin(np.deg2rad(1.0)) ** 2) & (s > 0) & (t > 0)
+        ok[np.arange(len(rows)), rows] = False
+        dist = np.linalg.norm(w, axis=2)
+        dist[np.arange(len(rows)), rows] = np.inf
+        nearest[rows] = dist.min(axis=1)
+        has = ok.any(axis=1)
+        if has.any():
+            with np.errstate(all="ignore"):
+                depth[rows[has]] = np.nanmedian(np.where(ok[has], s[has], np.nan), axis=1)
+    fallback = 5.0 * float(np.median(nearest)) if n > 1 else 1.0
+    return np.where(np.isfinite(depth) & (depth > 0), depth, fallback)
 
 
 def pair_angles(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -102,10 +112,15 @@ def pair_angles(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     poses = np.asarray(poses, np.float64)
     C, a = _centers_axes(poses)
     X = C + fixation_depths(poses)[:, None] * a  # (N, 3) fixation points
-    u = C[:, None, :] - X[:, None, :]  # X_i -> C_i
-    v = C[None, :, :] - X[:, None, :]  # X_i -> C_j
-    cos = np.einsum("ijk,ijk->ij", u, v) / np.maximum(np.linalg.norm(u, axis=2) * np.linalg.norm(v, axis=2), 1e-300)
-    tri = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    n = len(C)
+    tri = np.empty((n, n))
+    for r0 in range(0, n, BLOCK):
+        rows = slice(r0, min(n, r0 + BLOCK))
+        u = C[rows] - X[rows]  # X_i -> C_i
+        v = C[None, :, :] - X[rows, None, :]  # X_i -> C_j
+        cos = np.einsum("ik,ijk->ij", u, v) / np.maximum(
+            np.linalg.norm(u, axis=1)[:, None] * np.linalg.norm(v, axis=2), 1e-300)
+        tri[rows] = np.degrees(np.arccos(np.clip(cos, -1, 1)))
     tri = 0.5 * (tri + tri.T)
     view = np.degrees(np.arccos(np.clip(a @ a.T, -1, 1)))
     return tri, view

@@ -147,7 +147,7 @@ def loftr_match(model, img0: np.ndarray, img1: np.ndarray, opts: LoftrOptions,
     return idx, xy1[first].astype(np.float32)
 
 
-def learned_pair_matches(rec, image_dir, pairs: list[tuple[int, int]], opts: LoftrOptions, read_gray: Callable,
+def learned_pair_matches(rec, pairs: list[tuple[int, int]], opts: LoftrOptions, read_gray: Callable,
                          log: Callable[[str], None] = print) -> tuple[dict[int, np.ndarray], list[PairMatches], dict]:
     """LoFTR correspondences for ``pairs`` (indices into the sorted image ids): (grids, PairMatches, stats)."""
     model = load_loftr(opts)
