@@ -79,8 +79,8 @@ def _state_dict(path: Path) -> dict:
     return sd
 
 
-def load_loftr(opts: LoftrOptions):
-    """kornia's LoFTR with the weights of ``opts.weights``, in eval mode."""
+def check_loftr(opts: LoftrOptions):
+    """(weight file, kornia's LoFTR class), or a one-line LearnedMatcherError; cheap (nothing is loaded)."""
     if not opts.weights:
         raise LearnedMatcherError("sfm.matcher=loftr needs sfm.loftr.weights: a local folder with LoFTR weights "
                                   "(nothing is downloaded)")
@@ -90,6 +90,12 @@ def load_loftr(opts: LoftrOptions):
     except ImportError:
         raise LearnedMatcherError("sfm.matcher=loftr needs kornia, which is not installed (pip install kornia)") \
             from None
+    return path, LoFTR
+
+
+def load_loftr(opts: LoftrOptions):
+    """kornia's LoFTR with the weights of ``opts.weights``, in eval mode."""
+    path, LoFTR = check_loftr(opts)
     model = LoFTR(pretrained=None)
     try:
         model.load_state_dict(_state_dict(path))

@@ -221,6 +221,10 @@ def run_sfm(
         why = "use_known_poses is off" if scene.has_known_poses else f"{scene.root} has no sparse/0 model"
         raise SfmError(f"{scene.root}: sfm.matcher={options.matcher} needs known cameras ({why}); use a SIFT "
                        f"matcher (auto, exhaustive, sequential) to estimate the poses")
+    if options.matcher == "loftr":
+        from murre.sfm.learned import check_loftr
+
+        check_loftr(options.loftr)  # weights and kornia, before any work
     state_path = sfm / "state.json"
     state = {} if force or not state_path.exists() else json.loads(state_path.read_text())
     sizes = check_images(image_dir, names, state.get("images"))
