@@ -52,6 +52,13 @@ def test_pair_selection_prefers_neighbours_in_angle():
         partners = {j for p in pairs for j in p if i in p and j != i}
         assert partners and all(abs(i - j) in (1, 2) for j in partners)  # 12 or 24 deg away, never 36+
     assert all(5 <= tri[i, j] <= 30 for i, j in pairs)
+    # a parallel rig (axes never meet): the fixation depth falls back to 5 x the nearest baseline, so
+    # neighbours 0.3 apart are ~11 deg apart at 1.5 and get paired
+    from murre.sfm.dense import fixation_depths
+
+    rig = np.stack([np.hstack([np.eye(3), [[-0.3 * k], [0.0], [0.0]]]) for k in range(5)])
+    np.testing.assert_allclose(fixation_depths(rig), 1.5)
+    assert (0, 1) in select_pairs(rig, num_neighbors=1)
     # nothing to pair: all cameras at one spot, or all views too far apart
     assert select_pairs(np.stack([_look_at(np.array([4.0, 0, 1.5]), np.zeros(3))] * 3)) == []
     assert select_pairs(_ring(4, step_deg=90.0), max_angle_deg=40) == []
