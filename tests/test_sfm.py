@@ -209,11 +209,12 @@ def test_spatial_matching_uses_known_positions(tmp_path):
 def test_changed_image_invalidates_features(tmp_path):
     syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=4, kind="object", num_views=4, arc_deg=90,
                                                               write_known_cameras=True))
-    run_sfm(syn.root, SfmOptions(), log=lambda s: None)
+    opts = SfmOptions(affine_shape=False)  # plain SIFT: the test is about the cache, not the features
+    run_sfm(syn.root, opts, log=lambda s: None)
     p = syn.image_path(syn.views[0].name)
     img = cv2.imread(str(p))
     cv2.imwrite(str(p), np.ascontiguousarray(img[:, ::-1]))
-    again = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
+    again = run_sfm(syn.root, opts, log=lambda s: None)
     assert not again.summary["stages"]["features"].get("cached")
-    third = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
+    third = run_sfm(syn.root, opts, log=lambda s: None)
     assert all(v.get("cached") for v in third.summary["stages"].values())
