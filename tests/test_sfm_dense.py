@@ -223,6 +223,26 @@ def test_dense_mode_on_synthetic(synthetic_scene):
     again = run_sfm(syn.root, SfmOptions(matcher="dense"), work_dir=syn.root / "w_dense", log=lambda s: None)
     assert all(v.get("cached") for v in again.summary["stages"].values())
     assert again.summary["stages"]["matching"]["stats"] == st
+    # sfm.min_triangulation_angle: only the triangulation re-runs, and every point left is seen from two
+    # camera centres at least that far apart (ray angles computed here from the centres and the points)
+    steep = run_sfm(syn.root, SfmOptions(matcher="dense", min_triangulation_angle=35.0), work_dir=syn.root / "w_dense",
+                    log=lambda s: None)
+    stages = steep.summary["stages"]
+    assert stages["matching"].get("cached") and not stages["reconstruction"].get("cached")
+    centres = {i: -im.cam_from_world().rotation.matrix().T @ im.cam_from_world().translation
+               for i, im in steep.reconstruction.images.items()}
+
+    def max_ray_angle(p) -> float:
+        rays = [centres[e.image_id] - p.xyz for e in p.track.elements]
+        rays = np.array([r / np.linalg.norm(r) for r in rays])
+        return float(np.degrees(np.arccos(np.clip(rays @ rays.T, -1, 1))).max())
+
+    angles = [max_ray_angle(p) for p in steep.reconstruction.points3D.values()]
+    assert angles and min(angles) >= 35.0 - 1e-3
+    assert max_ray_angle(min(rec.points3D.values(), key=max_ray_angle)) < 35.0  # the default keeps such points
+    assert 0 < len(angles) < s["reconstruction"]["points"]
+    with pytest.raises(ValueError, match="min_triangulation_angle"):
+        SfmOptions(min_triangulation_angle=90).validate()
     # a dense option re-runs the matching, not the (feature-free) database seeding
     other = run_sfm(syn.root, SfmOptions(matcher="dense", dense=DenseOptions(grid_step=8)), work_dir=syn.root / "w_dense",
                     log=lambda s: None)

@@ -66,6 +66,7 @@ class SfmOptions:
     max_epipolar_error: float = 4.0  # SIFT: two-view verification inlier threshold (px; COLMAP default 4)
     verification: str = "auto"  # SIFT: ransac | known_poses (epipolar check against the known cameras) | auto
     two_view_tracks: bool = True  # known poses: keep points seen by two images only (COLMAP drops them)
+    min_triangulation_angle: float = 1.5  # known poses: degrees (COLMAP's default 1.5)
     undistort: bool = True
     seed: int = 0
     num_threads: int = -1
@@ -87,6 +88,9 @@ class SfmOptions:
         if not (self.max_ratio == "auto" or (isinstance(self.max_ratio, (int, float))
                                              and not isinstance(self.max_ratio, bool) and 0 < self.max_ratio <= 1)):
             raise ValueError(f"sfm.max_ratio must be in (0, 1] or 'auto', got {self.max_ratio!r}")
+        a = self.min_triangulation_angle
+        if isinstance(a, bool) or not isinstance(a, (int, float)) or not 0 <= a < 90:
+            raise ValueError(f"sfm.min_triangulation_angle must be in [0, 90) degrees, got {a!r}")
         self.dense.validate()
         self.loftr.validate()
         if self.mapper not in MAPPERS:
@@ -263,7 +267,7 @@ def run_sfm(
     fp["matching"] = _hash([fp["features"], matcher, match_opts])
     fp["reconstruction"] = _hash([fp["matching"], options.mapper if known is None else "triangulate", options.seed,
                                   options.min_num_matches, options.abs_pose_min_num_inliers,
-                                  options.two_view_tracks if known is not None else None])
+                                  [options.two_view_tracks, options.min_triangulation_angle] if known is not None else None])
     fp["undistortion"] = _hash([fp["reconstruction"], options.undistort])
     fp["sparse"] = _hash([fp["undistortion"], 1])
 
@@ -346,7 +350,8 @@ def run_sfm(
         with tempfile.TemporaryDirectory(dir=sfm, prefix=".tmp_rec_") as tmp:
             if known is not None:
                 log("[sfm] triangulating points from the known poses")
-                rec = triangulate_known(known, db, image_dir, tmp, two_view_tracks=options.two_view_tracks)
+                rec = triangulate_known(known, db, image_dir, tmp, two_view_tracks=options.two_view_tracks,
+                                        min_angle_deg=options.min_triangulation_angle)
             else:
                 log(f"[sfm] {options.mapper} mapping")
                 rec = map_unknown(db, image_dir, Path(tmp) / "models", options.mapper, options.seed,

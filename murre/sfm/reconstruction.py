@@ -10,11 +10,12 @@ MAPPERS = ("incremental", "global")
 
 
 def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, out_dir: Path | str,
-                      two_view_tracks: bool = True):
+                      two_view_tracks: bool = True, min_angle_deg: float = 1.5):
     """Triangulate points from the database's verified matches with the poses of ``known_rec`` kept fixed.
 
     ``two_view_tracks``: keep points observed by two images only (COLMAP ignores such tracks by default,
-    which leaves sparse view sets with almost no points)."""
+    which leaves sparse view sets with almost no points).  ``min_angle_deg``: the smallest triangulation
+    angle of a point, when it is created and in the final filter (COLMAP's default 1.5)."""
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
@@ -23,6 +24,8 @@ def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, ou
     rec = pycolmap.Reconstruction(known_rec)  # copy: the caller's model stays point-free
     opts = pycolmap.IncrementalPipelineOptions()
     opts.triangulation.ignore_two_view_tracks = not two_view_tracks
+    opts.triangulation.min_angle = float(min_angle_deg)
+    opts.mapper.filter_min_tri_angle = float(min_angle_deg)
     return pycolmap.triangulate_points(rec, str(database), str(image_dir), str(out_dir),
                                        clear_points=True, options=opts, refine_intrinsics=False)
 
