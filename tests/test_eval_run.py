@@ -1,4 +1,5 @@
 """run=true: a murre scene folder per benchmark scene (images + known cameras), then the reconstruction."""
+import json
 from pathlib import Path
 
 import numpy as np
@@ -112,6 +113,10 @@ def test_dtu_run_true_reconstructs_and_scores(tmp_path):
     m = row["metrics"]
     assert m["num_in_obs"] > 1000 and m["culled"] is False and r["departures"] == []
     assert "fusion=dtu" in r["recon_overrides"] and "BASELINE DEPTH" in (tmp_path / "out" / "dtu.md").read_text()
+    # the DTU default triangulates the known cameras with the dense matcher (issue 16)
+    sfm = json.loads((tmp_path / "scenes" / "scan24" / "murre" / "sfm" / "summary.json").read_text())
+    assert "sfm.matcher=dense" in r["recon_overrides"]
+    assert sfm["matcher"] == "dense" and sfm["mode"] == "triangulation from known poses"
     # the same points culled by the masks: the textured background beside the 20 mm patch goes
     rc = evaluate(compose(base + [f"out_dir={tmp_path}/out_culled", "run=false", "benchmark.protocol.cull=true",
                                   "plots=false"]), verbose=False)
