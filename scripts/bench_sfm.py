@@ -32,22 +32,25 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-# name -> SfmOptions overrides.  "colmap" is the project's former default (before two-view tracks etc.).
+# name -> SfmOptions overrides.  "colmap" is the project's former default (before two-view tracks etc.); the
+# "+..." variants add the known-pose choices one at a time, at COLMAP's 1.5 deg minimum triangulation angle.
+_SIFT = {"min_triangulation_angle": 1.5}
 VARIANTS: dict[str, dict] = {
-    "colmap": {"two_view_tracks": False, "guided_matching": False, "verification": "ransac",
+    "colmap": {**_SIFT, "two_view_tracks": False, "guided_matching": False, "verification": "ransac",
                "max_num_features": 8192, "affine_shape": False},
-    "+two_view": {"two_view_tracks": True, "guided_matching": False, "verification": "ransac",
+    "+two_view": {**_SIFT, "two_view_tracks": True, "guided_matching": False, "verification": "ransac",
                   "max_num_features": 8192, "affine_shape": False},
-    "+two_view+guided": {"two_view_tracks": True, "guided_matching": True, "verification": "ransac",
+    "+two_view+guided": {**_SIFT, "two_view_tracks": True, "guided_matching": True, "verification": "ransac",
                          "max_num_features": 8192, "affine_shape": False},
-    "+two_view+known": {"two_view_tracks": True, "guided_matching": False, "verification": "known_poses",
+    "+two_view+known": {**_SIFT, "two_view_tracks": True, "guided_matching": False, "verification": "known_poses",
                         "max_num_features": 8192, "affine_shape": False},
-    "+two_view+known+affine": {"two_view_tracks": True, "guided_matching": False, "verification": "known_poses",
-                               "max_num_features": 32768, "affine_shape": True},
-    "+two_view+guided+affine": {"two_view_tracks": True, "guided_matching": True, "verification": "ransac",
+    "+two_view+known+affine": {**_SIFT, "two_view_tracks": True, "guided_matching": False,
+                               "verification": "known_poses", "max_num_features": 32768, "affine_shape": True},
+    "+two_view+guided+affine": {**_SIFT, "two_view_tracks": True, "guided_matching": True, "verification": "ransac",
                                 "max_num_features": 32768, "affine_shape": True},
-    "sift": {},  # the current defaults
+    "sift": {},  # the current defaults (on > 5 images: +two_view+known with a 5 deg minimum angle)
     "dense": {"matcher": "dense"},
+    "dense_angle1.5": {"matcher": "dense", "min_triangulation_angle": 1.5},
 }
 
 

@@ -18,7 +18,7 @@ guided_matching: false         # SIFT + RANSAC verification: match again along t
 max_epipolar_error: 4.0        # SIFT: verification inlier threshold (px)
 verification: auto             # SIFT: ransac | known_poses (epipolar check against the known cameras) | auto
 two_view_tracks: true          # known poses: keep points seen by two images (COLMAP drops them by default)
-min_triangulation_angle: 1.5   # known poses: smallest triangulation angle of a point (deg)
+min_triangulation_angle: 5.0   # known poses: smallest angle between a point's rays (deg; COLMAP: 1.5)
 undistort: true
 seed: 0
 num_threads: -1

@@ -10,12 +10,12 @@ MAPPERS = ("incremental", "global")
 
 
 def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, out_dir: Path | str,
-                      two_view_tracks: bool = True, min_angle_deg: float = 1.5):
+                      two_view_tracks: bool = True, min_angle_deg: float = 5.0):
     """Triangulate points from the database's verified matches with the poses of ``known_rec`` kept fixed.
 
     ``two_view_tracks``: keep points observed by two images only (COLMAP ignores such tracks by default,
     which leaves sparse view sets with almost no points).  ``min_angle_deg``: the smallest triangulation
-    angle of a point, when it is created and in the final filter (COLMAP's default 1.5)."""
+    angle of a point, when it is created and in the final filter (COLMAP's default is 1.5)."""
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
