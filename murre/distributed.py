@@ -14,6 +14,8 @@ from __future__ import annotations
 import datetime
 import os
 import socket
+import sys
+import time
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -87,7 +89,35 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _spawned(rank: int, world: int, port: int, fn: Callable, args: tuple, queue) -> None:
+def _die_with_parent(parent: int) -> None:
+    """A spawned worker must not outlive its parent (``kill -9`` of the parent would leave it running):
+    on Linux the kernel sends it SIGKILL when the parent dies (``PR_SET_PDEATHSIG``); everywhere a daemon
+    thread also checks the parent pid once a second."""
+    import threading
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            import signal as _signal
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(_signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # pragma: no cover - no prctl
+            pass
+    if os.getppid() != parent:  # the parent died before the line above
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(1)
+    threading.Thread(target=watch, name="murre-parent-watch", daemon=True).start()
+
+
+def _spawned(rank: int, world: int, port: int, fn: Callable, args: tuple, queue, parent: int | None = None) -> None:
+    if parent is not None:  # first, before torch and accelerate load
+        _die_with_parent(parent)
     os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
                        "LOCAL_WORLD_SIZE": str(world), "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
     try:
@@ -103,14 +133,15 @@ def _spawned(rank: int, world: int, port: int, fn: Callable, args: tuple, queue)
 
 def spawn_group(world: int, fn: Callable, *args) -> list:
     """Run ``fn(group, *args)`` in ``world`` spawned processes forming one gloo group (the environment of a
-    launch on this machine); returns their results by rank.  A process that fails or dies raises
+    launch on this machine); returns their results by rank.  The processes die with this one
+    (:func:`_die_with_parent`), even after a ``kill -9`` of it.  A process that fails or dies raises
     ``RuntimeError`` with its one-line message; the others are stopped."""
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
     queue = ctx.SimpleQueue()
     port = _free_port()
-    procs = [ctx.Process(target=_spawned, args=(r, world, port, fn, args, queue), name=f"murre-rank-{r}", daemon=True)
+    procs = [ctx.Process(target=_spawned, args=(r, world, port, fn, args, queue, os.getpid()), name=f"murre-rank-{r}", daemon=True)
              for r in range(world)]
     for p in procs:
         p.start()

@@ -20,7 +20,6 @@ accuracy / completeness / precision / recall / F-score at each threshold (GT uni
 """
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -49,6 +48,25 @@ class EvaluationOptions:
     visibility_tolerance: float = 0.02  # relative depth tolerance of the GT visibility test
     max_distance: float | None = None  # distances are capped here (GT units); None: 10 x the largest threshold
     seed: int = 0
+
+    def validate(self) -> None:
+        def positive(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and np.isfinite(v)
+
+        if not positive(self.gt_depth_scale):
+            raise ValueError(f"evaluation.gt_depth_scale must be a positive number, got {self.gt_depth_scale!r}")
+        if not all(positive(t) for t in self.thresholds):
+            raise ValueError(f"evaluation.thresholds must be positive numbers, got {self.thresholds!r}")
+        if not positive(self.threshold_fraction):
+            raise ValueError(f"evaluation.threshold_fraction must be a positive number, got {self.threshold_fraction!r}")
+        if self.num_samples < 1:
+            raise ValueError(f"evaluation.num_samples must be >= 1, got {self.num_samples!r}")
+        for name in ("crop_margin", "max_distance"):
+            v = getattr(self, name)
+            if v is not None and not (positive(v) or v == 0):
+                raise ValueError(f"evaluation.{name} must be a number >= 0 or null, got {v!r}")
+        if not positive(self.visibility_tolerance):
+            raise ValueError(f"evaluation.visibility_tolerance must be a positive number, got {self.visibility_tolerance!r}")
 
 
 @dataclass
@@ -318,11 +336,6 @@ def evaluate_reconstruction(scene_dir: Path | str, work_dir: Path | str, opt: Ev
 
 
 def write_metrics(path: Path, metrics: dict) -> None:
-    import os
-    import tempfile
+    from murre.io.atomic import atomic_json
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".json", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(metrics, f, indent=1, default=float)
-    os.replace(tmp, path)
+    atomic_json(path, metrics, indent=1, sort_keys=False, default=float)
