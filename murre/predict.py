@@ -258,6 +258,21 @@ def source_fingerprint(pipe, checkpoint: Path | str | None, settings: dict) -> s
     return _hash({"checkpoint": ident, "conditioning": cond, "settings": settings})
 
 
+def _scene_settings(pipe, seed: int, max_resolution: int | None, predict_kwargs: dict) -> dict:
+    settings = {k: v for k, v in predict_kwargs.items()
+                if k != "show_progress_bar" and isinstance(v, (int, float, str, bool, type(None)))}
+    settings.update(seed=seed, scheduler=type(pipe.scheduler).__name__, dtype=str(pipe.unet.dtype),
+                    max_resolution=int(max_resolution or 0))
+    return settings
+
+
+def scene_fingerprint(pipe, checkpoint: Path | str | None = None, seed: int = 0, max_resolution: int | None = None,
+                      **predict_kwargs) -> str:
+    """The source fingerprint :func:`predict_scene` gives views predicted with these arguments (what
+    ``is_finished(work_dir, name, fingerprint)`` checks): ranks that split the unfinished views use it."""
+    return source_fingerprint(pipe, checkpoint, _scene_settings(pipe, seed, max_resolution, predict_kwargs))
+
+
 def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequence[str],
                   views_per_batch: int = 4, overwrite: bool = False, seed: int = 0, progress: bool = True,
                   checkpoint: Path | str | None = None, max_resolution: int | None = None,
@@ -285,10 +300,7 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
     if missing:
         more = f" (+{len(missing) - 3} more)" if len(missing) > 3 else ""
         raise FileNotFoundError(f"sparse points missing for {len(missing)} view(s): {', '.join(missing[:3])}{more}")
-    settings = {k: v for k, v in predict_kwargs.items()
-                if k != "show_progress_bar" and isinstance(v, (int, float, str, bool, type(None)))}
-    settings.update(seed=seed, scheduler=type(pipe.scheduler).__name__, dtype=str(pipe.unet.dtype),
-                    max_resolution=int(max_resolution or 0))
+    settings = _scene_settings(pipe, seed, max_resolution, predict_kwargs)
     source = str(checkpoint) if checkpoint is not None else "the model"
     fp = source_fingerprint(pipe, checkpoint, settings)
     settings.update(source="murre", fingerprint=fp, checkpoint=None if checkpoint is None else str(checkpoint))

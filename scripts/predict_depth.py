@@ -99,18 +99,13 @@ def main(argv: list[str] | None = None) -> int:
     from murre.distributed import view_group
     from murre.model.loading import CheckpointError
     from murre.pipeline import MurrePipeline
-    from murre.predict import is_finished, predict_scene
+    from murre.predict import is_finished, predict_scene, scene_fingerprint
 
     group = view_group()
     all_names = list(names)
     device = args.device
-    if group is not None:
-        # every rank lists the unfinished views before any rank writes one, then takes its share
-        todo = [n for n in names if args.overwrite or not is_finished(work_dir, n)]
-        group.barrier()
-        names = group.split(todo)
-        if group.device is not None and device in ("auto", "cuda"):
-            device = group.device  # cuda:<local rank>
+    if group is not None and group.device is not None and device in ("auto", "cuda"):
+        device = group.device  # cuda:<local rank>
     try:
         pipe = MurrePipeline.from_pretrained(args.checkpoint, device=device, dtype=args.dtype)
     except (CheckpointError, ValueError) as e:
@@ -120,6 +115,12 @@ def main(argv: list[str] | None = None) -> int:
     kwargs = {k: v for k, v in dict(num_inference_steps=args.steps, ensemble_size=args.ensemble,
                                     processing_resolution=args.processing_resolution, alignment=args.alignment,
                                     max_depth=args.max_depth, batch_size=args.batch_size).items() if v is not None}
+    fp = scene_fingerprint(pipe, args.checkpoint, seed=args.seed, max_resolution=args.max_resolution, **kwargs)
+    if group is not None:
+        # every rank lists the views unfinished for this source before any rank writes one, then takes its share
+        todo = [n for n in names if args.overwrite or not is_finished(work_dir, n, fp)]
+        group.barrier()
+        names = group.split(todo)
     try:
         summary = predict_scene(pipe, work_dir, image_dir, names, views_per_batch=args.views_per_batch,
                                 overwrite=args.overwrite, seed=args.seed, progress=not args.quiet,
@@ -134,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
         group.barrier()  # every rank's views are written
         if not group.is_main:
             return 0
-        done = sum(is_finished(work_dir, n) for n in all_names)
+        done = sum(is_finished(work_dir, n, fp) for n in all_names)
         print(f"{done} of {len(all_names)} view(s) finished across {group.world} processes; depth in {work_dir / 'depth'}")
         return 0 if done == len(all_names) else 1
     print(f"predicted {len(summary.predicted)} view(s), skipped {len(summary.skipped)} finished with this "

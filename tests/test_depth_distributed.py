@@ -51,7 +51,8 @@ def _copy_scene(scene: Path, dst: Path) -> Path:
 
 
 def _same_depth_files(a: Path, b: Path) -> int:
-    """Every file of two depth folders byte-identical (JSON sidecars: all but the timings); returns the count."""
+    """Every file of two depth folders byte-identical (JSON sidecars: all but the timings and the recorded
+    outputs' mtimes); returns the count."""
     fa = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file() and not p.name.startswith("."))
     fb = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file() and not p.name.startswith("."))
     assert fa == fb
@@ -59,6 +60,10 @@ def _same_depth_files(a: Path, b: Path) -> int:
         if rel.suffix == ".json":
             ja, jb = json.loads((a / rel).read_text()), json.loads((b / rel).read_text())
             ja.pop("timings"), jb.pop("timings")
+            for j in (ja, jb):  # the recorded outputs' mtimes differ; their sizes and hashes are compared
+                for rec in (j.get("files") or {}).values():
+                    if isinstance(rec, dict):
+                        rec.pop("mtime_ns", None)
             assert ja == jb, rel
         else:
             assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
@@ -137,3 +142,9 @@ def test_predict_depth_script_across_processes(single, tmp_path):
     assert "[rank 0/2] predicted 3 view(s)" in p.stdout and "[rank 1/2] predicted 3 view(s)" in p.stdout
     assert "6 of 6 view(s) finished across 2 processes" in p.stdout
     _same_depth_files(one / "murre" / "depth", two / "murre" / "depth")
+    # another source (here the seed) makes every view unfinished for the ranks too (issue 17's source
+    # fingerprint): the ranks split the views by it, instead of skipping depth from the first run
+    p = _launch(REPO / "scripts" / "predict_depth.py", two, *args, "--seed", "1")
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "[rank 0/2] predicted 3 view(s)" in p.stdout and "[rank 1/2] predicted 3 view(s)" in p.stdout
+    assert "6 of 6 view(s) finished across 2 processes" in p.stdout
