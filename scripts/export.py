@@ -52,4 +52,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from murre import signals
+
+    with signals.cli("the export is built in a temporary folder and renamed into place; rerun to export"):
+        sys.exit(main())
