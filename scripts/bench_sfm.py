@@ -209,4 +209,7 @@ def _parse(v: str):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from murre import signals
+
+    with signals.cli("rerun the benchmark"):
+        sys.exit(main())
