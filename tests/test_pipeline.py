@@ -326,7 +326,7 @@ def test_predict_scene_outputs_and_resume(pipe, tmp_path):
     np.testing.assert_allclose(np.load(depth_files(work, names[1]).depth), old, rtol=1e-5, atol=1e-6)
 
 
-def test_predict_depth_script(release, tmp_path):
+def test_predict_depth_script(release, tmp_path, capsys):
     import importlib.util
     from pathlib import Path
     spec = importlib.util.spec_from_file_location(
@@ -344,8 +344,10 @@ def test_predict_depth_script(release, tmp_path):
         mod.main(args + ["--names", "zzz.png"])
     with pytest.raises(SystemExit, match="no finished SfM run"):  # without --image-dir: the SfM stage's images
         mod.main([str(tmp_path / "scene"), "--checkpoint", str(release), "--quiet"])
-    with pytest.raises(SystemExit, match="no model_index.json"):
-        mod.main([str(tmp_path / "scene"), "--checkpoint", str(tmp_path), "--image-dir", str(images), "--quiet"])
+    capsys.readouterr()
+    # the checkpoint is checked before anything else: one line on stderr, exit code 2 (issue 17)
+    assert mod.main([str(tmp_path / "scene"), "--checkpoint", str(tmp_path), "--image-dir", str(images), "--quiet"]) == 2
+    assert "no model_index.json" in capsys.readouterr().err
 
 
 def test_model_config_yaml(release):
@@ -358,7 +360,7 @@ def test_model_config_yaml(release):
     cfg.checkpoint, cfg.dtype, cfg.ensemble_size = str(release), "fp32", 2
     p, kwargs = pipeline_from_config(OmegaConf.to_container(cfg, resolve=True))
     assert isinstance(p, MurrePipeline) and kwargs == {"ensemble_size": 2, "match_input_resolution": True}
-    with pytest.raises(ValueError, match="unknown model config keys: foo"):
+    with pytest.raises(ValueError, match=r"unknown config key\(s\) model\.foo"):  # the typed schema's message
         pipeline_from_config({"checkpoint": str(release), "foo": 1})
 
 
