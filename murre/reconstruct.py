@@ -21,8 +21,10 @@ half-written is ever read back; leftovers of a run that died are removed at the 
 
 Depth sources: ``model.checkpoint=PATH`` runs the Murre pipeline (``murre.predict.pipeline_from_config``);
 without a checkpoint the KNN-densified SfM depth baseline (:mod:`murre.baseline`) runs, and the log,
-the summary and the report say so.  ``depth.num_processes > 1`` shards the views across that many
-spawned processes (one GPU each when there are enough GPUs).
+the summary and the report say so.  Under ``accelerate launch`` / ``torchrun`` the depth stage runs on every
+rank (views split with accelerate's state, :mod:`murre.distributed`); rank 0 runs SfM before and fusion
+after the barriers.  ``depth.num_processes > 1`` without a launcher spawns that many local processes that
+run the same code (one GPU each when there are enough GPUs).
 
 Configuration: ``configs/reconstruct.yaml`` (Hydra) or any mapping with the same keys;
 :func:`load_config` composes it with overrides.
@@ -78,7 +80,7 @@ class DepthStageError(SceneError):
 @dataclass
 class DepthOptions:
     source: str = "auto"  # auto (murre when model.checkpoint is set, else baseline) | murre | baseline
-    num_processes: int = 1  # >1: views sharded across spawned processes (one GPU each when available)
+    num_processes: int = 1  # >1 without a launcher: views split across spawned processes (one GPU each when available)
     min_points: int = 10  # views with fewer SfM points get no depth (both sources)
     max_resolution: int = DEFAULT_MAX_RESOLUTION  # longer side of a depth map (px); larger images are downscaled; 0: no cap
     baseline: BaselineOptions = field(default_factory=BaselineOptions)
@@ -520,46 +522,35 @@ def _deterministic_torch(seed: int) -> None:
         torch.backends.cudnn.benchmark = False
 
 
-def _die_with_parent(parent: int) -> None:
-    """A spawned worker must not outlive its parent (``kill -9`` of the parent would leave it running):
-    on Linux the kernel sends it SIGKILL when the parent dies (``PR_SET_PDEATHSIG``); everywhere a daemon
-    thread also checks the parent pid once a second."""
-    import threading
-
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-            import signal as _signal
-
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(1, int(_signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):  # pragma: no cover - no prctl
-            pass
-    if os.getppid() != parent:  # the parent died before the line above
-        os._exit(1)
-
-    def watch() -> None:
-        while True:
-            time.sleep(1.0)
-            if os.getppid() != parent:
-                os._exit(1)
-    threading.Thread(target=watch, name="murre-parent-watch", daemon=True).start()
+def _job_path(work: Path) -> Path:
+    return work / ".depth_job.json"
 
 
-def _depth_worker(rank: int, world: int, job: dict, names: list, device: str | None, queue,
-                  parent: int | None = None) -> None:
-    """Entry point of a spawned depth process."""
-    if parent is not None:
-        _die_with_parent(parent)
-    try:
-        notes = _run_depth_views(job, names, device=device, position=rank, log=lambda s: None)
-        queue.put((rank, "ok", notes))
-    except SceneError as e:
-        queue.put((rank, "error", str(e)))
-        sys.exit(1)
-    except BaseException as e:  # noqa: BLE001 - reported to the parent as one line
-        queue.put((rank, "error", f"depth worker {rank}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"))
-        sys.exit(1)
+def _run_share(group, job: dict, names: list, log, device: str | None = None) -> list[str]:
+    """One rank's share of ``names`` (accelerate's split), then the barrier every rank reaches when all
+    views are written.  The same code for launched ranks and the spawned local fallback."""
+    mine = group.split(names)
+    log(f"[depth] rank {group.rank}/{group.world}: {len(mine)} view(s)")
+    dev = device if device is not None else (group.device if job["source"] == "murre" and
+                                             str(job["model"].get("device") or "auto") in ("auto", "cuda") else None)
+    notes = _run_depth_views(job, mine, device=dev, position=group.rank, log=log) if mine else []
+    group.barrier()
+    return notes
+
+
+def _spawned_share(group, job: dict, names: list, devices: list) -> list[str]:
+    return _run_share(group, job, names, lambda s: None, device=devices[group.rank])
+
+
+def _depth_follower(scene: Path, opts: RunOptions, group, log) -> None:
+    """A rank other than 0 of a launched run: wait for rank 0's SfM and job, write this rank's views, reach
+    the barrier, done (rank 0 fuses, evaluates and reports)."""
+    work = Path(opts.work_dir) if opts.work_dir else scene / "murre"
+    group.barrier()  # rank 0 finished SfM and wrote the job
+    doc = _read_json(_job_path(work))
+    if not doc:
+        raise DepthStageError(f"{_job_path(work)}: the depth job of rank 0 is missing or unreadable")
+    _run_share(group, doc["job"], doc["names"], lambda s: log(f"[rank {group.rank}] {s}"))
 
 
 def _worker_devices(job: dict, world: int) -> list[str | None]:
@@ -578,40 +569,18 @@ def _worker_devices(job: dict, world: int) -> list[str | None]:
 
 
 def _run_sharded(job: dict, names: list, world: int, log) -> list[str]:
-    import multiprocessing as mp
+    """The local fallback without a launcher (``depth.num_processes=N``): N spawned processes form a gloo
+    group and run :func:`_run_share`, the code of launched ranks."""
+    from murre.distributed import spawn_group
 
-    ctx = mp.get_context("spawn")
-    queue = ctx.SimpleQueue()
     devices = _worker_devices(job, world)
-    procs = []
+    log(f"[depth] {len(names)} views split across {world} spawned processes"
+        + (f" on {', '.join(d for d in devices if d)}" if any(devices) else ""))
     try:
-        for r in range(world):
-            p = ctx.Process(target=_depth_worker, args=(r, world, job, shard(names, r, world), devices[r], queue,
-                                                        os.getpid()), name=f"murre-depth-{r}", daemon=True)
-            p.start()
-            procs.append(p)
-        log(f"[depth] {len(names)} views sharded across {world} processes"
-            + (f" on {', '.join(d for d in devices if d)}" if any(devices) else ""))
-        for p in procs:
-            p.join()
-    finally:  # an interrupt (Ctrl-C, SIGTERM) stops the workers too
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-        for p in procs:
-            p.join(timeout=10)
-            if p.is_alive():
-                p.kill()
-    results = {}
-    while not queue.empty():
-        r, status, payload = queue.get()
-        results[r] = (status, payload)
-    notes: list[str] = []
-    for r, p in enumerate(procs):
-        status, payload = results.get(r, ("error", f"depth worker {r} died (exit code {p.exitcode})"))
-        if status != "ok":
-            raise DepthStageError(payload)
-        notes += payload
+        results = spawn_group(world, _spawned_share, job, names, devices)
+    except RuntimeError as e:
+        raise DepthStageError(str(e)) from None
+    notes = [n for r in results for n in r]
     for n in notes:
         log(n)
     return notes
@@ -630,6 +599,7 @@ class _Run:
         self.stages: dict[str, dict] = {}
         self.invalid = False
         self.log_file = None
+        self.group = None  # murre.distributed.ViewGroup of a launched run (rank 0 here)
         self.readonly = False  # the work folder cannot be written: only finished stages can be reused
 
     def log(self, msg: str) -> None:
@@ -736,7 +706,13 @@ def reconstruct(scene_dir: Path | str | None = None, cfg=None, *, overrides: Seq
     scene = Path(opts.scene)
     if not scene.is_dir():
         raise SceneError(f"{scene}: scene folder does not exist")
+    from murre.distributed import view_group
+
+    group = view_group()
+    if group is not None and not group.is_main:
+        return _depth_follower(scene, opts, group, log)  # type: ignore[return-value]
     run = _Run(scene, opts, log)
+    run.group = group
     try:
         if run.work.is_dir() and not is_writable_dir(run.work):
             run.readonly = True  # a finished run still gives its summary
@@ -839,17 +815,24 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         "baseline": src_fp.get("baseline", asdict(opts.depth.baseline)), "model": dict(opts.model),
         "conditioning": asdict(opts.conditioning), "deterministic": bool(opts.deterministic),
     }
+    names = [v.name for v in todo]
     if capped:
         big = max(capped, key=lambda v: v.width * v.height)
         log(f"[depth] {len(capped)} view(s) larger than depth.max_resolution={cap} px are computed downscaled, e.g. "
             f"{big.name!r} {big.width}x{big.height} -> {'x'.join(map(str, capped_size(big.width, big.height, cap)))} "
             f"(depth.max_resolution=0 keeps the full size)")
-    if todo:
+    if names:
         run.require_writable("depth")
-        names = [v.name for v in todo]
         need = sum(13 * np.prod(capped_size(v.width, v.height, cap)) for v in todo)  # npy + uncertainty + PNGs
         check_free_space(work / "depth", int(need), f"the depth maps of {len(todo)} view(s)")
         log(f"[depth] {source}: {len(names)} view(s) to compute, {len(views) - len(names)} finished")
+    if run.group is not None:  # launched (accelerate launch / torchrun): every rank takes its share
+        _atomic_json(_job_path(work), {"job": job, "names": names})
+        run.group.barrier()  # the other ranks read the job
+        log(f"[depth] {len(names)} view(s) split across {run.group.world} processes (accelerate)")
+        _run_share(run.group, job, names, log)
+        _job_path(work).unlink(missing_ok=True)
+    elif names:
         world = min(opts.depth.num_processes, len(names))
         if world > 1:
             _run_sharded(job, names, world, log)
