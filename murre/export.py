@@ -360,12 +360,9 @@ def _provenance(work: Path, options: ExportOptions, transform: MetricTransform |
             "transform_from_sfm": transform.to_dict() if transform is not None else None, **extra}
 
 
-# ------------------------------------------------------------------------------------------ nerfstudio
-def export_nerfstudio(work_dir: Path | str, out_dir: Path | str, options: ExportOptions | None = None,
-                      log: Callable[[str], None] = print) -> Path:
-    """``OUT/transforms.json`` + ``OUT/images/`` + ``OUT/depth/<stem>.npy`` + ``OUT/points3D.ply``."""
-    from murre.fusion.ply import write_points_ply
-
+def _scene_for_export(work_dir: Path | str, options: ExportOptions | None, log: Callable[[str], None]):
+    """What the nerfstudio and COLMAP exports both start from: validated options, the frame's transform,
+    the views and their file stems, and the points (colours, source) in that frame."""
     o = options or ExportOptions()
     o.validate()
     work = Path(work_dir)
@@ -375,6 +372,16 @@ def export_nerfstudio(work_dir: Path | str, out_dir: Path | str, options: Export
     P, C, src = load_export_points(work, o)
     if transform is not None:
         P = transform.points(P)
+    return o, work, transform, views, stems, (P, C, src)
+
+
+# ------------------------------------------------------------------------------------------ nerfstudio
+def export_nerfstudio(work_dir: Path | str, out_dir: Path | str, options: ExportOptions | None = None,
+                      log: Callable[[str], None] = print) -> Path:
+    """``OUT/transforms.json`` + ``OUT/images/`` + ``OUT/depth/<stem>.npy`` + ``OUT/points3D.ply``."""
+    from murre.fusion.ply import write_points_ply
+
+    o, work, transform, views, stems, (P, C, src) = _scene_for_export(work_dir, options, log)
     stage = _Staging(Path(out_dir))
     try:
         intr = [(float(v.K[0, 0]), float(v.K[1, 1]), float(v.K[0, 2]), float(v.K[1, 2]), v.width, v.height)
@@ -438,15 +445,7 @@ def export_colmap(work_dir: Path | str, out_dir: Path | str, options: ExportOpti
     """``OUT/sparse/0`` (pycolmap) + ``OUT/images/`` + ``OUT/depths/<stem>.npy|.png`` (+ depth_scale.json)."""
     import pycolmap
 
-    o = options or ExportOptions()
-    o.validate()
-    work = Path(work_dir)
-    transform, _ = _resolve_frame(work, o)
-    views = export_views(work, transform, log=log)
-    stems = _stems([v.name for v in views])
-    P, C, src = load_export_points(work, o)
-    if transform is not None:
-        P = transform.points(P)
+    o, work, transform, views, stems, (P, C, src) = _scene_for_export(work_dir, options, log)
     stage = _Staging(Path(out_dir))
     try:
         rec = pycolmap.Reconstruction()
