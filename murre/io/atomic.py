@@ -104,15 +104,23 @@ def atomic_write(path: Path | str, write: Callable[[str], None], suffix: str | N
     temporary file is removed either way).
     """
     path = Path(path)
+    with _staged(path, path.suffix if suffix is None else suffix) as (fd, tmp):
+        os.close(fd)
+        write(tmp)
+    return path
+
+
+@contextlib.contextmanager
+def _staged(path: Path, suffix: str) -> Iterator[tuple[int, str]]:
+    """A temporary file beside ``path`` (its open descriptor and name); when the block succeeds it gets the
+    umask's mode and replaces ``path``; it is removed in every case, and OS errors name ``path``."""
     ensure_dir(path.parent)
     try:
-        fd, tmp = tempfile.mkstemp(prefix=_tmp_name(path), suffix=path.suffix if suffix is None else suffix,
-                                   dir=path.parent)
-        os.close(fd)
+        fd, tmp = tempfile.mkstemp(prefix=_tmp_name(path), suffix=suffix, dir=path.parent)
     except OSError as e:
         raise _translate(e, path) from None
     try:
-        write(tmp)
+        yield fd, tmp
         os.chmod(tmp, default_mode())
         os.replace(tmp, path)
     except OSError as e:
@@ -121,19 +129,13 @@ def atomic_write(path: Path | str, write: Callable[[str], None], suffix: str | N
         if os.path.exists(tmp):
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
-    return path
 
 
 @contextlib.contextmanager
 def atomic_open(path: Path | str, mode: str = "wb", **kwargs) -> Iterator[IO]:
     """``with atomic_open(p, "w") as f: ...``: the file appears at ``p`` only when the block succeeds."""
     path = Path(path)
-    ensure_dir(path.parent)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=_tmp_name(path), suffix=path.suffix, dir=path.parent)
-    except OSError as e:
-        raise _translate(e, path) from None
-    try:
+    with _staged(path, path.suffix) as (fd, tmp):
         try:
             f = os.fdopen(fd, mode, **kwargs)
         except BaseException:
@@ -141,14 +143,6 @@ def atomic_open(path: Path | str, mode: str = "wb", **kwargs) -> Iterator[IO]:
             raise
         with f:
             yield f
-        os.chmod(tmp, default_mode())
-        os.replace(tmp, path)
-    except OSError as e:
-        raise _translate(e, path) from None
-    finally:
-        if os.path.exists(tmp):
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
 
 
 def atomic_json(path: Path | str, obj, **dump_kwargs) -> Path:
