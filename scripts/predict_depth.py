@@ -10,6 +10,11 @@ stops the run with an error naming the checkpoint, before that batch is written 
 
 Example:
     python scripts/predict_depth.py /data/scene --checkpoint /models/murre --steps 10 --ensemble 5
+
+Across processes and nodes (one per GPU; the views are split with accelerate's state, each process writes
+its own views, finished views are skipped on a rerun):
+    accelerate launch --multi_gpu --num_processes 8 scripts/predict_depth.py /data/scene --checkpoint /models/murre
+    torchrun --nproc-per-node 8 scripts/predict_depth.py /data/scene --checkpoint /models/murre
 """
 from __future__ import annotations
 
@@ -91,12 +96,18 @@ def main(argv: list[str] | None = None) -> int:
     if not names:
         raise SystemExit(f"error: no views to predict in {work_dir}")
 
+    from murre.distributed import view_group
     from murre.model.loading import CheckpointError
     from murre.pipeline import MurrePipeline
-    from murre.predict import predict_scene
+    from murre.predict import is_finished, predict_scene, scene_fingerprint
 
+    group = view_group()
+    all_names = list(names)
+    device = args.device
+    if group is not None and group.device is not None and device in ("auto", "cuda"):
+        device = group.device  # cuda:<local rank>
     try:
-        pipe = MurrePipeline.from_pretrained(args.checkpoint, device=args.device, dtype=args.dtype)
+        pipe = MurrePipeline.from_pretrained(args.checkpoint, device=device, dtype=args.dtype)
     except (CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}")
     if args.scheduler:
@@ -104,6 +115,12 @@ def main(argv: list[str] | None = None) -> int:
     kwargs = {k: v for k, v in dict(num_inference_steps=args.steps, ensemble_size=args.ensemble,
                                     processing_resolution=args.processing_resolution, alignment=args.alignment,
                                     max_depth=args.max_depth, batch_size=args.batch_size).items() if v is not None}
+    fp = scene_fingerprint(pipe, args.checkpoint, seed=args.seed, max_resolution=args.max_resolution, **kwargs)
+    if group is not None:
+        # every rank lists the views unfinished for this source before any rank writes one, then takes its share
+        todo = [n for n in names if args.overwrite or not is_finished(work_dir, n, fp)]
+        group.barrier()
+        names = group.split(todo)
     try:
         summary = predict_scene(pipe, work_dir, image_dir, names, views_per_batch=args.views_per_batch,
                                 overwrite=args.overwrite, seed=args.seed, progress=not args.quiet,
@@ -113,6 +130,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}")
+    if group is not None:
+        print(f"[rank {group.rank}/{group.world}] predicted {len(summary.predicted)} view(s)", flush=True)
+        group.barrier()  # every rank's views are written
+        if not group.is_main:
+            return 0
+        done = sum(is_finished(work_dir, n, fp) for n in all_names)
+        print(f"{done} of {len(all_names)} view(s) finished across {group.world} processes; depth in {work_dir / 'depth'}")
+        return 0 if done == len(all_names) else 1
     print(f"predicted {len(summary.predicted)} view(s), skipped {len(summary.skipped)} finished with this "
           f"checkpoint and settings; depth in {work_dir / 'depth'}")
     return 0
