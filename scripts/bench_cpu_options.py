@@ -232,4 +232,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from murre import signals
+
+    with signals.cli("rerun the benchmark"):
+        sys.exit(main())

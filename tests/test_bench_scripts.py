@@ -24,16 +24,19 @@ def _script(name: str):
     return sys.modules[key]
 
 
-@pytest.fixture
-def one_thread():
-    """The scripts' main() sets process-wide state (threads, flushed denormals, dynamo's shape policy):
-    put it back for the tests that follow."""
-    n = torch.get_num_threads()
-    dyn = torch._dynamo.config.automatic_dynamic_shapes
-    yield
-    torch.set_num_threads(n)
-    torch.set_flush_denormal(False)
-    torch._dynamo.config.automatic_dynamic_shapes = dyn
+def _run_script(name: str, *args: str, timeout: int = 600) -> str:
+    """Run ``scripts/<name>.py`` in a child process and return its stdout.
+
+    Not in-process: the scripts' main() sets process-wide state (thread count, flushed denormals, dynamo's
+    shape policy, oneDNN graph fusion, TorchScript-frozen graphs, signal handlers), and the full suite ended
+    early after these tests when they ran in the pytest process (once a segfault, once exit 0 without a
+    summary)."""
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+           "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / f"{name}.py"), *args], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+    return r.stdout
 
 
 def test_release_conditioning_drops_points_at_or_below_d_min():
@@ -58,14 +61,11 @@ def test_release_conditioning_drops_points_at_or_below_d_min():
     assert dense[3, 5] == pytest.approx(want, rel=1e-5) and dist[3, 5] > 0
 
 
-def test_bench_inference_reference_matches_ours_on_tiny_models(one_thread, capsys):
+def test_bench_inference_reference_matches_ours_on_tiny_models():
     """The acceptance benchmark end to end (tiny models): the release-style reference (batch 1, re-encoding
     per member, per-pixel KD-tree conditioning) computes what the pipeline computes, on the same noise."""
-    bench = _script("bench_inference")
-    rc = bench.main(["--tiny", "--height", "24", "--width", "32", "--configs", "2x3", "1x1:lcm", "--repeats", "1",
-                     "--threads", "1", "--min-speedup", "0", "--dtype", "fp32"])
-    out = capsys.readouterr().out
-    assert rc == 0
+    out = _run_script("bench_inference", "--tiny", "--height", "24", "--width", "32", "--configs", "2x3", "1x1:lcm",
+                      "--repeats", "1", "--threads", "1", "--min-speedup", "0", "--dtype", "fp32")
     assert "CPU: " in out and "code path:" in out and "| reference | ddim | 2 | 3 | 1 |" in out
     assert "| ours | lcm | 1 | 1 | 1 |" in out
     # equal up to float32 rounding and KNN distance ties (broken differently by the two densifications)
@@ -75,17 +75,13 @@ def test_bench_inference_reference_matches_ours_on_tiny_models(one_thread, capsy
     assert len(lines) == 2 and max(dmax) < 1e-2 and max(dmean) < 1e-3, lines
 
 
-def test_bench_cpu_options_runs_every_variant_kind(one_thread, capsys):
-    bench = _script("bench_cpu_options")
-    rc = bench.main(["--tiny", "--height", "16", "--width", "16", "--ensemble", "2", "--repeats", "1", "--threads", "1",
-                     "--variants", "eager", "cl", "math+cl", "cl+jit", "bf16"])
-    out = capsys.readouterr().out
-    assert rc == 0
+def test_bench_cpu_options_runs_every_variant_kind():
+    out = _run_script("bench_cpu_options", "--tiny", "--height", "16", "--width", "16", "--ensemble", "2",
+                      "--repeats", "1", "--threads", "1", "--variants", "eager", "cl", "math+cl", "cl+jit", "bf16")
     for phase in ("encode", "unet", "decode"):
         assert f"| {phase} | 1 | eager |" in out and f"| {phase} | 1 | math+cl |" in out
         assert f"| {phase} | 1 | cl+jit |" in out
     assert "| decode | 2 | bf16 |" in out
-    assert not torch.jit.onednn_fusion_enabled()  # the jit variant leaves the process-wide switch as it was
 
 
 def test_bench_gpu_script_cpu_parts():
