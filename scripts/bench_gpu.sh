@@ -35,8 +35,9 @@ if [[ $mode == gpu ]]; then
   INFER=(--device cuda --height 680 --width 1200 --repeats 3 --configs 10x5 1x1:lcm)
   TRAIN=(--device cuda --model sd2 --height 384 --width 512 --batch 16 --steps 5 --warmup 2)
 else
-  # the same code paths, sized for seconds (fp16 convolutions are slow on CPUs)
-  INFER=(--device cpu --tiny --height 16 --width 16 --repeats 1 --threads 1 --configs 2x2 1x1:lcm)
+  # the same code paths, sized for seconds (fp16 convolutions are slow on CPUs); the FLOP count is one more
+  # eager run per config, tested by tests/test_bench_scripts.py's reference run instead
+  INFER=(--device cpu --tiny --height 16 --width 16 --repeats 1 --threads 1 --configs 2x2 1x1:lcm --no-flops)
   TRAIN=(--device cpu --model tiny --height 16 --width 16 --batch 1 --steps 1 --warmup 0 --threads 1)
 fi
 TRAIN_CONFIGS=(bf16 bf16+gc)   # experiment=paper trains bf16; gradient checkpointing trades time for memory
