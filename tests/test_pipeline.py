@@ -364,25 +364,8 @@ def test_model_config_yaml(release):
         pipeline_from_config({"checkpoint": str(release), "foo": 1})
 
 
-def test_bench_script_tiny(capsys, monkeypatch):
-    import importlib.util
-    import sys
-    from pathlib import Path
-    spec = importlib.util.spec_from_file_location(
-        "bench_inference", Path(__file__).resolve().parents[1] / "scripts" / "bench_inference.py")
-    mod = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "bench_inference", mod)  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    n = torch.get_num_threads()
-    try:
-        assert mod.main(["--tiny", "--height", "32", "--width", "40", "--configs", "1x2", "--repeats", "1",
-                         "--threads", "1", "--min-speedup", "0", "--dtype", "fp32"]) == 0
-    finally:
-        torch.set_num_threads(n)
-        torch.set_flush_denormal(False)
-    out = capsys.readouterr().out
-    assert "| ours | 1 | 2 | 2 | float32 |" in out and "| reference | 1 | 2 | 1 | float32 |" in out
-    assert "max 0.0000" in out  # same dtype, same noise: identical depth
+# scripts/bench_inference.py (ours against the release-style reference, tiny models) is tested in a child
+# process by tests/test_bench_scripts.py: its main() sets process-wide state (threads, flushed denormals).
 
 
 def test_keep_text_encoder_round_trip(release, tmp_path):
