@@ -53,7 +53,7 @@ def from_murre(path, allow_bin_weights: bool = False) -> Components:
 
     pipe = MurrePipeline.from_pretrained(path, device="cpu", dtype="fp32", allow_bin_weights=allow_bin_weights)
     return Components(pipe.unet, pipe.vae, pipe.empty_text_embedding, dict(pipe.scheduler.config),
-                      source=f"murre:{path}")
+                      source=f"murre:{path}", info={"path": str(path)})
 
 
 def random_sd2(seed: int = 0, prediction_type: str = "epsilon") -> Components:
@@ -70,6 +70,10 @@ def random_sd2(seed: int = 0, prediction_type: str = "epsilon") -> Components:
 
 
 def _merged(base: dict, overrides: dict | None) -> dict:
+    from omegaconf import DictConfig, OmegaConf
+
+    if isinstance(overrides, DictConfig):  # from Hydra: plain lists, so the checkpoint's configs load weights_only
+        overrides = OmegaConf.to_container(overrides, resolve=True)
     cfg = copy.deepcopy(base)
     for k, v in (overrides or {}).items():
         cfg[k] = tuple(v) if isinstance(v, list) else v
