@@ -193,6 +193,10 @@ def parse_config(c: str) -> tuple[int, int, str]:
     return s, e, sched
 
 
+def _phase(out, name: str, phase: str) -> float:
+    return float((out.timings if name == "ours" else out[1]).get(phase, 0.0))
+
+
 def run_config(pipe, ref, img, sparse, steps, ensemble, batch, seed, device, repeats: int = 3,
                scheduler: str = "ddim", reference: bool = True,
                flops: bool = True) -> tuple[list[Row], tuple[float, float] | None]:
@@ -230,6 +234,10 @@ def run_config(pipe, ref, img, sparse, steps, ensemble, batch, seed, device, rep
                     torch.cuda.synchronize(device)
                 wall = time.perf_counter() - t0
             runs[name].append((wall, out, mem.peak, cpu_pressure()))
+        print(f"    round {len(runs['ours'])}: " + ", ".join(  # progress (and the spread) on long CPU runs
+            f"{name} {r[-1][0]:.2f} s (encode {_phase(r[-1][1], name, 'encode'):.2f}, denoise "
+            f"{_phase(r[-1][1], name, 'denoise'):.2f}, decode {_phase(r[-1][1], name, 'decode'):.2f})"
+            for name, r in runs.items()), flush=True)
     rows, results = [], []
     for name, (_, module) in methods.items():
         ordered = sorted(runs[name], key=lambda r: r[0])

@@ -67,7 +67,7 @@ def test_bench_inference_reference_matches_ours_on_tiny_models():
     out = _run_script("bench_inference", "--tiny", "--height", "24", "--width", "32", "--configs", "2x3", "1x1:lcm",
                       "--repeats", "1", "--threads", "1", "--min-speedup", "0", "--dtype", "fp32")
     assert "CPU: " in out and "code path:" in out and "| reference | ddim | 2 | 3 | 1 |" in out
-    assert "| ours | lcm | 1 | 1 | 1 |" in out
+    assert "| ours | lcm | 1 | 1 | 1 |" in out and out.count("round 1: ours ") == 2  # per-round progress
     rows = [line.split("|") for line in out.splitlines() if line.startswith(("| ours |", "| reference |"))]
     assert len(rows) == 4 and all(float(r[14]) >= 0 and float(r[15]) >= 0 for r in rows)  # FLOPs counted
     # equal up to float32 rounding and KNN distance ties (broken differently by the two densifications)
