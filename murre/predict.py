@@ -221,9 +221,9 @@ class SceneSummary:
 
 
 def _load_image(path: Path) -> np.ndarray:
-    """RGB uint8 on COLMAP's pixel grid (EXIF ignored; grayscale/RGBA/16-bit handled): see ``murre.vis.read_rgb``.
-    A truncated JPEG/PNG is refused (:func:`murre.vis.verify_image`)."""
-    from murre.vis import read_rgb, verify_image
+    """RGB float32 in [0, 1] on COLMAP's pixel grid (EXIF ignored; grayscale/RGBA/16-bit handled): see
+    :func:`murre.io.images.read_rgb`.  A truncated JPEG/PNG is refused (:func:`murre.io.images.verify_image`)."""
+    from murre.io.images import read_rgb, verify_image
 
     if not path.is_file():
         raise FileNotFoundError(f"{path}: image not found")

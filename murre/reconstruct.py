@@ -442,7 +442,7 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
 
     # Murre
     from murre.predict import check_finite_outputs, pipeline_from_config, resize_view, view_generator
-    from murre.vis import read_rgb, verify_image
+    from murre.io.images import read_rgb, verify_image
 
     mcfg = dict(job["model"])
     if device is not None:

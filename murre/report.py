@@ -137,7 +137,8 @@ def write_report(out_path: Path | str, *, work_dir: Path | str, scene_dir: Path 
     from murre.predict import depth_files, is_finished
     from murre.sfm import format_summary, load_sfm
     from murre.sparse import load_view_points, sparse_path
-    from murre.vis import colorize, draw_points, read_rgb
+    from murre.io.images import read_rgb, to_uint8
+    from murre.vis import colorize, draw_points
 
     opt = options or ReportOptions()
     out_path = Path(out_path)
@@ -209,7 +210,7 @@ def write_report(out_path: Path | str, *, work_dir: Path | str, scene_dir: Path 
             figs = []
             info = []
             try:
-                img = read_rgb(image_dir / v.name)
+                img = to_uint8(read_rgb(image_dir / v.name))
             except ValueError:
                 img = np.zeros((v.height, v.width, 3), np.uint8)
             figs.append(("image", assets.add(f"{i:05d}_image", img)))

@@ -102,16 +102,15 @@ def test_grayscale_rgba_and_16bit_pngs_work(awkward):
     rec = read_model(res.work_dir / "sfm" / "model")
     names = {im.name for im in rec.images.values()}
     assert all(v.name in names for v in views)
-    from murre.vis import read_rgb
+    from murre.io.images import read_rgb
 
     for i in (0, 1, 2):
         img = read_rgb(scene / "images" / views[i].name)
-        assert img.shape == (168, 224, 3) and img.dtype == np.uint8
-        assert 20 < img.mean() < 235  # 16-bit scaled down, not clipped to white
+        assert img.shape == (168, 224, 3) and img.dtype == np.float32
+        assert 20 / 255 < img.mean() < 235 / 255  # 16-bit scaled to [0, 1], not clipped to white
         assert (res.work_dir / "depth" / f"{views[i].name}.npy").is_file()
-    # the 16-bit and 8-bit versions of an image decode to the same picture
-    png16 = read_rgb(scene / "images" / views[2].name).astype(int)
-    assert png16.std() > 10
+    png16 = read_rgb(scene / "images" / views[2].name)
+    assert png16.std() > 10 / 255
 
 
 def test_exif_rotated_jpeg_keeps_the_raw_pixel_grid(awkward):
@@ -122,7 +121,7 @@ def test_exif_rotated_jpeg_keeps_the_raw_pixel_grid(awkward):
     v = views[3]
     with Image.open(scene / "images" / v.name) as im:
         assert im.getexif().get(0x0112) == 6
-    from murre.vis import read_rgb
+    from murre.io.images import read_rgb
 
     assert read_rgb(scene / "images" / v.name).shape[:2] == (v.height, v.width)  # not transposed
     rec = read_model(res.work_dir / "sfm" / "model")
@@ -265,7 +264,7 @@ def test_truncated_jpeg(tmp_path):
 
 def test_jpeg_with_trailing_data_is_fine(tmp_path):
     """Bytes after the end-of-image marker (phones append motion-photo data) do not make a JPEG truncated."""
-    from murre.vis import verify_image
+    from murre.io.images import verify_image
 
     images = _jpeg_scene(tmp_path, 1)
     p = images / "v0.jpg"

@@ -229,7 +229,7 @@ def test_scene_folder_prepare_is_resumable_and_frames_match(synth_scene, tmp_pat
 def _write_hypersim(scene, root, mpu=0.0254):
     import h5py
 
-    from murre.datasets.base import read_rgb
+    from murre.io.images import read_rgb
     from murre.scene import invert_pose
 
     sd = root / "ai_001_001"
@@ -322,7 +322,7 @@ def test_hypersim_reader_on_published_layout(synth_scene, tmp_path):
 # ----------------------------------------------------------------------------------------------
 
 def test_kenburns_reader_on_published_layout(tmp_path):
-    from murre.datasets.base import read_rgb
+    from murre.io.images import read_rgb
     from murre.datasets.kenburns import KenBurnsSource, kenburns_intrinsics
     from murre.synthetic import SyntheticSceneConfig, generate_scene
 

@@ -32,7 +32,7 @@ from murre.sparse import ViewPoints
 
 __all__ = ["FrameRef", "FrameSource", "SampleError", "DataError", "MISSING_SCENES", "make_sample", "FrameDataset",
            "read_split_file",
-           "read_rgb", "fit_geometry", "GT_SCALES"]
+           "fit_geometry", "GT_SCALES"]
 
 log = logging.getLogger(__name__)
 
@@ -142,21 +142,6 @@ def read_split_file(path, comment: str = "#") -> list[list[str]]:
     if not rows:
         raise DataError(f"{p}: split file lists nothing (empty or only comments)")
     return rows
-
-
-def read_rgb(path) -> np.ndarray:
-    """8/16-bit image file -> (H, W, 3) float32 RGB in [0, 1]."""
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
-    if img is None:
-        raise OSError(f"{path}: cannot read image")
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    if img.shape[2] == 4:
-        img = img[..., :3]
-    scale = 65535.0 if img.dtype == np.uint16 else 255.0
-    return np.ascontiguousarray(img[..., ::-1], dtype=np.float32) / scale
 
 
 def fit_geometry(H0: int, W0: int, H: int, W: int, rng: np.random.Generator | None = None,

@@ -25,7 +25,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from murre.datasets.base import (MISSING_SCENES, DataError, FrameRef, FrameSource, check_missing_scenes,
-                                 read_rgb, read_split_file)
+                                 read_split_file)
+from murre.io.images import read_rgb
 from murre.sparse import ViewPoints, load_view_points, sparse_path
 
 __all__ = ["SceneFolderSource", "prepare_scene", "PREP_FILE", "PREP_FAILED_FILE", "atomic_write_json"]

@@ -123,7 +123,7 @@ class FusionView:
             return None
         import cv2
 
-        from murre.vis import read_rgb
+        from murre.io.images import read_rgb
 
         try:
             rgb = read_rgb(self.image_path)
@@ -131,7 +131,7 @@ class FusionView:
             raise SceneError(str(e)) from None
         if rgb.shape[:2] != (height, width):
             rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
-        return rgb.astype(np.float32) / 255.0
+        return rgb
 
 
 def fusion_views(work_dir: Path | str, names: Sequence[str] | None = None, log: Callable[[str], None] = print,

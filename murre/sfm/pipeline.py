@@ -168,7 +168,7 @@ def check_images(image_dir: Path, names: list[str], known: dict | None = None) -
     """
     import cv2
 
-    from murre.vis import verify_image
+    from murre.io.images import verify_image
 
     sizes = {}
     for n in names:
