@@ -65,5 +65,5 @@ hydra:
     chdir: false
   callbacks:
     benchmark_table:       # a sweep over scenes (-m scenes=a,b,c; any launcher) ends with one merged table
-      _target_: murre.evaluation.hydra_callbacks.BenchmarkTable
+      _target_: murre.benchmarks.hydra_callbacks.BenchmarkTable
       plots: ${plots}

@@ -301,7 +301,7 @@ class MurrePipeline(DiffusionPipeline):
         from diffusers import DDIMScheduler
 
         from murre.model.loading import load_stable_diffusion_parts
-        from murre.model.unet import build_unet_from_sd
+        from murre.model.loading import build_unet_from_sd
 
         parts = load_stable_diffusion_parts(path, allow_bin_weights=allow_bin_weights)
         embedding = encode_empty_prompt(parts.tokenizer, parts.text_encoder)

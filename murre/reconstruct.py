@@ -47,7 +47,7 @@ from typing import Any, Callable, Mapping, Sequence, Union
 import numpy as np
 
 from murre.baseline import BaselineOptions
-from murre.fusion.evaluate import EvaluationOptions
+from murre.evaluation.scene import EvaluationOptions
 from murre.fusion.points import PointFusionOptions
 from murre.fusion.tsdf import TsdfOptions
 from murre.io.atomic import (OUTPUT_ERRNOS, OutputError, atomic_json, check_free_space, ensure_dir,
@@ -746,7 +746,7 @@ def reconstruct(scene_dir: Path | str | None = None, cfg=None, *, overrides: Seq
 
 
 def _reconstruct(run: _Run) -> ReconstructionResult:
-    from murre.fusion.evaluate import evaluate_reconstruction, find_ground_truth, similarity_to_gt, write_metrics
+    from murre.evaluation.scene import evaluate_reconstruction, find_ground_truth, similarity_to_gt, write_metrics
     from murre.predict import depth_files
     from murre.scene import load_scene, views_from_reconstruction
     from murre.sfm import run_sfm

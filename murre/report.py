@@ -18,6 +18,16 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from murre.evaluation.scene import depth_pair, load_gt_depth
+from murre.fusion.views import read_depth_file
+from murre.io.atomic import OutputError, apply_default_mode, atomic_open, os_error_message
+from murre.io.images import read_rgb, to_uint8
+from murre.predict import depth_files, is_finished
+from murre.sfm import format_summary, load_sfm
+from murre.sparse import load_view_points, sparse_path
+from murre.vis import colorize, draw_points
+
+
 __all__ = ["ReportOptions", "write_report"]
 
 
@@ -132,21 +142,12 @@ def write_report(out_path: Path | str, *, work_dir: Path | str, scene_dir: Path 
     """Write ``out_path`` (and ``report_files/`` beside it).  ``views``: :class:`murre.scene.View` s."""
     from tqdm.auto import tqdm
 
-    from murre.fusion.evaluate import depth_pair, load_gt_depth
-    from murre.fusion.views import read_depth_file
-    from murre.predict import depth_files, is_finished
-    from murre.sfm import format_summary, load_sfm
-    from murre.sparse import load_view_points, sparse_path
-    from murre.io.images import read_rgb, to_uint8
-    from murre.vis import colorize, draw_points
 
     opt = options or ReportOptions()
     out_path = Path(out_path)
     work_dir = Path(work_dir)
     image_dir = load_sfm(work_dir).image_dir
     folder = out_path.parent / "report_files"
-    from murre.io.atomic import OutputError, apply_default_mode, atomic_open, os_error_message
-
     try:
         tmp_folder = Path(tempfile.mkdtemp(prefix=".tmp_report_files.", dir=out_path.parent))
     except OSError as e:

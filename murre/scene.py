@@ -19,11 +19,10 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from murre.errors import SceneError
+from murre.io.atomic import OutputError, atomic_dir
+
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
-
-
-class SceneError(ValueError):
-    """Bad scene input; the message is one line naming the file and the problem."""
 
 
 def opencv_to_colmap_K(K: np.ndarray) -> np.ndarray:
@@ -111,8 +110,6 @@ def reconstruction_from_views(views: Sequence[KnownView]):
 
 def write_model(rec, model_dir: Path | str, text: bool = False) -> Path:
     """Write a reconstruction atomically (to a temporary sibling, then rename)."""
-    from murre.io.atomic import OutputError, atomic_dir
-
     model_dir = Path(model_dir)
     with atomic_dir(model_dir) as tmp:
         try:

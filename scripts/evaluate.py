@@ -35,13 +35,13 @@ def main(cfg: DictConfig) -> None:
         raise SystemExit(2)
     try:
         if cfg.get("collect"):
-            from murre.evaluation.hydra_callbacks import write_sweep_table
+            from murre.benchmarks.hydra_callbacks import write_sweep_table
 
             name = cfg.ablation.name if cfg.get("ablation") else "ablation"
             if write_sweep_table(cfg.collect, name) is None:
                 raise SystemExit(1)
             return
-        from murre.evaluation.harness import evaluate
+        from murre.benchmarks.harness import evaluate
 
         evaluate(cfg)
     except EvaluationError as e:

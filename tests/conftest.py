@@ -33,3 +33,26 @@ def fountain_sfm(tmp_path_factory):
     import_scene("log", src / "key.log", scene)
     res = run_sfm(scene, SfmOptions(), log=lambda s: None)
     return src, scene, res
+
+
+@pytest.fixture(scope="session")
+def debug_data(tmp_path_factory):
+    """The scenes of ``experiment=debug``, rendered and triangulated once per session (the folder the
+    training tests point ``paths.data_dir`` at)."""
+    from tests.helpers.training import prepare_debug_data
+
+    root = tmp_path_factory.getbasetemp() / "murre_debug_data"
+    prepare_debug_data(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Tiny models gain nothing from threads; on a shared 2-core machine one thread is faster and steadier.
+    Use with ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

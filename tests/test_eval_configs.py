@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from murre.evaluation.harness import BENCHMARKS, open_choices, recon_overrides, scene_specs, to_plain
-from murre.evaluation.paper import paper_ablations, paper_table, waymo_static32
+from murre.benchmarks.harness import BENCHMARKS, open_choices, recon_overrides, scene_specs, to_plain
+from murre.benchmarks.paper import paper_ablations, paper_table, waymo_static32
 from murre.reconstruct import load_config, options_from_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -81,7 +81,7 @@ def test_ablation_config_composes(name):
     swept = str(cfg.hydra.sweeper.params["ablation.variant"]).split(",")
     assert sorted(swept) == sorted(cfg.ablation.variants.keys())
     assert cfg.work_name == f"murre_{cfg.ablation.variant}"
-    assert cfg.hydra.callbacks.ablation_table._target_ == "murre.evaluation.hydra_callbacks.AblationTable"
+    assert cfg.hydra.callbacks.ablation_table._target_ == "murre.benchmarks.hydra_callbacks.AblationTable"
     paper = {r["variant"] for r in paper_ablations() if r["table"] == cfg.ablation.table}
     assert paper and paper & set(swept)
     known = set(cfg.recon["keys"])
@@ -104,7 +104,7 @@ def test_ablation_config_composes(name):
 
 
 def _waymo_preds(tmp, variant, offset, seconds):
-    from murre.evaluation.fixtures import write_waymo_fixture
+    from tests.helpers.benchmarks import write_waymo_fixture
 
     info = write_waymo_fixture(tmp / "waymo", index="003", cameras=(0,), n_steps=1, write_images=True)
     d = tmp / "scenes" / "003" / f"murre_{variant}" / "depth"

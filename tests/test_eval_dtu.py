@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from murre.evaluation import EvaluationError, Geometry, save_geometry
-from murre.evaluation.fixtures import grid_plane, write_dtu_fixture
-from murre.evaluation.harness import evaluate
+from tests.helpers.benchmarks import grid_plane, write_dtu_fixture
+from murre.benchmarks.harness import evaluate
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

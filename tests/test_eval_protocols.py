@@ -3,12 +3,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from murre.evaluation import (Geometry, cull_frustum, densify_mesh, mesh_metrics, nn_distances, obb_crop,
-                              project_lidar, radius_downsample, render_depth, rmse_frame, voxel_downsample)
-from murre.evaluation.dtu import DTUGroundTruth, cull_dtu, dilate_mask, dtu_chamfer
-from murre.evaluation.fixtures import box_room, grid_plane, look_at
-from murre.evaluation.scannet import scannet_prf
-from murre.evaluation.waymo import frame_errors, scale_intrinsics
+from murre.evaluation import Geometry, mesh_metrics, nn_distances
+from murre.benchmarks import (cull_frustum, densify_mesh, obb_crop, project_lidar, radius_downsample, render_depth,
+                              rmse_frame, voxel_downsample)
+from murre.benchmarks.dtu import DTUGroundTruth, cull_dtu, dilate_mask, dtu_chamfer
+from tests.helpers.benchmarks import box_room, grid_plane, look_at
+from murre.benchmarks.scannet import scannet_prf
+from murre.benchmarks.waymo import frame_errors, scale_intrinsics
 
 
 def _naive_radius_downsample(P, r, seed):

@@ -14,7 +14,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from murre.evaluation import EvaluationError, Geometry, save_geometry
-from murre.evaluation.fixtures import box_room, grid_plane, look_at
+from tests.helpers.benchmarks import box_room, grid_plane, look_at
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -40,7 +40,7 @@ def _join(*gs: Geometry) -> Geometry:
 
 
 def test_render_depth_single_sided_panels_seen_from_behind():
-    from murre.evaluation.scannet import render_depth
+    from murre.benchmarks.scannet import render_depth
 
     W, H = 64, 48
     K = np.array([[50.0, 0, 31.5], [0, 50, 23.5], [0, 0, 1]])
@@ -83,7 +83,7 @@ def test_refusion_matches_the_legacy_tsdf_volume_on_a_slanted_plane():
     in the pinned Open3D) fed depth computed here by ray-plane intersection is the yardstick."""
     import open3d as o3d
 
-    from murre.evaluation.scannet import refuse
+    from murre.benchmarks.scannet import refuse
 
     W, H, f, cx, cy = 64, 48, 50.0, 31.5, 23.5
     K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]])
@@ -119,7 +119,7 @@ def test_refusion_matches_the_legacy_tsdf_volume_on_a_slanted_plane():
 
 @pytest.fixture(scope="module")
 def scannet_room(tmp_path_factory):
-    from murre.evaluation.fixtures import write_scannet_fixture
+    from tests.helpers.benchmarks import write_scannet_fixture
 
     root = tmp_path_factory.mktemp("scannet_ref")
     info = write_scannet_fixture(root / "scannet", scene="0050_00", write_images=False)
@@ -140,7 +140,7 @@ _SCANNET_RUNS: dict = {}
 
 
 def _scannet(root, pred, *extra):
-    from murre.evaluation.harness import evaluate
+    from murre.benchmarks.harness import evaluate
 
     key = (str(root), pred, extra)
     if key in _SCANNET_RUNS:
@@ -231,7 +231,7 @@ def test_fused_tsdf_mesh_faces_the_cameras(tmp_path):
 def test_replica_box_is_trimesh_oriented_bounds():
     import trimesh
 
-    from murre.evaluation.replica import obb_crop, oriented_box
+    from murre.benchmarks.replica import obb_crop, oriented_box
 
     rng = np.random.default_rng(7)
     for trial in range(3):
@@ -263,7 +263,7 @@ def test_replica_box_is_trimesh_oriented_bounds():
 
 @pytest.fixture(scope="module")
 def dtu(tmp_path_factory):
-    from murre.evaluation.fixtures import write_dtu_fixture
+    from tests.helpers.benchmarks import write_dtu_fixture
 
     root = tmp_path_factory.mktemp("dtu_ref")
     info = write_dtu_fixture(root / "DTU", scan=24, write_images=False)
@@ -276,7 +276,7 @@ def dtu(tmp_path_factory):
 
 
 def _dtu(root, *extra):
-    from murre.evaluation.harness import evaluate
+    from murre.benchmarks.harness import evaluate
 
     cfg = compose(["benchmark=dtu", f"data_root={root}/DTU", f"scene_root={root}/preds", "scenes=[scan24]",
                    f"out_dir={root}/out{len(extra)}", "plots=false", *extra])
@@ -340,7 +340,7 @@ def test_dtu_points_not_culled_by_default(dtu):
 def test_dtu_mask_read_as_3_channel_8_bit(tmp_path):
     import cv2
 
-    from murre.evaluation.dtu import load_dtu_masks, read_dtu_mask
+    from murre.benchmarks.dtu import load_dtu_masks, read_dtu_mask
 
     m16 = np.zeros((20, 30), np.uint16)
     m16[2:6, 2:6] = 100  # 8-bit: round(100 / 256) = 0 -> background (IMREAD_UNCHANGED would say foreground)
@@ -389,7 +389,7 @@ def test_dtu_mesh_loaded_as_the_reference_loads_it(dtu, tmp_path):
     with a duplicated (re-pointed) vertex and a stray unused vertex inside the masks scores exactly as the
     clean mesh."""
     root, info, _, _ = dtu
-    from murre.evaluation.dtu import evaluate_dtu_scene
+    from murre.benchmarks.dtu import evaluate_dtu_scene
 
     clean = grid_plane(-10, 10, -10, 10, 1.0, z=1.0)
     V = np.concatenate([clean.vertices, clean.vertices[[5]], [[0.0, 0.0, 8.0]]])
@@ -414,7 +414,8 @@ def test_dtu_mesh_loaded_as_the_reference_loads_it(dtu, tmp_path):
 
 @pytest.mark.parametrize("name", ["dtu", "replica", "scannet", "waymo"])
 def test_defaults_are_the_reference_and_departures_are_named(name):
-    from murre.evaluation.harness import _get, config_departures, to_plain
+    from murre.benchmarks.base import config_get as _get
+    from murre.benchmarks.harness import config_departures, to_plain
 
     cfg = compose([f"benchmark={name}", "data_root=/d", "scene_root=s", "out_dir=o"])
     plain = to_plain(cfg)
@@ -432,7 +433,7 @@ def test_defaults_are_the_reference_and_departures_are_named(name):
 
 
 def test_every_table_column_names_its_unit():
-    from murre.evaluation.tables import OUR_COLUMNS, benchmark_table
+    from murre.benchmarks.tables import OUR_COLUMNS, benchmark_table
 
     units = {"dtu": "mm", "replica": "fraction", "scannet": "fraction", "waymo": "m"}
     for bench, cols in OUR_COLUMNS.items():

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from murre.evaluation import Geometry, save_geometry
-from murre.evaluation.fixtures import box_room, grid_plane, write_replica_fixture
-from murre.evaluation.harness import evaluate
+from tests.helpers.benchmarks import box_room, grid_plane, write_replica_fixture
+from murre.benchmarks.harness import evaluate
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

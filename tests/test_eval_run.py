@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from murre.evaluation.harness import prepare_scene, scene_specs, to_plain
+from murre.benchmarks.harness import prepare_scene, scene_specs, to_plain
 from murre.scene import load_scene, project_points, read_model, views_from_reconstruction
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -30,7 +30,7 @@ def _prepared(tmp_path, bench, data_root, scene, *extra):
 
 
 def test_prepare_dtu_selects_the_views_in_the_normalised_frame(tmp_path):
-    from murre.evaluation.fixtures import write_dtu_fixture
+    from tests.helpers.benchmarks import write_dtu_fixture
 
     info = write_dtu_fixture(tmp_path / "DTU", scan=24)
     _, views = _prepared(tmp_path, "dtu", tmp_path / "DTU", "scan24", "benchmark.protocol.views=[0,1,7]")
@@ -46,8 +46,8 @@ def test_prepare_dtu_selects_the_views_in_the_normalised_frame(tmp_path):
 
 
 def test_prepare_replica_scannet_waymo_cameras(tmp_path):
-    from murre.evaluation.fixtures import write_replica_fixture, write_scannet_fixture, write_waymo_fixture
-    from murre.evaluation.waymo import OPENCV_TO_WAYMO, load_lidar, project_lidar
+    from tests.helpers.benchmarks import write_replica_fixture, write_scannet_fixture, write_waymo_fixture
+    from murre.benchmarks.waymo import OPENCV_TO_WAYMO, load_lidar, project_lidar
 
     # Replica: MonoSDF 384x384 crops of the 1200x680 frames, world frame (metres)
     rinfo = write_replica_fixture(tmp_path / "Replica", scan="scan2", gt_name="room1")
@@ -99,8 +99,8 @@ def test_dtu_run_true_reconstructs_and_scores(tmp_path):
     cameras, baseline depth without a checkpoint, point fusion) -> DTU Chamfer (the fused points as they are,
     as the reference's pcd mode; then, re-scored, culled by the masks: a departure the output names)."""
     pytest.importorskip("murre.reconstruct")
-    from murre.evaluation.fixtures import write_dtu_fixture
-    from murre.evaluation.harness import evaluate
+    from tests.helpers.benchmarks import write_dtu_fixture
+    from murre.benchmarks.harness import evaluate
 
     write_dtu_fixture(tmp_path / "DTU", scan=24, size=(320, 240), focal=800.0)
     base = ["benchmark=dtu", f"data_root={tmp_path}/DTU", "scenes=[scan24]", f"scene_root={tmp_path}/scenes",

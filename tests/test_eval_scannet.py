@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from murre.evaluation import save_geometry
-from murre.evaluation.fixtures import box_room, write_scannet_fixture
-from murre.evaluation.harness import evaluate
+from tests.helpers.benchmarks import box_room, write_scannet_fixture
+from murre.benchmarks.harness import evaluate
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

@@ -17,7 +17,7 @@ CONFIGS = REPO / "configs"
 
 def _preds(tmp: Path) -> Path:
     """Two Waymo fixture scenes with predictions off by 1 m and 3 m (rmse 1 and 3)."""
-    from murre.evaluation.fixtures import write_waymo_fixture
+    from tests.helpers.benchmarks import write_waymo_fixture
 
     for index, offset in (("003", 1.0), ("005", 3.0)):
         info = write_waymo_fixture(tmp / "waymo", index=index, cameras=(0,), n_steps=1, write_images=True)
@@ -81,12 +81,12 @@ def test_launcher_configs_compose(launcher, target):
     assert lc._target_.endswith(target) and lc.timeout_min == 30
     if launcher == "murre_slurm":
         assert lc.gpus_per_node == 1 and lc.tasks_per_node == 1 and lc.name == "murre_dtu"
-    assert cfg.hydra.callbacks.benchmark_table._target_ == "murre.evaluation.hydra_callbacks.BenchmarkTable"
+    assert cfg.hydra.callbacks.benchmark_table._target_ == "murre.benchmarks.hydra_callbacks.BenchmarkTable"
 
 
 def test_merge_refuses_mixed_benchmarks_and_duplicate_scenes():
     from murre.evaluation.common import EvaluationError
-    from murre.evaluation.harness import merge_results
+    from murre.benchmarks.harness import merge_results
 
     row = {"scene": "003", "label": "003", "status": "ok", "metrics": {"rmse": 1.0}, "paper": {}}
     a = {"benchmark": "waymo", "metric": "rmse", "variant": None, "scenes": [row], "paper_columns": []}

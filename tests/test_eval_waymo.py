@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from murre.evaluation.fixtures import write_waymo_fixture
-from murre.evaluation.harness import evaluate
+from tests.helpers.benchmarks import write_waymo_fixture
+from murre.benchmarks.harness import evaluate
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

@@ -12,16 +12,11 @@ from murre.model.runtime import cpu_has_amx_bf16, default_channels_last, resolve
 from murre.model.text import EMBEDDING_FILE, encode_empty_prompt, load_empty_embedding, save_empty_embedding
 from murre.model.tiny import (build_tiny_text_encoder, build_tiny_tokenizer, build_tiny_unet, build_tiny_vae,
                               save_tiny_release, save_tiny_stable_diffusion)
-from murre.model.unet import build_unet_from_sd, check_unet, expand_conv_in, input_layout
+from murre.model.loading import build_unet_from_sd
+from murre.model.unet import check_unet, expand_conv_in, input_layout
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models gain nothing from threads; on a shared 2-core machine one thread is faster and steadier."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_input_layout_order_and_counts():

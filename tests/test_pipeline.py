@@ -14,13 +14,7 @@ from murre.model.tiny import save_tiny_release, save_tiny_stable_diffusion
 from murre.pipeline import ensemble_median, pad_to_multiple, processing_size, unpad
 from murre.sparse import ViewPoints, save_view_points, sparse_path
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models gain nothing from threads; on a shared 2-core machine one thread is faster and steadier."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 KW = dict(num_inference_steps=2, ensemble_size=3, processing_resolution=0, show_progress_bar=False)

@@ -14,7 +14,7 @@ import pytest
 import yaml
 
 from murre.baseline import BaselineOptions
-from murre.fusion.evaluate import EvaluationOptions
+from murre.evaluation.scene import EvaluationOptions
 from murre.fusion.points import PointFusionOptions
 from murre.fusion.tsdf import TsdfOptions
 from murre.reconstruct import (CONFIG_DIR, DepthOptions, FusionOptions, load_config, options_from_config,

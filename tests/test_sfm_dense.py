@@ -486,7 +486,7 @@ def test_dtu_benchmark_triangulates_with_the_dense_matcher():
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from murre.evaluation.harness import open_choices, recon_overrides
+    from murre.benchmarks.harness import open_choices, recon_overrides
     from murre.reconstruct import load_config, options_from_config
 
     with initialize_config_dir(config_dir=str(REPO / "configs"), version_base="1.3"):

@@ -9,7 +9,7 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from murre.training.config import CONFIG_DIR, accumulation_steps
-from murre.training.testing import compose
+from tests.helpers.training import compose
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]

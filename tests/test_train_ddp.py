@@ -8,16 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from murre.training.testing import prepare_debug_data
-
 REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def debug_data(tmp_path_factory):
-    root = tmp_path_factory.getbasetemp() / "murre_debug_data"
-    prepare_debug_data(root)
-    return root
 
 
 def test_two_process_ddp_keeps_replicas_identical(debug_data, tmp_path):

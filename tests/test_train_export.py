@@ -4,23 +4,15 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 from torch.utils.data import default_collate
 
 from murre.pipeline import MurrePipeline
 from murre.training.run import run
-from murre.training.testing import compose, debug_overrides, prepare_debug_data
+from tests.helpers.training import compose, debug_overrides
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def debug_data(tmp_path_factory):
-    root = tmp_path_factory.getbasetemp() / "murre_debug_data"
-    prepare_debug_data(root)
-    return root
 
 
 def _script():

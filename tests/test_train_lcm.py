@@ -6,16 +6,9 @@ import torch
 from murre.pipeline import MurrePipeline
 from murre.training.lcm import MurreLCMModule, predicted_x0_eps
 from murre.training.run import run
-from murre.training.testing import compose, debug_overrides, prepare_debug_data
+from tests.helpers.training import compose, debug_overrides
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def debug_data(tmp_path_factory):
-    root = tmp_path_factory.getbasetemp() / "murre_debug_data"
-    prepare_debug_data(root)
-    return root
 
 
 @pytest.mark.parametrize("ptype", ["epsilon", "v_prediction", "sample"])

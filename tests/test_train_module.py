@@ -10,16 +10,9 @@ import torch
 from murre.training.components import tiny
 from murre.training.ema import EMA
 from murre.training.module import MurreTrainingModule, NonFiniteLossError, latent_mask, masked_mse, training_target
-from murre.training.testing import compose, debug_overrides, prepare_debug_data
+from tests.helpers.training import compose, debug_overrides
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def debug_data(tmp_path_factory):
-    root = tmp_path_factory.getbasetemp() / "murre_debug_data"
-    prepare_debug_data(root)
-    return root
 
 
 def _batch(B=2, H=32, W=32, seed=0, invalid_left=False):

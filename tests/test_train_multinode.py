@@ -8,7 +8,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-from murre.training.testing import compose
+from tests.helpers.training import compose
 
 SLURM = {"SLURM_NTASKS": "4", "SLURM_NTASKS_PER_NODE": "2", "SLURM_NNODES": "2", "SLURM_NODEID": "1",
          "SLURM_PROCID": "3", "SLURM_LOCALID": "1", "SLURM_JOB_NAME": "murre_train", "SLURM_JOB_ID": "4242",

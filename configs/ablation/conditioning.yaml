@@ -32,5 +32,5 @@ hydra:
     dir: multirun/eval_${benchmark.name}_${ablation.name}/${now:%Y-%m-%d_%H-%M-%S}
   callbacks:
     ablation_table:
-      _target_: murre.evaluation.hydra_callbacks.AblationTable
+      _target_: murre.benchmarks.hydra_callbacks.AblationTable
       name: ${ablation.name}

@@ -1,4 +1,4 @@
-# murre.fusion.evaluate.EvaluationOptions: ground truth is found in the scene folder (docs/reconstruct.md)
+# murre.evaluation.scene.EvaluationOptions: ground truth is found in the scene folder (docs/reconstruct.md)
 enabled: true
 gt_mesh: null              # default: SCENE/gt_mesh.ply | SCENE/gt/mesh.ply
 gt_depth_dir: null         # default: SCENE/gt/depth | SCENE/depth (<name>.npy / <stem>.npy / 16-bit .png)

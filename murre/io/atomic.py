@@ -25,7 +25,7 @@ import tempfile
 from pathlib import Path
 from typing import IO, Callable, Iterator
 
-from murre.scene import SceneError
+from murre.errors import SceneError
 
 __all__ = ["OutputError", "atomic_write", "atomic_open", "atomic_json", "atomic_dir", "default_mode",
            "apply_default_mode", "os_error_message", "file_record", "record_matches", "ensure_dir",

@@ -7,7 +7,7 @@ from __future__ import annotations
 import importlib
 
 _EXPORTS = {
-    "InputLayout": "unet", "input_layout": "unet", "expand_conv_in": "unet", "build_unet_from_sd": "unet",
+    "InputLayout": "unet", "input_layout": "unet", "expand_conv_in": "unet", "build_unet_from_sd": "loading",
     "check_unet": "unet", "unet_downsampling_factor": "unet",
     "vae_scale_factor": "codec", "encode_image": "codec", "encode_depth": "codec", "decode_depth": "codec",
     "encode_empty_prompt": "text", "save_empty_embedding": "text", "load_empty_embedding": "text",

@@ -23,7 +23,10 @@ from typing import Any
 
 import torch
 
-__all__ = ["CheckpointError", "PIPELINE_CLASS", "read_model_index", "load_diffusers_model",
+from murre.model.text import EMBEDDING_FILE, EMPTY_PROMPT_TOKENS, is_unpadded, load_empty_embedding
+from murre.model.unet import check_unet, expand_conv_in, input_layout
+
+__all__ = ["CheckpointError", "PIPELINE_CLASS", "read_model_index", "load_diffusers_model", "build_unet_from_sd",
            "load_text_encoder", "load_tokenizer", "load_scheduler", "PipelineParts", "load_murre_parts",
            "load_stable_diffusion_parts", "SCHEDULER_CLASSES"]
 
@@ -114,6 +117,36 @@ def load_diffusers_model(cls, folder: Path | str, torch_dtype: torch.dtype | Non
         raise CheckpointError(f"{folder}: cannot load {cls.__name__}: {_first_line(e)}") from e
 
 
+def build_unet_from_sd(source, torch_dtype: torch.dtype | None = None, allow_bin_weights: bool = False):
+    """A trainable Murre UNet from a Stable Diffusion v2 UNet (module, ``unet/`` folder or SD folder).
+
+    ``conv_in`` is widened with :func:`expand_conv_in`; every other weight is loaded unchanged.  The
+    config's ``in_channels`` is updated, so ``save_pretrained`` writes a 13-channel UNet that loads back.
+    """
+    from diffusers import UNet2DConditionModel
+
+    if isinstance(source, (str, Path)):
+        folder = Path(source)
+        if (folder / "unet").is_dir():
+            folder = folder / "unet"
+        unet = load_diffusers_model(UNet2DConditionModel, folder, torch_dtype=torch_dtype,
+                                    allow_bin_weights=allow_bin_weights)
+    elif isinstance(source, UNet2DConditionModel):
+        unet = source
+    else:
+        raise TypeError(f"source must be a UNet2DConditionModel or a folder, got {type(source).__name__}")
+    latent = int(unet.config.in_channels)
+    if latent == input_layout(int(unet.config.out_channels)).in_channels:
+        raise ValueError(f"UNet already has {latent} input channels (a Murre UNet); nothing to expand")
+    if int(unet.config.out_channels) != latent:
+        raise ValueError(f"Stable Diffusion UNet has in_channels={latent} but out_channels="
+                         f"{unet.config.out_channels}; expected equal (a plain latent-diffusion UNet)")
+    layout = input_layout(latent)
+    unet.conv_in = expand_conv_in(unet.conv_in, layout)
+    unet.register_to_config(in_channels=layout.in_channels)
+    return unet
+
+
 def load_text_encoder(folder: Path | str, allow_bin_weights: bool = False):
     from transformers import CLIPTextModel
 
@@ -175,8 +208,6 @@ def _component_class(index: dict, name: str) -> str | None:
 def _stale_embedding(folder: Path, index: dict, embedding: torch.Tensor) -> None:
     """A stored empty-prompt embedding padded to more than the 2 unpadded tokens (written by this project
     before the fix, method.md section 5): recomputed from the folder's text encoder, else refused."""
-    from murre.model.text import EMBEDDING_FILE, EMPTY_PROMPT_TOKENS
-
     path = folder / EMBEDDING_FILE
     what = (f"a padded {embedding.shape[1]}-token empty-prompt embedding, not the unpadded "
             f"{EMPTY_PROMPT_TOKENS}-token one")
@@ -196,9 +227,6 @@ def load_murre_parts(folder: Path | str, torch_dtype: torch.dtype | None = None,
     ``with_text_encoder``: None loads text_encoder/tokenizer only when no empty embedding is stored.
     """
     from diffusers import AutoencoderKL, UNet2DConditionModel
-
-    from murre.model.text import is_unpadded, load_empty_embedding
-    from murre.model.unet import check_unet, input_layout
 
     folder = Path(folder)
     index = read_model_index(folder)

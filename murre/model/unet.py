@@ -10,13 +10,12 @@ the configs; :class:`InputLayout` is the one place that knows the order.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from torch import nn
 
 __all__ = [
-    "InputLayout", "input_layout", "expand_conv_in", "build_unet_from_sd", "check_unet",
+    "InputLayout", "input_layout", "expand_conv_in", "check_unet",
     "unet_downsampling_factor",
 ]
 
@@ -118,35 +117,3 @@ def check_unet(unet, latent_channels: int, where: str = "unet") -> InputLayout:
         raise ValueError(f"{where}: out_channels={unet.config.out_channels}, expected the VAE's "
                          f"latent_channels={latent_channels}")
     return layout
-
-
-def build_unet_from_sd(source, torch_dtype: torch.dtype | None = None, allow_bin_weights: bool = False):
-    """A trainable Murre UNet from a Stable Diffusion v2 UNet (module, ``unet/`` folder or SD folder).
-
-    ``conv_in`` is widened with :func:`expand_conv_in`; every other weight is loaded unchanged.  The
-    config's ``in_channels`` is updated, so ``save_pretrained`` writes a 13-channel UNet that loads back.
-    """
-    from diffusers import UNet2DConditionModel
-
-    if isinstance(source, (str, Path)):
-        from murre.model.loading import load_diffusers_model
-
-        folder = Path(source)
-        if (folder / "unet").is_dir():
-            folder = folder / "unet"
-        unet = load_diffusers_model(UNet2DConditionModel, folder, torch_dtype=torch_dtype,
-                                    allow_bin_weights=allow_bin_weights)
-    elif isinstance(source, UNet2DConditionModel):
-        unet = source
-    else:
-        raise TypeError(f"source must be a UNet2DConditionModel or a folder, got {type(source).__name__}")
-    latent = int(unet.config.in_channels)
-    if latent == input_layout(int(unet.config.out_channels)).in_channels:
-        raise ValueError(f"UNet already has {latent} input channels (a Murre UNet); nothing to expand")
-    if int(unet.config.out_channels) != latent:
-        raise ValueError(f"Stable Diffusion UNet has in_channels={latent} but out_channels="
-                         f"{unet.config.out_channels}; expected equal (a plain latent-diffusion UNet)")
-    layout = input_layout(latent)
-    unet.conv_in = expand_conv_in(unet.conv_in, layout)
-    unet.register_to_config(in_channels=layout.in_channels)
-    return unet

@@ -25,6 +25,7 @@ from typing import Callable
 
 import numpy as np
 
+from murre.errors import SfmError
 from murre.scene import Scene, SceneError, load_scene, read_model, write_model
 from murre.sfm.dense import DenseOptions
 from murre.sfm.features import CAMERA_MODES, extract_features, resolve_sift_settings, seed_database_from_model
@@ -36,10 +37,6 @@ PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 CACHE_VERSION = 3  # bump when a stage changes what it computes, so old caches are not reused
 STAGES = ("features", "matching", "reconstruction", "undistortion", "sparse")
 VERIFICATIONS = ("auto", "ransac", "known_poses")
-
-
-class SfmError(SceneError):
-    """SfM failed on this scene (one-line message)."""
 
 
 @dataclass
@@ -368,7 +365,7 @@ def run_sfm(
         _clear_matches(db)
         stats = None
         if detector_free:
-            from murre.sfm.correspondences import match_detector_free
+            from murre.sfm.detector_free import match_detector_free
 
             stats = match_detector_free(known, image_dir, db, matcher, options.dense, options.loftr,
                                         num_threads=options.num_threads, log=log)

@@ -4,6 +4,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from murre.benchmarks.harness import _json_default, merge_results
+from murre.benchmarks.paper import paper_ablations
+from murre.benchmarks.plots import ablation_bar_chart, scene_bar_chart
+from murre.benchmarks.tables import (ablation_table, collect_sweep, text_report, write_ablation_tables,
+                                     write_benchmark_tables)
+
+
 try:
     from hydra.experimental.callback import Callback
 except ImportError:  # pragma: no cover
@@ -14,10 +21,6 @@ __all__ = ["AblationTable", "BenchmarkTable", "write_sweep_table", "write_merged
 
 def write_sweep_table(sweep_dir: Path | str, name: str = "ablation") -> dict | None:
     """Collect every job's ``results.json`` below ``sweep_dir``; write ``<name>.csv/.md/.png`` there."""
-    from murre.evaluation.paper import paper_ablations
-    from murre.evaluation.plots import ablation_bar_chart
-    from murre.evaluation.tables import ablation_table, collect_sweep, write_ablation_tables
-
     paths = write_ablation_tables(sweep_dir, name, paper_ablations())
     if paths is None:
         print(f"no results.json below {sweep_dir}")
@@ -43,8 +46,6 @@ def write_merged_tables(sweep_dir: Path | str, plots: bool = True) -> dict[str, 
     Hydra launcher (basic, submitit_local, submitit_slurm): it reads the jobs' ``results.json`` files."""
     import json
 
-    from murre.evaluation.harness import _json_default, merge_results
-    from murre.evaluation.tables import collect_sweep, text_report, write_benchmark_tables
 
     groups: dict[tuple, list[dict]] = {}
     for r in collect_sweep(sweep_dir):
@@ -59,8 +60,6 @@ def write_merged_tables(sweep_dir: Path | str, plots: bool = True) -> dict[str, 
         stem = bench if variant is None else f"{bench}_{variant}"
         paths = write_benchmark_tables(merged, sweep_dir, stem)
         if plots:
-            from murre.evaluation.plots import scene_bar_chart
-
             paths["bars"] = scene_bar_chart(merged, Path(sweep_dir) / f"{stem}_bars.png")
         res_path = Path(sweep_dir) / f"{stem}_results.json"
         res_path.write_text(json.dumps(merged, indent=2, default=_json_default))

@@ -23,8 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
+from murre.benchmarks.base import SceneSpec, fill_template, geometry_file
+from murre.benchmarks.paper import replica_scenes
 from murre.evaluation.common import EvaluationError, Geometry, filter_faces, load_geometry, read_npz_cameras, read_traj
 from murre.evaluation.metrics import mesh_metrics, sample_mesh_points
+from murre.io.importers import import_monosdf
+from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
 
 __all__ = ["REPLICA_CAMERA", "OBB_METHODS", "cull_frustum", "oriented_box", "obb_crop", "replica_metrics",
            "evaluate_replica_scene", "normal_consistency"]
@@ -192,3 +196,57 @@ def evaluate_replica_scene(pred_path: Path | str, scan_dir: Path | str, gt_path:
                         obb_method=obb_method, seed=seed, normals=normals)
     m["geometry"] = "mesh" if rec.is_mesh else "points"
     return m
+
+
+# ----------------------------------------------------------------------------------------------------
+# the driver's hooks: scenes, scoring, known views (murre.benchmarks.harness)
+
+
+def specs(cfg: dict, keys: list) -> list[SceneSpec]:
+    """The Replica scenes named by ``keys`` (the config's scene list)."""
+    table = replica_scenes()
+    root = Path(cfg["data_root"])
+    out = []
+    for k in keys:
+        k = str(k)
+        if k not in table:
+            raise EvaluationError(f"Replica scene {k!r}: not in data/benchmarks/replica_scenes.csv ({sorted(table)})")
+        r = table[k]
+        out.append(SceneSpec(k, k, root / r["monosdf_scan"], {"gt_name": r["gt"], "monosdf_scan": r["monosdf_scan"]}))
+    return out
+
+
+def score(cfg: dict, spec: SceneSpec, pred: Path, ctx: dict) -> dict:
+    """Score one Replica scene's prediction with the protocol in ``cfg.benchmark.protocol``."""
+    p = cfg["benchmark"]["protocol"]
+    gt = fill_template(cfg["benchmark"]["gt"], data_root=cfg["data_root"], gt_root=cfg.get("gt_root") or cfg["data_root"],
+              gt_name=spec.extra["gt_name"], scene=spec.key)
+    return evaluate_replica_scene(geometry_file(cfg, pred), spec.data_dir, gt, mesh_space=p["mesh_space"],
+                                  camera=tuple(p["camera"]), cull=p["cull"], n_samples=p["n_samples"],
+                                  threshold=p["threshold"], obb_enlarge=p["obb_enlarge"], obb_method=p["obb_method"],
+                                  seed=cfg.get("seed", 0), normals=p.get("normals", False), traj_file=p["traj_file"])
+
+
+def views(cfg: dict, spec: SceneSpec):
+    """(known views, image folder) of one Replica scene, for ``run=true`` (``benchmark.prepare``)."""
+    pp = cfg["benchmark"]["prepare"]
+    stride = int(pp.get("view_stride", 1))
+    normalized = cfg["benchmark"]["protocol"]["mesh_space"] == "normalized"
+    if pp["images"] == "monosdf":
+        views = import_monosdf(spec.data_dir / "cameras.npz", image_dir=spec.data_dir, normalize=normalized,
+                               source_size=tuple(pp["source_size"]))
+        return views[::stride], spec.data_dir
+    if pp["images"] != "nice_slam":
+        raise EvaluationError(f"benchmark.prepare.images must be 'monosdf' or 'nice_slam', got {pp['images']!r}")
+    if normalized:
+        raise EvaluationError("prepare.images=nice_slam gives world-frame cameras: set benchmark.protocol.mesh_space=world")
+    root = Path(fill_template(pp["nice_slam_root"], data_root=cfg["data_root"])) / spec.extra["gt_name"]
+    img_dir = root / "results"
+    imgs = sorted(p.name for p in img_dir.glob("frame*.jpg"))
+    traj = read_traj(root / "traj.txt")
+    if len(imgs) != len(traj):
+        raise EvaluationError(f"{img_dir}: {len(imgs)} frames but {len(traj)} poses in traj.txt")
+    W, H, fx, fy, cx, cy = cfg["benchmark"]["protocol"]["camera"]
+    K = opencv_to_colmap_K(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]))
+    views = [KnownView(n, int(W), int(H), K, invert_pose(T)) for n, T in zip(imgs, traj)]
+    return views[::stride], img_dir

@@ -81,7 +81,7 @@ def _row_departures(result: dict, row: dict | None) -> list[str]:
 
 
 def benchmark_table(result: dict) -> tuple[list[str], list[list[str]], list[list[Any]]]:
-    """(header, formatted rows, raw rows) of a benchmark result (see ``murre.evaluation.harness``).
+    """(header, formatted rows, raw rows) of a benchmark result (see ``murre.benchmarks.harness``).
 
     Every numeric column names its unit; the last column lists the departures from the reference
     evaluation protocol that apply to the row ("reference" when none)."""

@@ -26,7 +26,14 @@ from typing import Callable
 
 import numpy as np
 
-from murre.scene import SceneError
+from murre.evaluation.metrics import depth_metrics, sample_mesh_points
+from murre.fusion.views import read_depth_file
+from murre.geometry import umeyama
+from murre.io.atomic import atomic_json
+from murre.predict import depth_files, is_finished
+from murre.scene import SceneError, project_points, read_model, views_from_reconstruction
+from murre.sfm import load_sfm
+
 
 __all__ = ["EvaluationOptions", "GroundTruth", "find_ground_truth", "similarity_to_gt", "evaluate_reconstruction",
            "load_gt_depth", "Similarity"]
@@ -131,8 +138,6 @@ def load_gt_depth(gt: GroundTruth, name: str, scale: float) -> np.ndarray | None
         p = gt.depth_dir / cand
         if p.is_file():
             if p.suffix == ".npy":
-                from murre.fusion.views import read_depth_file
-
                 return read_depth_file(p, what="ground-truth depth")
             import cv2
 
@@ -145,9 +150,6 @@ def load_gt_depth(gt: GroundTruth, name: str, scale: float) -> np.ndarray | None
 
 def similarity_to_gt(rec_views, known_poses: bool, gt: GroundTruth) -> Similarity | None:
     """Reconstruction -> GT frame (see module docstring); None when it cannot be determined."""
-    from murre.geometry import umeyama
-    from murre.scene import read_model, views_from_reconstruction
-
     if gt.cameras is None:
         return Similarity() if known_poses else None
     gt_views = {v.name: v for v in views_from_reconstruction(read_model(gt.cameras))}
@@ -180,8 +182,6 @@ def depth_pair(pred: np.ndarray, gt_depth: np.ndarray, scale: float) -> np.ndarr
 
 
 def _gt_visible(G: np.ndarray, gt: GroundTruth, opt: EvaluationOptions, names) -> np.ndarray | None:
-    from murre.scene import project_points, read_model, views_from_reconstruction
-
     if gt.cameras is None or gt.depth_dir is None:
         return None
     vis = np.zeros(len(G), bool)
@@ -250,11 +250,6 @@ def evaluate_reconstruction(scene_dir: Path | str, work_dir: Path | str, opt: Ev
     """Metrics of the reconstruction in ``work_dir`` against the scene's ground truth (None: no GT)."""
     import open3d as o3d
 
-    from murre.evaluation import depth_metrics, sample_mesh_points
-    from murre.fusion.views import read_depth_file
-    from murre.predict import depth_files, is_finished
-    from murre.scene import views_from_reconstruction
-    from murre.sfm import load_sfm
 
     opt = opt or EvaluationOptions()
     gt = find_ground_truth(scene_dir, opt)
@@ -336,6 +331,4 @@ def evaluate_reconstruction(scene_dir: Path | str, work_dir: Path | str, opt: Ev
 
 
 def write_metrics(path: Path, metrics: dict) -> None:
-    from murre.io.atomic import atomic_json
-
     atomic_json(path, metrics, indent=1, sort_keys=False, default=float)

@@ -213,7 +213,7 @@ def _room_poses(lo, hi, radius: float = 0.0, n_ring: int = 6) -> list[np.ndarray
 def write_replica_fixture(root: Path | str, scan: str = "scan2", gt_name: str = "room1", step: float = 0.1,
                           write_images: bool = True) -> dict:
     """A 4 x 3 x 2.5 m box room (inner faces); cameras at the centre looking at every wall."""
-    from murre.evaluation.replica import REPLICA_CAMERA
+    from murre.benchmarks.replica import REPLICA_CAMERA
 
     root = Path(root)
     d = root / scan
@@ -317,7 +317,7 @@ def write_waymo_fixture(root: Path | str, index: str = "003", n_steps: int = 2, 
     distance only for t = 0 (the LiDAR is generated per timestep in the ego frame).
     Returns ``depth(t, cam, (W, H))``: the exact z-depth map of the wall for a camera at any resolution.
     """
-    from murre.evaluation.waymo import OPENCV_TO_WAYMO
+    from murre.benchmarks.waymo import OPENCV_TO_WAYMO
 
     root = Path(root)
     d = root / index

@@ -27,13 +27,18 @@ Data layout (MonoSDF/IDR; NeuS ``cameras_sphere.npz`` + ``image/`` + ``mask/`` w
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from murre.evaluation.common import EvaluationError, Geometry, NpzCameras, compact, load_geometry, read_npz_cameras
+from murre.benchmarks.base import SceneSpec, geometry_file, gt_root
+from murre.evaluation.common import (EvaluationError, Geometry, NpzCameras, compact, load_geometry,
+                                     merge_duplicate_vertices, read_npz_cameras, save_geometry)
+from murre.evaluation.metrics import nn_distances
+from murre.io.importers import import_monosdf, import_neus
 
 __all__ = ["DTU_SCANS", "DTU_VIEWS", "DTUGroundTruth", "load_dtu_gt", "read_dtu_mask", "load_dtu_masks", "dilate_mask",
            "cull_dtu", "densify_mesh", "radius_downsample", "dtu_chamfer", "evaluate_dtu_scene",
@@ -238,8 +243,6 @@ def radius_downsample(points: np.ndarray, radius: float, seed: int = 0) -> np.nd
 def dtu_chamfer(geom: Geometry | np.ndarray, gt: DTUGroundTruth, density: float = 0.2, patch: float = 60.0,
                 max_dist: float = 20.0, seed: int = 0) -> dict:
     """DTU accuracy / completeness / Chamfer (mm) of a world-frame (mm) mesh or point cloud."""
-    from murre.evaluation.metrics import nn_distances
-
     if isinstance(geom, np.ndarray):
         geom = Geometry(geom, None)
     pts = densify_mesh(geom.vertices, geom.faces, density) if geom.is_mesh else geom.vertices
@@ -301,8 +304,6 @@ def evaluate_dtu_scene(pred_path: Path | str, scan_dir: Path | str, gt_root: Pat
     do_cull, departure = resolve_cull(cull, geom.is_mesh)
     n_in = len(geom.vertices)
     if do_cull and geom.is_mesh:
-        from murre.evaluation.common import merge_duplicate_vertices
-
         geom = merge_duplicate_vertices(geom)
     cams = read_npz_cameras(find_cameras_file(scan_dir))
     normalized = mesh_space == "normalized"
@@ -315,8 +316,6 @@ def evaluate_dtu_scene(pred_path: Path | str, scan_dir: Path | str, gt_root: Pat
     if normalized:
         geom = geom.transformed(cams.scale_mat)
     if save_culled is not None:
-        from murre.evaluation.common import save_geometry
-
         save_geometry(save_culled, geom)
     gt = load_dtu_gt(gt_root, scan)
     m = dtu_chamfer(geom, gt, density=density, patch=patch, max_dist=max_dist, seed=seed)
@@ -324,3 +323,46 @@ def evaluate_dtu_scene(pred_path: Path | str, scan_dir: Path | str, gt_root: Pat
              num_culled_vertices=int(len(geom.vertices)), geometry="mesh" if geom.is_mesh else "points",
              culled=bool(do_cull), departures=[departure] if departure else [])
     return m
+
+
+# ----------------------------------------------------------------------------------------------------
+# the driver's hooks: scenes, scoring, known views (murre.benchmarks.harness)
+
+
+def specs(cfg: dict, keys: list) -> list[SceneSpec]:
+    """The DTU scenes named by ``keys`` (the config's scene list)."""
+    root = Path(cfg["data_root"])
+    out = []
+    for k in keys:
+        m = re.fullmatch(r"(?:scan)?(\d+)", str(k))
+        if not m:
+            raise EvaluationError(f"DTU scene {k!r}: expected scan<N>")
+        n = int(m.group(1))
+        out.append(SceneSpec(f"scan{n}", f"scan{n}", root / f"scan{n}", {"scan": n}))
+    return out
+
+
+def score(cfg: dict, spec: SceneSpec, pred: Path, ctx: dict) -> dict:
+    """Score one DTU scene's prediction with the protocol in ``cfg.benchmark.protocol``."""
+    p = cfg["benchmark"]["protocol"]
+    return evaluate_dtu_scene(geometry_file(cfg, pred), spec.data_dir, gt_root(cfg), spec.extra["scan"],
+                              mesh_space=p["mesh_space"], mask_dilation=p["mask_dilation"], density=p["density"],
+                              patch=p["patch"], max_dist=p["max_dist"], seed=cfg.get("seed", 0), cull=p["cull"])
+
+
+def views(cfg: dict, spec: SceneSpec):
+    """(known views, image folder) of one DTU scene, for ``run=true`` (``benchmark.prepare``)."""
+    pp = cfg["benchmark"]["prepare"]
+    normalized = cfg["benchmark"]["protocol"]["mesh_space"] == "normalized"
+    npz = find_cameras_file(spec.data_dir)
+    full = spec.data_dir / "image"
+    imp = import_neus if npz.name == "cameras_sphere.npz" else import_monosdf
+    if pp["images"] == "full" or (pp["images"] == "auto" and full.is_dir()):
+        views, image_dir = imp(npz, image_dir=full, normalize=normalized), full
+    else:  # MonoSDF's 384x384 *_rgb.png crops of the 1600x1200 originals
+        views, image_dir = imp(npz, image_dir=spec.data_dir, normalize=normalized,
+                               source_size=tuple(pp["source_size"])), spec.data_dir
+    sel = [int(i) for i in cfg["benchmark"]["protocol"]["views"]]
+    if max(sel) >= len(views):
+        raise EvaluationError(f"{npz}: view {max(sel)} requested but only {len(views)} cameras")
+    return [views[i] for i in sel], image_dir

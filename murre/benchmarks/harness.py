@@ -17,24 +17,23 @@ from __future__ import annotations
 import json
 import re
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
+from murre.benchmarks import dtu, replica, scannet, waymo
+from murre.benchmarks.base import SceneSpec, config_get, fill_template
+from murre.benchmarks.paper import PAPER_TABLES, paper_table
+from murre.benchmarks.plots import error_histogram, scene_bar_chart
+from murre.benchmarks.tables import text_report, write_benchmark_tables
 from murre.evaluation.common import EvaluationError
+from murre.io.importers import populate_scene_images
+from murre.reconstruct import reconstruct
+from murre.scene import SceneError, write_known_model
 
 __all__ = ["SceneSpec", "BENCHMARKS", "evaluate", "scene_specs", "prediction_path", "open_choices",
            "config_departures", "prepare_scene", "reconstruct_scene", "to_plain", "merge_results"]
-
-
-@dataclass
-class SceneSpec:
-    key: str  # the name in the config's scene list
-    label: str  # the paper's row name
-    data_dir: Path
-    extra: dict = field(default_factory=dict)
 
 
 def to_plain(cfg) -> dict:
@@ -70,84 +69,8 @@ def to_plain(cfg) -> dict:
     return json.loads(json.dumps(cfg))
 
 
-def _get(d: dict, dotted: str, default=None):
-    cur: Any = d
-    for part in dotted.split("."):
-        if not isinstance(cur, dict) or part not in cur:
-            return default
-        cur = cur[part]
-    return cur
-
-
-def _fmt(template: str, **kw) -> str:
-    try:
-        return str(template).format(**kw)
-    except KeyError as e:
-        raise EvaluationError(f"template {template!r}: unknown field {e}") from None
-
-
 # ----------------------------------------------------------------------------------------------------
 # scenes per benchmark
-
-
-def _dtu_specs(cfg, keys):
-    root = Path(cfg["data_root"])
-    out = []
-    for k in keys:
-        m = re.fullmatch(r"(?:scan)?(\d+)", str(k))
-        if not m:
-            raise EvaluationError(f"DTU scene {k!r}: expected scan<N>")
-        n = int(m.group(1))
-        out.append(SceneSpec(f"scan{n}", f"scan{n}", root / f"scan{n}", {"scan": n}))
-    return out
-
-
-def _replica_specs(cfg, keys):
-    from murre.evaluation.paper import replica_scenes
-
-    table = replica_scenes()
-    root = Path(cfg["data_root"])
-    out = []
-    for k in keys:
-        k = str(k)
-        if k not in table:
-            raise EvaluationError(f"Replica scene {k!r}: not in data/benchmarks/replica_scenes.csv ({sorted(table)})")
-        r = table[k]
-        out.append(SceneSpec(k, k, root / r["monosdf_scan"], {"gt_name": r["gt"], "monosdf_scan": r["monosdf_scan"]}))
-    return out
-
-
-def _scannet_specs(cfg, keys):
-    from murre.evaluation.paper import scannet_scenes
-
-    table = scannet_scenes()
-    root = Path(cfg["data_root"])
-    preset = cfg["benchmark"]["protocol"]["preset"]
-    out = []
-    for k in keys:
-        k = str(k)
-        if k.startswith("scene"):
-            k = k[len("scene"):]
-        if k not in table:
-            raise EvaluationError(f"ScanNet scene {k!r}: not in data/benchmarks/scannet_scenes.csv ({sorted(table)})")
-        r = table[k]
-        d = root / (k if preset == "manhattan" else r["monosdf_scan"])
-        out.append(SceneSpec(k, k, d, dict(r)))
-    return out
-
-
-def _waymo_specs(cfg, keys):
-    from murre.evaluation.paper import waymo_static32
-
-    table = {r["index"]: r for r in waymo_static32()}
-    root = Path(cfg["data_root"])
-    out = []
-    for k in keys:
-        k = f"{int(k):03d}" if str(k).isdigit() else str(k)
-        r = table.get(k)
-        label = r["short"] if r else k
-        out.append(SceneSpec(k, label, root / k, dict(r or {})))
-    return out
 
 
 def scene_specs(cfg: dict) -> list[SceneSpec]:
@@ -160,205 +83,19 @@ def scene_specs(cfg: dict) -> list[SceneSpec]:
     return BENCHMARKS[b["name"]]["specs"](cfg, list(keys))
 
 
-def _gt_root(cfg: dict) -> Path:
-    g = cfg.get("gt_root") or _get(cfg, "benchmark.default_gt_root")
-    if not g:
-        raise EvaluationError("gt_root is not set")
-    return Path(_fmt(g, data_root=cfg["data_root"]))
-
-
 def prediction_path(cfg: dict, spec: SceneSpec) -> Path:
     tpl = cfg.get("pred") or ("{pred_root}/{scene}" if cfg.get("pred_root") else "{scene_root}/{scene}/{work_name}")
-    return Path(_fmt(tpl, scene_root=cfg.get("scene_root", ""), scene=spec.key, work_name=cfg.get("work_name", "murre"),
+    return Path(fill_template(tpl, scene_root=cfg.get("scene_root", ""), scene=spec.key, work_name=cfg.get("work_name", "murre"),
                      data_root=cfg["data_root"], benchmark=cfg["benchmark"]["name"], label=spec.label,
                      pred_root=cfg.get("pred_root") or ""))
-
-
-def _geometry_file(cfg: dict, pred: Path) -> Path:
-    if pred.suffix.lower() in (".ply", ".obj", ".stl", ".off", ".pcd", ".xyz"):
-        return pred
-    g = cfg["benchmark"].get("geometry", "mesh")
-    name = {"mesh": "mesh.ply", "points": "points.ply"}.get(g, g)
-    return pred / name
 
 
 # ----------------------------------------------------------------------------------------------------
 # scoring per benchmark
 
 
-def _dtu_score(cfg, spec, pred, ctx):
-    from murre.evaluation.dtu import evaluate_dtu_scene
-
-    p = cfg["benchmark"]["protocol"]
-    return evaluate_dtu_scene(_geometry_file(cfg, pred), spec.data_dir, _gt_root(cfg), spec.extra["scan"],
-                              mesh_space=p["mesh_space"], mask_dilation=p["mask_dilation"], density=p["density"],
-                              patch=p["patch"], max_dist=p["max_dist"], seed=cfg.get("seed", 0), cull=p["cull"])
-
-
-def _replica_score(cfg, spec, pred, ctx):
-    from murre.evaluation.replica import evaluate_replica_scene
-
-    p = cfg["benchmark"]["protocol"]
-    gt = _fmt(cfg["benchmark"]["gt"], data_root=cfg["data_root"], gt_root=cfg.get("gt_root") or cfg["data_root"],
-              gt_name=spec.extra["gt_name"], scene=spec.key)
-    return evaluate_replica_scene(_geometry_file(cfg, pred), spec.data_dir, gt, mesh_space=p["mesh_space"],
-                                  camera=tuple(p["camera"]), cull=p["cull"], n_samples=p["n_samples"],
-                                  threshold=p["threshold"], obb_enlarge=p["obb_enlarge"], obb_method=p["obb_method"],
-                                  seed=cfg.get("seed", 0), normals=p.get("normals", False), traj_file=p["traj_file"])
-
-
-def _scannet_score(cfg, spec, pred, ctx):
-    from murre.evaluation.scannet import evaluate_scannet_scene
-
-    p = cfg["benchmark"]["protocol"]
-    gt_tpl = cfg["benchmark"]["gt"][p["preset"]]
-    gt = _fmt(gt_tpl, data_root=cfg["data_root"], gt_root=cfg.get("gt_root") or cfg["data_root"],
-              scene_dir=str(spec.data_dir), scene=spec.key)
-    return evaluate_scannet_scene(_geometry_file(cfg, pred), spec.data_dir, gt, preset=p["preset"],
-                                  mesh_space=p["mesh_space"], scale=spec.extra.get("scale"),
-                                  offset=spec.extra.get("offset"), do_refuse=p["refuse"], voxel=p.get("voxel"),
-                                  depth_trunc=p.get("depth_trunc"), cull_backfaces=p["cull_backfaces"],
-                                  flip_faces=p.get("flip_faces", False), znear=p.get("znear", 0.05),
-                                  zfar=p.get("zfar", 100.0), threshold=p["threshold"], down_sample=p["down_sample"],
-                                  frame_stride=p["monosdf_frame_stride"], monosdf_size=tuple(p["monosdf_size"]))
-
-
-def _waymo_range(cfg, spec) -> tuple[int | None, int | None]:
-    p = cfg["benchmark"]["protocol"]
-    if p["frame_range"] == "all":
-        return None, None
-    if p["frame_range"] != "streetsurf":
-        raise EvaluationError(f"benchmark.protocol.frame_range must be 'all' or 'streetsurf', got {p['frame_range']!r}")
-    s, n = spec.extra.get("start"), spec.extra.get("n_frames")
-    return s, (None if n is None else (s or 0) + n)
-
-
-def _waymo_score(cfg, spec, pred, ctx):
-    from murre.evaluation.waymo import evaluate_waymo_scene
-
-    p = cfg["benchmark"]["protocol"]
-    start, end = _waymo_range(cfg, spec)
-    m = evaluate_waymo_scene(spec.data_dir, pred, cameras=p["cameras"], lasers=p["lasers"], clip=p["clip"],
-                             gt_max_depth=p["gt_max_depth"], pixel=p["pixel"], start=start, end=end,
-                             missing=p["missing_frames"], collect_errors=bool(cfg.get("plots", True)),
-                             seed=cfg.get("seed", 0))
-    if "errors" in m:
-        ctx.setdefault("errors", {})[spec.label] = m.pop("errors")
-    return m
-
-
 # ----------------------------------------------------------------------------------------------------
 # run=true: a murre scene folder per benchmark scene
-
-
-def _known_views_dtu(cfg, spec):
-    from murre.evaluation.dtu import find_cameras_file
-    from murre.io.importers import import_monosdf, import_neus
-
-    pp = cfg["benchmark"]["prepare"]
-    normalized = cfg["benchmark"]["protocol"]["mesh_space"] == "normalized"
-    npz = find_cameras_file(spec.data_dir)
-    full = spec.data_dir / "image"
-    imp = import_neus if npz.name == "cameras_sphere.npz" else import_monosdf
-    if pp["images"] == "full" or (pp["images"] == "auto" and full.is_dir()):
-        views, image_dir = imp(npz, image_dir=full, normalize=normalized), full
-    else:  # MonoSDF's 384x384 *_rgb.png crops of the 1600x1200 originals
-        views, image_dir = imp(npz, image_dir=spec.data_dir, normalize=normalized,
-                               source_size=tuple(pp["source_size"])), spec.data_dir
-    sel = [int(i) for i in cfg["benchmark"]["protocol"]["views"]]
-    if max(sel) >= len(views):
-        raise EvaluationError(f"{npz}: view {max(sel)} requested but only {len(views)} cameras")
-    return [views[i] for i in sel], image_dir
-
-
-def _known_views_replica(cfg, spec):
-    from murre.io.importers import import_monosdf
-    from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
-
-    pp = cfg["benchmark"]["prepare"]
-    stride = int(pp.get("view_stride", 1))
-    normalized = cfg["benchmark"]["protocol"]["mesh_space"] == "normalized"
-    if pp["images"] == "monosdf":
-        views = import_monosdf(spec.data_dir / "cameras.npz", image_dir=spec.data_dir, normalize=normalized,
-                               source_size=tuple(pp["source_size"]))
-        return views[::stride], spec.data_dir
-    if pp["images"] != "nice_slam":
-        raise EvaluationError(f"benchmark.prepare.images must be 'monosdf' or 'nice_slam', got {pp['images']!r}")
-    if normalized:
-        raise EvaluationError("prepare.images=nice_slam gives world-frame cameras: set benchmark.protocol.mesh_space=world")
-    from murre.evaluation.common import read_traj
-
-    root = Path(_fmt(pp["nice_slam_root"], data_root=cfg["data_root"])) / spec.extra["gt_name"]
-    img_dir = root / "results"
-    imgs = sorted(p.name for p in img_dir.glob("frame*.jpg"))
-    traj = read_traj(root / "traj.txt")
-    if len(imgs) != len(traj):
-        raise EvaluationError(f"{img_dir}: {len(imgs)} frames but {len(traj)} poses in traj.txt")
-    W, H, fx, fy, cx, cy = cfg["benchmark"]["protocol"]["camera"]
-    K = opencv_to_colmap_K(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]))
-    views = [KnownView(n, int(W), int(H), K, invert_pose(T)) for n, T in zip(imgs, traj)]
-    return views[::stride], img_dir
-
-
-def _known_views_scannet(cfg, spec):
-    from murre.io.importers import import_monosdf
-    from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
-
-    pp = cfg["benchmark"]["prepare"]
-    stride = int(pp.get("view_stride", 1))
-    p = cfg["benchmark"]["protocol"]
-    if p["preset"] == "monosdf":
-        views = import_monosdf(spec.data_dir / "cameras.npz", image_dir=spec.data_dir,
-                               normalize=p["mesh_space"] == "normalized")
-        return views[::stride], spec.data_dir
-    from murre.evaluation.scannet import load_manhattan_frames
-
-    fr = load_manhattan_frames(spec.data_dir)
-    K = opencv_to_colmap_K(fr.K)
-    if p["mesh_space"] == "world":
-        from murre.evaluation.scannet import _read_scale_offset
-
-        s, o = _read_scale_offset(spec.data_dir, spec.extra.get("scale"), spec.extra.get("offset"))
-        poses = []
-        for T in fr.c2w:
-            T = T.copy()
-            T[:3, 3] = T[:3, 3] / s + o
-            poses.append(T)
-    else:
-        poses = fr.c2w
-    views = [KnownView(n, fr.width, fr.height, K, invert_pose(T)) for n, T in zip(fr.names, poses)]
-    return views[::stride], spec.data_dir / "images"
-
-
-def _known_views_waymo(cfg, spec):
-    from murre.evaluation.common import read_matrix
-    from murre.evaluation.waymo import OPENCV_TO_WAYMO, notr_frames, read_intrinsics_notr, _image_size
-    from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
-
-    p = cfg["benchmark"]["protocol"]
-    pp = cfg["benchmark"]["prepare"]
-    start, end = _waymo_range(cfg, spec)
-    frames = notr_frames(spec.data_dir, p["cameras"], start, end)[:: int(pp.get("view_stride", 1))]
-    base = None
-    views = []
-    cams = {}
-    for f in frames:
-        if f.camera not in cams:
-            K, dist = read_intrinsics_notr(spec.data_dir / "intrinsics" / f"{f.camera}.txt")
-            c2e = read_matrix(spec.data_dir / "extrinsics" / f"{f.camera}.txt", (4, 4), "extrinsics") @ OPENCV_TO_WAYMO
-            cams[f.camera] = (K, dist, c2e, _image_size(f.image))
-        K, dist, c2e, (w, h) = cams[f.camera]
-        E = read_matrix(spec.data_dir / "ego_pose" / f"{f.timestep:03d}.txt", (4, 4), "ego pose")
-        if base is None:  # re-base the world at the first ego pose (metres; keeps coordinates small)
-            base = np.linalg.inv(E)
-        c2w = base @ E @ c2e
-        Kc = opencv_to_colmap_K(K)
-        if pp.get("camera_model", "PINHOLE") == "OPENCV":
-            params = np.array([Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2], dist[0], dist[1], dist[2], dist[3]])
-            views.append(KnownView(f.name, w, h, Kc, invert_pose(c2w), camera_model="OPENCV", camera_params=params))
-        else:
-            views.append(KnownView(f.name, w, h, Kc, invert_pose(c2w)))
-    return views, spec.data_dir / "images"
 
 
 def _remove_stale_images(scene_dir: Path, keep: set[str]) -> None:
@@ -380,9 +117,6 @@ def _remove_stale_images(scene_dir: Path, keep: set[str]) -> None:
 def prepare_scene(cfg: dict, spec: SceneSpec, scene_dir: Path) -> Path:
     """Write ``scene_dir/images`` (links to the selected views) and ``scene_dir/sparse/0`` (their known
     cameras, murre's conventions) for one benchmark scene; returns ``scene_dir``."""
-    from murre.io.importers import populate_scene_images
-    from murre.scene import SceneError, write_known_model
-
     try:
         views, image_dir = BENCHMARKS[cfg["benchmark"]["name"]]["views"](cfg, spec)
         if not views:
@@ -441,9 +175,6 @@ def reconstruct_scene(cfg: dict, scene_dir: Path, work_dir: Path) -> dict:
     overrides = [f"{r.get('work_key', 'work_dir')}={_quote(work_dir)}", *recon_overrides(cfg)]
     t0 = time.perf_counter()
     if r.get("mode", "api") == "api":
-        from murre.reconstruct import reconstruct
-        from murre.scene import SceneError
-
         log = print if r.get("stream_output", True) else (lambda msg: None)
         try:
             res = reconstruct(scene_dir, overrides=overrides, log=log)
@@ -478,11 +209,9 @@ def _reconstruct_subprocess(cfg: dict, scene_dir: Path, overrides: list[str]) ->
 # ----------------------------------------------------------------------------------------------------
 
 
-BENCHMARKS: dict[str, dict[str, Callable]] = {
-    "dtu": {"specs": _dtu_specs, "score": _dtu_score, "views": _known_views_dtu},
-    "replica": {"specs": _replica_specs, "score": _replica_score, "views": _known_views_replica},
-    "scannet": {"specs": _scannet_specs, "score": _scannet_score, "views": _known_views_scannet},
-    "waymo": {"specs": _waymo_specs, "score": _waymo_score, "views": _known_views_waymo},
+BENCHMARKS: dict[str, dict[str, Callable]] = {  # name -> the benchmark module's hooks
+    m.__name__.rsplit(".", 1)[1]: {"specs": m.specs, "score": m.score, "views": m.views}
+    for m in (dtu, replica, scannet, waymo)
 }
 
 
@@ -502,7 +231,7 @@ def config_departures(cfg: dict) -> list[dict]:
     config keys to the reference's values; every key set otherwise is a departure."""
     out = []
     for k, ref in (cfg["benchmark"].get("reference") or {}).items():
-        v = _get(cfg, k)
+        v = config_get(cfg, k)
         if not _same(v, ref):
             out.append({"what": f"`{k}` = {json.dumps(v, default=str)} (reference: {json.dumps(ref, default=str)})",
                         "key": k, "value": v, "reference": ref, "scenes": None})
@@ -522,7 +251,7 @@ def open_choices(cfg: dict) -> dict:
     """``{dotted key: {value, note}}`` for every open protocol choice the benchmark config marks."""
     out = {}
     for k, note in (cfg["benchmark"].get("open_choices") or {}).items():
-        out[k] = {"value": _get(cfg, k), "note": note}
+        out[k] = {"value": config_get(cfg, k), "note": note}
     return out
 
 
@@ -574,9 +303,6 @@ def _average(bench: str, rows: list[dict], metric: str, paper, paper_cols: list[
 def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> dict:
     """Run (``cfg.run``) and score every scene of ``cfg.benchmark``; write the outputs to ``out_dir``
     (default ``cfg.out_dir``); return the result dict (also written as ``results.json``)."""
-    from murre.evaluation.paper import PAPER_TABLES, paper_table
-    from murre.evaluation.tables import text_report, write_benchmark_tables
-
     cfg = to_plain(cfg)
     bench = cfg["benchmark"]["name"]
     if bench not in BENCHMARKS:
@@ -653,8 +379,6 @@ def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> di
     (out_dir / "results.json").write_text(json.dumps(result, indent=2, default=_json_default))
     paths = write_benchmark_tables(result, out_dir)
     if cfg.get("plots", True):
-        from murre.evaluation.plots import error_histogram, scene_bar_chart
-
         paths["bars"] = scene_bar_chart(result, out_dir / f"{bench}_bars.png")
         if ctx.get("errors"):
             paths["hist"] = error_histogram(ctx["errors"], out_dir / f"{bench}_errors.png",
@@ -670,8 +394,6 @@ def merge_results(results: list[dict]) -> dict:
     """One benchmark result from the results of sweep jobs that each scored some scenes of the same benchmark
     (and variant), e.g. ``scripts/evaluate.py -m scenes=a,b,c`` with one scene per job: the scene rows in job
     order, the average and the per-scene departures recomputed over all of them (as one run would)."""
-    from murre.evaluation.paper import paper_table
-
     if not results:
         raise EvaluationError("no results to merge")
     first = results[0]

@@ -30,8 +30,13 @@ from typing import Sequence
 
 import numpy as np
 
-from murre.evaluation.common import EvaluationError, Geometry, load_geometry, read_matrix
+from murre.benchmarks.base import SceneSpec, fill_template, geometry_file
+from murre.benchmarks.paper import scannet_scenes
+from murre.evaluation.common import (EvaluationError, Geometry, load_geometry, merge_duplicate_vertices, read_matrix,
+                                     read_npz_cameras, save_geometry)
 from murre.evaluation.metrics import nn_distances
+from murre.io.importers import import_monosdf
+from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
 
 __all__ = ["voxel_downsample", "render_depth", "refuse", "scannet_prf", "ManhattanFrames", "load_manhattan_frames",
            "load_monosdf_frames", "evaluate_scannet_scene", "PRESETS"]
@@ -315,8 +320,6 @@ def evaluate_scannet_scene(pred_path: Path | str, scene_dir: Path | str, gt_path
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     if mesh_space not in ("normalized", "world"):
         raise ValueError(f"mesh_space must be 'normalized' or 'world', got {mesh_space!r}")
-    from murre.evaluation.common import merge_duplicate_vertices
-
     P = PRESETS[preset]
     scene_dir = Path(scene_dir)
     geom = load_geometry(pred_path, merge_vertices=True)
@@ -341,8 +344,6 @@ def evaluate_scannet_scene(pred_path: Path | str, scene_dir: Path | str, gt_path
             info["num_frames"] = len(fr.c2w)
         geom = geom.transformed(to_world)
     else:
-        from murre.evaluation.common import read_npz_cameras
-
         if mesh_space == "normalized":
             geom = geom.transformed(read_npz_cameras(scene_dir / "cameras.npz").scale_mat)
         if do_refuse:
@@ -363,10 +364,69 @@ def evaluate_scannet_scene(pred_path: Path | str, scene_dir: Path | str, gt_path
         if not geom.is_mesh or len(geom.vertices) == 0:
             info["warnings"].append("the re-fused mesh is empty (nothing was rendered at the test views)")
     if save_refused is not None:
-        from murre.evaluation.common import save_geometry
-
         save_geometry(save_refused, geom)
     gt = load_geometry(gt_path, merge_vertices=preset == "monosdf")
     m = scannet_prf(geom.vertices, gt.vertices, threshold=threshold, down_sample=down_sample)
     m.update(info)
     return m
+
+
+# ----------------------------------------------------------------------------------------------------
+# the driver's hooks: scenes, scoring, known views (murre.benchmarks.harness)
+
+
+def specs(cfg: dict, keys: list) -> list[SceneSpec]:
+    """The ScanNet scenes named by ``keys`` (the config's scene list)."""
+    table = scannet_scenes()
+    root = Path(cfg["data_root"])
+    preset = cfg["benchmark"]["protocol"]["preset"]
+    out = []
+    for k in keys:
+        k = str(k)
+        if k.startswith("scene"):
+            k = k[len("scene"):]
+        if k not in table:
+            raise EvaluationError(f"ScanNet scene {k!r}: not in data/benchmarks/scannet_scenes.csv ({sorted(table)})")
+        r = table[k]
+        d = root / (k if preset == "manhattan" else r["monosdf_scan"])
+        out.append(SceneSpec(k, k, d, dict(r)))
+    return out
+
+
+def score(cfg: dict, spec: SceneSpec, pred: Path, ctx: dict) -> dict:
+    """Score one ScanNet scene's prediction with the protocol in ``cfg.benchmark.protocol``."""
+    p = cfg["benchmark"]["protocol"]
+    gt_tpl = cfg["benchmark"]["gt"][p["preset"]]
+    gt = fill_template(gt_tpl, data_root=cfg["data_root"], gt_root=cfg.get("gt_root") or cfg["data_root"],
+              scene_dir=str(spec.data_dir), scene=spec.key)
+    return evaluate_scannet_scene(geometry_file(cfg, pred), spec.data_dir, gt, preset=p["preset"],
+                                  mesh_space=p["mesh_space"], scale=spec.extra.get("scale"),
+                                  offset=spec.extra.get("offset"), do_refuse=p["refuse"], voxel=p.get("voxel"),
+                                  depth_trunc=p.get("depth_trunc"), cull_backfaces=p["cull_backfaces"],
+                                  flip_faces=p.get("flip_faces", False), znear=p.get("znear", 0.05),
+                                  zfar=p.get("zfar", 100.0), threshold=p["threshold"], down_sample=p["down_sample"],
+                                  frame_stride=p["monosdf_frame_stride"], monosdf_size=tuple(p["monosdf_size"]))
+
+
+def views(cfg: dict, spec: SceneSpec):
+    """(known views, image folder) of one ScanNet scene, for ``run=true`` (``benchmark.prepare``)."""
+    pp = cfg["benchmark"]["prepare"]
+    stride = int(pp.get("view_stride", 1))
+    p = cfg["benchmark"]["protocol"]
+    if p["preset"] == "monosdf":
+        views = import_monosdf(spec.data_dir / "cameras.npz", image_dir=spec.data_dir,
+                               normalize=p["mesh_space"] == "normalized")
+        return views[::stride], spec.data_dir
+    fr = load_manhattan_frames(spec.data_dir)
+    K = opencv_to_colmap_K(fr.K)
+    if p["mesh_space"] == "world":
+        s, o = _read_scale_offset(spec.data_dir, spec.extra.get("scale"), spec.extra.get("offset"))
+        poses = []
+        for T in fr.c2w:
+            T = T.copy()
+            T[:3, 3] = T[:3, 3] / s + o
+            poses.append(T)
+    else:
+        poses = fr.c2w
+    views = [KnownView(n, fr.width, fr.height, K, invert_pose(T)) for n, T in zip(fr.names, poses)]
+    return views[::stride], spec.data_dir / "images"

@@ -1,4 +1,4 @@
-"""Helpers for tests and quick experiments: compose the training configs without a Hydra run, and the
+"""Test helpers: compose the training configs without a Hydra run, and the
 small synthetic data of ``experiment=debug``."""
 from __future__ import annotations
 

@@ -25,8 +25,11 @@ from typing import Sequence
 
 import numpy as np
 
+from murre.benchmarks.base import SceneSpec
+from murre.benchmarks.paper import waymo_static32
 from murre.evaluation.common import EvaluationError, read_matrix
 from murre.evaluation.metrics import depth_metrics
+from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
 
 __all__ = ["OPENCV_TO_WAYMO", "CAMERA_NAMES", "WaymoFrame", "read_intrinsics_notr", "load_lidar", "project_lidar",
            "rmse_frame", "frame_errors", "evaluate_waymo_scene", "notr_frames", "find_prediction"]
@@ -232,3 +235,71 @@ def evaluate_waymo_scene(scene_dir: Path | str, pred_dir: Path | str, cameras: S
     if collect_errors:
         out["errors"] = np.concatenate(errs)
     return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# the driver's hooks: scenes, scoring, known views (murre.benchmarks.harness)
+
+
+def specs(cfg: dict, keys: list) -> list[SceneSpec]:
+    """The Waymo scenes named by ``keys`` (the config's scene list)."""
+    table = {r["index"]: r for r in waymo_static32()}
+    root = Path(cfg["data_root"])
+    out = []
+    for k in keys:
+        k = f"{int(k):03d}" if str(k).isdigit() else str(k)
+        r = table.get(k)
+        label = r["short"] if r else k
+        out.append(SceneSpec(k, label, root / k, dict(r or {})))
+    return out
+
+
+def frame_range(cfg, spec) -> tuple[int | None, int | None]:
+    p = cfg["benchmark"]["protocol"]
+    if p["frame_range"] == "all":
+        return None, None
+    if p["frame_range"] != "streetsurf":
+        raise EvaluationError(f"benchmark.protocol.frame_range must be 'all' or 'streetsurf', got {p['frame_range']!r}")
+    s, n = spec.extra.get("start"), spec.extra.get("n_frames")
+    return s, (None if n is None else (s or 0) + n)
+
+
+def score(cfg: dict, spec: SceneSpec, pred: Path, ctx: dict) -> dict:
+    """Score one Waymo scene's prediction with the protocol in ``cfg.benchmark.protocol``."""
+    p = cfg["benchmark"]["protocol"]
+    start, end = frame_range(cfg, spec)
+    m = evaluate_waymo_scene(spec.data_dir, pred, cameras=p["cameras"], lasers=p["lasers"], clip=p["clip"],
+                             gt_max_depth=p["gt_max_depth"], pixel=p["pixel"], start=start, end=end,
+                             missing=p["missing_frames"], collect_errors=bool(cfg.get("plots", True)),
+                             seed=cfg.get("seed", 0))
+    if "errors" in m:
+        ctx.setdefault("errors", {})[spec.label] = m.pop("errors")
+    return m
+
+
+def views(cfg: dict, spec: SceneSpec):
+    """(known views, image folder) of one Waymo scene, for ``run=true`` (``benchmark.prepare``)."""
+    p = cfg["benchmark"]["protocol"]
+    pp = cfg["benchmark"]["prepare"]
+    start, end = frame_range(cfg, spec)
+    frames = notr_frames(spec.data_dir, p["cameras"], start, end)[:: int(pp.get("view_stride", 1))]
+    base = None
+    views = []
+    cams = {}
+    for f in frames:
+        if f.camera not in cams:
+            K, dist = read_intrinsics_notr(spec.data_dir / "intrinsics" / f"{f.camera}.txt")
+            c2e = read_matrix(spec.data_dir / "extrinsics" / f"{f.camera}.txt", (4, 4), "extrinsics") @ OPENCV_TO_WAYMO
+            cams[f.camera] = (K, dist, c2e, _image_size(f.image))
+        K, dist, c2e, (w, h) = cams[f.camera]
+        E = read_matrix(spec.data_dir / "ego_pose" / f"{f.timestep:03d}.txt", (4, 4), "ego pose")
+        if base is None:  # re-base the world at the first ego pose (metres; keeps coordinates small)
+            base = np.linalg.inv(E)
+        c2w = base @ E @ c2e
+        Kc = opencv_to_colmap_K(K)
+        if pp.get("camera_model", "PINHOLE") == "OPENCV":
+            params = np.array([Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2], dist[0], dist[1], dist[2], dist[3]])
+            views.append(KnownView(f.name, w, h, Kc, invert_pose(c2w), camera_model="OPENCV", camera_params=params))
+        else:
+            views.append(KnownView(f.name, w, h, Kc, invert_pose(c2w)))
+    return views, spec.data_dir / "images"
