@@ -12,9 +12,10 @@ import torch
 from murre.conditioning import build_conditioning
 from murre.datasets.augmentation import AugmentationConfig, drop_points, hflip
 from murre.datasets.base import FrameDataset, SampleError, fit_geometry, make_sample
-from murre.datasets.exr import ExrError, read_exr, read_exr_channel, write_exr
+from murre.datasets.exr import ExrError, read_exr, read_exr_channel
 from murre.datasets.sampler import MixtureBatchSampler, MixtureDataset
 from murre.sparse import ViewPoints
+from tests.helpers.exr import write_exr
 
 torch.set_num_threads(1)
 
@@ -50,9 +51,11 @@ def _plane_frame(H=60, W=80, n=200, seed=0):
 # EXR
 # ----------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("comp", ["NONE", "RLE", "ZIPS", "ZIP"])
+@pytest.mark.parametrize("comp", ["NONE", "RLE", "ZIPS", "ZIP", "PIZ"])
 @pytest.mark.parametrize("ptype", ["FLOAT", "HALF"])
 def test_exr_round_trip(tmp_path, comp, ptype):
+    """A file written by the OpenEXR library (depth as Z / Y, half or float) reads back with its values and
+    stored type; the depth reader picks Z and returns float32."""
     rng = np.random.default_rng(0)
     a = (rng.random((21, 17)) * 50).astype(np.float32)
     a[3:7] = 2.5  # runs, for RLE
@@ -60,21 +63,45 @@ def test_exr_round_trip(tmp_path, comp, ptype):
     ch = read_exr(path)
     ref = a.astype(np.float16).astype(np.float32) if ptype == "HALF" else a
     assert sorted(ch) == ["Y", "Z"]
+    assert ch["Y"].dtype == (np.float16 if ptype == "HALF" else np.float32) and ch["Y"].shape == (21, 17)
     np.testing.assert_array_equal(ch["Y"].astype(np.float32), ref)
-    np.testing.assert_array_equal(read_exr_channel(path), (2 * ref if ptype == "FLOAT" else (a * 2).astype(np.float16).astype(np.float32)))
+    d = read_exr_channel(path)
+    assert d.dtype == np.float32
+    np.testing.assert_array_equal(d, (2 * ref if ptype == "FLOAT" else (a * 2).astype(np.float16).astype(np.float32)))
+
+
+def test_exr_rgb_channels_stay_separate(tmp_path):
+    """An RGB(+Z) file: R, G, B come back as separate (H, W) channels; depth is Z, else R."""
+    rng = np.random.default_rng(1)
+    rgb = rng.random((3, 6, 5)).astype(np.float32)
+    z = rng.random((6, 5)).astype(np.float32) + 1
+    p = write_exr(tmp_path / "rgbz.exr", {"R": rgb[0], "G": rgb[1], "B": rgb[2], "Z": z}, pixel_type="HALF")
+    ch = read_exr(p)
+    assert sorted(ch) == ["B", "G", "R", "Z"]
+    for i, c in enumerate("RGB"):
+        np.testing.assert_array_equal(ch[c], rgb[i].astype(np.float16))
+    np.testing.assert_array_equal(read_exr_channel(p), z.astype(np.float16).astype(np.float32))
+    q = write_exr(tmp_path / "rgb.exr", {"R": rgb[0], "G": rgb[1], "B": rgb[2]})
+    np.testing.assert_array_equal(read_exr_channel(q), rgb[0])
+    np.testing.assert_array_equal(read_exr_channel(q, "G"), rgb[1])
+    with pytest.raises(ExrError, match="no channel 'Q'"):
+        read_exr_channel(q, "Q")
+    two = write_exr(tmp_path / "two.exr", {"a": z, "b": z})
+    with pytest.raises(ExrError, match="cannot tell which channel is depth"):
+        read_exr_channel(two)
 
 
 def test_exr_errors(tmp_path):
     p = tmp_path / "x.exr"
     p.write_bytes(b"not an exr file")
-    with pytest.raises(ExrError, match="not an OpenEXR file"):
+    with pytest.raises(ExrError, match=r"x\.exr: cannot read EXR"):
         read_exr(p)
-    write_exr(p, np.ones((4, 4), np.float32))
-    raw = bytearray(p.read_bytes())
-    i = raw.index(b"compression\0compression\0") + len(b"compression\0compression\0") + 4
-    raw[i] = 4  # PIZ
-    p.write_bytes(bytes(raw))
-    with pytest.raises(ExrError, match="PIZ"):
+    with pytest.raises(ExrError, match="file not found"):
+        read_exr(tmp_path / "missing.exr")
+    write_exr(p, np.ones((40, 30), np.float32), compression="NONE")
+    raw = p.read_bytes()
+    p.write_bytes(raw[: len(raw) // 2])  # truncated
+    with pytest.raises(ExrError, match=r"x\.exr"):
         read_exr(p)
 
 
@@ -370,7 +397,7 @@ def test_prepare_script_and_datamodule(tmp_path):
 
     from hydra.utils import instantiate
 
-    from murre.training.testing import compose, debug_overrides
+    from tests.helpers.training import compose, debug_overrides
 
     spec = importlib.util.spec_from_file_location("prep", os.path.join(os.path.dirname(__file__), "..", "scripts",
                                                                        "prepare_training_data.py"))

@@ -12,7 +12,7 @@ _EXPORTS = {
     "AugmentationConfig": "augmentation",
     "SceneFolderSource": "scene_folder", "SyntheticSource": "synthetic", "HypersimSource": "hypersim",
     "KenBurnsSource": "kenburns", "MixtureBatchSampler": "sampler", "MixtureDataset": "sampler",
-    "MurreDataModule": "datamodule", "read_exr": "exr", "write_exr": "exr",
+    "MurreDataModule": "datamodule", "read_exr": "exr",
 }
 
 __all__ = sorted(_EXPORTS)
