@@ -8,6 +8,7 @@ env:
 	@bash scripts/setup_env.sh
 
 test: env
+	$(PY) -m ruff check .
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 demo: env

@@ -156,7 +156,8 @@ def bench_fusion(root: Path, n_views: int, repeats: int, native: bool = False) -
              for v in syn.views]
     V = np.asarray(o3d.io.read_triangle_mesh(str(syn.mesh_path)).vertices)
     bounds = scene_bounds(np.array([V.min(0), V.max(0)]), 0.0, 0.0)
-    runs = {"fusion, TSDF (Open3D integration)": lambda: fuse_tsdf(views, bounds, TsdfOptions(voxel_size=0.02, uncertainty_weights=False), log=lambda s: None, progress=False)} if native else {}
+    runs = {"fusion, TSDF (Open3D integration)": lambda: fuse_tsdf(
+        views, bounds, TsdfOptions(voxel_size=0.02, uncertainty_weights=False), log=lambda s: None, progress=False)} if native else {}
     runs |= {"fusion, TSDF (per-pixel weights, default)": lambda: fuse_tsdf(views, bounds, TsdfOptions(voxel_size=0.02), log=lambda s: None, progress=False),
             "fusion, point cloud": lambda: fuse_points(views, root / "points.ply", PointFusionOptions(),
                                                        scene_diagonal=bounds.diagonal, log=lambda s: None, progress=False)}

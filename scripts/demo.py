@@ -87,8 +87,8 @@ def main(argv=None) -> int:
     print(f"[demo] sparse depth: median relative error {100 * np.nanmedian(sparse_rel):.2f} %; {src}: AbsRel "
           f"{dm.get('abs_rel', float('nan')):.3f}, delta1 {dm.get('delta1', float('nan')):.3f}")
     if m.get("mesh"):
-        print(f"[demo] mesh vs the GT mesh (after the similarity alignment, cropped to its box, GT surface seen by "
-              f"some view):")
+        print("[demo] mesh vs the GT mesh (after the similarity alignment, cropped to its box, GT surface seen by "
+              "some view):")
         print(f"{'threshold (m)':>14} {'accuracy':>9} {'completeness':>12} {'precision':>9} {'recall':>7} {'F-score':>8}")
         for thr, mm in m["mesh"].items():
             print(f"{thr:>14} {mm['accuracy']:>9.4f} {mm['completeness']:>12.4f} {mm['precision']:>9.3f} "

@@ -1,6 +1,5 @@
 import numpy as np
 import pycolmap
-import pytest
 
 from murre.scene import KnownView, reconstruction_from_views
 from murre.sparse import (ViewPoints, all_view_points, load_view_points, rasterize, save_view_points, sparse_path,
