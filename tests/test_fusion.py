@@ -213,3 +213,18 @@ def test_bounds_are_robust():
     X = np.concatenate([rng.random((1000, 3)), [[1e6, 1e6, 1e6]]])
     b = scene_bounds(X)
     assert isinstance(b, Bounds) and b.diagonal < 3
+
+
+@pytest.mark.slow
+def test_bench_ply_runs(capsys):
+    """scripts/bench_ply.py (the measurement behind keeping the streaming PLY writer) runs and prints its table."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("bench_ply", Path(__file__).resolve().parents[1] / "scripts" / "bench_ply.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--points", "2000", "--chunk", "500", "--faces", "1000", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out
+    for v in mod.VARIANTS:
+        assert f"| {v} |" in out
