@@ -70,7 +70,7 @@ def to_plain(cfg) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------------
-# scenes per benchmark
+# scenes (each benchmark module's ``specs``)
 
 
 def scene_specs(cfg: dict) -> list[SceneSpec]:
@@ -86,12 +86,8 @@ def scene_specs(cfg: dict) -> list[SceneSpec]:
 def prediction_path(cfg: dict, spec: SceneSpec) -> Path:
     tpl = cfg.get("pred") or ("{pred_root}/{scene}" if cfg.get("pred_root") else "{scene_root}/{scene}/{work_name}")
     return Path(fill_template(tpl, scene_root=cfg.get("scene_root", ""), scene=spec.key, work_name=cfg.get("work_name", "murre"),
-                     data_root=cfg["data_root"], benchmark=cfg["benchmark"]["name"], label=spec.label,
-                     pred_root=cfg.get("pred_root") or ""))
-
-
-# ----------------------------------------------------------------------------------------------------
-# scoring per benchmark
+                              data_root=cfg["data_root"], benchmark=cfg["benchmark"]["name"], label=spec.label,
+                              pred_root=cfg.get("pred_root") or ""))
 
 
 # ----------------------------------------------------------------------------------------------------

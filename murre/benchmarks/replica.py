@@ -220,7 +220,7 @@ def score(cfg: dict, spec: SceneSpec, pred: Path, ctx: dict) -> dict:
     """Score one Replica scene's prediction with the protocol in ``cfg.benchmark.protocol``."""
     p = cfg["benchmark"]["protocol"]
     gt = fill_template(cfg["benchmark"]["gt"], data_root=cfg["data_root"], gt_root=cfg.get("gt_root") or cfg["data_root"],
-              gt_name=spec.extra["gt_name"], scene=spec.key)
+                       gt_name=spec.extra["gt_name"], scene=spec.key)
     return evaluate_replica_scene(geometry_file(cfg, pred), spec.data_dir, gt, mesh_space=p["mesh_space"],
                                   camera=tuple(p["camera"]), cull=p["cull"], n_samples=p["n_samples"],
                                   threshold=p["threshold"], obb_enlarge=p["obb_enlarge"], obb_method=p["obb_method"],

@@ -398,7 +398,7 @@ def score(cfg: dict, spec: SceneSpec, pred: Path, ctx: dict) -> dict:
     p = cfg["benchmark"]["protocol"]
     gt_tpl = cfg["benchmark"]["gt"][p["preset"]]
     gt = fill_template(gt_tpl, data_root=cfg["data_root"], gt_root=cfg.get("gt_root") or cfg["data_root"],
-              scene_dir=str(spec.data_dir), scene=spec.key)
+                       scene_dir=str(spec.data_dir), scene=spec.key)
     return evaluate_scannet_scene(geometry_file(cfg, pred), spec.data_dir, gt, preset=p["preset"],
                                   mesh_space=p["mesh_space"], scale=spec.extra.get("scale"),
                                   offset=spec.extra.get("offset"), do_refuse=p["refuse"], voxel=p.get("voxel"),
