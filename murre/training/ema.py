@@ -7,6 +7,12 @@ the parameters' device.  Not an ``nn.Module`` on purpose: the shadows must not b
 buffers nor be part of the module's ``state_dict``; the training module saves :meth:`state_dict` in the
 Lightning checkpoint itself.  :meth:`swapped` temporarily puts the average into the model (validation,
 export).
+
+Why not ``diffusers.training_utils.EMAModel``: its warm-up starts one update later (decays 0, 2/11, 3/12, ...
+against 1/10, 2/11, ... here, so the averages differ), it has no constant-decay mode (``warmup: false``) and
+no ``update_every``, keeps its shadows in the parameters' dtype (bf16 weights would be averaged in bf16), and
+its state names no parameters (a resumed EMA could not be checked against the model); matching this class
+would mean overriding most of it, and existing checkpoints' ``murre_ema`` states would no longer load.
 """
 from __future__ import annotations
 
