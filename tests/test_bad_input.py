@@ -225,8 +225,8 @@ def test_corrupt_depth_file_in_fuse_script(awkward, tmp_path):
     shutil.copytree(res.work_dir, work)
     bad = work / "depth" / f"{views[7].name}.npy"
     bad.write_bytes(b"\x93NUMPY\x01\x00garbage")
-    r = subprocess.run([sys.executable, str(REPO / "scripts" / "fuse.py"), str(scene), "--work-dir", str(work),
-                        "--quiet"], capture_output=True, text=True, timeout=300)
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "fuse.py"), str(scene), f"work_dir={work}",
+                        "progress=false"], capture_output=True, text=True, timeout=300)
     _one_line_error(r, str(bad))
 
 

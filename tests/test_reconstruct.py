@@ -17,7 +17,7 @@ from murre.baseline import BaselineOptions
 from murre.fusion.evaluate import EvaluationOptions
 from murre.fusion.points import PointFusionOptions
 from murre.fusion.tsdf import TsdfOptions
-from murre.reconstruct import (CONFIG_DIR, DepthOptions, FusionOptions, load_config, options_from_config,
+from murre.reconstruct import (CONFIG_DIR, ConfigError, DepthOptions, FusionOptions, load_config, options_from_config,
                                reconstruct, shard)
 from murre.report import ReportOptions
 from murre.sfm import SfmOptions
@@ -400,11 +400,56 @@ def test_cli_and_fuse_script(done, tmp_path):
                         *FAST], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "DEPTH SOURCE: BASELINE" in r.stdout and "outputs:" in r.stdout
-    r = subprocess.run([sys.executable, str(REPO / "scripts" / "fuse.py"), str(scene), "--work-dir", str(work),
-                        "--method", "tsdf", "--voxel-divisions", "64", "--quiet"], capture_output=True, text=True,
-                       timeout=300)
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "fuse.py"), str(scene), f"work_dir={work}",
+                        "fusion.method=tsdf", "fusion.tsdf.voxel_divisions=64", "progress=false"],
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "mesh.ply" in r.stdout
+
+
+def _fuse_script():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("murre_fuse_script", REPO / "scripts" / "fuse.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_fuse_script_defaults_are_reconstructs():
+    """scripts/fuse.py without options fuses with exactly the fusion options of reconstruct's default
+    config (the bug: its --uncertainty-weights was store_true over a default of True, so it fused without
+    the per-pixel weights that reconstruct uses); its overrides are reconstruct's keys."""
+    fuse = _fuse_script()
+    scene, work, fusion, progress = fuse.parse(["/nowhere"])
+    assert fusion == options_from_config(load_config(["scene=/nowhere"])).fusion
+    assert fusion.tsdf.uncertainty_weights is True and work == Path("/nowhere/murre") and progress
+    _, work, fusion, progress = fuse.parse(["/x", "fusion=coarse", "fusion.tsdf.uncertainty_weights=false",
+                                            "work_dir=/w", "progress=false"])
+    want = options_from_config(load_config(["scene=/x", "fusion=coarse", "fusion.tsdf.uncertainty_weights=false"]))
+    assert fusion == want.fusion and not fusion.tsdf.uncertainty_weights and work == Path("/w") and not progress
+    with pytest.raises(ConfigError, match="fusion.method"):
+        fuse.parse(["/x", "fusion.method=voxels"])
+    with pytest.raises(ConfigError):
+        fuse.parse(["/x", "fusion.no_such_knob=1"])
+
+
+def test_fuse_script_gives_reconstructs_mesh(done, tmp_path):
+    """The same depth, the same overrides: scripts/fuse.py rewrites the mesh reconstruct's fusion stage
+    wrote, to the vertex."""
+    import open3d as o3d
+
+    scene, res, _ = done
+    scene = Path(shutil.copytree(scene, tmp_path / "scene"))  # (the work folder refers to the scene's images)
+    work = scene / res.work_dir.relative_to(done[0])
+    before = np.asarray(o3d.io.read_triangle_mesh(str(work / "mesh.ply")).vertices)
+    (work / "mesh.ply").unlink()
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "fuse.py"), str(scene), f"work_dir={work}",
+                        *[a for a in FAST if a.startswith(("fusion", "progress"))], "fusion.method=tsdf"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    after = np.asarray(o3d.io.read_triangle_mesh(str(work / "mesh.ply")).vertices)
+    assert len(before) > 100 and before.shape == after.shape and np.allclose(before, after, atol=1e-6)
 
 
 def test_cli_bad_override_and_missing_scene(tmp_path):
