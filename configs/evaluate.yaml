@@ -40,7 +40,7 @@ recon:                      # run=true: how the reconstruction (murre.reconstruc
     scheduler: null
     processing_resolution: null
     knn_k: null
-    distance_map: null
+    use_distance: null
     sfm: null
   keys:                     # how each knob is spelled in configs/reconstruct.yaml (null = not passed)
     checkpoint: model.checkpoint
@@ -50,7 +50,7 @@ recon:                      # run=true: how the reconstruction (murre.reconstruc
     scheduler: model.scheduler
     processing_resolution: model.processing_resolution
     knn_k: conditioning.knn_k
-    distance_map: conditioning.distance_map
+    use_distance: conditioning.use_distance
     sfm: sfm.matcher
   overrides: []             # extra raw overrides of configs/reconstruct.yaml (e.g. [report.enabled=false])
 

@@ -1,6 +1,12 @@
 # python scripts/reconstruct.py SCENE_DIR [key=value ...]      (docs/reconstruct.md)
 #   images -> SfM -> sparse depth -> depth (+ alignment) -> fusion -> evaluation -> report, cached in work_dir
+# Schema and defaults: murre.reconstruct.RunOptions (registered as reconstruct_schema; the groups' `default`
+# options are their dataclasses, murre.reconstruct.GROUP_SCHEMAS); this file holds only what differs.
+#   work_dir (null: <scene>/murre), force (stages to recompute: sfm, depth, fusion, evaluation, report, or
+#   [all]), progress, deterministic (true: byte-identical reruns; one SfM thread, deterministic torch),
+#   conditioning.{knn_k, use_distance, keep_near_outliers} (null: the checkpoint's / baseline's own).
 defaults:
+  - reconstruct_schema
   - _self_
   - sfm: default
   - depth: default
@@ -12,14 +18,6 @@ defaults:
   - override hydra/hydra_logging: none
 
 scene: ???            # the scene folder (images/ [+ sparse/0]); the positional argument of the script
-work_dir: null        # outputs and caches; null: <scene>/murre
-force: []             # stages to recompute: sfm, depth, fusion, evaluation, report, or [all]
-progress: true        # progress bars
-deterministic: false  # true: byte-identical reruns (one SfM thread, deterministic torch; slower SfM)
-conditioning:         # murre.reconstruct.ConditioningOptions (null: the checkpoint's / baseline's own)
-  knn_k: null
-  distance_map: null
-  keep_near_outliers: null
 
 hydra:
   run:

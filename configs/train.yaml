@@ -23,7 +23,7 @@ vae_fit: null                   # fit a stand-in VAE on the training data first 
 
 # One conditioning setting, shared by the data (training samples) and the exported pipeline (inference).
 conditioning:
-  k: 3
+  knn_k: 3
   use_distance: true
   max_depth: null
   keep_near_outliers: false     # false: points at or below d_min are dropped, as the released checkpoint saw

@@ -21,6 +21,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from murre.conditioning import DEFAULT_KNN_K
+
 __all__ = ["BaselineOptions", "DepthOutput", "baseline_depth", "knn_spread", "run_baseline", "UNCERTAINTY_MODES"]
 
 UNCERTAINTY_MODES = ("none", "knn_spread")
@@ -28,7 +30,7 @@ UNCERTAINTY_MODES = ("none", "knn_spread")
 
 @dataclass
 class BaselineOptions:
-    k: int = 3  # neighbours of the inverse-distance densification (the release's k; 0: sparse depth only)
+    knn_k: int = DEFAULT_KNN_K  # neighbours of the inverse-distance densification (the release's k; 0: sparse depth only)
     max_reprojection_error: float | None = None  # drop SfM points above this error (px)
     min_track_length: int | None = None  # drop SfM points seen in fewer images
     min_points: int = 10  # views with fewer points get no depth
@@ -37,8 +39,8 @@ class BaselineOptions:
     uncertainty: str = "knn_spread"  # none | knn_spread
 
     def validate(self) -> None:
-        if self.k < 0:
-            raise ValueError(f"baseline k must be >= 0 (0: the sparse depth alone), got {self.k}")
+        if self.knn_k < 0:
+            raise ValueError(f"baseline knn_k must be >= 0 (0: the sparse depth alone), got {self.knn_k}")
         if self.uncertainty not in UNCERTAINTY_MODES:
             raise ValueError(f"baseline uncertainty must be one of {UNCERTAINTY_MODES}, got {self.uncertainty!r}")
         if self.min_points < 1:
@@ -57,7 +59,7 @@ class DepthOutput:
     note: str | None = None
 
 
-def knn_spread(depth: np.ndarray, valid: np.ndarray, k: int = 3) -> np.ndarray:
+def knn_spread(depth: np.ndarray, valid: np.ndarray, k: int = DEFAULT_KNN_K) -> np.ndarray:
     """Per pixel, the inverse-distance weighted std of the depths of its ``k`` nearest valid pixels."""
     from scipy.spatial import cKDTree
 
@@ -96,15 +98,15 @@ def baseline_depth(points, width: int, height: int, options: BaselineOptions | N
         return DepthOutput(empty, None, Normalization(0.0, 1.0), Alignment(method="none"),
                            {"total": time.perf_counter() - t0},
                            note=f"only {n} SfM point(s) (< min_points={opt.min_points}): no depth")
-    if opt.k == 0:  # the "k = 0" ablation: only the SfM pixels have depth
+    if opt.knn_k == 0:  # the "k = 0" ablation: only the SfM pixels have depth
         return DepthOutput(np.where(valid, sparse, 0.0).astype(np.float32), None, Normalization(0.0, 1.0),
                            Alignment(method="none", num_points=n, num_inliers=n), {"total": time.perf_counter() - t0})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", EmptyConditioningWarning)
-        cond = build_conditioning(sparse, valid, k=opt.k, use_distance=False, max_depth=opt.max_depth,
+        cond = build_conditioning(sparse, valid, knn_k=opt.knn_k, use_distance=False, max_depth=opt.max_depth,
                                   keep_near_outliers=opt.keep_near_outliers)
     depth = cond.normalization.denormalize(cond.dense).astype(np.float32)
-    unc = knn_spread(sparse, cond.valid, opt.k) if opt.uncertainty == "knn_spread" else None  # the points used
+    unc = knn_spread(sparse, cond.valid, opt.knn_k) if opt.uncertainty == "knn_spread" else None  # the points used
     return DepthOutput(depth, unc, cond.normalization, Alignment(method="none", num_points=n, num_inliers=n),
                        {"total": time.perf_counter() - t0})
 

@@ -36,7 +36,7 @@ import numpy as np
 __all__ = [
     "Normalization", "Conditioning", "EmptyConditioningWarning", "compute_normalization",
     "normalization_of_values",
-    "knn_densify", "knn_fill", "knn_densify_reference", "distance_map", "build_conditioning",
+    "DEFAULT_KNN_K", "knn_densify", "knn_fill", "knn_densify_reference", "distance_map", "build_conditioning",
 ]
 
 # Constants of the released checkpoint's conditioning (method.md section 4).
@@ -46,6 +46,7 @@ LOW_SCALE = 0.8
 HIGH_SCALE = 1.2
 MIN_RANGE = 1e-6
 DISTANCE_SCALE = 10.0
+DEFAULT_KNN_K = 3  # KNN densification neighbours (method.md; the release's k): the one default of ``knn_k``
 
 
 class EmptyConditioningWarning(UserWarning):
@@ -630,7 +631,7 @@ class Conditioning:
 def build_conditioning(
     sparse_depth: np.ndarray,
     valid: np.ndarray | None = None,
-    k: int = 3,
+    knn_k: int = DEFAULT_KNN_K,
     use_distance: bool = True,
     max_depth: float | None = None,
     normalization: Normalization | None = None,
@@ -640,7 +641,7 @@ def build_conditioning(
 ) -> Conditioning:
     """Normalise, densify and compute the distance map of one view's sparse depth.
 
-    ``sparse_depth`` (H, W): depth where ``valid`` (default: finite and > 0).  ``k=0`` disables the
+    ``sparse_depth`` (H, W): depth where ``valid`` (default: finite and > 0).  ``knn_k=0`` disables the
     densification (empty pixels stay 0, the paper's "k=0" ablation); ``use_distance=False`` gives a zero
     distance map.  ``normalization`` overrides the range (e.g. to reuse a view's range elsewhere).
     ``on_empty``: "warn" (constant map + :class:`EmptyConditioningWarning`) or "raise" (``ValueError``).
@@ -694,7 +695,7 @@ def build_conditioning(
     sparse_n[ys, xs] = pn
     # OpenCV releases the GIL: the distance map runs beside the densification.
     dist_job = _Background(distance_map, valid, precise=precise_distance) if use_distance else None
-    dense = knn_fill(xs, ys, pn, (H, W), k=k) if k > 0 else sparse_n.copy()
+    dense = knn_fill(xs, ys, pn, (H, W), k=knn_k) if knn_k > 0 else sparse_n.copy()
     dist = dist_job.result() if dist_job is not None else np.zeros((H, W), np.float32)
     return Conditioning(dense=dense, distance=dist, sparse=sparse_n, valid=valid, normalization=norm,
                         dropped=dropped)

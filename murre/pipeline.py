@@ -35,7 +35,7 @@ from diffusers.utils import BaseOutput
 from tqdm.auto import tqdm
 
 from murre.align import ALIGNMENT_METHODS, Alignment, align_depth
-from murre.conditioning import Conditioning, Normalization, build_conditioning
+from murre.conditioning import DEFAULT_KNN_K, Conditioning, Normalization, build_conditioning
 from murre.model.codec import decode_depth, encode_depth, encode_image, vae_scale_factor
 from murre.model.runtime import default_channels_last, resolve_device, resolve_dtype
 from murre.model.text import encode_empty_prompt, save_empty_embedding
@@ -227,7 +227,7 @@ class MurrePipeline(DiffusionPipeline):
         default_ensemble_size: int = 5,
         default_processing_resolution: int = 768,
         default_alignment: str = "ransac",
-        knn_k: int = 3,
+        knn_k: int = DEFAULT_KNN_K,
         use_distance: bool = True,
         keep_near_outliers: bool = False,
     ):
@@ -451,7 +451,7 @@ class MurrePipeline(DiffusionPipeline):
             else:
                 sp, sp_valid = rasterize(*sparse_map_to_points(raw_map), W, H, w, h)
             raw = (raw_map, raw_map > 0) if match_input_resolution else (sp, sp_valid)
-        cond = build_conditioning(sp, sp_valid, k=self.config.knn_k, use_distance=self.config.use_distance,
+        cond = build_conditioning(sp, sp_valid, knn_k=self.config.knn_k, use_distance=self.config.use_distance,
                                   max_depth=max_depth, keep_near_outliers=self.config.keep_near_outliers)
         target, target_valid = raw
         if max_depth is not None:  # depths clipped away by the conditioning cannot be predicted

@@ -59,7 +59,7 @@ from murre.sfm import SfmOptions
 
 __all__ = ["reconstruct", "load_config", "options_from_config", "RunOptions", "DepthOptions", "FusionOptions",
            "ConditioningOptions", "ReconstructionResult", "ConfigError", "format_run_summary", "STAGES",
-           "shard", "CONFIG_DIR", "fuse_work_dir", "BASELINE_NOTE"]
+           "shard", "CONFIG_DIR", "fuse_work_dir", "BASELINE_NOTE", "GROUP_SCHEMAS", "register_configs"]
 
 STAGES = ("sfm", "depth", "fusion", "evaluation", "report")
 DEPTH_SOURCES = ("auto", "murre", "baseline")
@@ -118,8 +118,8 @@ class FusionOptions:
 
 @dataclass
 class ConditioningOptions:
-    knn_k: int | None = None  # overrides the checkpoint's knn_k (murre) and baseline.k
-    distance_map: bool | None = None  # overrides the checkpoint's use_distance (murre)
+    knn_k: int | None = None  # overrides the checkpoint's knn_k (murre) and depth.baseline.knn_k
+    use_distance: bool | None = None  # overrides the checkpoint's use_distance (murre)
     keep_near_outliers: bool | None = None  # overrides the checkpoint's keep_near_outliers and the baseline's
 
 
@@ -127,7 +127,7 @@ class ConditioningOptions:
 class RunOptions:
     scene: str | None = None
     work_dir: str | None = None
-    force: list | str = field(default_factory=list)
+    force: Any = field(default_factory=list)  # stages to recompute (a list, or [all]; one stage name works too)
     progress: bool = True
     deterministic: bool = False  # byte-identical reruns: one SfM thread, deterministic torch algorithms
     sfm: SfmOptions = field(default_factory=SfmOptions)
@@ -136,7 +136,7 @@ class RunOptions:
     evaluation: EvaluationOptions = field(default_factory=EvaluationOptions)
     report: ReportOptions = field(default_factory=ReportOptions)
     conditioning: ConditioningOptions = field(default_factory=ConditioningOptions)
-    model: dict = field(default_factory=dict)
+    model: dict = field(default_factory=dict)  # the model group (configs/model/, murre.predict.validate_model_config)
 
 
 _TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list",
@@ -262,11 +262,33 @@ def options_from_config(cfg) -> RunOptions:
     return opts
 
 
+# The schema of each config group: its ``default`` option is the dataclass's defaults, registered in Hydra's
+# ConfigStore, so the group's YAML files under configs/ hold only what differs from the defaults
+# (tests/test_config_schema.py walks them).  The nodes carry the dataclass's keys and default values but
+# not its annotations: types are checked by :func:`_build`, which names the key in a one-line message
+# (OmegaConf's own validation would stop ``hydra.main`` with a multi-line error before any murre code runs).
+GROUP_SCHEMAS = {"sfm": SfmOptions, "depth": DepthOptions, "fusion": FusionOptions, "evaluation": EvaluationOptions,
+                 "report": ReportOptions}
+
+
+def register_configs() -> None:
+    """Register every group's schema as ``<group>/default`` in Hydra's ConfigStore (idempotent); call it
+    before Hydra composes ``configs/reconstruct.yaml`` (:func:`load_config` and scripts/reconstruct.py do)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    top = {k: v for k, v in asdict(RunOptions()).items() if k not in GROUP_SCHEMAS}
+    cs.store(name="reconstruct_schema", node=top)  # the top level (the first entry of reconstruct.yaml's defaults)
+    for group, cls in GROUP_SCHEMAS.items():
+        cs.store(group=group, name="default", node=asdict(cls()))
+
+
 def load_config(overrides: Sequence[str] = (), config_dir: Path | str | None = None, config_name: str = "reconstruct"):
     """Compose ``configs/reconstruct.yaml`` with Hydra overrides (``["fusion=coarse", "depth.num_processes=2"]``)."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
+    register_configs()
     config_dir = str(Path(config_dir or CONFIG_DIR).resolve())
     gh = GlobalHydra.instance()
     was = gh.is_initialized()
@@ -461,8 +483,8 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
     cond = job.get("conditioning") or {}
     if cond.get("knn_k") is not None:
         pipe.register_to_config(knn_k=int(cond["knn_k"]))
-    if cond.get("distance_map") is not None:
-        pipe.register_to_config(use_distance=bool(cond["distance_map"]))
+    if cond.get("use_distance") is not None:
+        pipe.register_to_config(use_distance=bool(cond["use_distance"]))
     if cond.get("keep_near_outliers") is not None:
         pipe.register_to_config(keep_near_outliers=bool(cond["keep_near_outliers"]))
     settings.update({k: v for k, v in kwargs.items() if isinstance(v, (int, float, str, bool, type(None)))})
@@ -798,7 +820,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
     else:
         b = asdict(opts.depth.baseline)
         if opts.conditioning.knn_k is not None:
-            b["k"] = int(opts.conditioning.knn_k)
+            b["knn_k"] = int(opts.conditioning.knn_k)
         if opts.conditioning.keep_near_outliers is not None:
             b["keep_near_outliers"] = bool(opts.conditioning.keep_near_outliers)
         src_fp = {"baseline": b}

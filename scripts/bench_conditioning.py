@@ -72,7 +72,7 @@ def main():
             valid = depth > 0
             vals = np.where(valid, depth / 10, 0).astype(np.float32)
             fns = {
-                "total": lambda: build_conditioning(depth, valid, k=a.k),
+                "total": lambda: build_conditioning(depth, valid, knn_k=a.k),
                 "knn": lambda: knn_densify(vals, valid, k=a.k),
                 "dist": lambda: distance_map(valid),
             }

@@ -105,7 +105,7 @@ def bench_depth(root: Path, n_views: int, repeats: int) -> list[tuple]:
            "sizes": {v.name: [v.width, v.height] for v in views}, "baseline": {},
            "model": {"checkpoint": str(ckpt), "processing_resolution": 64, "dtype": "fp32", "device": "cpu",
                      "views_per_batch": 1},
-           "conditioning": {"knn_k": None, "distance_map": None, "keep_near_outliers": None}}
+           "conditioning": {"knn_k": None, "use_distance": None, "keep_near_outliers": None}}
     (scene / "bench_job.json").write_text(json.dumps({"job": job, "names": [v.name for v in views]}))
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
     cmds = {

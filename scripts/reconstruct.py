@@ -38,6 +38,9 @@ def main() -> None:
     import hydra
 
     from murre import signals
+    from murre.reconstruct import register_configs
+
+    register_configs()  # the config groups' schemas (their defaults) live in the dataclasses
 
     @hydra.main(config_path=str(REPO / "configs"), config_name="reconstruct", version_base=None)
     def _app(cfg) -> None:

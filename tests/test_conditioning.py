@@ -182,13 +182,13 @@ def test_build_conditioning_end_to_end():
     yy, xx = np.mgrid[0:H, 0:W]
     gt = (2.0 + 0.02 * xx + 0.01 * yy).astype(np.float32)  # smooth plane
     valid = rng.random((H, W)) < 0.05
-    c = build_conditioning(np.where(valid, gt, 0), k=3)
+    c = build_conditioning(np.where(valid, gt, 0), knn_k=3)
     assert c.dense.dtype == np.float32 and c.dense.shape == (H, W)
     assert 0 <= c.dense.min() and c.dense.max() <= 1
     dense_metric = c.normalization.denormalize(c.dense)
     assert np.median(np.abs(dense_metric - gt) / gt) < 0.02
     assert np.all(c.distance[c.valid] == 0) and c.distance[~c.valid].min() > 0
-    k0 = build_conditioning(np.where(valid, gt, 0), k=0)
+    k0 = build_conditioning(np.where(valid, gt, 0), knn_k=0)
     assert np.all(k0.dense[~valid] == 0)
     nd = build_conditioning(np.where(valid, gt, 0), use_distance=False)
     assert np.all(nd.distance == 0)

@@ -91,7 +91,7 @@ def test_fit_geometry_paper_sizes():
 def test_sample_geometry_keeps_points_on_depth(flip):
     image, depth, pts = _plane_frame(H=64, W=96)
     aug = AugmentationConfig(hflip=flip, point_dropout=0.0)
-    s = make_sample(image, depth, pts, (32, 40), np.random.default_rng(1), aug, {"k": 3})
+    s = make_sample(image, depth, pts, (32, 40), np.random.default_rng(1), aug, {"knn_k": 3})
     sp, gt = s["sparse_depth"][0], s["gt_depth"][0]
     m = sp > 0
     assert m.sum() > 50
@@ -103,9 +103,9 @@ def test_sample_geometry_keeps_points_on_depth(flip):
 
 def test_sample_normalisation_uses_the_sfm_range_and_inference_conditioning():
     image, depth, pts = _plane_frame()
-    s = make_sample(image, depth, pts, (60, 80), None, None, {"k": 3, "use_distance": True})
+    s = make_sample(image, depth, pts, (60, 80), None, None, {"knn_k": 3, "use_distance": True})
     sp = s["sparse_depth"][0]
-    ref = build_conditioning(sp, sp > 0, k=3, use_distance=True)
+    ref = build_conditioning(sp, sp > 0, knn_k=3, use_distance=True)
     assert np.isclose(s["d_min"], ref.normalization.d_min) and np.isclose(s["d_max"], ref.normalization.d_max)
     vals = sp[sp > 0]
     assert np.isclose(s["d_min"], 0.8 * np.percentile(vals, 2), rtol=1e-5)
@@ -122,7 +122,7 @@ def test_training_conditioning_equals_pipeline_conditioning():
 
     pipe = build_tiny_pipeline(0)
     image, depth, pts = _plane_frame(H=48, W=64)
-    s = make_sample(image, depth, pts, (48, 64), None, None, {"k": pipe.config.knn_k})
+    s = make_sample(image, depth, pts, (48, 64), None, None, {"knn_k": pipe.config.knn_k})
     img01 = torch.from_numpy((s["image"] + 1) / 2).clamp(0, 1)
     view = pipe._prepare_view(0, img01, s["sparse_depth"][0], 0, True, None, None, None)
     np.testing.assert_array_equal(view.dense[0, 0, :48, :64].numpy(), s["dense"][0])
@@ -133,7 +133,7 @@ def test_invalid_gt_is_masked_and_filled():
     image, depth, pts = _plane_frame()
     depth[:, :10] = 0.0
     depth[0, 20] = np.nan
-    s = make_sample(image, depth, pts, (60, 80), None, None, {"k": 3})
+    s = make_sample(image, depth, pts, (60, 80), None, None, {"knn_k": 3})
     valid = s["depth_valid"][0]
     assert not valid[:, :10].any() and not valid[0, 20] and valid[:, 30:].all()
     np.testing.assert_array_equal(s["depth"][0][~valid], s["dense"][0][~valid])
@@ -142,12 +142,12 @@ def test_invalid_gt_is_masked_and_filled():
 def test_too_few_points_raise_sample_error():
     image, depth, pts = _plane_frame(n=3)
     with pytest.raises(SampleError, match="min_points"):
-        make_sample(image, depth, pts, (60, 80), None, None, {"k": 3}, min_points=8)
+        make_sample(image, depth, pts, (60, 80), None, None, {"knn_k": 3}, min_points=8)
 
 
 def test_median_gt_scale():
     image, depth, pts = _plane_frame()
-    s = make_sample(image, depth * 7.0, pts, (60, 80), None, None, {"k": 3}, gt_scale="median")
+    s = make_sample(image, depth * 7.0, pts, (60, 80), None, None, {"knn_k": 3}, gt_scale="median")
     assert abs(float(s["gt_scale"]) - 1 / 7.0) < 2e-3
     m = s["sparse_depth"][0] > 0
     np.testing.assert_allclose(s["sparse_depth"][0][m], s["gt_depth"][0][m], rtol=0.03)
@@ -163,8 +163,8 @@ def test_augmentations_are_consistent_and_seeded():
     kept = drop_points(pts, 0.99, np.random.default_rng(0), min_points=16)
     assert len(kept) == 16
     aug = AugmentationConfig()
-    a = make_sample(image, depth, pts, (10, 20), np.random.default_rng(5), aug, {"k": 1}, min_points=1)
-    b = make_sample(image, depth, pts, (10, 20), np.random.default_rng(5), aug, {"k": 1}, min_points=1)
+    a = make_sample(image, depth, pts, (10, 20), np.random.default_rng(5), aug, {"knn_k": 1}, min_points=1)
+    b = make_sample(image, depth, pts, (10, 20), np.random.default_rng(5), aug, {"knn_k": 1}, min_points=1)
     np.testing.assert_array_equal(a["sparse_depth"], b["sparse_depth"])
 
 
@@ -209,7 +209,7 @@ def test_scene_folder_prepare_is_resumable_and_frames_match(synth_scene, tmp_pat
     assert src.prepare(log=lambda s: None) == {"done": 1, "cached": 0, "failed": 0}
     assert src.prepare(log=lambda s: None) == {"done": 0, "cached": 1, "failed": 0}
     assert len(src.frames()) == 6
-    ds = FrameDataset(src, (60, 80), conditioning={"k": 3})
+    ds = FrameDataset(src, (60, 80), conditioning={"knn_k": 3})
     s = ds[0]
     m = s["sparse_depth"][0] > 0
     rel = np.abs(s["sparse_depth"][0][m] / s["gt_depth"][0][m] - 1)
@@ -353,7 +353,7 @@ def test_kenburns_reader_on_published_layout(tmp_path):
     d = src.load_depth(frames[0])
     np.testing.assert_allclose(d, scene.load_depth(v.name) * 100.0, rtol=1e-6)
     np.testing.assert_array_equal(src.load_image(frames[0]), read_rgb(scene.image_path(v.name)))
-    ds = FrameDataset(src, (96, 128), conditioning={"k": 3})  # 192x192 -> cover 128 wide -> centre crop
+    ds = FrameDataset(src, (96, 128), conditioning={"knn_k": 3})  # 192x192 -> cover 128 wide -> centre crop
     s = ds[0]
     m = s["sparse_depth"][0] > 0
     # SfM has an arbitrary scale: the GT (x100) is brought to it per view

@@ -6,21 +6,13 @@ import json
 import shutil
 import subprocess
 import sys
-from dataclasses import asdict, fields
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
-from murre.baseline import BaselineOptions
-from murre.fusion.evaluate import EvaluationOptions
-from murre.fusion.points import PointFusionOptions
-from murre.fusion.tsdf import TsdfOptions
-from murre.reconstruct import (CONFIG_DIR, ConfigError, DepthOptions, FusionOptions, load_config, options_from_config,
-                               reconstruct, shard)
-from murre.report import ReportOptions
-from murre.sfm import SfmOptions
+from murre.reconstruct import ConfigError, load_config, options_from_config, reconstruct, shard
 from murre.synthetic import SyntheticSceneConfig, generate_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,38 +24,7 @@ def _quiet(*_):
 
 
 # ------------------------------------------------------------------------------------------ config
-GROUPS = {"sfm": SfmOptions, "depth": DepthOptions, "fusion": FusionOptions, "evaluation": EvaluationOptions,
-          "report": ReportOptions}
-
-
-@pytest.mark.parametrize("group", sorted(GROUPS))
-def test_every_config_group_option_instantiates(group):
-    options = sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
-    assert "default" in options
-    for opt in options:
-        cfg = load_config([f"{group}={opt}", "scene=/nowhere"])
-        run = options_from_config(cfg)  # strict: unknown keys raise
-        assert isinstance(getattr(run, group), GROUPS[group])
-
-
-def test_default_configs_mirror_the_dataclasses():
-    """Every default group file has exactly the dataclass's keys (nested too) and its default values."""
-    def check(d: dict, obj, where):
-        names = [f.name for f in fields(obj)]
-        assert sorted(d) == sorted(names), f"{where}: {sorted(set(d) ^ set(names))}"
-        for f in fields(obj):
-            v = getattr(obj, f.name)
-            if hasattr(v, "__dataclass_fields__"):
-                check(d[f.name], v, f"{where}.{f.name}")
-            else:
-                assert d[f.name] == v, f"{where}.{f.name}: yaml {d[f.name]!r} != code {v!r}"
-
-    for group, cls in GROUPS.items():
-        d = yaml.safe_load((CONFIG_DIR / group / "default.yaml").read_text())
-        check(d, cls(), f"{group}/default.yaml")
-    # nested dataclasses really are the stage option classes
-    assert isinstance(DepthOptions().baseline, BaselineOptions)
-    assert isinstance(FusionOptions().tsdf, TsdfOptions) and isinstance(FusionOptions().points, PointFusionOptions)
+# (the schema walker, the group options and the YAML deltas: tests/test_config_schema.py)
 
 
 def test_model_group_and_bad_keys():
@@ -190,12 +151,12 @@ def test_interrupted_depth_stage_resumes(done, tmp_path, monkeypatch):
 
     monkeypatch.setattr(predict, "write_depth_outputs", dying)
     with pytest.raises(KeyboardInterrupt):
-        reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.k=2"]), log=_quiet)
+        reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.knn_k=2"]), log=_quiet)
     assert not (work / ".lock").exists()
     (work / "depth" / ".tmp_leftover.npy").write_bytes(b"half")  # as if killed mid-write
     monkeypatch.setattr(predict, "write_depth_outputs", real)
     logs = []
-    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.k=2"]), log=logs.append)
+    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.knn_k=2"]), log=logs.append)
     assert out.stages["depth"]["computed"] == 6 - 2
     assert not (work / "depth" / ".tmp_leftover.npy").exists()
     assert any("interrupted run" in line for line in logs)
@@ -479,5 +440,5 @@ def test_baseline_depth_unit():
     assert np.array_equal(knn_spread(d, valid), out.uncertainty)
     few = baseline_depth(vp.subset(np.arange(40) < 5), 64, 48, BaselineOptions(min_points=10))
     assert not few.depth.any() and "min_points" in few.note
-    sparse_only = baseline_depth(vp, 64, 48, BaselineOptions(k=0))
+    sparse_only = baseline_depth(vp, 64, 48, BaselineOptions(knn_k=0))
     assert np.array_equal(sparse_only.depth > 0, valid) and sparse_only.uncertainty is None

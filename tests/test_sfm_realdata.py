@@ -48,7 +48,7 @@ def test_fountain_triangulation_from_known_poses(fountain):
         px.append(valid.sum())
         m = valid & (gt > 0)
         rel.append(np.abs(depth[m] - gt[m]) / gt[m])
-        c = build_conditioning(depth, valid, k=3)
+        c = build_conditioning(depth, valid, knn_k=3)
         dense = c.normalization.denormalize(c.dense)
         g = gt > 0
         absrel.append(np.mean(np.abs(dense[g] - gt[g]) / gt[g]))

@@ -60,7 +60,7 @@ def test_data_configs_instantiate(tmp_path, data):
     cfg = compose(_base(tmp_path, f"data={data}"))
     dm = instantiate(cfg.data)
     assert dm.train_entries and all(hasattr(e["source"], "frames") for e in dm.train_entries.values())
-    assert dm.conditioning == {"k": 3, "use_distance": True, "max_depth": None, "keep_near_outliers": False}
+    assert dm.conditioning == {"knn_k": 3, "use_distance": True, "max_depth": None, "keep_near_outliers": False}
 
 
 @pytest.mark.parametrize("trainer", _options("trainer"))

@@ -6,10 +6,10 @@
 defaults:
   - paper
 
-task_name: ablation_conditioning_k${conditioning.k}_dist${conditioning.use_distance}
+task_name: ablation_conditioning_k${conditioning.knn_k}_dist${conditioning.use_distance}
 
 hydra:
   sweeper:
     params:
-      conditioning.k: 0,1,3
+      conditioning.knn_k: 0,1,3
       conditioning.use_distance: true,false

@@ -4,7 +4,6 @@ defaults:
   - _self_
 tsdf:
   max_memory_gb: 2.0
-  device: auto
 points:
   stride: 2
   cache_size: 8

@@ -31,6 +31,7 @@ import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
+from murre.conditioning import DEFAULT_KNN_K
 from murre.model.codec import encode_depth, vae_scale_factor
 from murre.training.components import Components
 from murre.training.ema import EMA
@@ -145,7 +146,7 @@ class MurreTrainingModule(pl.LightningModule):
         self.pipeline = MurrePipeline(
             unet=self.unet, vae=self.vae, scheduler=DDIMScheduler.from_config(sched_cfg),
             empty_text_embedding=self.empty_text_embedding.detach().cpu(),
-            knn_k=int(self.conditioning.get("k", 3)), use_distance=bool(self.conditioning.get("use_distance", True)),
+            knn_k=int(self.conditioning.get("knn_k", DEFAULT_KNN_K)), use_distance=bool(self.conditioning.get("use_distance", True)),
             keep_near_outliers=bool(self.conditioning.get("keep_near_outliers", False)),
             **defaults)
         self.ema: EMA | None = None
