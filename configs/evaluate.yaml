@@ -34,8 +34,8 @@ recon:                      # run=true: how the reconstruction (murre.reconstruc
   stream_output: true       # show the reconstruction's log
   settings:                 # knobs the ablations set; null = the reconstruction's default
     checkpoint: ${oc.env:MURRE_CHECKPOINT,null}
-    steps: null
-    ensemble: null
+    num_inference_steps: null
+    ensemble_size: null
     alignment: null
     scheduler: null
     processing_resolution: null
@@ -44,8 +44,8 @@ recon:                      # run=true: how the reconstruction (murre.reconstruc
     sfm: null
   keys:                     # how each knob is spelled in configs/reconstruct.yaml (null = not passed)
     checkpoint: model.checkpoint
-    steps: model.num_inference_steps
-    ensemble: model.ensemble_size
+    num_inference_steps: model.num_inference_steps
+    ensemble_size: model.ensemble_size
     alignment: model.alignment
     scheduler: model.scheduler
     processing_resolution: model.processing_resolution

@@ -17,12 +17,17 @@ from murre.reconstruct import (CONFIG_DIR, GROUP_SCHEMAS, ConditioningOptions, R
 
 MISSING = object()
 
-# The other spellings a knob had (or that its diffusers/Marigold-style name competes with): none may appear
-# as a key in configs/ or as a field of a schema dataclass.  canonical -> retired spellings.
+# The other spellings a knob had: none may appear as a key in configs/ or as a field of a schema dataclass.
+# canonical -> retired spellings.  The canonical names are the pipeline's (diffusers-style call arguments and
+# MurrePipeline's config); docs/reconstruct.md, "One schema".
 RETIRED_NAMES = {
     "knn_k": ("k", "knn", "num_knn"),
     "use_distance": ("distance_map", "distance"),
+    "num_inference_steps": ("steps", "denoising_steps", "num_steps"),
+    "ensemble_size": ("ensemble", "num_ensemble"),
 }
+# Keys that have a retired spelling's name but are another knob (optimisation steps of the stand-in VAE fit).
+OTHER_KNOBS = {"vae_fit.steps"}
 
 
 def _yaml_files() -> list[Path]:
@@ -148,7 +153,7 @@ def test_the_walker_catches_a_restated_default(tmp_path, monkeypatch):
 def _retired_keys(doc):
     retired = {old: new for new, olds in RETIRED_NAMES.items() for old in olds}
     for key in _keys(doc):
-        if key.rsplit(".", 1)[-1] in retired:
+        if key.rsplit(".", 1)[-1] in retired and key not in OTHER_KNOBS:
             yield key
 
 

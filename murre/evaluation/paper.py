@@ -67,7 +67,7 @@ def paper_ablations(data_dir: Path | str | None = None) -> list[dict]:
     for r in rows:
         out.append({"table": r["table"], "variant": r["variant"], "time_s": _num(r["time_s"]),
                     "fscore": _num(r["fscore"]),
-                    **{k: r[k] for k in ("steps", "ensemble", "alignment", "knn_k", "use_distance", "sfm")}})
+                    **{k: r[k] for k in ("num_inference_steps", "ensemble_size", "alignment", "knn_k", "use_distance", "sfm")}})
     return out
 
 

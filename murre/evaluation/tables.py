@@ -193,7 +193,7 @@ def collect_sweep(sweep_dir: Path | str) -> list[dict]:
     return sorted(found, key=lambda r: (r["_job"], r["_path"]))
 
 
-ABLATION_FACTORS = ("steps", "ensemble", "alignment", "knn_k", "use_distance", "sfm")
+ABLATION_FACTORS = ("num_inference_steps", "ensemble_size", "alignment", "knn_k", "use_distance", "sfm")
 
 
 def ablation_table(results: Sequence[dict], paper_rows: Sequence[dict] | None = None
