@@ -9,7 +9,11 @@ with the same settings; anything else is recomputed.  A prediction with NaN/inf 
 stops the run with an error naming the checkpoint, before that batch is written (exit code 2).
 
 Example:
-    python scripts/predict_depth.py /data/scene --checkpoint /models/murre --steps 10 --ensemble 5
+    python scripts/predict_depth.py /data/scene --checkpoint /models/murre --num-inference-steps 10 --ensemble-size 5
+
+The model flags are the keys of the model group of scripts/reconstruct.py (configs/model/murre.yaml:
+``--num-inference-steps`` is ``model.num_inference_steps``), with its defaults, and the model is built by
+the same ``murre.predict.pipeline_from_config``; ``--max-resolution`` is ``depth.max_resolution``.
 
 Across processes and nodes (one per GPU; the views are split with accelerate's state, each process writes
 its own views, finished views are skipped on a rerun):
@@ -19,7 +23,6 @@ its own views, finished views are skipped on a rerun):
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -46,35 +49,58 @@ def _views_from_sparse(work_dir: Path) -> list[str]:
                   if not p.name.startswith("."))
 
 
+MODEL_HELP = {
+    "checkpoint": "Murre checkpoint folder (default $MURRE_CHECKPOINT)",
+    "num_inference_steps": "denoising steps (default: the checkpoint's)",
+    "ensemble_size": "ensemble members per view (default: the checkpoint's)",
+    "processing_resolution": "longest edge; 0 = native (default: the checkpoint's)",
+    "batch_size": "(view, member) items per UNet/VAE call (default: ensemble_size)",
+    "views_per_batch": "views loaded and predicted together",
+}
+
+
+def _value(s: str):
+    """A flag's value as YAML reads it (as a Hydra override would): 10 -> int, null -> None, true -> bool."""
+    import yaml
+
+    try:
+        return yaml.safe_load(s)
+    except yaml.YAMLError:
+        return s
+
+
+def model_defaults() -> dict:
+    """The model group of reconstruct's config (configs/model/murre.yaml): the keys and defaults of the
+    model flags, so this script and the depth stage of scripts/reconstruct.py share one schema."""
+    from murre.reconstruct import load_config, options_from_config
+
+    return dict(options_from_config(load_config(["scene=/"])).model)
+
+
 def main(argv: list[str] | None = None) -> int:
-    from murre.predict import DEFAULT_MAX_RESOLUTION
+    from murre.reconstruct import DepthOptions
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene_dir", type=Path, help="scene folder")
     ap.add_argument("--work-dir", type=Path, help="work folder (default SCENE_DIR/murre)")
-    ap.add_argument("--checkpoint", type=Path, default=os.environ.get("MURRE_CHECKPOINT"),
-                    help="Murre checkpoint folder (default $MURRE_CHECKPOINT)")
     ap.add_argument("--image-dir", type=Path, help="images folder instead of the SfM stage's")
     ap.add_argument("--names", nargs="+", help="only these views")
-    ap.add_argument("--steps", type=int, help="denoising steps (default: checkpoint config)")
-    ap.add_argument("--ensemble", type=int, help="ensemble size (default: checkpoint config)")
-    ap.add_argument("--processing-resolution", type=int, help="longest edge; 0 = native (default: checkpoint)")
-    ap.add_argument("--alignment", choices=["ransac", "least_squares", "none"])
-    ap.add_argument("--max-depth", type=float, help="clip sparse depth at this value before normalisation")
-    ap.add_argument("--batch-size", type=int, help="(view, member) items per UNet/VAE call (default: ensemble)")
-    ap.add_argument("--views-per-batch", type=int, default=4, help="views loaded and predicted together")
-    ap.add_argument("--max-resolution", type=int, default=DEFAULT_MAX_RESOLUTION,
-                    help="longer side of the depth maps; larger images are downscaled first (0: full size)")
-    ap.add_argument("--scheduler", choices=["ddim", "lcm"], help="override the checkpoint's scheduler")
-    ap.add_argument("--dtype", default="auto", help="auto | fp32 | fp16 | bf16 (auto: bf16 on AMX CPUs)")
-    ap.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N | mps")
-    ap.add_argument("--seed", type=int, default=0)
+    g = ap.add_argument_group("model (the keys of configs/model/murre.yaml, reconstruct's model.*; same defaults)")
+    defaults = model_defaults()
+    for key, default in defaults.items():
+        g.add_argument(f"--{key.replace('_', '-')}", dest=key, type=_value, default=default,
+                       help=MODEL_HELP.get(key, f"model.{key} (default: {default})"))
+    ap.add_argument("--max-resolution", type=int, default=DepthOptions().max_resolution,
+                    help="depth.max_resolution: longer side of the depth maps; larger images are downscaled first "
+                         "(0: full size)")
     ap.add_argument("--overwrite", action="store_true", help="recompute finished views")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    model = {k: getattr(args, k) for k in defaults}
 
-    if args.checkpoint is None:
+    if model["checkpoint"] is None:
         ap.error("--checkpoint is required (or set MURRE_CHECKPOINT)")
+    args.checkpoint = model["checkpoint"] = Path(str(model["checkpoint"]))
     from murre.predict import check_checkpoint
     from murre.scene import SceneError
 
@@ -98,32 +124,26 @@ def main(argv: list[str] | None = None) -> int:
 
     from murre.distributed import view_group
     from murre.model.loading import CheckpointError
-    from murre.pipeline import MurrePipeline
-    from murre.predict import is_finished, predict_scene, scene_fingerprint
+    from murre.predict import is_finished, pipeline_from_config, predict_scene, scene_fingerprint
 
     group = view_group()
     all_names = list(names)
-    device = args.device
-    if group is not None and group.device is not None and device in ("auto", "cuda"):
-        device = group.device  # cuda:<local rank>
-    try:
-        pipe = MurrePipeline.from_pretrained(args.checkpoint, device=device, dtype=args.dtype)
+    if group is not None and group.device is not None and str(model["device"]) in ("auto", "cuda"):
+        model["device"] = group.device  # cuda:<local rank>
+    try:  # the model as the depth stage of reconstruct builds it (one code path, one set of knobs)
+        pipe, kwargs = pipeline_from_config(model)
     except (CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}")
-    if args.scheduler:
-        pipe.set_scheduler(args.scheduler)
-    kwargs = {k: v for k, v in dict(num_inference_steps=args.steps, ensemble_size=args.ensemble,
-                                    processing_resolution=args.processing_resolution, alignment=args.alignment,
-                                    max_depth=args.max_depth, batch_size=args.batch_size).items() if v is not None}
-    fp = scene_fingerprint(pipe, args.checkpoint, seed=args.seed, max_resolution=args.max_resolution, **kwargs)
+    seed, views_per_batch = int(model["seed"]), int(model["views_per_batch"])
+    fp = scene_fingerprint(pipe, args.checkpoint, seed=seed, max_resolution=args.max_resolution, **kwargs)
     if group is not None:
         # every rank lists the views unfinished for this source before any rank writes one, then takes its share
         todo = [n for n in names if args.overwrite or not is_finished(work_dir, n, fp)]
         group.barrier()
         names = group.split(todo)
     try:
-        summary = predict_scene(pipe, work_dir, image_dir, names, views_per_batch=args.views_per_batch,
-                                overwrite=args.overwrite, seed=args.seed, progress=not args.quiet,
+        summary = predict_scene(pipe, work_dir, image_dir, names, views_per_batch=views_per_batch,
+                                overwrite=args.overwrite, seed=seed, progress=not args.quiet,
                                 checkpoint=args.checkpoint, max_resolution=args.max_resolution, log=print, **kwargs)
     except SceneError as e:  # non-finite predictions, unwritable outputs, truncated images
         print(f"error: {e}", file=sys.stderr)

@@ -334,8 +334,8 @@ def test_predict_depth_script(release, tmp_path, capsys):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     work, images, names = _scene(tmp_path, names=("x.png", "y.png"))
-    args = [str(tmp_path / "scene"), "--checkpoint", str(release), "--image-dir", str(images), "--steps", "1",
-            "--ensemble", "1", "--processing-resolution", "0", "--dtype", "fp32", "--device", "cpu", "--quiet"]
+    args = [str(tmp_path / "scene"), "--checkpoint", str(release), "--image-dir", str(images), "--num-inference-steps", "1",
+            "--ensemble-size", "1", "--processing-resolution", "0", "--dtype", "fp32", "--device", "cpu", "--quiet"]
     assert mod.main(args) == 0
     assert all((work / "depth" / f"{n}.npy").is_file() for n in names)
     assert not (work / "depth" / "x.png.uncertainty.npy").exists()  # ensemble of 1: no uncertainty

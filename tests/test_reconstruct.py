@@ -259,14 +259,14 @@ def test_predict_depth_source_and_nonfinite_weights(done, tmp_path, capsys):
     assert rc == 0 and "predicted 6 view(s), skipped 0" in out.out
     rc, out = run("--checkpoint", str(a))
     assert "predicted 0 view(s), skipped 6" in out.out
-    rc, out = run("--checkpoint", str(a), "--ensemble", "2", "--steps", "2")
+    rc, out = run("--checkpoint", str(a), "--ensemble-size", "2", "--num-inference-steps", "2")
     assert "predicted 6 view(s), skipped 0" in out.out  # other settings: recomputed
-    rc, out = run("--checkpoint", str(b), "--ensemble", "2", "--steps", "2")
+    rc, out = run("--checkpoint", str(b), "--ensemble-size", "2", "--num-inference-steps", "2")
     assert "predicted 6 view(s), skipped 0" in out.out  # another checkpoint: recomputed
     good = {p.name: p.read_bytes() for p in (work / "depth").iterdir()}
     _nan_weights(b)
     for extra in ((), ("--overwrite",)):
-        rc, out = run("--checkpoint", str(b), "--ensemble", "2", "--steps", "2", *extra)
+        rc, out = run("--checkpoint", str(b), "--ensemble-size", "2", "--num-inference-steps", "2", *extra)
         last = out.err.strip().splitlines()[-1]  # (after the loaders' progress bars)
         assert rc == 2 and last.startswith(f"error: {b}: the model predicted non-finite values"), out.err
         assert "Traceback" not in out.err
