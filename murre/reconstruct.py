@@ -283,6 +283,23 @@ def register_configs() -> None:
         cs.store(group=group, name="default", node=asdict(cls()))
 
 
+def options_from_argv(argv: Sequence[str], usage: str) -> tuple[Path, RunOptions]:
+    """``(scene_dir, RunOptions)`` from a script's ``SCENE_DIR [key=value ...]``: reconstruct's config composed
+    with the overrides, so scripts/fuse.py and scripts/run_sfm.py take reconstruct's keys and defaults (the one
+    schema).  Raises :class:`ConfigError` (one line), ``usage`` naming the script's form."""
+    argv = list(argv)
+    scene = [a for a in argv if "=" not in a or Path(a).exists()]  # (a folder may have '=' in its name)
+    if len(scene) != 1 or scene[0].startswith("-"):
+        raise ConfigError(f"expected one scene folder and key=value overrides, got {' '.join(argv) or 'nothing'} "
+                          f"({usage})")
+    quoted = "'" + scene[0].replace("\\", "\\\\").replace("'", "\\'") + "'"
+    try:
+        cfg = load_config([a for a in argv if a not in scene] + [f"scene={quoted}"])
+    except Exception as e:  # Hydra's override / composition errors
+        raise ConfigError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+    return Path(scene[0]), options_from_config(cfg)
+
+
 def load_config(overrides: Sequence[str] = (), config_dir: Path | str | None = None, config_name: str = "reconstruct"):
     """Compose ``configs/reconstruct.yaml`` with Hydra overrides (``["fusion=coarse", "depth.num_processes=2"]``)."""
     from hydra import compose, initialize_config_dir

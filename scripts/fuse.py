@@ -24,25 +24,11 @@ if str(REPO) not in sys.path:
 def parse(argv: list[str]):
     """``(scene, work_dir, FusionOptions, progress)`` from ``SCENE_DIR [key=value ...]``: reconstruct's
     config composed with the overrides (the one schema; raises ConfigError / SceneError, one line)."""
-    from murre.reconstruct import ConfigError, load_config, options_from_config
+    from murre.reconstruct import options_from_argv
 
-    scene = [a for a in argv if "=" not in a or Path(a).exists()]  # (a folder may have '=' in its name)
-    if len(scene) != 1 or scene[0].startswith("-"):
-        raise ConfigError(f"expected one scene folder and key=value overrides, got {' '.join(argv) or 'nothing'} "
-                          f"(python scripts/fuse.py SCENE_DIR [work_dir=W] [fusion.method=tsdf] ...)")
-    overrides = [a for a in argv if a not in scene]
-    try:
-        cfg = load_config(overrides + [f"scene={_quote(scene[0])}"])
-    except Exception as e:  # Hydra's override / composition errors
-        raise ConfigError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
-    opts = options_from_config(cfg)
-    scene_dir = Path(scene[0])
+    scene_dir, opts = options_from_argv(argv, "python scripts/fuse.py SCENE_DIR [work_dir=W] [fusion.method=tsdf] ...")
     work = Path(opts.work_dir) if opts.work_dir else scene_dir / "murre"
     return scene_dir, work, opts.fusion, bool(opts.progress)
-
-
-def _quote(value: str) -> str:
-    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
 
 
 def main(argv=None) -> int:

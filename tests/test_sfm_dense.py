@@ -291,14 +291,14 @@ def test_detector_free_matchers_need_known_poses(tmp_path):
     for m in ("dense", "loftr"):
         with pytest.raises(SfmError, match=f"matcher={m} needs known cameras"):
             run_sfm(syn.root, SfmOptions(matcher=m), log=lambda s: None)
-    r = subprocess.run([sys.executable, str(REPO / "scripts" / "run_sfm.py"), str(syn.root), "--matcher", "dense"],
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "run_sfm.py"), str(syn.root), "sfm.matcher=dense"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.startswith("error:") and len(r.stderr.strip().splitlines()) == 1 and "known cameras" in r.stderr
     # known cameras but no LoFTR weights named: one line too, before any matching
     known = generate_scene(tmp_path / "k", SyntheticSceneConfig(seed=5, kind="object", num_views=3, width=96, height=64,
                                                                write_known_cameras=True))
-    r = subprocess.run([sys.executable, str(REPO / "scripts" / "run_sfm.py"), str(known.root), "--matcher", "loftr"],
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "run_sfm.py"), str(known.root), "sfm.matcher=loftr"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert "sfm.loftr.weights" in r.stderr
