@@ -31,7 +31,7 @@ conditioning:
 module_class: murre.training.module.MurreTrainingModule   # experiment=lcm: murre.training.lcm.MurreLCMModule
 module:
   prediction_type: epsilon      # epsilon (paper) | v_prediction | sample; the target follows it
-  optimizer: {name: adam, lr: 3.0e-5, betas: [0.9, 0.999], eps: 1.0e-8, weight_decay: 0.0, fused: null}
+  optimizer: {_target_: torch.optim.Adam, lr: 3.0e-5, betas: [0.9, 0.999], eps: 1.0e-8, weight_decay: 0.0, fused: null}
   lr_scheduler: {name: constant, warmup_steps: 0, total_steps: 0, min_lr_ratio: 0.0}
   ema: {enabled: false, decay: 0.9999, start_step: 0, update_every: 1, warmup: true}
   gradient_checkpointing: false

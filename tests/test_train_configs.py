@@ -39,7 +39,7 @@ def test_paper_recipe(tmp_path):
     assert "ddp_strategy" in t.strategy._target_
     assert list(cfg.data.resolution) == [384, 512]
     assert set(cfg.data.train) == {"hypersim", "kenburns"}
-    assert cfg.module.optimizer.name == "adam" and cfg.module.optimizer.lr == 3e-5
+    assert cfg.module.optimizer._target_ == "torch.optim.Adam" and cfg.module.optimizer.lr == 3e-5
     assert cfg.module.prediction_type == "epsilon" and cfg.module.lr_scheduler.name == "constant"
     assert cfg.model._target_.endswith("from_stable_diffusion")
     # fewer GPUs keep the effective batch through accumulation

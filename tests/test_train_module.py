@@ -59,6 +59,23 @@ def test_unet_input_is_the_pipelines_condition_then_noisy_latent():
     assert not torch.allclose(noise, gt)
 
 
+def test_optimizer_is_named_by_its_class():
+    """module.optimizer is a Hydra ``_target_`` (any torch optimizer with its own arguments), built partially
+    and applied to the trainable UNet parameters; the retired ``name`` key and unknown classes are one line."""
+    m = MurreTrainingModule(tiny(0), optimizer={"_target_": "torch.optim.AdamW", "lr": 1e-4, "weight_decay": 0.01,
+                                                "betas": [0.8, 0.9]})
+    opt = m.configure_optimizers()["optimizer"]
+    assert type(opt) is torch.optim.AdamW
+    g = opt.param_groups[0]
+    assert (g["lr"], g["weight_decay"], g["betas"], g["eps"]) == (1e-4, 0.01, (0.8, 0.9), 1e-8)
+    assert sum(p.numel() for p in g["params"]) == sum(p.numel() for p in m.unet.parameters() if p.requires_grad)
+    assert type(MurreTrainingModule(tiny(0)).configure_optimizers()["optimizer"]) is torch.optim.Adam  # the default
+    with pytest.raises(ValueError, match="module.optimizer._target_"):
+        MurreTrainingModule(tiny(0), optimizer={"name": "adam"}).configure_optimizers()
+    with pytest.raises(ValueError, match="torch.optim.Adamx"):
+        MurreTrainingModule(tiny(0), optimizer={"_target_": "torch.optim.Adamx"}).configure_optimizers()
+
+
 def test_loss_falls_on_a_fixed_batch():
     torch.manual_seed(0)
     m = MurreTrainingModule(tiny(0), optimizer={"lr": 2e-3})

@@ -30,7 +30,7 @@ trainer:
 
 module:
   prediction_type: epsilon
-  optimizer: {name: adam, lr: 3.0e-5, betas: [0.9, 0.999], eps: 1.0e-8, weight_decay: 0.0}
+  optimizer: {_target_: torch.optim.Adam, lr: 3.0e-5, betas: [0.9, 0.999], eps: 1.0e-8, weight_decay: 0.0}
   lr_scheduler: {name: constant, warmup_steps: 0}
   ema: {enabled: false}           # the paper does not use (or mention) an EMA
   gradient_checkpointing: false   # set true if 16 samples/GPU do not fit (~30% slower)

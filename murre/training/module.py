@@ -120,8 +120,8 @@ class MurreTrainingModule(pl.LightningModule):
         sched_cfg["prediction_type"] = prediction_type
         self.scheduler_config = sched_cfg
         self.noise_scheduler = DDPMScheduler.from_config(sched_cfg)
-        self.optimizer_cfg = {"name": "adam", "lr": 3e-5, "betas": (0.9, 0.999), "eps": 1e-8, "weight_decay": 0.0,
-                              **(optimizer or {})}
+        self.optimizer_cfg = {"_target_": "torch.optim.Adam", "lr": 3e-5, "betas": (0.9, 0.999), "eps": 1e-8,
+                              "weight_decay": 0.0, **(optimizer or {})}
         self.lr_scheduler_cfg = {"name": "constant", "warmup_steps": 0, **(lr_scheduler or {})}
         self.ema_cfg = dict(ema or {})
         self.loss_mask_threshold = float(loss_mask_threshold)
@@ -253,22 +253,31 @@ class MurreTrainingModule(pl.LightningModule):
 
     # ------------------------------------------------------------------ optimisation
     def configure_optimizers(self):
-        cfg = dict(self.optimizer_cfg)
-        name = str(cfg.pop("name")).lower()
+        from hydra.utils import instantiate
+
+        cfg = {k: v for k, v in dict(self.optimizer_cfg).items() if k not in ("_partial_", "_convert_")}
+        if "name" in cfg:
+            raise ValueError(f"module.optimizer.name={cfg['name']!r}: the optimizer is named by its class, "
+                             f"module.optimizer._target_ (e.g. torch.optim.AdamW)")
+        if not cfg.get("_target_"):
+            raise ValueError("module.optimizer._target_ is not set (an optimizer class, e.g. torch.optim.Adam)")
         params = [p for p in self.unet.parameters() if p.requires_grad]
-        kw = dict(lr=float(cfg.pop("lr")), betas=tuple(cfg.pop("betas")), eps=float(cfg.pop("eps")),
-                  weight_decay=float(cfg.pop("weight_decay")))
+        for k in ("lr", "eps", "weight_decay"):
+            if k in cfg:
+                cfg[k] = float(cfg[k])
+        if "betas" in cfg:
+            cfg["betas"] = tuple(float(b) for b in cfg["betas"])
         fused = cfg.pop("fused", None)
         if fused is None:
             fused = self.device.type == "cuda"
         if fused:
-            kw["fused"] = True
-        if cfg:
-            raise ValueError(f"unknown optimizer settings {sorted(cfg)}")
-        cls = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW}.get(name)
-        if cls is None:
-            raise ValueError(f"optimizer must be adam or adamw, got {name!r}")
-        opt = cls(params, **kw)
+            cfg["fused"] = True
+        try:
+            factory = instantiate(cfg, _partial_=True, _convert_="all")
+        except Exception as e:  # an unknown class: one line naming the key
+            msg = str(e).splitlines()[0].split(", set env var HYDRA_FULL_ERROR")[0] if str(e) else type(e).__name__
+            raise ValueError(f"module.optimizer._target_: {msg}") from None
+        opt = factory(params)
         sc = dict(self.lr_scheduler_cfg)
         kind, warm = str(sc.get("name", "constant")), int(sc.get("warmup_steps", 0))
         total = int(sc.get("total_steps", 0) or 0)
