@@ -34,23 +34,23 @@ recon:                      # run=true: how the reconstruction (murre.reconstruc
   stream_output: true       # show the reconstruction's log
   settings:                 # knobs the ablations set; null = the reconstruction's default
     checkpoint: ${oc.env:MURRE_CHECKPOINT,null}
-    steps: null
-    ensemble: null
+    num_inference_steps: null
+    ensemble_size: null
     alignment: null
     scheduler: null
     processing_resolution: null
     knn_k: null
-    distance_map: null
+    use_distance: null
     sfm: null
   keys:                     # how each knob is spelled in configs/reconstruct.yaml (null = not passed)
     checkpoint: model.checkpoint
-    steps: model.num_inference_steps
-    ensemble: model.ensemble_size
+    num_inference_steps: model.num_inference_steps
+    ensemble_size: model.ensemble_size
     alignment: model.alignment
     scheduler: model.scheduler
     processing_resolution: model.processing_resolution
     knn_k: conditioning.knn_k
-    distance_map: conditioning.distance_map
+    use_distance: conditioning.use_distance
     sfm: sfm.matcher
   overrides: []             # extra raw overrides of configs/reconstruct.yaml (e.g. [report.enabled=false])
 

@@ -6,21 +6,12 @@ import json
 import shutil
 import subprocess
 import sys
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
-from murre.baseline import BaselineOptions
-from murre.evaluation.scene import EvaluationOptions
-from murre.fusion.points import PointFusionOptions
-from murre.fusion.tsdf import TsdfOptions
-from murre.reconstruct import (CONFIG_DIR, DepthOptions, FusionOptions, load_config, options_from_config,
-                               reconstruct, shard)
-from murre.report import ReportOptions
-from murre.sfm import SfmOptions
+from murre.reconstruct import ConfigError, load_config, options_from_config, reconstruct, shard
 from murre.synthetic import SyntheticSceneConfig, generate_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,38 +23,7 @@ def _quiet(*_):
 
 
 # ------------------------------------------------------------------------------------------ config
-GROUPS = {"sfm": SfmOptions, "depth": DepthOptions, "fusion": FusionOptions, "evaluation": EvaluationOptions,
-          "report": ReportOptions}
-
-
-@pytest.mark.parametrize("group", sorted(GROUPS))
-def test_every_config_group_option_instantiates(group):
-    options = sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
-    assert "default" in options
-    for opt in options:
-        cfg = load_config([f"{group}={opt}", "scene=/nowhere"])
-        run = options_from_config(cfg)  # strict: unknown keys raise
-        assert isinstance(getattr(run, group), GROUPS[group])
-
-
-def test_default_configs_mirror_the_dataclasses():
-    """Every default group file has exactly the dataclass's keys (nested too) and its default values."""
-    def check(d: dict, obj, where):
-        names = [f.name for f in fields(obj)]
-        assert sorted(d) == sorted(names), f"{where}: {sorted(set(d) ^ set(names))}"
-        for f in fields(obj):
-            v = getattr(obj, f.name)
-            if hasattr(v, "__dataclass_fields__"):
-                check(d[f.name], v, f"{where}.{f.name}")
-            else:
-                assert d[f.name] == v, f"{where}.{f.name}: yaml {d[f.name]!r} != code {v!r}"
-
-    for group, cls in GROUPS.items():
-        d = yaml.safe_load((CONFIG_DIR / group / "default.yaml").read_text())
-        check(d, cls(), f"{group}/default.yaml")
-    # nested dataclasses really are the stage option classes
-    assert isinstance(DepthOptions().baseline, BaselineOptions)
-    assert isinstance(FusionOptions().tsdf, TsdfOptions) and isinstance(FusionOptions().points, PointFusionOptions)
+# (the schema walker, the group options and the YAML deltas: tests/test_config_schema.py)
 
 
 def test_model_group_and_bad_keys():
@@ -190,12 +150,12 @@ def test_interrupted_depth_stage_resumes(done, tmp_path, monkeypatch):
 
     monkeypatch.setattr(predict, "write_depth_outputs", dying)
     with pytest.raises(KeyboardInterrupt):
-        reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.k=2"]), log=_quiet)
+        reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.knn_k=2"]), log=_quiet)
     assert not (work / ".lock").exists()
     (work / "depth" / ".tmp_leftover.npy").write_bytes(b"half")  # as if killed mid-write
     monkeypatch.setattr(predict, "write_depth_outputs", real)
     logs = []
-    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.k=2"]), log=logs.append)
+    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.knn_k=2"]), log=logs.append)
     assert out.stages["depth"]["computed"] == 6 - 2
     assert not (work / "depth" / ".tmp_leftover.npy").exists()
     assert any("interrupted run" in line for line in logs)
@@ -298,14 +258,14 @@ def test_predict_depth_source_and_nonfinite_weights(done, tmp_path, capsys):
     assert rc == 0 and "predicted 6 view(s), skipped 0" in out.out
     rc, out = run("--checkpoint", str(a))
     assert "predicted 0 view(s), skipped 6" in out.out
-    rc, out = run("--checkpoint", str(a), "--ensemble", "2", "--steps", "2")
+    rc, out = run("--checkpoint", str(a), "--ensemble-size", "2", "--num-inference-steps", "2")
     assert "predicted 6 view(s), skipped 0" in out.out  # other settings: recomputed
-    rc, out = run("--checkpoint", str(b), "--ensemble", "2", "--steps", "2")
+    rc, out = run("--checkpoint", str(b), "--ensemble-size", "2", "--num-inference-steps", "2")
     assert "predicted 6 view(s), skipped 0" in out.out  # another checkpoint: recomputed
     good = {p.name: p.read_bytes() for p in (work / "depth").iterdir()}
     _nan_weights(b)
     for extra in ((), ("--overwrite",)):
-        rc, out = run("--checkpoint", str(b), "--ensemble", "2", "--steps", "2", *extra)
+        rc, out = run("--checkpoint", str(b), "--ensemble-size", "2", "--num-inference-steps", "2", *extra)
         last = out.err.strip().splitlines()[-1]  # (after the loaders' progress bars)
         assert rc == 2 and last.startswith(f"error: {b}: the model predicted non-finite values"), out.err
         assert "Traceback" not in out.err
@@ -400,11 +360,56 @@ def test_cli_and_fuse_script(done, tmp_path):
                         *FAST], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "DEPTH SOURCE: BASELINE" in r.stdout and "outputs:" in r.stdout
-    r = subprocess.run([sys.executable, str(REPO / "scripts" / "fuse.py"), str(scene), "--work-dir", str(work),
-                        "--method", "tsdf", "--voxel-divisions", "64", "--quiet"], capture_output=True, text=True,
-                       timeout=300)
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "fuse.py"), str(scene), f"work_dir={work}",
+                        "fusion.method=tsdf", "fusion.tsdf.voxel_divisions=64", "progress=false"],
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "mesh.ply" in r.stdout
+
+
+def _fuse_script():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("murre_fuse_script", REPO / "scripts" / "fuse.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_fuse_script_defaults_are_reconstructs():
+    """scripts/fuse.py without options fuses with exactly the fusion options of reconstruct's default
+    config (the bug: its --uncertainty-weights was store_true over a default of True, so it fused without
+    the per-pixel weights that reconstruct uses); its overrides are reconstruct's keys."""
+    fuse = _fuse_script()
+    scene, work, fusion, progress = fuse.parse(["/nowhere"])
+    assert fusion == options_from_config(load_config(["scene=/nowhere"])).fusion
+    assert fusion.tsdf.uncertainty_weights is True and work == Path("/nowhere/murre") and progress
+    _, work, fusion, progress = fuse.parse(["/x", "fusion=coarse", "fusion.tsdf.uncertainty_weights=false",
+                                            "work_dir=/w", "progress=false"])
+    want = options_from_config(load_config(["scene=/x", "fusion=coarse", "fusion.tsdf.uncertainty_weights=false"]))
+    assert fusion == want.fusion and not fusion.tsdf.uncertainty_weights and work == Path("/w") and not progress
+    with pytest.raises(ConfigError, match="fusion.method"):
+        fuse.parse(["/x", "fusion.method=voxels"])
+    with pytest.raises(ConfigError):
+        fuse.parse(["/x", "fusion.no_such_knob=1"])
+
+
+def test_fuse_script_gives_reconstructs_mesh(done, tmp_path):
+    """The same depth, the same overrides: scripts/fuse.py rewrites the mesh reconstruct's fusion stage
+    wrote, to the vertex."""
+    import open3d as o3d
+
+    scene, res, _ = done
+    scene = Path(shutil.copytree(scene, tmp_path / "scene"))  # (the work folder refers to the scene's images)
+    work = scene / res.work_dir.relative_to(done[0])
+    before = np.asarray(o3d.io.read_triangle_mesh(str(work / "mesh.ply")).vertices)
+    (work / "mesh.ply").unlink()
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "fuse.py"), str(scene), f"work_dir={work}",
+                        *[a for a in FAST if a.startswith(("fusion", "progress"))], "fusion.method=tsdf"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    after = np.asarray(o3d.io.read_triangle_mesh(str(work / "mesh.ply")).vertices)
+    assert len(before) > 100 and before.shape == after.shape and np.allclose(before, after, atol=1e-6)
 
 
 def test_cli_bad_override_and_missing_scene(tmp_path):
@@ -434,5 +439,5 @@ def test_baseline_depth_unit():
     assert np.array_equal(knn_spread(d, valid), out.uncertainty)
     few = baseline_depth(vp.subset(np.arange(40) < 5), 64, 48, BaselineOptions(min_points=10))
     assert not few.depth.any() and "min_points" in few.note
-    sparse_only = baseline_depth(vp, 64, 48, BaselineOptions(k=0))
+    sparse_only = baseline_depth(vp, 64, 48, BaselineOptions(knn_k=0))
     assert np.array_equal(sparse_only.depth > 0, valid) and sparse_only.uncertainty is None

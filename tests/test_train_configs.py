@@ -39,7 +39,7 @@ def test_paper_recipe(tmp_path):
     assert "ddp_strategy" in t.strategy._target_
     assert list(cfg.data.resolution) == [384, 512]
     assert set(cfg.data.train) == {"hypersim", "kenburns"}
-    assert cfg.module.optimizer.name == "adam" and cfg.module.optimizer.lr == 3e-5
+    assert cfg.module.optimizer._target_ == "torch.optim.Adam" and cfg.module.optimizer.lr == 3e-5
     assert cfg.module.prediction_type == "epsilon" and cfg.module.lr_scheduler.name == "constant"
     assert cfg.model._target_.endswith("from_stable_diffusion")
     # fewer GPUs keep the effective batch through accumulation
@@ -60,7 +60,7 @@ def test_data_configs_instantiate(tmp_path, data):
     cfg = compose(_base(tmp_path, f"data={data}"))
     dm = instantiate(cfg.data)
     assert dm.train_entries and all(hasattr(e["source"], "frames") for e in dm.train_entries.values())
-    assert dm.conditioning == {"k": 3, "use_distance": True, "max_depth": None, "keep_near_outliers": False}
+    assert dm.conditioning == {"knn_k": 3, "use_distance": True, "max_depth": None, "keep_near_outliers": False}
 
 
 @pytest.mark.parametrize("trainer", _options("trainer"))
