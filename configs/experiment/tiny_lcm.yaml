@@ -4,7 +4,9 @@
 #    cached under a fingerprint of its config and of its training samples (a change of the data or of the
 #    conditioning code trains a new one); teacher.checkpoint=<run>/checkpoints/last.ckpt (or an exported
 #    folder) uses an existing run instead;
-# 2. distils it (murre.training.lcm.MurreLCMModule) for trainer.max_steps steps;
+# 2. distils it (murre.training.lcm.MurreLCMModule) for trainer.max_steps steps: consistency distillation
+#    plus the teacher-output term (module.lcm.teacher_output, docs/training.md section 11; weight 0 = the
+#    paper's pure LCM objective);
 # 3. scores on the held-out scenes, same views and initial noise: the student in 1 LCM step, the teacher in
 #    1 DDIM step, the teacher at its default steps and members, and the KNN-densified conditioning.
 defaults:
@@ -36,16 +38,22 @@ data:                      # the teacher's data (experiment=tiny_synthetic)
   val_batch_size: 8
 
 trainer:
-  max_steps: 600
+  max_steps: 200
   max_time: null
   val_check_interval: 100000   # no intermediate validation: the report scores the final student
   log_every_n_steps: 20
 
 module:
   prediction_type: v_prediction   # the teacher's (experiment=tiny_synthetic)
-  lcm: {num_ddim_timesteps: 10, target_decay: 0.95, huber_c: 0.001}   # t_i = 99, 199, ..., 999: the teacher's 10-step DDIM grid
-  optimizer: {lr: 1.0e-4}
-  lr_scheduler: {name: constant, warmup_steps: 50}
+  lcm:
+    num_ddim_timesteps: 10   # t_i = 99, 199, ..., 999: the teacher's 10-step DDIM grid
+    target_decay: 0.95
+    huber_c: 0.001
+    # the student's 1-step output is also pulled towards the teacher's actual output (its defaults: DDIM
+    # 10 steps x 5 members, median), precomputed on one augmentation draw of each training frame; no GT
+    teacher_output: {weight: 1.0, steps: 10, members: 5, views: null, seed: 0, batch_size: 40}
+  optimizer: {lr: 2.0e-4}
+  lr_scheduler: {name: constant, warmup_steps: 25}
   ema: {enabled: false}
   pipeline_defaults: {default_denoising_steps: 1, default_ensemble_size: 1}
   validation: {num_inference_steps: 1, ensemble_size: 1, num_images: 4}

@@ -11,6 +11,16 @@ The trained UNet is the frozen **teacher**; it initialises the **student** (trai
 5. loss: pseudo-Huber ``sqrt(|f_s - f_tgt|^2 + c^2) - c`` on latents, masked like the base objective;
 6. after every optimizer step ``target <- decay target + (1 - decay) student``.
 
+Optional, off by default (``lcm.teacher_output.weight: 0``, the paper's LCM): a **teacher-output term**.
+Consistency distillation makes the one-step student approximate the teacher's ODE solution for *one* noise
+sample (one ensemble member); Murre's actual output is the pixel-wise median of ``members`` such samples
+(DDIM, ``steps`` steps).  With ``weight > 0``, at the start of training the frozen teacher computes that
+output, exactly as inference does (its DDIM scheduler, ``members`` seeded noises, decode, median), for a
+fixed pool of ``views`` training samples (one augmentation draw each), and the student's one-step output
+from pure noise at the last LCM timestep (what 1-step LCM inference runs) is also pulled towards the
+VAE latent of that median depth: ``loss = CD + weight * pseudo-Huber(f_s(eps, T-1) - E(median))`` on a
+pool mini-batch of the training batch's size.  No ground truth is used: both targets come from the teacher.
+
 ``c_skip`` / ``c_out`` are ``LCMScheduler.get_scalings_for_boundary_condition_discrete`` of the same
 config, so distillation and 1-4 step inference agree.  Conditioning is exactly the base module's
 (:meth:`MurrePipeline.encode_conditions`); Murre has no text guidance, so there is no guidance scale.
@@ -20,6 +30,7 @@ checkpoint's metadata).
 from __future__ import annotations
 
 import copy
+import logging
 import time
 
 import numpy as np
@@ -27,6 +38,8 @@ import torch
 
 from murre.training.components import Components
 from murre.training.module import MurreTrainingModule, latent_mask
+
+TEACHER_OUTPUT_DEFAULTS = {"weight": 0.0, "steps": 10, "members": 5, "views": None, "seed": 0, "batch_size": 40}
 
 __all__ = ["MurreLCMModule", "predicted_x0_eps", "student_pipeline", "distillation_report",
            "format_distillation_report"]
@@ -50,7 +63,9 @@ def predicted_x0_eps(output: torch.Tensor, x_t: torch.Tensor, alpha_t: torch.Ten
 
 
 class MurreLCMModule(MurreTrainingModule):
-    """``lcm``: ``num_ddim_timesteps`` (N, default 50), ``target_decay`` (0.95), ``huber_c`` (0.001)."""
+    """``lcm``: ``num_ddim_timesteps`` (N, default 50), ``target_decay`` (0.95), ``huber_c`` (0.001),
+    ``teacher_output`` (``weight`` 0 = off, ``steps`` 10, ``members`` 5, ``views`` None = all training
+    frames, ``seed`` 0, ``batch_size`` 40: see the module docstring)."""
 
     def __init__(self, components: Components, lcm: dict | None = None, **kwargs):
         kwargs.setdefault("ema", {"enabled": False})
@@ -63,7 +78,13 @@ class MurreLCMModule(MurreTrainingModule):
         from diffusers import LCMScheduler
 
         cfg = {"num_ddim_timesteps": 50, "target_decay": 0.95, "huber_c": 0.001, **(lcm or {})}
+        cfg["teacher_output"] = {**TEACHER_OUTPUT_DEFAULTS, **dict(cfg.get("teacher_output") or {})}
         self.lcm_cfg = cfg
+        to = cfg["teacher_output"]
+        if float(to["weight"]) < 0 or int(to["steps"]) < 1 or int(to["members"]) < 1:
+            raise ValueError(f"lcm.teacher_output: weight must be >= 0, steps and members >= 1, got {to}")
+        self._pool: dict[str, torch.Tensor] | None = None
+        self._last_extra: dict = {}
         T = int(self.noise_scheduler.config.num_train_timesteps)
         N = int(cfg["num_ddim_timesteps"])
         if not 1 <= N <= T:
@@ -73,6 +94,11 @@ class MurreLCMModule(MurreTrainingModule):
         self.lcm_scheduler = LCMScheduler.from_config({**self.scheduler_config, "original_inference_steps": N})
         self.teacher_unet = copy.deepcopy(self.unet).requires_grad_(False).eval()
         self.target_unet = copy.deepcopy(self.unet).requires_grad_(False).eval()
+
+    def on_fit_start(self) -> None:
+        super().on_fit_start()
+        if float(self.lcm_cfg["teacher_output"]["weight"]) > 0 and self._pool is None:
+            self.build_teacher_output_pool(log=logging.getLogger(__name__).info)
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -117,7 +143,108 @@ class MurreLCMModule(MurreTrainingModule):
         c = float(self.lcm_cfg["huber_c"])
         err = torch.sqrt((f_student - f_target) ** 2 + c * c) - c
         loss = (err * mask).sum() / (mask.sum() * err.shape[1]).clamp_min(1.0)
-        return loss, {"mask_fraction": mask.mean().detach()}
+        extra = {"mask_fraction": mask.mean().detach()}
+        w = float(self.lcm_cfg["teacher_output"]["weight"])
+        if w > 0:
+            lo = self._teacher_output_loss(B, g, emb, run)
+            extra["cd_loss"], extra["teacher_output_loss"] = loss.detach(), lo.detach()
+            loss = loss + w * lo
+        self._last_extra = extra
+        return loss, extra
+
+    def _teacher_output_loss(self, B: int, g: torch.Generator, emb: torch.Tensor, run) -> torch.Tensor:
+        """pseudo-Huber between the student's 1-step output from pure noise and the teacher's output (pool)."""
+        if self._pool is None:
+            self.build_teacher_output_pool()
+        pool = self._pool
+        idx = torch.randint(0, pool["cond"].shape[0], (B,), generator=g, device=self.device)
+        cond, target = pool["cond"][idx.cpu()].to(self.device), pool["target"][idx.cpu()].to(self.device)
+        x = torch.randn(target.shape, generator=g, device=self.device, dtype=torch.float32)
+        T = self.lcm_timesteps[-1:].to(self.device).expand(B)
+        a_T = self.noise_scheduler.alphas_cumprod.to(self.device)[T].view(-1, 1, 1, 1)
+        inp = torch.cat([cond, x], dim=1)
+        if self.hparams.channels_last:
+            inp = inp.contiguous(memory_format=torch.channels_last)
+        out = self.unet(inp, T, encoder_hidden_states=emb[:B]).sample.float()
+        x0, _ = predicted_x0_eps(out, x, a_T, self.noise_scheduler.config.prediction_type)
+        cs, co = self._scalings(T)
+        c = float(self.lcm_cfg["huber_c"])
+        return (torch.sqrt((cs * x + co * x0 - target) ** 2 + c * c) - c).mean()
+
+    @torch.no_grad()
+    def pool_error(self, unet: torch.nn.Module, seed: int = 0) -> float:
+        """Mean |1-step output from pure noise - teacher-output target| over the pool (fixed noise): how well
+        ``unet`` (e.g. ``teacher_unet`` or ``target_unet``) fits the targets the teacher-output term distils."""
+        if self._pool is None:
+            raise RuntimeError("no teacher-output pool (lcm.teacher_output.weight is 0 or training has not started)")
+        cond, target = self._pool["cond"].to(self.device), self._pool["target"].to(self.device)
+        g = torch.Generator(device=self.device).manual_seed(int(seed))
+        x = torch.randn(target.shape, generator=g, device=self.device, dtype=torch.float32)
+        T = self.lcm_timesteps[-1:].to(self.device).expand(x.shape[0])
+        a_T = self.noise_scheduler.alphas_cumprod.to(self.device)[T].view(-1, 1, 1, 1)
+        emb = self.empty_text_embedding.expand(x.shape[0], -1, -1)
+        out = unet(torch.cat([cond, x], dim=1), T, encoder_hidden_states=emb).sample.float()
+        x0, _ = predicted_x0_eps(out, x, a_T, self.noise_scheduler.config.prediction_type)
+        cs, co = self._scalings(T)
+        return float((cs * x + co * x0 - target).abs().mean())
+
+    @torch.no_grad()
+    def build_teacher_output_pool(self, datasets=None, log=None) -> dict:
+        """The teacher's output (DDIM, ``steps`` x ``members``, pixel-wise median of the decoded members, as
+        :class:`MurrePipeline` computes it) on a fixed pool of training samples, as condition latents and the
+        VAE latent of the median depth.  ``datasets``: default the trainer's training sets."""
+        from diffusers import DDIMScheduler
+        from torch.utils.data import default_collate
+
+        from murre.model.codec import decode_depth, encode_depth
+        from murre.pipeline import ensemble_median
+
+        to = self.lcm_cfg["teacher_output"]
+        S, E, seed, bs = int(to["steps"]), int(to["members"]), int(to["seed"]), max(1, int(to["batch_size"]))
+        if datasets is None:
+            datasets = self.trainer.datamodule.train_sets
+        keys = [(d, i) for d, ds in enumerate(datasets) for i in range(len(ds))]
+        if to.get("views") is not None:
+            keys = keys[: int(to["views"])]
+        if not keys:
+            raise ValueError("lcm.teacher_output: no training samples for the teacher-output pool")
+        t0 = time.perf_counter()
+        sched = DDIMScheduler.from_config(self.scheduler_config)  # the teacher's inference sampler
+        sched.set_timesteps(S, device=self.device)
+        per_batch = max(1, bs // E)
+        conds, targets = [], []
+        for s in range(0, len(keys), per_batch):
+            chunk = keys[s:s + per_batch]
+            batch = default_collate([datasets[d][(i, seed + 7919 * d + i)] for d, i in chunk])
+            batch = {k: (v.to(self.device) if torch.is_tensor(v) else v) for k, v in batch.items()}
+            cond, _ = self.encode_batch(batch)
+            n = cond.shape[0]
+            g = torch.Generator(device=self.device).manual_seed(seed * 1_000_003 + s)
+            L = int(self.teacher_unet.config.in_channels) - cond.shape[1]
+            lat = torch.randn((n * E, L, *cond.shape[-2:]), generator=g, device=self.device) * sched.init_noise_sigma
+            c = cond.repeat_interleave(E, dim=0)
+            emb = self.empty_text_embedding.expand(n * E, -1, -1)
+            for t in sched.timesteps:
+                inp = torch.cat([c, sched.scale_model_input(lat, t)], dim=1)
+                pred = self.teacher_unet(inp, t, encoder_hidden_states=emb).sample.float()
+                lat = sched.step(pred, t, lat).prev_sample
+            dec = decode_depth(self.vae, lat)[:, 0]
+            depth = dec.view(n, E, *dec.shape[-2:])
+            med = torch.stack([ensemble_median(depth[j])[0] for j in range(n)]).clamp(0.0, 1.0)
+            conds.append(cond.cpu())
+            targets.append(encode_depth(self.vae, med[:, None]).float().cpu())
+        self._pool = {"cond": torch.cat(conds), "target": torch.cat(targets)}
+        msg = (f"teacher-output pool: {len(keys)} training samples, teacher DDIM {S} steps x {E} members, "
+               f"{time.perf_counter() - t0:.1f} s")
+        (log or print)(msg)
+        return self._pool
+
+    def training_step(self, batch: dict, batch_idx: int):
+        loss = super().training_step(batch, batch_idx)
+        for k in ("cd_loss", "teacher_output_loss"):
+            if k in self._last_extra:
+                self.log(f"train/{k}", self._last_extra[k], on_step=True, on_epoch=False, batch_size=batch["image"].shape[0])
+        return loss
 
     @torch.no_grad()
     def _update_target(self) -> None:
@@ -219,21 +346,29 @@ def distillation_report(module: MurreLCMModule, datasets, teacher, seed: int = 0
         t0 = time.perf_counter()
         res[name] = _score(pipe, datasets, steps, ens, seed, batch_size, max_depth, max_views)
         seconds[name] = time.perf_counter() - t0
-    ref = [r["output"].depth_normalized for r in res["teacher_many_1"]]
-
-    def closeness(name):
+    def closeness(name, to="teacher_many_1"):
+        ref = [r["output"].depth_normalized for r in res[to]]
         return float(np.mean([np.abs(r["output"].depth_normalized - t).mean() for r, t in zip(res[name], ref)]))
 
     rows = {name: {"steps": runs[name][1], "ensemble": runs[name][2], "seconds": round(seconds[name], 2),
                    **{k: _mean(res[name], "model", k) for k in ("abs_rel", "delta1", "rmse")}} for name in runs}
     rows["knn"] = {k: _mean(res["student"], "knn", k) for k in ("abs_rel", "delta1", "rmse")}
-    report = {"num_views": len(ref), "rows": rows,
-              "closeness_to_teacher_many_1": {"student": closeness("student"), "teacher_1": closeness("teacher_1")}}
+    report = {"num_views": len(res["student"]), "rows": rows,
+              "closeness_to_teacher_many_1": {"student": closeness("student"), "teacher_1": closeness("teacher_1")},
+              "closeness_to_teacher_default": {k: closeness(k, "teacher_default")
+                                               for k in ("student", "teacher_1", "teacher_many_1")},
+              "lcm": {k: v for k, v in module.lcm_cfg.items()}}
+    if module._pool is not None:  # training-set fit of the teacher-output term (latents, same noise)
+        report["teacher_output_pool_error"] = {"num_samples": int(module._pool["target"].shape[0]),
+                                               "teacher_1": module.pool_error(module.teacher_unet),
+                                               "student": module.pool_error(module.target_unet)}
     st, t1, knn = rows["student"], rows["teacher_1"], rows["knn"]
     report["student_beats_teacher_1"] = bool(st["abs_rel"] < t1["abs_rel"] and st["delta1"] >= t1["delta1"])
     report["student_beats_knn"] = bool(st["abs_rel"] < knn["abs_rel"] and st["delta1"] >= knn["delta1"])
     report["student_closer_than_teacher_1"] = bool(report["closeness_to_teacher_many_1"]["student"]
                                                    < report["closeness_to_teacher_many_1"]["teacher_1"])
+    report["student_closer_to_default_than_teacher_1"] = bool(report["closeness_to_teacher_default"]["student"]
+                                                              < report["closeness_to_teacher_default"]["teacher_1"])
     log(format_distillation_report(report))
     return report
 
@@ -242,17 +377,21 @@ def format_distillation_report(report: dict) -> str:
     names = {"student": "student (LCM)", "teacher_1": "teacher (DDIM)", "teacher_default": "teacher (DDIM)",
              "teacher_many_1": "teacher (DDIM)", "knn": "KNN conditioning (input)"}
     close = report["closeness_to_teacher_many_1"]
-    lines = [f"held-out views ({report['num_views']}), after RANSAC alignment to the sparse depth:",
-             "| model | steps | members | AbsRel | delta1 | RMSE | mean abs. diff. to teacher many-step (norm.) |",
-             "|---|---|---|---|---|---|---|"]
+    close_d = report.get("closeness_to_teacher_default", {})
+    lines = [f"held-out views ({report['num_views']}), after RANSAC alignment to the sparse depth; last columns: "
+             f"mean abs. diff. (normalised depth) to the teacher's many-step 1-member output / to its default output:",
+             "| model | steps | members | AbsRel | delta1 | RMSE | to many-step x 1 | to default |",
+             "|---|---|---|---|---|---|---|---|"]
     for key, r in report["rows"].items():
         steps = r.get("steps", "")
         ens = r.get("ensemble", "")
         c = f"{close[key]:.4f}" if key in close else ("0" if key == "teacher_many_1" else "")
+        d = f"{close_d[key]:.4f}" if key in close_d else ("0" if key == "teacher_default" else "")
         lines.append(f"| {names[key]} | {steps} | {ens} | {r['abs_rel']:.4f} | {r['delta1']:.4f} | {r['rmse']:.3f} "
-                     f"| {c} |")
+                     f"| {c} | {d} |")
     yes = lambda b: "yes" if b else "NO"  # noqa: E731
     lines.append(f"student beats the teacher in 1 step: {yes(report['student_beats_teacher_1'])}; beats the KNN "
                  f"conditioning: {yes(report['student_beats_knn'])}; closer to the teacher's many-step output "
-                 f"than the teacher's own 1 step: {yes(report['student_closer_than_teacher_1'])}")
+                 f"than the teacher's own 1 step: {yes(report['student_closer_than_teacher_1'])} (1 member), "
+                 f"{yes(report.get('student_closer_to_default_than_teacher_1', False))} (its default output)")
     return "\n".join(lines)
