@@ -94,24 +94,24 @@ _QUIET = ["logger=none", "trainer.enable_progress_bar=false", "trainer.enable_mo
 
 @pytest.fixture(scope="module")
 def debug_teacher(debug_data, tmp_path_factory):
-    """A debug-size v-prediction teacher trained in-process for 40 steps (fixed seed): its last.ckpt."""
+    """A debug-size v-prediction teacher trained in-process for 20 steps (fixed seed): its last.ckpt."""
     out = tmp_path_factory.mktemp("lcm_teacher")
-    run(compose(debug_overrides(debug_data, out, "trainer.max_steps=40", *_TEACHER)))
+    run(compose(debug_overrides(debug_data, out, "trainer.max_steps=20", *_TEACHER)))
     return out / "checkpoints" / "last.ckpt"
 
 
 def test_tiny_lcm_student_one_step_moves_towards_the_teachers_many_step_output(debug_data, debug_teacher, tmp_path):
     """The learning proof's direction, shortened (experiment=tiny_lcm as shipped -- consistency distillation plus
-    the teacher-output term -- on the debug scenes at 32x32, 30 distillation steps, fixed seed): on the held-out
+    the teacher-output term -- on the debug scenes at 32x32, 20 distillation steps, fixed seed): on the held-out
     views (same initial noise) the student's 1-step output is closer to the teacher's many-step output than the
     teacher's own 1 step is, both to its 10-step single member (what consistency distillation imitates) and to
     its default output (10 steps x 5 members, what the teacher-output term distils); on the training pool the
     1-step output fits the teacher's default output several times better than the teacher's 1 step.  At
-    initialisation student and teacher are the same function, so the margins are what the 30 steps learnt."""
+    initialisation student and teacher are the same function, so the margins are what the 20 steps learnt."""
     out = tmp_path / "run"
     cfg = compose(["experiment=tiny_lcm", f"paths.data_dir={debug_data}", f"paths.output_dir={out}",
                    f"paths.log_dir={out / 'logs'}", *_QUIET, *_SMALL_DATA, f"teacher.checkpoint={debug_teacher}",
-                   f"teacher.cache_dir={tmp_path / 'teachers'}", "trainer.max_steps=30", "module.optimizer.lr=2e-3",
+                   f"teacher.cache_dir={tmp_path / 'teachers'}", "trainer.max_steps=20", "module.optimizer.lr=3e-3",
                    "module.lr_scheduler.warmup_steps=0"])
     assert cfg.module.lcm.teacher_output.weight > 0  # the shipped objective
     parts = run(cfg)
