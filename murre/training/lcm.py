@@ -85,6 +85,7 @@ class MurreLCMModule(MurreTrainingModule):
             raise ValueError(f"lcm.teacher_output: weight must be >= 0, steps and members >= 1, got {to}")
         self._pool: dict[str, torch.Tensor] | None = None
         self._last_extra: dict = {}
+        self._pool_seconds = 0.0
         T = int(self.noise_scheduler.config.num_train_timesteps)
         N = int(cfg["num_ddim_timesteps"])
         if not 1 <= N <= T:
@@ -234,8 +235,9 @@ class MurreLCMModule(MurreTrainingModule):
             conds.append(cond.cpu())
             targets.append(encode_depth(self.vae, med[:, None]).float().cpu())
         self._pool = {"cond": torch.cat(conds), "target": torch.cat(targets)}
+        self._pool_seconds = time.perf_counter() - t0
         msg = (f"teacher-output pool: {len(keys)} training samples, teacher DDIM {S} steps x {E} members, "
-               f"{time.perf_counter() - t0:.1f} s")
+               f"{self._pool_seconds:.1f} s")
         (log or print)(msg)
         return self._pool
 
@@ -360,6 +362,7 @@ def distillation_report(module: MurreLCMModule, datasets, teacher, seed: int = 0
               "lcm": {k: v for k, v in module.lcm_cfg.items()}}
     if module._pool is not None:  # training-set fit of the teacher-output term (latents, same noise)
         report["teacher_output_pool_error"] = {"num_samples": int(module._pool["target"].shape[0]),
+                                               "build_seconds": round(float(getattr(module, "_pool_seconds", 0.0)), 1),
                                                "teacher_1": module.pool_error(module.teacher_unet),
                                                "student": module.pool_error(module.target_unet)}
     st, t1, knn = rows["student"], rows["teacher_1"], rows["knn"]
