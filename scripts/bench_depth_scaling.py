@@ -10,9 +10,10 @@ times, its depth stage is recomputed (``force``) by one process without a launch
 loading + every view, from the first barrier to the last; views / s = views / that time) and the wall time
 of the whole command (interpreter start, imports, torchrun).  Medians of the repeats.  Every run's depth
 files are checked identical to the first run's.
-Fusion: a synthetic room rendered with ``--fusion-views`` views; its exact depth maps are fused by the TSDF
-(2 cm voxels, default options: per-pixel weights; ``--native`` adds Open3D's own integration) and the point
-fusion, each in this process.
+Fusion: a synthetic room rendered with ``--fusion-views`` views (``--fusion-size``, 320x240); its exact depth
+maps, with an uncertainty map beside each, are fused by the TSDF with per-pixel uncertainty weights (2 cm voxels,
+otherwise reconstruct's default options), by the TSDF with Open3D's native integration (no per-pixel weights)
+and by the point fusion, each in this process, interleaved ``--fusion-repeats`` times.
 """
 from __future__ import annotations
 
@@ -142,32 +143,57 @@ def bench_depth(root: Path, n_views: int, repeats: int) -> list[tuple]:
     return rows
 
 
-def bench_fusion(root: Path, n_views: int, repeats: int, native: bool = False) -> list[tuple]:
+def bench_fusion(root: Path, n_views: int, repeats: int, width: int = 320, height: int = 240) -> list[tuple]:
+    """Fusion of ``n_views`` synthetic room views as reconstruct runs it: the TSDF with per-pixel weights from
+    an uncertainty map beside each depth map (the default), Open3D's own integration (``uncertainty_weights=
+    false``) and the point fusion, interleaved ``repeats`` times."""
     import numpy as np
     import open3d as o3d
 
     from murre.fusion import FusionView, PointFusionOptions, TsdfOptions, fuse_points, fuse_tsdf, scene_bounds
     from murre.synthetic import SyntheticSceneConfig, generate_scene
 
-    print(f"synthetic room: {n_views} views at 320x240 ...", flush=True)
-    syn = generate_scene(root / "room", SyntheticSceneConfig(seed=11, kind="room", num_views=n_views, width=320,
-                                                             height=240, camera_jitter=0.02))
-    views = [FusionView(v.name, v.width, v.height, v.K, v.cam_from_world, syn.depth_path(v.name), syn.image_path(v.name))
-             for v in syn.views]
+    print(f"synthetic room: {n_views} views at {width}x{height} ...", flush=True)
+    syn = generate_scene(root / "room", SyntheticSceneConfig(seed=11, kind="room", num_views=n_views, width=width,
+                                                             height=height, camera_jitter=0.02))
+    rng = np.random.default_rng(0)
+    views = []
+    for v in syn.views:
+        # an uncertainty map like the depth stage's (per pixel, in scene units, growing with depth): the TSDF
+        # turns it into the per-pixel weights 1 / (1 + (u / (0.5 x truncation))^2)
+        d = np.load(syn.depth_path(v.name))
+        u_path = root / "room_uncertainty" / f"{v.name}.uncertainty.npy"
+        u_path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(u_path, (0.01 * d * (1.0 + rng.random(d.shape))).astype(np.float32))
+        views.append(FusionView(v.name, v.width, v.height, v.K, v.cam_from_world, syn.depth_path(v.name),
+                                syn.image_path(v.name), uncertainty_path=u_path))
     V = np.asarray(o3d.io.read_triangle_mesh(str(syn.mesh_path)).vertices)
     bounds = scene_bounds(np.array([V.min(0), V.max(0)]), 0.0, 0.0)
-    runs = {"fusion, TSDF (Open3D integration)": lambda: fuse_tsdf(views, bounds, TsdfOptions(voxel_size=0.02, uncertainty_weights=False), log=lambda s: None, progress=False)} if native else {}
-    runs |= {"fusion, TSDF (per-pixel weights, default)": lambda: fuse_tsdf(views, bounds, TsdfOptions(voxel_size=0.02), log=lambda s: None, progress=False),
-            "fusion, point cloud": lambda: fuse_points(views, root / "points.ply", PointFusionOptions(),
-                                                       scene_diagonal=bounds.diagonal, log=lambda s: None, progress=False)}
+    quiet = dict(log=lambda s: None, progress=False)
+    runs = {
+        "fusion, TSDF (per-pixel uncertainty weights, default)":
+            lambda: fuse_tsdf(views, bounds, TsdfOptions(voxel_size=0.02), **quiet),
+        "fusion, TSDF (Open3D native integration)":
+            lambda: fuse_tsdf(views, bounds, TsdfOptions(voxel_size=0.02, uncertainty_weights=False), **quiet),
+        "fusion, point cloud":
+            lambda: fuse_points(views, root / "points.ply", PointFusionOptions(), scene_diagonal=bounds.diagonal, **quiet),
+    }
     times: dict[str, list[float]] = {k: [] for k in runs}
+    sizes: dict[str, int] = {}
     for r in range(repeats):
         for k, fn in runs.items():
             t0 = time.perf_counter()
-            fn()
+            res = fn()
             times[k].append(time.perf_counter() - t0)
-            print(f"  repeat {r + 1}: {k}: {times[k][-1]:.1f} s", flush=True)
+            sizes[k] = _fusion_size(res)
+            print(f"  repeat {r + 1}: {k}: {times[k][-1]:.1f} s ({sizes[k]} {'points' if 'point' in k else 'vertices'})",
+                  flush=True)
     return [(k, n_views, statistics.median(v), n_views / statistics.median(v), None, None) for k, v in times.items()]
+
+
+def _fusion_size(res) -> int:
+    """Vertices of a fused mesh or points of the fused cloud (a check that the fusion produced geometry)."""
+    return int(res.count) if hasattr(res, "count") else int(len(res.vertices))
 
 
 def main(argv=None) -> int:
@@ -177,7 +203,7 @@ def main(argv=None) -> int:
     ap.add_argument("--fusion-views", type=int, default=200)
     ap.add_argument("--fusion-repeats", type=int, default=1)
     ap.add_argument("--skip-fusion", action="store_true")
-    ap.add_argument("--native", action="store_true", help="also the TSDF without per-pixel weights (Open3D's kernel)")
+    ap.add_argument("--fusion-size", default="320x240", help="WIDTHxHEIGHT of the fusion views")
     ap.add_argument("--skip-depth", action="store_true")
     ap.add_argument("--worker", nargs=3, type=Path, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -189,7 +215,8 @@ def main(argv=None) -> int:
         if not a.skip_depth:
             rows += bench_depth(Path(tmp), a.views, a.repeats)
         if not a.skip_fusion:
-            rows += bench_fusion(Path(tmp), a.fusion_views, a.fusion_repeats, a.native)
+            w, h = (int(x) for x in a.fusion_size.lower().split("x"))
+            rows += bench_fusion(Path(tmp), a.fusion_views, a.fusion_repeats, w, h)
     print(f"\nCPU: {_cpu()}; OMP_NUM_THREADS=1 per depth process; tiny Murre checkpoint (1 step, ensemble 2, "
           f"processing resolution 64, fp32); medians of {a.repeats} (depth) / {a.fusion_repeats} (fusion) run(s)\n")
     print("| stage | views | stage time (s) | views / s | wall incl. start-up (s) | views / s (wall) |")
