@@ -2,10 +2,19 @@
 
 Under ``accelerate launch`` / ``torchrun`` (``WORLD_SIZE`` > 1 in the environment) every process builds
 :class:`ViewGroup` from ``accelerate.PartialState``: views are split with ``split_between_processes``
-(contiguous, balanced), each rank writes its own views (atomic, resumable per-view files) and
-:meth:`ViewGroup.barrier` is ``wait_for_everyone``.  Without a launcher there is no group (one process,
-the default).  ``spawn_group`` is the thin local fallback (``depth.num_processes=N`` without a launcher):
-it spawns N processes that set up the same environment a launcher would and run the same code.
+(contiguous, balanced), each rank writes its own views (atomic, resumable per-view files).  Without a
+launcher there is no group (one process, the default).  ``spawn_group`` is the thin local fallback
+(``depth.num_processes=N`` without a launcher): it spawns N processes that set up the same environment a
+launcher would and run the same code.
+
+Failures reach every rank.  The ranks meet only at :meth:`ViewGroup.exchange` points (instead of bare
+barriers), where each one hands in a status (ok, or the one-line message of its error) and a payload
+(``all_gather_object``).  A rank that fails enters the next point with its error (:meth:`ViewGroup.guard`
+around a rank's whole part does that), so the ranks waiting there learn of it at once and stop with a
+one-line :class:`GroupError` naming the failed process and its message; the failed rank raises its own error
+as usual.  A rank that dies (``kill -9``, out of memory) closes its connections: the others' exchange fails
+at once (same host) or after the group's timeout (a lost node), ``depth.barrier_timeout_s``, again one line.
+The timeout also bounds how long the other ranks wait for rank 0's SfM at the first point.
 
 Multi-node: the work folder must be on a file system every node sees.
 """
@@ -17,11 +26,34 @@ import socket
 import sys
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator, Sequence
 
-__all__ = ["ViewGroup", "launched", "view_group", "spawn_group", "LAUNCH_ENV"]
+from murre.scene import SceneError
+
+__all__ = ["GroupError", "ViewGroup", "launched", "view_group", "spawn_group", "LAUNCH_ENV", "DEFAULT_TIMEOUT_S"]
 
 LAUNCH_ENV = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
+DEFAULT_TIMEOUT_S = 6 * 3600.0  # the other ranks wait at the first exchange while rank 0 runs SfM
+
+
+class GroupError(SceneError):
+    """Another process of the group failed, died or stopped answering (one line naming it)."""
+
+
+def error_line(e: BaseException) -> str:
+    """The one-line message a rank hands to the others for its error."""
+    if isinstance(e, KeyboardInterrupt):
+        from murre.signals import interrupt_message
+
+        return interrupt_message(int(getattr(e, "signum", 2)))
+    msg = str(e).splitlines()[0].strip() if str(e).strip() else ""
+    if isinstance(e, SystemExit):
+        msg = msg.removeprefix("error: ") if msg else f"exit status {e.code}"
+        return msg
+    if isinstance(e, (SceneError, ValueError)):
+        return msg or type(e).__name__
+    return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
 
 
 def launched() -> bool:
@@ -34,7 +66,14 @@ def launched() -> bool:
 
 @dataclass
 class ViewGroup:
+    """The ranks of one run.  ``steps``: how many :meth:`exchange` points the run's protocol has (every rank
+    enters each once, in order), so that a failing rank knows whether the others still wait for it."""
+
     state: Any  # accelerate.PartialState
+    timeout_s: float = DEFAULT_TIMEOUT_S
+    steps: int | None = None
+    timeout_key: str = "depth.barrier_timeout_s"  # how the user sets the timeout (named in the messages)
+    closed: bool = False  # an exchange reported a failure (or failed): no further exchange
 
     @property
     def rank(self) -> int:
@@ -64,13 +103,74 @@ class ViewGroup:
         with self.state.split_between_processes(list(items)) as mine:
             return list(mine)
 
-    def barrier(self) -> None:
-        self.state.wait_for_everyone()
+    def exchange(self, what: str, payload: Any = None, error: str | None = None) -> list:
+        """Meet the other ranks at point ``what``: each hands in ``error`` (None: ok) and a picklable
+        ``payload``; returns the payloads by rank.  Raises :class:`GroupError` when another rank handed in an
+        error (naming the first such rank and its message: this rank stops too) or when the exchange itself
+        fails (a rank died, or none answered within the timeout).  With ``error`` set it returns instead of
+        raising for the others' errors (the caller raises its own)."""
+        import torch.distributed as dist
+
+        if self.closed:
+            raise GroupError(f"process {self.rank} of {self.world}: the process group stopped after a failure")
+        got: list = [None] * self.world
+        try:
+            dist.all_gather_object(got, (error, payload))
+        except Exception as e:  # noqa: BLE001 - gloo/NCCL errors: a lost peer or the timeout
+            self.closed = True
+            raise GroupError(self._lost_message(what, e)) from None
+        if self.steps is not None:
+            self.steps -= 1
+        failed = [(r, g[0]) for r, g in enumerate(got) if g[0] is not None]
+        if failed:
+            self.closed = True
+            if error is None:
+                r, msg = failed[0]
+                raise GroupError(f"process {r} of {self.world} failed: {msg}")
+        return [g[1] for g in got]
+
+    def broadcast(self, what: str, payload: Any = None) -> Any:
+        """:meth:`exchange` returning rank 0's payload (rank 0 hands it to every rank)."""
+        return self.exchange(what, payload if self.is_main else None)[0]
+
+    def barrier(self, what: str = "barrier") -> None:
+        """Wait for every rank (an :meth:`exchange` without payload: failures reach every rank)."""
+        self.exchange(what)
+
+    def fail(self, e: BaseException) -> None:
+        """This rank failed with ``e``: if the others still wait at (or head for) an exchange point, enter it
+        with the error so that they stop at once.  Never raises (the caller re-raises ``e``)."""
+        if self.closed or (self.steps is not None and self.steps <= 0):
+            return
+        try:
+            self.exchange("failure", error=error_line(e))
+        except BaseException:  # noqa: BLE001 - the others are gone: nothing to tell them
+            pass
+        self.closed = True
+
+    @contextmanager
+    def guard(self) -> Iterator["ViewGroup"]:
+        """Around a rank's whole part in a run: an error escaping it is handed to the others first
+        (:meth:`fail`), then re-raised."""
+        try:
+            yield self
+        except BaseException as e:
+            self.fail(e)
+            raise
+
+    def _lost_message(self, what: str, e: BaseException) -> str:
+        detail = str(e).splitlines()[0].strip() if str(e).strip() else type(e).__name__
+        if "]" in detail[:120]:  # gloo prefixes its source location: "[.../pair.cc:537] Read error ..."
+            detail = detail.split("]", 1)[1].strip()
+        detail = detail.split(". This is typically")[0]
+        return (f"process {self.rank} of {self.world}: lost the other processes at {what!r} ({detail}): a process "
+                f"died, was killed or did not answer within {self.timeout_key}={self.timeout_s:g} s")
 
 
-def view_group(timeout_s: float = 6 * 3600) -> ViewGroup | None:
-    """The launched process group (None without a launcher).  ``timeout_s`` bounds every barrier: the other
-    ranks wait at the first one while rank 0 runs SfM."""
+def view_group(timeout_s: float = DEFAULT_TIMEOUT_S, steps: int | None = None,
+               timeout_key: str = "depth.barrier_timeout_s") -> ViewGroup | None:
+    """The launched process group (None without a launcher).  ``timeout_s`` bounds every exchange (the other
+    ranks wait at the first one while rank 0 runs SfM); ``steps``: the run's number of exchange points."""
     if not launched():
         return None
     import torch
@@ -79,8 +179,10 @@ def view_group(timeout_s: float = 6 * 3600) -> ViewGroup | None:
     timeout = datetime.timedelta(seconds=float(timeout_s))
     cpu = not torch.cuda.is_available() or os.environ.get("ACCELERATE_USE_CPU", "").lower() in ("1", "true")
     if cpu:  # accelerate needs cpu=True to form a CPU group (gloo) instead of staying single-process
-        return ViewGroup(PartialState(cpu=True, backend="gloo", timeout=timeout))
-    return ViewGroup(PartialState(timeout=timeout))
+        state = PartialState(cpu=True, backend="gloo", timeout=timeout)
+    else:
+        state = PartialState(timeout=timeout)
+    return ViewGroup(state, float(timeout_s), steps, timeout_key)
 
 
 def _free_port() -> int:
@@ -115,7 +217,8 @@ def _die_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="murre-parent-watch", daemon=True).start()
 
 
-def _spawned(rank: int, world: int, port: int, fn: Callable, args: tuple, queue, parent: int | None = None) -> None:
+def _spawned(rank: int, world: int, port: int, fn: Callable, args: tuple, queue, parent: int | None = None,
+             timeout_s: float = DEFAULT_TIMEOUT_S) -> None:
     if parent is not None:  # first, before torch and accelerate load
         _die_with_parent(parent)
     os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
@@ -123,42 +226,60 @@ def _spawned(rank: int, world: int, port: int, fn: Callable, args: tuple, queue,
     try:
         from accelerate import PartialState
 
-        group = ViewGroup(PartialState(cpu=True, backend="gloo", timeout=datetime.timedelta(hours=6)))  # barriers only
-        queue.put((rank, "ok", fn(group, *args)))
+        state = PartialState(cpu=True, backend="gloo", timeout=datetime.timedelta(seconds=float(timeout_s)))
+        group = ViewGroup(state, float(timeout_s), steps=1)  # fn meets the others once (all views written)
+        with group.guard():
+            result = fn(group, *args)
+        queue.put((rank, "ok", result))
     except BaseException as e:  # noqa: BLE001 - reported to the parent as one line
-        msg = str(e).splitlines()[0] if str(e) else ""
-        queue.put((rank, "error", msg if isinstance(e, ValueError) else f"process {rank}: {type(e).__name__}: {msg}"))
+        if isinstance(e, GroupError):  # another rank's failure (it reports its own) or a lost rank
+            queue.put((rank, "peer", str(e)))
+        else:
+            msg = error_line(e)
+            queue.put((rank, "error", msg if isinstance(e, ValueError) else f"process {rank}: {msg}"))
         raise SystemExit(1)
 
 
-def spawn_group(world: int, fn: Callable, *args) -> list:
+def spawn_group(world: int, fn: Callable, *args, timeout_s: float = DEFAULT_TIMEOUT_S) -> list:
     """Run ``fn(group, *args)`` in ``world`` spawned processes forming one gloo group (the environment of a
     launch on this machine); returns their results by rank.  The processes die with this one
     (:func:`_die_with_parent`), even after a ``kill -9`` of it.  A process that fails or dies raises
-    ``RuntimeError`` with its one-line message; the others are stopped."""
+    ``RuntimeError`` with its one-line message (the failed process's own, before the others' reports of
+    it); the others are stopped."""
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
     queue = ctx.SimpleQueue()
     port = _free_port()
-    procs = [ctx.Process(target=_spawned, args=(r, world, port, fn, args, queue, os.getpid()), name=f"murre-rank-{r}", daemon=True)
+    procs = [ctx.Process(target=_spawned, args=(r, world, port, fn, args, queue, os.getpid(), timeout_s),
+                         name=f"murre-rank-{r}", daemon=True)
              for r in range(world)]
     for p in procs:
         p.start()
     results: dict[int, tuple] = {}
+    peer: list[str] = []  # other ranks' reports of a failure: raised when the failed rank's own never comes
     try:
-        while len(results) < world:
+        while len(results) + len(peer) < world:
             alive = [p for p in procs if p.is_alive()]
             while not queue.empty():
                 r, status, payload = queue.get()
-                results[r] = (status, payload)
-                if status != "ok":
+                if status == "error":
                     raise RuntimeError(payload)
-            if len(results) < world and not alive:
-                dead = next(r for r in range(world) if r not in results)
-                raise RuntimeError(f"process {dead} died (exit code {procs[dead].exitcode})")
+                if status == "peer":
+                    peer.append(payload)
+                else:
+                    results[r] = (status, payload)
+            if len(results) + len(peer) < world and not alive:
+                if queue.empty():
+                    if peer:
+                        raise RuntimeError(peer[0])
+                    dead = next(r for r in range(world) if r not in results)
+                    raise RuntimeError(f"process {dead} died (exit code {procs[dead].exitcode})")
+                continue
             for p in alive:
                 p.join(timeout=0.05)
+        if peer:
+            raise RuntimeError(peer[0])
     finally:
         for p in procs:
             if p.is_alive() and len(results) < world:

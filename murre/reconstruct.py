@@ -23,7 +23,8 @@ Depth sources: ``model.checkpoint=PATH`` runs the Murre pipeline (``murre.predic
 without a checkpoint the KNN-densified SfM depth baseline (:mod:`murre.baseline`) runs, and the log,
 the summary and the report say so.  Under ``accelerate launch`` / ``torchrun`` the depth stage runs on every
 rank (views split with accelerate's state, :mod:`murre.distributed`); rank 0 runs SfM before and fusion
-after the barriers.  ``depth.num_processes > 1`` without a launcher spawns that many local processes that
+after the ranks' two meeting points, where an error on any rank stops every rank with one line naming it
+(``depth.barrier_timeout_s`` bounds the wait for a lost process).  ``depth.num_processes > 1`` without a launcher spawns that many local processes that
 run the same code (one GPU each when there are enough GPUs).
 
 Configuration: ``configs/reconstruct.yaml`` (Hydra) or any mapping with the same keys;
@@ -83,6 +84,7 @@ class DepthOptions:
     num_processes: int = 1  # >1 without a launcher: views split across spawned processes (one GPU each when available)
     min_points: int = 10  # views with fewer SfM points get no depth (both sources)
     max_resolution: int = DEFAULT_MAX_RESOLUTION  # longer side of a depth map (px); larger images are downscaled; 0: no cap
+    barrier_timeout_s: float = 6 * 3600.0  # several processes: how long one waits for the others at a meeting point
     baseline: BaselineOptions = field(default_factory=BaselineOptions)
 
     def validate(self) -> None:
@@ -94,6 +96,8 @@ class DepthOptions:
             raise ConfigError(f"depth.min_points must be >= 1, got {self.min_points}")
         if self.max_resolution < 0 or 0 < self.max_resolution < 16:
             raise ConfigError(f"depth.max_resolution must be 0 (no cap) or >= 16 px, got {self.max_resolution}")
+        if not self.barrier_timeout_s > 0:
+            raise ConfigError(f"depth.barrier_timeout_s must be > 0, got {self.barrier_timeout_s}")
         self.baseline.validate()
 
 
@@ -522,19 +526,16 @@ def _deterministic_torch(seed: int) -> None:
         torch.backends.cudnn.benchmark = False
 
 
-def _job_path(work: Path) -> Path:
-    return work / ".depth_job.json"
-
-
 def _run_share(group, job: dict, names: list, log, device: str | None = None) -> list[str]:
-    """One rank's share of ``names`` (accelerate's split), then the barrier every rank reaches when all
-    views are written.  The same code for launched ranks and the spawned local fallback."""
+    """One rank's share of ``names`` (accelerate's split), then the meeting point every rank reaches when all
+    views are written (an error of any rank stops every rank there).  The same code for launched ranks and
+    the spawned local fallback."""
     mine = group.split(names)
     log(f"[depth] rank {group.rank}/{group.world}: {len(mine)} view(s)")
     dev = device if device is not None else (group.device if job["source"] == "murre" and
                                              str(job["model"].get("device") or "auto") in ("auto", "cuda") else None)
     notes = _run_depth_views(job, mine, device=dev, position=group.rank, log=log) if mine else []
-    group.barrier()
+    group.barrier("all views written")
     return notes
 
 
@@ -543,14 +544,16 @@ def _spawned_share(group, job: dict, names: list, devices: list) -> list[str]:
 
 
 def _depth_follower(scene: Path, opts: RunOptions, group, log) -> None:
-    """A rank other than 0 of a launched run: wait for rank 0's SfM and job, write this rank's views, reach
-    the barrier, done (rank 0 fuses, evaluates and reports)."""
-    work = Path(opts.work_dir) if opts.work_dir else scene / "murre"
-    group.barrier()  # rank 0 finished SfM and wrote the job
-    doc = _read_json(_job_path(work))
-    if not doc:
-        raise DepthStageError(f"{_job_path(work)}: the depth job of rank 0 is missing or unreadable")
-    _run_share(group, doc["job"], doc["names"], lambda s: log(f"[rank {group.rank}] {s}"))
+    """A rank other than 0 of a launched run: wait for rank 0's SfM and depth job (or its error), write this
+    rank's views, meet the others when all are written, done (rank 0 fuses, evaluates and reports)."""
+    with group.guard():
+        doc = group.broadcast("depth job")  # rank 0 finished SfM (or failed: GroupError naming it)
+        try:
+            _run_share(group, doc["job"], doc["names"], lambda s: log(f"[rank {group.rank}] {s}"))
+        except OSError as e:  # disk full, read-only, permissions: one line naming the path (as on rank 0)
+            if e.errno in OUTPUT_ERRNOS and not isinstance(e, FileNotFoundError):
+                raise OutputError(os_error_message(e)) from None
+            raise
 
 
 def _worker_devices(job: dict, world: int) -> list[str | None]:
@@ -577,7 +580,7 @@ def _run_sharded(job: dict, names: list, world: int, log) -> list[str]:
     log(f"[depth] {len(names)} views split across {world} spawned processes"
         + (f" on {', '.join(d for d in devices if d)}" if any(devices) else ""))
     try:
-        results = spawn_group(world, _spawned_share, job, names, devices)
+        results = spawn_group(world, _spawned_share, job, names, devices, timeout_s=job.get("barrier_timeout_s", 6 * 3600.0))
     except RuntimeError as e:
         raise DepthStageError(str(e)) from None
     notes = [n for r in results for n in r]
@@ -708,9 +711,19 @@ def reconstruct(scene_dir: Path | str | None = None, cfg=None, *, overrides: Seq
         raise SceneError(f"{scene}: scene folder does not exist")
     from murre.distributed import view_group
 
-    group = view_group()
+    # launched: the ranks meet twice (rank 0's depth job after SfM, all views written); an error on any rank
+    # reaches the others there (murre.distributed.ViewGroup.guard)
+    group = view_group(opts.depth.barrier_timeout_s, steps=2)
     if group is not None and not group.is_main:
         return _depth_follower(scene, opts, group, log)  # type: ignore[return-value]
+    if group is not None:
+        with group.guard():
+            return _reconstruct_main(scene, opts, group, log)
+    return _reconstruct_main(scene, opts, None, log)
+
+
+def _reconstruct_main(scene: Path, opts: RunOptions, group, log) -> ReconstructionResult:
+    """Rank 0 of a launched run, or the only process: lock, log, every stage."""
     run = _Run(scene, opts, log)
     run.group = group
     try:
@@ -814,6 +827,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         "sizes": {v.name: [v.width, v.height] for v in views}, "max_resolution": cap,
         "baseline": src_fp.get("baseline", asdict(opts.depth.baseline)), "model": dict(opts.model),
         "conditioning": asdict(opts.conditioning), "deterministic": bool(opts.deterministic),
+        "barrier_timeout_s": float(opts.depth.barrier_timeout_s),
     }
     names = [v.name for v in todo]
     if capped:
@@ -827,11 +841,9 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         check_free_space(work / "depth", int(need), f"the depth maps of {len(todo)} view(s)")
         log(f"[depth] {source}: {len(names)} view(s) to compute, {len(views) - len(names)} finished")
     if run.group is not None:  # launched (accelerate launch / torchrun): every rank takes its share
-        _atomic_json(_job_path(work), {"job": job, "names": names})
-        run.group.barrier()  # the other ranks read the job
+        run.group.broadcast("depth job", {"job": job, "names": names})  # the other ranks wait for it
         log(f"[depth] {len(names)} view(s) split across {run.group.world} processes (accelerate)")
         _run_share(run.group, job, names, log)
-        _job_path(work).unlink(missing_ok=True)
     elif names:
         world = min(opts.depth.num_processes, len(names))
         if world > 1:

@@ -71,7 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--overwrite", action="store_true", help="recompute finished views")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--barrier-timeout-s", type=float, default=6 * 3600.0,
+                    help="under a launcher: how long a process waits for the others at a meeting point (s)")
     args = ap.parse_args(argv)
+    if not args.barrier_timeout_s > 0:
+        ap.error(f"--barrier-timeout-s must be > 0, got {args.barrier_timeout_s:g}")
 
     if args.checkpoint is None:
         ap.error("--checkpoint is required (or set MURRE_CHECKPOINT)")
@@ -96,12 +100,26 @@ def main(argv: list[str] | None = None) -> int:
     if not names:
         raise SystemExit(f"error: no views to predict in {work_dir}")
 
-    from murre.distributed import view_group
+    from murre.distributed import GroupError, view_group
+
+    # under a launcher the ranks meet twice (views listed, views written); a rank's error reaches the others
+    group = view_group(args.barrier_timeout_s, steps=2, timeout_key="--barrier-timeout-s")
+    if group is None:
+        return _predict(args, None, work_dir, image_dir, names)
+    try:
+        with group.guard():
+            return _predict(args, group, work_dir, image_dir, names)
+    except GroupError as e:  # another process failed or was lost
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _predict(args, group, work_dir: Path, image_dir: Path, names: list[str]) -> int:
     from murre.model.loading import CheckpointError
     from murre.pipeline import MurrePipeline
     from murre.predict import is_finished, predict_scene, scene_fingerprint
+    from murre.scene import SceneError
 
-    group = view_group()
     all_names = list(names)
     device = args.device
     if group is not None and group.device is not None and device in ("auto", "cuda"):
@@ -119,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     if group is not None:
         # every rank lists the views unfinished for this source before any rank writes one, then takes its share
         todo = [n for n in names if args.overwrite or not is_finished(work_dir, n, fp)]
-        group.barrier()
+        group.barrier("views listed")
         names = group.split(todo)
     try:
         summary = predict_scene(pipe, work_dir, image_dir, names, views_per_batch=args.views_per_batch,
@@ -127,12 +145,14 @@ def main(argv: list[str] | None = None) -> int:
                                 checkpoint=args.checkpoint, max_resolution=args.max_resolution, log=print, **kwargs)
     except SceneError as e:  # non-finite predictions, unwritable outputs, truncated images
         print(f"error: {e}", file=sys.stderr)
+        if group is not None:
+            group.fail(e)  # the other processes stop at their next meeting point
         return 2
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}")
     if group is not None:
         print(f"[rank {group.rank}/{group.world}] predicted {len(summary.predicted)} view(s)", flush=True)
-        group.barrier()  # every rank's views are written
+        group.barrier("views written")  # every rank's views are written
         if not group.is_main:
             return 0
         done = sum(is_finished(work_dir, n, fp) for n in all_names)

@@ -1,6 +1,9 @@
 """The depth stage across processes on accelerate's state: 2 CPU processes under ``accelerate launch`` (gloo)
 write files byte-identical to one process, rank 0 fuses after the barrier, a killed rank's run resumes; the
-same for scripts/predict_depth.py with a tiny Murre checkpoint."""
+same for scripts/predict_depth.py with a tiny Murre checkpoint.  A failure on any rank reaches every rank:
+rank 0's input error before the first meeting point, another rank's error mid-stage, a rank that stops
+answering (``depth.barrier_timeout_s``); these run as two plain processes with the launch environment set
+(as ``srun`` starts them: no agent that kills the others when one exits)."""
 from __future__ import annotations
 
 import json
@@ -9,6 +12,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -148,3 +152,106 @@ def test_predict_depth_script_across_processes(single, tmp_path):
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     assert "[rank 0/2] predicted 3 view(s)" in p.stdout and "[rank 1/2] predicted 3 view(s)" in p.stdout
     assert "6 of 6 view(s) finished across 2 processes" in p.stdout
+
+
+# ------------------------------------------------------------------------------------------ failures
+ON_RANK1 = '''
+import os, runpy, signal, sys, time
+import murre.predict as P
+real, n = P.write_depth_outputs, [0]
+def write(*a, **k):
+    if os.environ.get("RANK") == "1" and n[0] == 1:
+        ACTION
+    n[0] += 1
+    return real(*a, **k)
+P.write_depth_outputs = write
+sys.argv = [sys.argv[1]] + sys.argv[2:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+'''
+
+
+def _ranks(tmp_path: Path, *args, action: str | None = None, timeout: float = 150, wait: tuple = (0, 1)):
+    """Two processes of one launch, started as srun would (RANK/WORLD_SIZE/MASTER_* set, nothing that
+    stops the others when one exits); ``action`` runs on rank 1 before it writes its second view.  Waits
+    for the ranks in ``wait`` (the others are then killed); returns [(exit code, stdout, stderr)] by rank
+    (None for a killed rank) and the seconds until the waited ones ended."""
+    script = [str(REPO / "scripts" / "reconstruct.py")]
+    if action is not None:
+        wrapper = tmp_path / "on_rank1.py"
+        wrapper.write_text(ON_RANK1.replace("ACTION", action))
+        script = [str(wrapper)] + script
+    port = _port()
+    procs = []
+    for r in (0, 1):
+        env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+               "CUDA_VISIBLE_DEVICES": "", "OMP_NUM_THREADS": "1", "RANK": str(r), "WORLD_SIZE": "2",
+               "LOCAL_RANK": str(r), "LOCAL_WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": port}
+        procs.append(subprocess.Popen([sys.executable, *script, *map(str, args)], env=env, text=True,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+    t0 = time.monotonic()
+    outs: list = [None, None]
+    try:
+        for r in wait:
+            outs[r] = procs[r].communicate(timeout=timeout)
+        dt = time.monotonic() - t0
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.communicate()
+    return [(p.returncode, *o) if o is not None else None for p, o in zip(procs, outs)], dt
+
+
+def _errors(stderr: str) -> list[str]:
+    return [ln for ln in stderr.splitlines() if ln.startswith("error:") or ln.startswith("Traceback")]
+
+
+def test_rank0_input_error_before_the_first_meeting_point_stops_every_rank(single, tmp_path):
+    """Rank 0 fails in SfM's input check (a truncated image) while rank 1 waits for the depth job: both end
+    at once (not after the 6 h timeout) with one line each, rank 1 naming process 0 and its message."""
+    scene = _copy_scene(single, tmp_path / "scene")
+    shutil.rmtree(scene / "murre")
+    bad = scene / "images" / "view_003.png"
+    bad.write_bytes(bad.read_bytes()[:200])
+    (r0, r1), dt = _ranks(tmp_path, scene, *FAST, "depth.barrier_timeout_s=3600")
+    assert r0[0] == 2 and r1[0] == 2, (r0, r1)
+    e0, e1 = _errors(r0[2]), _errors(r1[2])
+    assert len(e0) == 1 and str(bad) in e0[0], r0[2]
+    assert e1 == [f"error: process 0 of 2 failed: {e0[0].removeprefix('error: ')}"], r1[2]
+    assert dt < 120
+    assert not list((scene / "murre").glob("depth/*.json")) and not (scene / "murre" / ".lock").exists()
+
+
+def test_a_rank_failing_mid_stage_stops_rank_0_before_fusion(single, tmp_path):
+    """Rank 1 fails at its second view: rank 0 (its own share written) reports process 1's message in one
+    line, exits 2, and fuses nothing; the finished views stay for a resume."""
+    scene = _copy_scene(single, tmp_path / "scene")
+    w = scene / "murre"
+    shutil.rmtree(w / "depth")
+    for f in ("points.ply", "mesh.ply"):
+        (w / f).unlink(missing_ok=True)
+    action = "from murre.scene import SceneError; raise SceneError(a[1] + ': simulated failure on rank 1')"
+    (r0, r1), dt = _ranks(tmp_path, scene, *FAST, action=action)
+    assert r0[0] == 2 and r1[0] == 2, (r0, r1)
+    e0, e1 = _errors(r0[2]), _errors(r1[2])
+    assert len(e1) == 1 and e1[0].endswith(": simulated failure on rank 1"), r1[2]
+    assert e0 == [f"error: process 1 of 2 failed: {e1[0].removeprefix('error: ')}"], r0[2]
+    assert "murre reconstruct:" not in r0[1] and not (w / "points.ply").exists()
+    assert len(list((w / "depth").glob("*.json"))) == 3 + 1  # rank 0's share and rank 1's first view
+    assert not (w / ".lock").exists()
+
+
+def test_a_rank_that_stops_answering_ends_the_run_after_the_timeout(single, tmp_path):
+    """Rank 1 hangs at its second view: rank 0 waits depth.barrier_timeout_s at the last meeting point,
+    then stops with one line saying so (not a 6 h wait, not a hang)."""
+    scene = _copy_scene(single, tmp_path / "scene")
+    w = scene / "murre"
+    shutil.rmtree(w / "depth")
+    (w / "points.ply").unlink()
+    (r0, _), dt = _ranks(tmp_path, scene, *FAST, "depth.barrier_timeout_s=8", action="time.sleep(600)",
+                         timeout=90, wait=(0,))
+    assert r0[0] == 2, r0
+    e0 = _errors(r0[2])
+    assert len(e0) == 1 and "lost the other processes at 'all views written'" in e0[0], r0[2]
+    assert e0[0].endswith("did not answer within depth.barrier_timeout_s=8 s"), e0
+    assert 8 <= dt < 80 and not (w / "points.ply").exists() and not (w / ".lock").exists()

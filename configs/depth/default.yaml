@@ -3,6 +3,7 @@ source: auto          # auto: Murre when model.checkpoint is set, else the KNN b
 num_processes: 1      # > 1 without a launcher: views split across spawned processes (one GPU each when there are GPUs)
 min_points: 10        # views with fewer SfM points get no depth (logged, shown in the report)
 max_resolution: 2048  # longer side of a depth map (px): larger images are downscaled first (logged); 0: no cap
+barrier_timeout_s: 21600  # several processes: how long one waits for the others (rank 0's SfM, the slowest share); then one-line error
 baseline:             # murre.baseline.BaselineOptions (the source without a checkpoint)
   k: 3                          # KNN densification neighbours (the release's k; 0: sparse depth only)
   max_reprojection_error: null  # px; drop worse SfM points
