@@ -74,6 +74,7 @@ class ViewGroup:
     steps: int | None = None
     timeout_key: str = "depth.barrier_timeout_s"  # how the user sets the timeout (named in the messages)
     closed: bool = False  # an exchange reported a failure (or failed): no further exchange
+    status_group: Any = None  # a gloo group for the exchanges when the main one is NCCL (None: the default group)
 
     @property
     def rank(self) -> int:
@@ -115,7 +116,7 @@ class ViewGroup:
             raise GroupError(f"process {self.rank} of {self.world}: the process group stopped after a failure")
         got: list = [None] * self.world
         try:
-            dist.all_gather_object(got, (error, payload))
+            dist.all_gather_object(got, (error, payload), group=self.status_group)
         except Exception as e:  # noqa: BLE001 - gloo/NCCL errors: a lost peer or the timeout
             self.closed = True
             raise GroupError(self._lost_message(what, e)) from None
@@ -179,10 +180,16 @@ def view_group(timeout_s: float = DEFAULT_TIMEOUT_S, steps: int | None = None,
     timeout = datetime.timedelta(seconds=float(timeout_s))
     cpu = not torch.cuda.is_available() or os.environ.get("ACCELERATE_USE_CPU", "").lower() in ("1", "true")
     if cpu:  # accelerate needs cpu=True to form a CPU group (gloo) instead of staying single-process
-        state = PartialState(cpu=True, backend="gloo", timeout=timeout)
-    else:
-        state = PartialState(timeout=timeout)
-    return ViewGroup(state, float(timeout_s), steps, timeout_key)
+        return ViewGroup(PartialState(cpu=True, backend="gloo", timeout=timeout), float(timeout_s), steps, timeout_key)
+    state = PartialState(timeout=timeout)
+    status = None
+    import torch.distributed as dist
+
+    if dist.is_initialized() and dist.get_backend() != "gloo":
+        # the meeting points go over gloo (CPU, small pickles): a timeout or a lost peer is then a Python
+        # error here, where NCCL's watchdog would end the process without the one-line message
+        status = dist.new_group(backend="gloo", timeout=timeout)
+    return ViewGroup(state, float(timeout_s), steps, timeout_key, status_group=status)
 
 
 def _free_port() -> int:
