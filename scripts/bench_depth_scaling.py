@@ -143,7 +143,8 @@ def bench_depth(root: Path, n_views: int, repeats: int) -> list[tuple]:
     return rows
 
 
-def bench_fusion(root: Path, n_views: int, repeats: int, width: int = 320, height: int = 240) -> list[tuple]:
+def bench_fusion(root: Path, n_views: int, repeats: int, width: int = 320, height: int = 240,
+                 voxel: float = 0.02) -> list[tuple]:
     """Fusion of ``n_views`` synthetic room views as reconstruct runs it: the TSDF with per-pixel weights from
     an uncertainty map beside each depth map (the default), Open3D's own integration (``uncertainty_weights=
     false``) and the point fusion, interleaved ``repeats`` times."""
@@ -172,9 +173,9 @@ def bench_fusion(root: Path, n_views: int, repeats: int, width: int = 320, heigh
     quiet = dict(log=lambda s: None, progress=False)
     runs = {
         "fusion, TSDF (per-pixel uncertainty weights, default)":
-            lambda: fuse_tsdf(views, bounds, TsdfOptions(voxel_size=0.02), **quiet),
+            lambda: fuse_tsdf(views, bounds, TsdfOptions(voxel_size=voxel), **quiet),
         "fusion, TSDF (Open3D native integration)":
-            lambda: fuse_tsdf(views, bounds, TsdfOptions(voxel_size=0.02, uncertainty_weights=False), **quiet),
+            lambda: fuse_tsdf(views, bounds, TsdfOptions(voxel_size=voxel, uncertainty_weights=False), **quiet),
         "fusion, point cloud":
             lambda: fuse_points(views, root / "points.ply", PointFusionOptions(), scene_diagonal=bounds.diagonal, **quiet),
     }
@@ -204,6 +205,7 @@ def main(argv=None) -> int:
     ap.add_argument("--fusion-repeats", type=int, default=1)
     ap.add_argument("--skip-fusion", action="store_true")
     ap.add_argument("--fusion-size", default="320x240", help="WIDTHxHEIGHT of the fusion views")
+    ap.add_argument("--fusion-voxel", type=float, default=0.02, help="TSDF voxel (scene units: the room is about 4 m)")
     ap.add_argument("--skip-depth", action="store_true")
     ap.add_argument("--worker", nargs=3, type=Path, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -211,14 +213,17 @@ def main(argv=None) -> int:
         _worker(*a.worker)
         return 0
     rows = []
+    load0 = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="bench_depth_scaling_") as tmp:
         if not a.skip_depth:
             rows += bench_depth(Path(tmp), a.views, a.repeats)
         if not a.skip_fusion:
             w, h = (int(x) for x in a.fusion_size.lower().split("x"))
-            rows += bench_fusion(Path(tmp), a.fusion_views, a.fusion_repeats, w, h)
+            rows += bench_fusion(Path(tmp), a.fusion_views, a.fusion_repeats, w, h, a.fusion_voxel)
     print(f"\nCPU: {_cpu()}; OMP_NUM_THREADS=1 per depth process; tiny Murre checkpoint (1 step, ensemble 2, "
-          f"processing resolution 64, fp32); medians of {a.repeats} (depth) / {a.fusion_repeats} (fusion) run(s)\n")
+          f"processing resolution 64, fp32); fusion views {a.fusion_size}, TSDF voxel {a.fusion_voxel:g}; medians of "
+          f"{a.repeats} (depth) / {a.fusion_repeats} (fusion) run(s); load average (1/5/15 min) "
+          f"{'/'.join(f'{x:.1f}' for x in load0)} at the start, {'/'.join(f'{x:.1f}' for x in os.getloadavg())} at the end\n")
     print("| stage | views | stage time (s) | views / s | wall incl. start-up (s) | views / s (wall) |")
     print("|---|---|---|---|---|---|")
     for name, n, st, vps, wall, vpw in rows:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -255,3 +256,20 @@ def test_a_rank_that_stops_answering_ends_the_run_after_the_timeout(single, tmp_
     assert len(e0) == 1 and "lost the other processes at 'all views written'" in e0[0], r0[2]
     assert e0[0].endswith("did not answer within depth.barrier_timeout_s=8 s"), e0
     assert 8 <= dt < 80 and not (w / "points.ply").exists() and not (w / ".lock").exists()
+
+
+def test_bench_depth_scaling_fusion_smoke(capsys):
+    """scripts/bench_depth_scaling.py's fusion part runs on a few small views (it calls the fusion API the
+    stages use: a signature drift breaks it here, not at benchmark time) and prints its table rows."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_depth_scaling", REPO / "scripts" / "bench_depth_scaling.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--skip-depth", "--fusion-views", "4", "--fusion-size", "64x48", "--fusion-voxel", "0.1"]) == 0
+    out = capsys.readouterr().out
+    for name in ("TSDF (per-pixel uncertainty weights, default)", "TSDF (Open3D native integration)", "point cloud"):
+        row = next(ln for ln in out.splitlines() if ln.startswith(f"| fusion, {name} | 4 |"))
+        assert float(row.split("|")[3]) > 0
+    assert all(int(n) > 100 for n in re.findall(r"TSDF .*: [0-9.]+ s \(([0-9]+) vertices\)", out)), out
+    assert len(re.findall(r"vertices\)", out)) == 2 and "CPU: " in out and "load average" in out
