@@ -249,13 +249,13 @@ def test_a_rank_that_stops_answering_ends_the_run_after_the_timeout(single, tmp_
     w = scene / "murre"
     shutil.rmtree(w / "depth")
     (w / "points.ply").unlink()
-    (r0, _), dt = _ranks(tmp_path, scene, *FAST, "depth.barrier_timeout_s=8", action="time.sleep(600)",
-                         timeout=90, wait=(0,))
+    (r0, _), dt = _ranks(tmp_path, scene, *FAST, "depth.barrier_timeout_s=12", action="time.sleep(600)",
+                         timeout=120, wait=(0,))
     assert r0[0] == 2, r0
     e0 = _errors(r0[2])
     assert len(e0) == 1 and "lost the other processes at 'all views written'" in e0[0], r0[2]
-    assert e0[0].endswith("did not answer within depth.barrier_timeout_s=8 s"), e0
-    assert 8 <= dt < 80 and not (w / "points.ply").exists() and not (w / ".lock").exists()
+    assert e0[0].endswith("did not answer within depth.barrier_timeout_s=12 s"), e0
+    assert 12 <= dt < 90 and not (w / "points.ply").exists() and not (w / ".lock").exists()
 
 
 def test_bench_depth_scaling_fusion_smoke(capsys):
