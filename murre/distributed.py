@@ -119,6 +119,7 @@ class ViewGroup:
             dist.all_gather_object(got, (error, payload), group=self.status_group)
         except Exception as e:  # noqa: BLE001 - gloo/NCCL errors: a lost peer or the timeout
             self.closed = True
+            _exit_without_teardown()
             raise GroupError(self._lost_message(what, e)) from None
         if self.steps is not None:
             self.steps -= 1
@@ -166,6 +167,30 @@ class ViewGroup:
         detail = detail.split(". This is typically")[0]
         return (f"process {self.rank} of {self.world}: lost the other processes at {what!r} ({detail}): a process "
                 f"died, was killed or did not answer within {self.timeout_key}={self.timeout_s:g} s")
+
+
+def _exit_without_teardown() -> None:
+    """After a failed exchange the timed-out operation may still be pending on gloo's own thread, which then
+    touches Python objects while the interpreter shuts down and aborts the process (``terminate called
+    without an active exception``, SIGABRT instead of the error's exit status).  So this process ends, once
+    its error has been reported and its ``finally`` blocks have run, with ``os._exit`` at interpreter exit
+    (streams flushed; exit status 2, the status of the scripts' one-line errors)."""
+    import atexit
+
+    def leave() -> None:
+        for f in (sys.stdout, sys.stderr):
+            try:
+                f.flush()
+            except Exception:  # noqa: BLE001
+                pass
+        os._exit(2)
+
+    if not _state.get("exit_registered"):
+        _state["exit_registered"] = True
+        atexit.register(leave)
+
+
+_state: dict = {}
 
 
 def view_group(timeout_s: float = DEFAULT_TIMEOUT_S, steps: int | None = None,
