@@ -1,12 +1,10 @@
 """LCM distillation: teacher frozen, student trained, target follows it by EMA; the export is an
 LCM-scheduler pipeline that predicts in one step."""
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
 
 from murre.pipeline import MurrePipeline
 from murre.training.lcm import MurreLCMModule, predicted_x0_eps
