@@ -134,7 +134,7 @@ def test_teacher_output_pool_is_the_teachers_pipeline_output(debug_data, debug_t
     from murre.training.teacher import ensure_teacher
 
     folder = ensure_teacher({"checkpoint": str(debug_teacher), "cache_dir": str(tmp_path)})
-    to = {"weight": 1.0, "steps": 3, "members": 3, "views": 3, "seed": 5, "batch_size": 6}  # 2 views per batch
+    to = {"weight": 1.0, "num_inference_steps": 3, "ensemble_size": 3, "views": 3, "seed": 5, "batch_size": 6}  # 2 views per batch
     m = MurreLCMModule(from_murre(str(folder)), lcm={"num_ddim_timesteps": 10, "teacher_output": to},
                        prediction_type="v_prediction")
     cfg = compose(debug_overrides(debug_data, tmp_path / "x", *_SMALL_DATA))

@@ -51,7 +51,7 @@ module:
     huber_c: 0.001
     # the student's 1-step output is also pulled towards the teacher's actual output (its defaults: DDIM
     # 10 steps x 5 members, median), precomputed on one augmentation draw of each training frame; no GT
-    teacher_output: {weight: 1.0, steps: 10, members: 5, views: null, seed: 0, batch_size: 40}
+    teacher_output: {weight: 1.0, num_inference_steps: 10, ensemble_size: 5, views: null, seed: 0, batch_size: 40}
   optimizer: {lr: 2.0e-4}
   lr_scheduler: {name: constant, warmup_steps: 25}
   ema: {enabled: false}

@@ -39,7 +39,7 @@ import torch
 from murre.training.components import Components
 from murre.training.module import MurreTrainingModule, latent_mask
 
-TEACHER_OUTPUT_DEFAULTS = {"weight": 0.0, "steps": 10, "members": 5, "views": None, "seed": 0, "batch_size": 40}
+TEACHER_OUTPUT_DEFAULTS = {"weight": 0.0, "num_inference_steps": 10, "ensemble_size": 5, "views": None, "seed": 0, "batch_size": 40}
 
 __all__ = ["MurreLCMModule", "predicted_x0_eps", "student_pipeline", "distillation_report",
            "format_distillation_report"]
@@ -64,7 +64,7 @@ def predicted_x0_eps(output: torch.Tensor, x_t: torch.Tensor, alpha_t: torch.Ten
 
 class MurreLCMModule(MurreTrainingModule):
     """``lcm``: ``num_ddim_timesteps`` (N, default 50), ``target_decay`` (0.95), ``huber_c`` (0.001),
-    ``teacher_output`` (``weight`` 0 = off, ``steps`` 10, ``members`` 5, ``views`` None = all training
+    ``teacher_output`` (``weight`` 0 = off, ``num_inference_steps`` 10, ``ensemble_size`` 5, ``views`` None = all training
     frames, ``seed`` 0, ``batch_size`` 40: see the module docstring)."""
 
     def __init__(self, components: Components, lcm: dict | None = None, **kwargs):
@@ -81,8 +81,8 @@ class MurreLCMModule(MurreTrainingModule):
         cfg["teacher_output"] = {**TEACHER_OUTPUT_DEFAULTS, **dict(cfg.get("teacher_output") or {})}
         self.lcm_cfg = cfg
         to = cfg["teacher_output"]
-        if float(to["weight"]) < 0 or int(to["steps"]) < 1 or int(to["members"]) < 1:
-            raise ValueError(f"lcm.teacher_output: weight must be >= 0, steps and members >= 1, got {to}")
+        if float(to["weight"]) < 0 or int(to["num_inference_steps"]) < 1 or int(to["ensemble_size"]) < 1:
+            raise ValueError(f"lcm.teacher_output: weight must be >= 0, num_inference_steps and ensemble_size >= 1, got {to}")
         self._pool: dict[str, torch.Tensor] | None = None
         self._last_extra: dict = {}
         self._pool_seconds = 0.0
@@ -201,7 +201,7 @@ class MurreLCMModule(MurreTrainingModule):
         from murre.pipeline import ensemble_median
 
         to = self.lcm_cfg["teacher_output"]
-        S, E, seed, bs = int(to["steps"]), int(to["members"]), int(to["seed"]), max(1, int(to["batch_size"]))
+        S, E, seed, bs = int(to["num_inference_steps"]), int(to["ensemble_size"]), int(to["seed"]), max(1, int(to["batch_size"]))
         if datasets is None:
             datasets = self.trainer.datamodule.train_sets
         keys = [(d, i) for d, ds in enumerate(datasets) for i in range(len(ds))]
