@@ -105,4 +105,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from murre import signals
+
+    with signals.cli("rerun the benchmark"):
+        sys.exit(main())
