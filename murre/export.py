@@ -39,12 +39,13 @@ import json
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
+from murre.evaluation.scene import Similarity
 from murre.scene import SceneError
 
 __all__ = ["ExportOptions", "MetricTransform", "ExportView", "export", "export_nerfstudio", "export_colmap",
@@ -85,16 +86,11 @@ class ExportOptions:
 
 # ------------------------------------------------------------------------------------------ frames
 @dataclass(frozen=True)
-class MetricTransform:
-    """x_metric = scale * R @ x_sfm + t (metres)."""
-
-    scale: float = 1.0
-    R: np.ndarray = field(default_factory=lambda: np.eye(3))
-    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    source: str = "identity"
+class MetricTransform(Similarity):
+    """x_metric = scale * R @ x_sfm + t (metres): the evaluation's similarity, expressed in metres."""
 
     def points(self, X: np.ndarray) -> np.ndarray:
-        return self.scale * np.asarray(X, np.float64) @ self.R.T + self.t
+        return self.apply(X)
 
     def cam_from_world(self, T: np.ndarray) -> np.ndarray:
         """The 3x4 world-to-camera pose of the same camera in the metric frame (camera axes kept, scaled)."""
