@@ -14,7 +14,9 @@ around a rank's whole part does that), so the ranks waiting there learn of it at
 one-line :class:`GroupError` naming the failed process and its message; the failed rank raises its own error
 as usual.  A rank that dies (``kill -9``, out of memory) closes its connections: the others' exchange fails
 at once (same host) or after the group's timeout (a lost node), ``depth.barrier_timeout_s``, again one line.
-The timeout also bounds how long the other ranks wait for rank 0's SfM at the first point.
+The timeout also bounds how long the other ranks wait for rank 0's SfM at the first point.  After the run's
+last point (``steps``) the process group is destroyed at once (:meth:`ViewGroup.close`), not at interpreter
+exit, where gloo's teardown could abort a rank that had finished.
 
 Multi-node: the work folder must be on a file system every node sees.
 """
@@ -123,6 +125,8 @@ class ViewGroup:
             raise GroupError(self._lost_message(what, e)) from None
         if self.steps is not None:
             self.steps -= 1
+            if self.steps <= 0:  # the run's last meeting point: nothing more goes over the group
+                self.close()
         failed = [(r, g[0]) for r, g in enumerate(got) if g[0] is not None]
         if failed:
             self.closed = True
@@ -130,6 +134,23 @@ class ViewGroup:
                 r, msg = failed[0]
                 raise GroupError(f"process {r} of {self.world} failed: {msg}")
         return [g[1] for g in got]
+
+    def close(self) -> None:
+        """Destroy the process group now, while the interpreter is alive.  Left to interpreter exit, gloo's
+        group (and the work objects its last collective left) is torn down after Python's finalisation has
+        begun, and a rank that leaves first then aborts (``terminate called without an active exception``,
+        SIGABRT instead of exit status 0: 2 in 30 runs of two ranks that meet twice and exit).  Idempotent;
+        never raises."""
+        import torch.distributed as dist
+
+        if self.closed and not dist.is_initialized():
+            return
+        self.closed = True
+        try:
+            if dist.is_initialized():
+                dist.destroy_process_group()  # every group, the gloo status group included
+        except Exception:  # noqa: BLE001 - already torn down: nothing left to close
+            pass
 
     def broadcast(self, what: str, payload: Any = None) -> Any:
         """:meth:`exchange` returning rank 0's payload (rank 0 hands it to every rank)."""

@@ -273,3 +273,40 @@ def test_bench_depth_scaling_fusion_smoke(capsys):
         assert float(row.split("|")[3]) > 0
     assert all(int(n) > 100 for n in re.findall(r"TSDF .*: [0-9.]+ s \(([0-9]+) vertices\)", out)), out
     assert len(re.findall(r"vertices\)", out)) == 2 and "CPU: " in out and "load average" in out
+
+
+MEET_TWICE = '''
+import sys, time
+import torch.distributed as dist
+from murre.distributed import view_group
+g = view_group(60, steps=2)
+g.exchange("first", g.rank)
+if g.rank == 1:
+    time.sleep(0.05)
+got = g.exchange("last", g.rank)
+print("initialized after the last point:", dist.is_initialized(), "payloads:", got, flush=True)
+'''
+
+
+def test_the_group_is_destroyed_after_the_last_meeting_point(tmp_path):
+    """After a run's last exchange the process group is torn down while Python is alive.  Left to interpreter
+    exit, gloo's teardown made the rank that leaves first abort (SIGABRT, exit 134 instead of 0) in about 1
+    of 20 runs of exactly this script; here both ranks must say the group is gone and exit 0."""
+    script = tmp_path / "meet_twice.py"
+    script.write_text(MEET_TWICE)
+    port, procs = _port(), []
+    for r in (0, 1):
+        env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+               "CUDA_VISIBLE_DEVICES": "", "OMP_NUM_THREADS": "1", "RANK": str(r), "WORLD_SIZE": "2",
+               "LOCAL_RANK": str(r), "LOCAL_WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": port}
+        procs.append(subprocess.Popen([sys.executable, str(script)], env=env, text=True,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+    try:
+        outs = [p.communicate(timeout=120) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, out + err[-2000:]
+        assert "initialized after the last point: False payloads: [0, 1]" in out, out + err[-2000:]
