@@ -249,6 +249,32 @@ def test_scene_folder_prepare_is_resumable_and_frames_match(synth_scene, tmp_pat
     assert (tmp_path / "broken" / "murre" / "prep_failed.json").is_file()
 
 
+def test_prepared_scene_is_prepared_again_when_an_sfm_default_changes(synth_scene, tmp_path, monkeypatch):
+    """The preparation marker's fingerprint covers the SfM options' defaults, not only the overrides: a
+    prepared cache from before a default changed (issue 16's denser features doubled the synthetic scenes'
+    points) must not be reused silently.  Spelling out today's defaults is the same preparation."""
+    import dataclasses
+    import shutil
+
+    import murre.sfm
+    from murre.datasets.scene_folder import prepare_scene
+
+    scene = tmp_path / "scene"
+    shutil.copytree(synth_scene.root, scene, ignore=shutil.ignore_patterns("murre"))
+    quiet = dict(log=lambda s: None)
+    assert prepare_scene(scene, {}, **quiet)["status"] == "done"
+    assert prepare_scene(scene, {}, **quiet)["status"] == "cached"
+    angle = murre.sfm.SfmOptions().min_triangulation_angle
+    assert prepare_scene(scene, {"min_triangulation_angle": angle}, **quiet)["status"] == "cached"
+
+    @dataclasses.dataclass
+    class NewDefaults(murre.sfm.SfmOptions):
+        min_triangulation_angle: float = angle + 1.0
+
+    monkeypatch.setattr(murre.sfm, "SfmOptions", NewDefaults)
+    assert prepare_scene(scene, {}, **quiet)["status"] == "done"
+
+
 # ----------------------------------------------------------------------------------------------
 # Hypersim, written in its published layout from the synthetic scene
 # ----------------------------------------------------------------------------------------------

@@ -396,13 +396,13 @@ class HypersimSource(FrameSource):
 def _prep_up_to_date(scene_dir: Path, sfm_options: dict) -> bool:
     import json
 
-    from murre.datasets.scene_folder import PREP_FILE, PREP_VERSION, _fingerprint
+    from murre.datasets.scene_folder import PREP_FILE, prep_fingerprint
 
     p = scene_dir / "murre" / PREP_FILE
     if not p.is_file():
         return False
     try:
-        return json.loads(p.read_text()).get("fingerprint") == _fingerprint({"v": PREP_VERSION, "sfm": sfm_options})
+        return json.loads(p.read_text()).get("fingerprint") == prep_fingerprint(sfm_options)
     except ValueError:
         return False
 

@@ -29,11 +29,11 @@ from murre.datasets.base import (MISSING_SCENES, DataError, FrameRef, FrameSourc
 from murre.io.images import read_rgb
 from murre.sparse import ViewPoints, load_view_points, sparse_path
 
-__all__ = ["SceneFolderSource", "prepare_scene", "PREP_FILE", "PREP_FAILED_FILE", "atomic_write_json"]
+__all__ = ["SceneFolderSource", "prepare_scene", "prep_fingerprint", "PREP_FILE", "PREP_FAILED_FILE", "atomic_write_json"]
 
 PREP_FILE = "prep.json"
 PREP_FAILED_FILE = "prep_failed.json"
-PREP_VERSION = 1
+PREP_VERSION = 2  # 2: the fingerprint covers every SfM option, defaults included (1 hashed the overrides only)
 
 
 def atomic_write_json(path: Path, obj) -> None:
@@ -46,6 +46,18 @@ def _fingerprint(obj) -> str:
     return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def prep_fingerprint(sfm_options: dict | None = None) -> str:
+    """The fingerprint of a scene's preparation: every :class:`murre.sfm.SfmOptions` field as these options
+    resolve it, *defaults included*, so that a change of a default (e.g. a new feature count) prepares the
+    scene again instead of reusing the old triangulation.  A change of SfM's behaviour behind the same options
+    must bump ``PREP_VERSION``."""
+    import dataclasses
+
+    from murre.sfm import SfmOptions
+
+    return _fingerprint({"v": PREP_VERSION, "sfm": dataclasses.asdict(SfmOptions(**dict(sfm_options or {})))})
+
+
 def prepare_scene(scene_dir: Path, sfm_options: dict | None = None, work_dir: Path | None = None,
                   force: bool = False, log: Callable[[str], None] = print) -> dict:
     """Run SfM for one scene folder once; returns the marker dict (``status``: done | failed | cached)."""
@@ -56,7 +68,7 @@ def prepare_scene(scene_dir: Path, sfm_options: dict | None = None, work_dir: Pa
     work = Path(work_dir) if work_dir is not None else scene_dir / "murre"
     marker, failed = work / PREP_FILE, work / PREP_FAILED_FILE
     opts = dict(sfm_options or {})
-    fp = _fingerprint({"v": PREP_VERSION, "sfm": opts})
+    fp = prep_fingerprint(opts)
     if not force:
         for path, status in ((marker, "cached"), (failed, "failed")):
             if path.is_file():
