@@ -38,7 +38,7 @@ data:                      # the teacher's data (experiment=tiny_synthetic)
   val_batch_size: 8
 
 trainer:
-  max_steps: 200
+  max_steps: 150
   max_time: null
   val_check_interval: 100000   # no intermediate validation: the report scores the final student
   log_every_n_steps: 20
@@ -50,8 +50,9 @@ module:
     target_decay: 0.95
     huber_c: 0.001
     # the student's 1-step output is also pulled towards the teacher's actual output (its defaults: DDIM
-    # 10 steps x 5 members, median), precomputed on one augmentation draw of each training frame; no GT
-    teacher_output: {weight: 1.0, num_inference_steps: 10, ensemble_size: 5, views: null, seed: 0, batch_size: 40}
+    # 10 steps x 5 members, median), precomputed on one augmentation draw of the first 80 training frames
+    # (of 160; 80 and 150 steps keep the distillation under 20 minutes on 2 cores: docs/training.md section 11); no GT
+    teacher_output: {weight: 1.0, num_inference_steps: 10, ensemble_size: 5, views: 80, seed: 0, batch_size: 40}
   optimizer: {lr: 2.0e-4}
   lr_scheduler: {name: constant, warmup_steps: 25}
   ema: {enabled: false}
