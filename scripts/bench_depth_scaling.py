@@ -50,7 +50,7 @@ def _cpu() -> str:
 def _worker(scene: Path, ckpt: Path, out: Path) -> None:
     """Recompute the depth stage of ``scene`` (as reconstruct's depth stage does), timed between barriers."""
     from murre.distributed import view_group
-    from murre.reconstruct import _run_depth_views, _run_share
+    from murre.reconstruct.depth import _run_depth_views, _run_share
 
     doc = json.loads((scene / "bench_job.json").read_text())
     job, names = doc["job"], doc["names"]

@@ -1,0 +1,50 @@
+"""End-to-end reconstruction of a scene folder, stage by stage, cached and resumable.
+
+    images -> SfM -> sparse depth -> depth (+ alignment) -> fusion -> evaluation -> report
+
+``reconstruct(scene, cfg)`` runs (or reuses) every stage in the work folder ``WORK`` (default
+``SCENE/murre``)::
+
+    WORK/sfm/, WORK/sparse/       SfM and per-view points (murre.sfm, its own per-stage cache)
+    WORK/depth/<name>.npy ...     per-view depth in SfM units (+ .json sidecar: settings, fingerprint)
+    WORK/mesh.ply, points.ply     fused geometry in the scene's (SfM) coordinates
+    WORK/metrics.json             metrics against the scene's ground truth, when it has some
+    WORK/report.html              the report (+ report_files/)
+    WORK/run.json                 config, versions, per-stage fingerprints and timings
+    WORK/reconstruct.log          the log of every run
+
+Caching: each stage has a fingerprint of its inputs and options (chained: a change re-runs what
+depends on it); a stage whose fingerprint and outputs are unchanged is reused.  The depth stage is
+resumable per view: a view is finished when its JSON sidecar (written last) carries the current
+fingerprint.  Every file is written to a temporary sibling and renamed into place, so nothing
+half-written is ever read back; leftovers of a run that died are removed at the next start.
+
+Depth sources: ``model.checkpoint=PATH`` runs the Murre pipeline (``murre.predict.pipeline_from_config``);
+without a checkpoint the KNN-densified SfM depth baseline (:mod:`murre.baseline`) runs, and the log,
+the summary and the report say so.  Under ``accelerate launch`` / ``torchrun`` the depth stage runs on every
+rank (views split with accelerate's state, :mod:`murre.distributed`); rank 0 runs SfM before and fusion
+after the ranks' two meeting points, where an error on any rank stops every rank with one line naming it
+(``depth.barrier_timeout_s`` bounds the wait for a lost process).  ``depth.num_processes > 1`` without a launcher spawns that many local processes that
+run the same code (one GPU each when there are enough GPUs).
+
+Configuration: ``configs/reconstruct.yaml`` (Hydra) or any mapping with the same keys;
+:func:`load_config` composes it with overrides.
+
+The package, one module per job::
+
+    config.py    the options dataclasses (the one schema, registered in Hydra's ConfigStore), the strict
+                 builder (types checked, keys named), load_config / options_from_config / options_from_argv
+    workdir.py   the work folder's infrastructure: fingerprints, atomic JSON, the pid lock, leftovers
+    depth.py     the depth stage: views through murre.predict.predict_scene, sharding, launched ranks
+    run.py       reconstruct(): the stages in order, run.json, fuse_work_dir, the end-of-run summary
+"""
+from murre.reconstruct.config import (CONFIG_DIR, GROUP_SCHEMAS, STAGES, ConditioningOptions, ConfigError, DepthOptions,
+                                     FusionOptions, RunOptions, load_config, options_from_argv, options_from_config,
+                                     register_configs)
+from murre.reconstruct.depth import DepthStageError, shard
+from murre.reconstruct.run import BASELINE_NOTE, ReconstructionResult, format_run_summary, fuse_work_dir, reconstruct
+
+__all__ = ["reconstruct", "load_config", "options_from_config", "options_from_argv", "RunOptions", "DepthOptions",
+           "FusionOptions", "ConditioningOptions", "ReconstructionResult", "ConfigError", "DepthStageError",
+           "format_run_summary", "STAGES", "shard", "CONFIG_DIR", "fuse_work_dir", "BASELINE_NOTE", "GROUP_SCHEMAS",
+           "register_configs"]

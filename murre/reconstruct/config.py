@@ -1,0 +1,287 @@
+"""reconstruct's configuration: the options dataclasses (the one schema, registered in Hydra's ConfigStore),
+the strict builder that checks types and names the key, and composing ``configs/reconstruct.yaml``."""
+from __future__ import annotations
+
+import json
+import types
+import typing
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence, Union
+
+from murre.baseline import BaselineOptions
+from murre.evaluation.scene import EvaluationOptions
+from murre.fusion.points import PointFusionOptions
+from murre.fusion.tsdf import TsdfOptions
+from murre.predict import DEFAULT_MAX_RESOLUTION
+from murre.report import ReportOptions
+from murre.scene import SceneError
+from murre.sfm import SfmOptions
+
+STAGES = ("sfm", "depth", "fusion", "evaluation", "report")
+DEPTH_SOURCES = ("auto", "murre", "baseline")
+FUSION_METHODS = ("both", "tsdf", "points")
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+
+
+class ConfigError(SceneError):
+    """A configuration value or key is wrong (one line)."""
+
+
+
+# ------------------------------------------------------------------------------------------ options
+@dataclass
+class DepthOptions:
+    source: str = "auto"  # auto (murre when model.checkpoint is set, else baseline) | murre | baseline
+    num_processes: int = 1  # >1 without a launcher: views split across spawned processes (one GPU each when available)
+    min_points: int = 10  # views with fewer SfM points get no depth (both sources)
+    max_resolution: int = DEFAULT_MAX_RESOLUTION  # longer side of a depth map (px); larger images are downscaled; 0: no cap
+    barrier_timeout_s: float = 6 * 3600.0  # several processes: how long one waits for the others at a meeting point
+    baseline: BaselineOptions = field(default_factory=BaselineOptions)
+
+    def validate(self) -> None:
+        if self.source not in DEPTH_SOURCES:
+            raise ConfigError(f"depth.source must be one of {DEPTH_SOURCES}, got {self.source!r}")
+        if self.num_processes < 1:
+            raise ConfigError(f"depth.num_processes must be >= 1, got {self.num_processes}")
+        if self.min_points < 1:
+            raise ConfigError(f"depth.min_points must be >= 1, got {self.min_points}")
+        if self.max_resolution < 0 or 0 < self.max_resolution < 16:
+            raise ConfigError(f"depth.max_resolution must be 0 (no cap) or >= 16 px, got {self.max_resolution}")
+        if not self.barrier_timeout_s > 0:
+            raise ConfigError(f"depth.barrier_timeout_s must be > 0, got {self.barrier_timeout_s}")
+        self.baseline.validate()
+
+
+@dataclass
+class FusionOptions:
+    method: str = "both"  # both | tsdf (mesh.ply) | points (points.ply)
+    neighbors: str = "shared_points"  # point fusion neighbours: shared_points (SfM covisibility) | distance
+    max_resolution: int = DEFAULT_MAX_RESOLUTION  # depth maps with a longer side above this are read downscaled; 0: no cap
+    tsdf: TsdfOptions = field(default_factory=TsdfOptions)
+    points: PointFusionOptions = field(default_factory=PointFusionOptions)
+
+    def validate(self) -> None:
+        if self.method not in FUSION_METHODS:
+            raise ConfigError(f"fusion.method must be one of {FUSION_METHODS}, got {self.method!r}")
+        if self.neighbors not in ("shared_points", "distance"):
+            raise ConfigError(f"fusion.neighbors must be shared_points or distance, got {self.neighbors!r}")
+        if self.max_resolution < 0 or 0 < self.max_resolution < 16:
+            raise ConfigError(f"fusion.max_resolution must be 0 (no cap) or >= 16 px, got {self.max_resolution}")
+        self.tsdf.validate()
+        self.points.validate()
+
+
+@dataclass
+class ConditioningOptions:
+    knn_k: int | None = None  # overrides the checkpoint's knn_k (murre) and depth.baseline.knn_k
+    use_distance: bool | None = None  # overrides the checkpoint's use_distance (murre)
+    keep_near_outliers: bool | None = None  # overrides the checkpoint's keep_near_outliers and the baseline's
+
+
+@dataclass
+class RunOptions:
+    scene: str | None = None
+    work_dir: str | None = None
+    force: Any = field(default_factory=list)  # stages to recompute (a list, or [all]; one stage name works too)
+    progress: bool = True
+    deterministic: bool = False  # byte-identical reruns: one SfM thread, deterministic torch algorithms
+    sfm: SfmOptions = field(default_factory=SfmOptions)
+    depth: DepthOptions = field(default_factory=DepthOptions)
+    fusion: FusionOptions = field(default_factory=FusionOptions)
+    evaluation: EvaluationOptions = field(default_factory=EvaluationOptions)
+    report: ReportOptions = field(default_factory=ReportOptions)
+    conditioning: ConditioningOptions = field(default_factory=ConditioningOptions)
+    model: dict = field(default_factory=dict)  # the model group (configs/model/, murre.predict.validate_model_config)
+
+
+_TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list",
+               dict: "a mapping", type(None): "null"}
+
+
+def _type_words(tp) -> str:
+    if typing.get_origin(tp) in (Union, types.UnionType):
+        return " or ".join(_type_words(a) for a in typing.get_args(tp))
+    return _TYPE_WORDS.get(typing.get_origin(tp) or tp, getattr(tp, "__name__", str(tp)))
+
+
+def _coerce(value, tp, key: str):
+    """``value`` checked against the field's annotation ``tp`` (ints are accepted for floats, tuples for
+    lists); raises ConfigError naming the key.  This is the one place config *types* are checked; each
+    options class's ``validate()`` checks ranges and choices."""
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, key)
+            except ConfigError:
+                pass
+    elif tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    elif (origin or tp) is list:
+        if isinstance(value, (list, tuple)):
+            return list(value)
+    elif (origin or tp) is dict:
+        if isinstance(value, Mapping):
+            return dict(value)
+    else:
+        return value
+    raise ConfigError(f"{key} must be {_type_words(tp)}, got {value!r}")
+
+
+def _build(cls, data: Mapping | None, where: str):
+    """Instantiate dataclass ``cls`` from a mapping, recursively; unknown keys and values of the wrong
+    type raise ConfigError naming the key."""
+    if data is not None and not isinstance(data, Mapping):
+        raise ConfigError(f"{where or 'the config'} must be a mapping of options, got {data!r}")
+    data = dict(data or {})
+    names = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"unknown config key(s) {', '.join(f'{where}.{k}' if where else k for k in unknown)} "
+                          f"(known: {', '.join(names)})")
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    defaults = cls()
+    for k, v in data.items():
+        cur = getattr(defaults, k)
+        key = f"{where}.{k}" if where else k
+        if is_dataclass(cur):
+            kwargs[k] = _build(type(cur), v, key)
+        else:
+            kwargs[k] = _coerce(v, hints.get(k, Any), key)
+    return cls(**kwargs)
+
+
+def _to_plain(cfg) -> dict:
+    if cfg is None:
+        return {}
+    try:
+        from omegaconf import DictConfig, OmegaConf
+
+        if isinstance(cfg, DictConfig):
+            return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+    except ImportError:  # pragma: no cover
+        pass
+    if is_dataclass(cfg):
+        return asdict(cfg)
+    return json.loads(json.dumps(dict(cfg), default=str))
+
+
+def options_from_config(cfg) -> RunOptions:
+    """Strictly typed options from a composed config (DictConfig, dict or RunOptions)."""
+    if isinstance(cfg, RunOptions):
+        opts = cfg
+    else:
+        d = _to_plain(cfg)
+        d.pop("hydra", None)
+        model = d.pop("model", None) or {}
+        opts = _build(RunOptions, d, "")
+        opts.model = dict(model)
+    force = opts.force
+    if isinstance(force, str):
+        force = [force]
+    force = list(force or [])
+    if "all" in force:
+        force = list(STAGES)
+    bad = sorted(set(force) - set(STAGES))
+    if bad:
+        raise ConfigError(f"force: unknown stage(s) {', '.join(bad)} (stages: {', '.join(STAGES)}, all)")
+    opts.force = force
+    try:
+        for part in (opts.sfm, opts.depth, opts.fusion, opts.evaluation, opts.report):
+            part.validate()
+        from murre.predict import validate_model_config
+
+        validate_model_config(opts.model)
+    except ConfigError:
+        raise
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    return opts
+
+
+# The schema of each config group: its ``default`` option is the dataclass's defaults, registered in Hydra's
+# ConfigStore, so the group's YAML files under configs/ hold only what differs from the defaults
+# (tests/test_config_schema.py walks them).  The nodes carry the dataclass's keys and default values but
+# not its annotations: types are checked by :func:`_build`, which names the key in a one-line message
+# (OmegaConf's own validation would stop ``hydra.main`` with a multi-line error before any murre code runs).
+GROUP_SCHEMAS = {"sfm": SfmOptions, "depth": DepthOptions, "fusion": FusionOptions, "evaluation": EvaluationOptions,
+                 "report": ReportOptions}
+
+
+def register_configs() -> None:
+    """Register every group's schema as ``<group>/default`` in Hydra's ConfigStore (idempotent); call it
+    before Hydra composes ``configs/reconstruct.yaml`` (:func:`load_config` and scripts/reconstruct.py do)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    top = {k: v for k, v in asdict(RunOptions()).items() if k not in GROUP_SCHEMAS}
+    cs.store(name="reconstruct_schema", node=top)  # the top level (the first entry of reconstruct.yaml's defaults)
+    for group, cls in GROUP_SCHEMAS.items():
+        cs.store(group=group, name="default", node=asdict(cls()))
+
+
+def options_from_argv(argv: Sequence[str], usage: str) -> tuple[Path, RunOptions]:
+    """``(scene_dir, RunOptions)`` from a script's ``SCENE_DIR [key=value ...]``: reconstruct's config composed
+    with the overrides, so scripts/fuse.py and scripts/run_sfm.py take reconstruct's keys and defaults (the one
+    schema).  Raises :class:`ConfigError` (one line), ``usage`` naming the script's form."""
+    argv = list(argv)
+    scene = [a for a in argv if "=" not in a or Path(a).exists()]  # (a folder may have '=' in its name)
+    if len(scene) != 1 or scene[0].startswith("-"):
+        raise ConfigError(f"expected one scene folder and key=value overrides, got {' '.join(argv) or 'nothing'} "
+                          f"({usage})")
+    quoted = "'" + scene[0].replace("\\", "\\\\").replace("'", "\\'") + "'"
+    try:
+        cfg = load_config([a for a in argv if a not in scene] + [f"scene={quoted}"])
+    except Exception as e:  # Hydra's override / composition errors
+        raise ConfigError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+    return Path(scene[0]), options_from_config(cfg)
+
+
+def load_config(overrides: Sequence[str] = (), config_dir: Path | str | None = None, config_name: str = "reconstruct"):
+    """Compose ``configs/reconstruct.yaml`` with Hydra overrides (``["fusion=coarse", "depth.num_processes=2"]``)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    register_configs()
+    config_dir = str(Path(config_dir or CONFIG_DIR).resolve())
+    gh = GlobalHydra.instance()
+    was = gh.is_initialized()
+    if was:  # composing inside a running Hydra app (or a test that initialised one): do it aside
+        saved = gh.hydra
+        gh.clear()
+    try:
+        with initialize_config_dir(config_dir=config_dir, version_base=None):
+            return compose(config_name=config_name, overrides=list(overrides))
+    finally:
+        if was:
+            gh.clear()
+            gh.initialize(saved)  # type: ignore[arg-type]
+
+
+def _resolve_source(opts: RunOptions) -> str:
+    ckpt = opts.model.get("checkpoint")
+    src = opts.depth.source
+    if src == "auto":
+        return "murre" if ckpt else "baseline"
+    if src == "murre" and not ckpt:
+        raise ConfigError("depth.source=murre needs model.checkpoint=PATH (a local Murre checkpoint folder)")
+    return src
