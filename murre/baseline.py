@@ -9,21 +9,21 @@ at the points, so the alignment is the identity.  ``uncertainty="knn_spread"`` a
 across depth discontinuities, where the interpolation is least trustworthy.
 
 Views with fewer than ``min_points`` points get an empty (all-invalid) depth map and a warning.
-The files are the depth model's (:func:`murre.predict.write_depth_outputs`), so fusion reads both alike.
+The files are the depth model's: :class:`BaselineSource` runs through :func:`murre.predict.predict_scene`, the
+loop the model's views go through, so fusion reads both alike.
 """
 from __future__ import annotations
 
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 
 from murre.conditioning import DEFAULT_KNN_K
 
-__all__ = ["BaselineOptions", "DepthOutput", "baseline_depth", "knn_spread", "run_baseline", "UNCERTAINTY_MODES"]
+__all__ = ["BaselineOptions", "DepthOutput", "baseline_depth", "knn_spread", "BaselineSource", "UNCERTAINTY_MODES"]
 
 UNCERTAINTY_MODES = ("none", "knn_spread")
 
@@ -111,36 +111,20 @@ def baseline_depth(points, width: int, height: int, options: BaselineOptions | N
                        {"total": time.perf_counter() - t0})
 
 
-def run_baseline(work_dir: Path | str, views: Sequence, options: BaselineOptions | None = None,
-                 settings: dict | None = None, is_done: Callable[[str], bool] | None = None,
-                 log: Callable[[str], None] = print, progress: bool = True) -> dict:
-    """Write baseline depth for ``views`` (``murre.scene.View`` s: name, width, height) into
-    ``work_dir/depth``; views for which ``is_done(name)`` is true are skipped.  Returns a summary dict."""
-    from tqdm.auto import tqdm
+class BaselineSource:
+    """The baseline as a depth source of :func:`murre.predict.predict_scene` (the one per-view loop): depth
+    from each view's SfM points alone, no image is read."""
 
-    from murre.predict import write_depth_outputs
-    from murre.sparse import load_view_points, sparse_path
+    source_name = "baseline"
+    reads_images = False
 
-    opt = options or BaselineOptions()
-    opt.validate()
-    work_dir = Path(work_dir)
-    done, skipped, empty = [], [], []
-    base_settings = {"source": "baseline", **asdict(opt), **(settings or {})}
-    for v in tqdm(list(views), desc="depth (baseline)", unit="view", disable=not progress, leave=False):
-        if is_done is not None and is_done(v.name):
-            skipped.append(v.name)
-            continue
-        p = sparse_path(work_dir, v.name)
-        if not p.is_file():
-            from murre.scene import SceneError
+    def __init__(self, options: BaselineOptions | None = None):
+        self.options = options or BaselineOptions()
 
-            raise SceneError(f"{p}: sparse points of view {v.name!r} missing (rerun the SfM stage)")
-        out = baseline_depth(load_view_points(p), v.width, v.height, opt)
-        s = dict(base_settings)
-        if out.note:
-            s["note"] = out.note
-            empty.append(v.name)
-            log(f"warning: view {v.name!r}: {out.note}")
-        write_depth_outputs(work_dir, v.name, out, s)
-        done.append(v.name)
-    return {"predicted": done, "skipped": skipped, "empty": empty}
+    def depth_settings(self) -> dict:
+        """What the depth sidecars record as the source's settings (every option)."""
+        return asdict(self.options)
+
+    def predict_views(self, images, points: Sequence, sizes: Sequence[tuple[int, int]], **_) -> list[DepthOutput]:
+        """Depth of each view (``images`` unused: None) at its (width, height) in ``sizes``."""
+        return [baseline_depth(vp, int(w), int(h), self.options) for vp, (w, h) in zip(points, sizes)]

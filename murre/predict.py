@@ -26,7 +26,7 @@ import json
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -218,17 +218,25 @@ class SceneSummary:
     predicted: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     capped: list[str] = field(default_factory=list)  # views whose depth was computed at a capped size
+    empty: list[str] = field(default_factory=list)  # views written without depth (too few SfM points)
+    notes: list[str] = field(default_factory=list)  # the warnings logged for them
 
 
 def _load_image(path: Path) -> np.ndarray:
     """RGB float32 in [0, 1] on COLMAP's pixel grid (EXIF ignored; grayscale/RGBA/16-bit handled): see
-    :func:`murre.io.images.read_rgb`.  A truncated JPEG/PNG is refused (:func:`murre.io.images.verify_image`)."""
+    :func:`murre.io.images.read_rgb`.  A missing, unreadable or truncated image is a :class:`SceneError`
+    naming the file (:func:`murre.io.images.verify_image`)."""
     from murre.io.images import read_rgb, verify_image
 
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: image not found")
-    verify_image(path)
-    return read_rgb(path)
+        raise SceneError(f"{path}: image not found")
+    try:
+        verify_image(path)
+        return read_rgb(path)
+    except SceneError:
+        raise
+    except ValueError as e:
+        raise SceneError(str(e)) from None
 
 
 def _hash(obj) -> str:
@@ -258,11 +266,11 @@ def source_fingerprint(pipe, checkpoint: Path | str | None, settings: dict) -> s
     return _hash({"checkpoint": ident, "conditioning": cond, "settings": settings})
 
 
-def _scene_settings(pipe, seed: int, max_resolution: int | None, predict_kwargs: dict) -> dict:
+def _murre_settings(pipe, seed: int, predict_kwargs: dict) -> dict:
+    """The settings of a Murre pipeline that change its depth (besides the checkpoint and the conditioning)."""
     settings = {k: v for k, v in predict_kwargs.items()
                 if k != "show_progress_bar" and isinstance(v, (int, float, str, bool, type(None)))}
-    settings.update(seed=seed, scheduler=type(pipe.scheduler).__name__, dtype=str(pipe.unet.dtype),
-                    max_resolution=int(max_resolution or 0))
+    settings.update(seed=seed, scheduler=type(pipe.scheduler).__name__, dtype=str(pipe.unet.dtype))
     return settings
 
 
@@ -270,24 +278,48 @@ def scene_fingerprint(pipe, checkpoint: Path | str | None = None, seed: int = 0,
                       **predict_kwargs) -> str:
     """The source fingerprint :func:`predict_scene` gives views predicted with these arguments (what
     ``is_finished(work_dir, name, fingerprint)`` checks): ranks that split the unfinished views use it."""
-    return source_fingerprint(pipe, checkpoint, _scene_settings(pipe, seed, max_resolution, predict_kwargs))
+    settings = {**_murre_settings(pipe, seed, predict_kwargs), "max_resolution": int(max_resolution or 0)}
+    return source_fingerprint(pipe, checkpoint, settings)
+
+
+def _empty_output(note: str, shape: tuple[int, int]):
+    """An all-invalid depth map (a view with too few SfM points): what the sidecar records, no depth."""
+    from murre.align import Alignment
+    from murre.baseline import DepthOutput
+    from murre.conditioning import Normalization
+
+    return DepthOutput(np.zeros(shape, np.float32), None, Normalization(0.0, 1.0), Alignment(method="none"),
+                       {}, note=note)
 
 
 def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequence[str],
                   views_per_batch: int = 4, overwrite: bool = False, seed: int = 0, progress: bool = True,
                   checkpoint: Path | str | None = None, max_resolution: int | None = None,
-                  log: Callable[[str], None] | None = None, **predict_kwargs) -> SceneSummary:
+                  log: Callable[[str], None] | None = None, *, fingerprint: str | None = None,
+                  sizes: Mapping[str, Sequence[int]] | None = None, min_points: int | None = None,
+                  desc: str = "depth", position: int = 0, leave: bool = True, **predict_kwargs) -> SceneSummary:
     """Predict and write depth for ``names`` (images under ``image_dir``, points from
-    ``work_dir/sparse/<name>.npz``).
+    ``work_dir/sparse/<name>.npz``): the one per-view depth loop (scripts/predict_depth.py and the depth
+    stage of :mod:`murre.reconstruct` both run it).
 
-    A view is skipped when its files are finished *for this source* (``checkpoint``'s identity and
-    every setting, see :func:`source_fingerprint`) unless ``overwrite``.  ``views_per_batch`` views are
-    loaded and passed to ``pipe.predict_views`` together (their UNet/VAE calls are batched,
+    ``pipe`` is the depth source: a :class:`murre.MurrePipeline`, or a source that reads no image
+    (``reads_images = False``, e.g. :class:`murre.baseline.BaselineSource`), whose ``predict_views(None,
+    points, sizes=...)`` gives the depth from the points alone and whose ``depth_settings()`` are its
+    settings.
+
+    A view is skipped when its files are finished *for this source* unless ``overwrite``: the source is
+    ``fingerprint`` when given (the caller's own, e.g. reconstruct's, which chains the SfM stage's), else
+    ``checkpoint``'s identity and every setting (:func:`source_fingerprint`).  ``views_per_batch`` views
+    are loaded and passed to ``pipe.predict_views`` together (their UNet/VAE calls are batched,
     ``batch_size`` items at a time).  ``max_resolution`` caps the longer side of the depth maps (the
-    image is downscaled first; ``None``/0: the image's size).  ``predict_kwargs`` go to
-    ``predict_views`` (num_inference_steps, ensemble_size, processing_resolution, alignment, max_depth,
-    batch_size, ...).  Non-finite predictions raise :class:`NonFiniteDepthError` before the batch is
-    written.
+    image is downscaled first; ``None``/0: the image's size).  ``sizes`` (``name -> (w, h)``, the SfM
+    cameras') makes an image of another size an error; a source that reads no image needs them.  Views
+    with fewer than ``min_points`` SfM points are written without depth (a ``note`` in the sidecar and a
+    warning, also in ``summary.notes``), and so are views whose source output carries a ``note``.
+    ``desc``/``position``/``leave`` are the progress bar's.  ``predict_kwargs`` go to ``predict_views``
+    (num_inference_steps, ensemble_size, processing_resolution, alignment, max_depth, batch_size, ...).
+    Non-finite predictions raise :class:`NonFiniteDepthError` before the batch is written; a missing,
+    unreadable or truncated image, or one of the wrong size, raises :class:`SceneError` naming it.
     """
     from tqdm.auto import tqdm
 
@@ -295,45 +327,81 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
 
     if views_per_batch < 1:
         raise ValueError(f"views_per_batch must be >= 1, got {views_per_batch}")
+    reads_images = bool(getattr(pipe, "reads_images", True))
+    if not reads_images and sizes is None:
+        raise ValueError("predict_scene: a depth source that reads no image needs the views' sizes")
     work_dir, image_dir = Path(work_dir), Path(image_dir)
     missing = [str(sparse_path(work_dir, n)) for n in names if not sparse_path(work_dir, n).is_file()]
     if missing:
         more = f" (+{len(missing) - 3} more)" if len(missing) > 3 else ""
         raise FileNotFoundError(f"sparse points missing for {len(missing)} view(s): {', '.join(missing[:3])}{more}")
-    settings = _scene_settings(pipe, seed, max_resolution, predict_kwargs)
-    source = str(checkpoint) if checkpoint is not None else "the model"
-    fp = source_fingerprint(pipe, checkpoint, settings)
-    settings.update(source="murre", fingerprint=fp, checkpoint=None if checkpoint is None else str(checkpoint))
+    cap = int(max_resolution or 0)
+    if reads_images:
+        own = _murre_settings(pipe, seed, predict_kwargs)
+        extra = {"checkpoint": None if checkpoint is None else str(checkpoint)}
+    else:
+        own, extra = dict(pipe.depth_settings()), {}
+    name = str(getattr(pipe, "source_name", "murre"))
+    fp = fingerprint or source_fingerprint(pipe, checkpoint, {**own, "max_resolution": cap})
+    settings = {"source": name, "fingerprint": fp, "max_resolution": cap, **own, **extra}
+    source = str(checkpoint) if checkpoint is not None else ("the model" if reads_images else name)
     summary = SceneSummary()
     todo = []
     for n in names:
         (todo if overwrite or not is_finished(work_dir, n, fp) else summary.skipped).append(n)
-    capped = []
-    bar = tqdm(total=len(names), initial=len(summary.skipped), desc="depth", unit="view", disable=not progress)
+
+    def note(n: str, text: str) -> dict:
+        summary.empty.append(n)
+        summary.notes.append(f"warning: view {n!r}: {text}")
+        if log is not None:
+            log(summary.notes[-1])
+        return {**settings, "note": text}
+
+    bar = tqdm(total=len(names), initial=len(summary.skipped), desc=desc, unit="view", disable=not progress,
+               position=position, leave=leave)
     for s in range(0, len(todo), views_per_batch):
-        batch = todo[s:s + views_per_batch]
-        images, points = [], []
-        for n in batch:
-            img, vp = _load_image(image_dir / n), load_view_points(sparse_path(work_dir, n))
-            h, w = img.shape[:2]
-            w2, h2 = capped_size(w, h, max_resolution)
+        batch, images, points, out_sizes = [], [], [], []
+        for n in todo[s:s + views_per_batch]:
+            vp = load_view_points(sparse_path(work_dir, n))
+            if sizes is not None:
+                w, h = (int(x) for x in sizes[n])
+            if min_points is not None and len(vp) < min_points:
+                text = f"only {len(vp)} SfM point(s) (< min_points={min_points}): no depth"
+                w2, h2 = capped_size(w, h, cap) if sizes is not None else capped_size(vp.width, vp.height, cap)
+                write_depth_outputs(work_dir, n, _empty_output(text, (h2, w2)), note(n, text))
+                bar.update(1)
+                continue
+            img = None
+            if reads_images:
+                img = _load_image(image_dir / n)
+                if sizes is not None and img.shape[:2] != (h, w):
+                    raise SceneError(f"{image_dir / n}: image is {img.shape[1]}x{img.shape[0]} but its SfM camera "
+                                     f"is {w}x{h}")
+                h, w = img.shape[:2]
+            w2, h2 = capped_size(w, h, cap)
             if (w2, h2) != (w, h):
-                img, vp = resize_view(img, vp, w2, h2)
-                capped.append(f"{n!r} {w}x{h} -> {w2}x{h2}")
+                if img is not None:
+                    img, vp = resize_view(img, vp, w2, h2)
+                summary.capped.append(f"{n!r} {w}x{h} -> {w2}x{h2}")
+            batch.append(n)
             images.append(img)
             points.append(vp)
-        outputs = pipe.predict_views(images, points, generator=[view_generator(seed, n) for n in batch],
-                                     **{"show_progress_bar": False, **predict_kwargs})
+            out_sizes.append((w2, h2))
+        if not batch:
+            continue
+        if reads_images:
+            outputs = pipe.predict_views(images, points, generator=[view_generator(seed, n) for n in batch],
+                                         **{"show_progress_bar": False, **predict_kwargs})
+        else:  # the points alone, at the depth maps' sizes (the source rasterises them there)
+            outputs = pipe.predict_views(None, points, sizes=out_sizes)
         check_finite_outputs(outputs, batch, source)
         for n, out in zip(batch, outputs):
-            write_depth_outputs(work_dir, n, out, settings)
-            summary.predicted.append(n)
+            text = getattr(out, "note", None)
+            write_depth_outputs(work_dir, n, out, note(n, text) if text else settings)
+            if not text:
+                summary.predicted.append(n)
         bar.update(len(batch))
     bar.close()
-    if capped and log is not None:
-        log(f"[depth] {len(capped)} view(s) larger than max_resolution={max_resolution} px: depth at the capped "
-            f"size (e.g. {capped[0]})")
-    summary.capped = capped
     return summary
 
 

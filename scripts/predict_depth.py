@@ -170,6 +170,9 @@ def _predict(args, model: dict, group, work_dir: Path, image_dir: Path, names: l
         return 2
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}")
+    if summary.capped:
+        print(f"[depth] {len(summary.capped)} view(s) larger than max_resolution={args.max_resolution} px: depth at "
+              f"the capped size (e.g. {summary.capped[0]})")
     if group is not None:
         print(f"[rank {group.rank}/{group.world}] predicted {len(summary.predicted)} view(s)", flush=True)
         group.barrier("views written")  # every rank's views are written

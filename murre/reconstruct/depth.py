@@ -6,6 +6,7 @@ One process, spawned local processes (``depth.num_processes``, a gloo group) and
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import asdict
 from pathlib import Path
 from typing import Callable, Sequence
@@ -13,14 +14,14 @@ from typing import Callable, Sequence
 import numpy as np
 
 from murre.baseline import BaselineOptions
-from murre.io.atomic import OUTPUT_ERRNOS, OutputError, os_error_message
+from murre.io.atomic import OUTPUT_ERRNOS, OutputError, check_free_space, os_error_message
 from murre.reconstruct.config import RunOptions, _build
+from murre.reconstruct.workdir import _hash, _read_json
 from murre.scene import SceneError
 
 
 class DepthStageError(SceneError):
     """The depth stage failed (one line)."""
-
 
 
 def shard(items: Sequence, rank: int, world: int) -> list:
@@ -30,68 +31,114 @@ def shard(items: Sequence, rank: int, world: int) -> list:
     return list(items[rank::world])
 
 
-
 def _depth_done(work: Path, name: str, fp: str) -> bool:
     from murre.predict import is_finished
 
     return is_finished(work, name, fp)
 
 
-def _empty_output(note: str, shape: tuple[int, int]):
-    from murre.align import Alignment
-    from murre.baseline import DepthOutput
-    from murre.conditioning import Normalization
+def _depth_stage(run, source: str, views: Sequence, image_dir: Path, sfm_fp: str) -> tuple[str, list[str]]:
+    """The depth stage of a run (rank 0's part, or the only process's): the stage's fingerprint, the views
+    still to compute (a view is finished when its sidecar carries the fingerprint), their depth on this
+    process, spawned processes or the launched ranks, the stage's record.  Returns (fingerprint, the views
+    written without depth)."""
+    from murre.predict import capped_size, checkpoint_identity, depth_files
 
-    return DepthOutput(np.zeros(shape, np.float32), None, Normalization(0.0, 1.0), Alignment(method="none"),
-                       {}, note=note)
+    opts, work, log = run.opts, run.work, run.log
+    t0 = time.perf_counter()
+    if source == "murre":
+        mdl = {k: v for k, v in opts.model.items() if k not in ("views_per_batch", "device", "channels_last")}
+        src_fp = {"model": mdl, "checkpoint": checkpoint_identity(str(opts.model["checkpoint"])),
+                  "conditioning": asdict(opts.conditioning)}
+    else:
+        b = asdict(opts.depth.baseline)
+        if opts.conditioning.knn_k is not None:
+            b["knn_k"] = int(opts.conditioning.knn_k)
+        if opts.conditioning.keep_near_outliers is not None:
+            b["keep_near_outliers"] = bool(opts.conditioning.keep_near_outliers)
+        src_fp = {"baseline": b}
+    cap = int(opts.depth.max_resolution)
+    capped = [v for v in views if cap and max(v.width, v.height) > cap]
+    # the cap changes the depth of the views it shrinks only: their sizes are in the fingerprint
+    depth_fp = _hash([sfm_fp, source, opts.depth.min_points, src_fp]
+                     + ([{v.name: capped_size(v.width, v.height, cap) for v in capped}] if capped else []))
+    todo = [v for v in views if "depth" in opts.force or not _depth_done(work, v.name, depth_fp)]
+    job = {
+        "work_dir": str(work), "image_dir": str(image_dir), "source": source, "fingerprint": depth_fp,
+        "min_points": opts.depth.min_points, "progress": bool(opts.progress),
+        "sizes": {v.name: [v.width, v.height] for v in views}, "max_resolution": cap,
+        "baseline": src_fp.get("baseline", asdict(opts.depth.baseline)), "model": dict(opts.model),
+        "conditioning": asdict(opts.conditioning), "deterministic": bool(opts.deterministic),
+        "barrier_timeout_s": float(opts.depth.barrier_timeout_s),
+    }
+    names = [v.name for v in todo]
+    if capped:
+        big = max(capped, key=lambda v: v.width * v.height)
+        log(f"[depth] {len(capped)} view(s) larger than depth.max_resolution={cap} px are computed downscaled, e.g. "
+            f"{big.name!r} {big.width}x{big.height} -> {'x'.join(map(str, capped_size(big.width, big.height, cap)))} "
+            f"(depth.max_resolution=0 keeps the full size)")
+    if names:
+        run.require_writable("depth")
+        need = sum(13 * np.prod(capped_size(v.width, v.height, cap)) for v in todo)  # npy + uncertainty + PNGs
+        check_free_space(work / "depth", int(need), f"the depth maps of {len(todo)} view(s)")
+        log(f"[depth] {source}: {len(names)} view(s) to compute, {len(views) - len(names)} finished")
+    if run.group is not None:  # launched (accelerate launch / torchrun): every rank takes its share
+        run.group.broadcast("depth job", {"job": job, "names": names})  # the other ranks wait for it
+        log(f"[depth] {len(names)} view(s) split across {run.group.world} processes (accelerate)")
+        _run_share(run.group, job, names, log)
+    elif names:
+        world = min(opts.depth.num_processes, len(names))
+        if world > 1:
+            _run_sharded(job, names, world, log)
+        else:
+            _run_depth_views(job, names, log=log)
+    missing = [v.name for v in views if not _depth_done(work, v.name, depth_fp)]
+    if missing:
+        raise DepthStageError(f"{depth_files(work, missing[0]).meta}: depth of {len(missing)} view(s) not written")
+    metas = [_read_json(depth_files(work, v.name).meta) or {} for v in views]
+    empty = [m.get("name") for m in metas if m.get("settings", {}).get("note")]
+    al = [m.get("alignment") or {} for m in metas if not m.get("settings", {}).get("note")]
+    inl = [a.get("num_inliers", 0) / a["num_points"] for a in al if a.get("num_points")]
+    fallbacks = sum(1 for a in al if a.get("fallback"))
+    run.done("depth", depth_fp, time.perf_counter() - t0, not todo, source=source, views=len(views),
+             computed=len(todo), empty_views=empty,
+             alignment={"method": al[0].get("method") if al else None,
+                        "mean_inlier_fraction": float(np.mean(inl)) if inl else None, "fallbacks": fallbacks})
+    return depth_fp, empty
 
 
 def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None, position: int = 0,
                      log: Callable[[str], None] = print) -> list[str]:
-    """Depth for ``names`` (a shard); ``job`` holds plain values only (it crosses process boundaries)."""
-    from tqdm.auto import tqdm
-
-    from murre.predict import capped_size, write_depth_outputs
-    from murre.sparse import load_view_points, sparse_path
+    """Depth for ``names`` (a shard) through :func:`murre.predict.predict_scene`, the one per-view loop;
+    returns the warnings of views written without depth.  ``job`` holds plain values only (it crosses
+    process boundaries)."""
+    from murre.predict import predict_scene
+    from murre.sparse import sparse_path
 
     work, image_dir = Path(job["work_dir"]), Path(job["image_dir"])
-    sizes = {n: tuple(s) for n, s in job["sizes"].items()}
-    cap = int(job.get("max_resolution") or 0)
-    out_sizes = {n: capped_size(w, h, cap) for n, (w, h) in sizes.items()}  # the depth maps' (w, h)
-    settings = {"source": job["source"], "fingerprint": job["fingerprint"], "max_resolution": cap}
+    missing = [n for n in names if not sparse_path(work, n).is_file()]
+    if missing:
+        raise SceneError(f"{sparse_path(work, missing[0])}: sparse points of view {missing[0]!r} missing (rerun the "
+                         f"SfM stage: force=[sfm])")
     min_points = int(job["min_points"])
-    progress = job["progress"]
-    notes = []
-    if job.get("deterministic") and job["source"] == "murre":  # (the baseline is numpy: nothing to pin)
-        _deterministic_torch(int((job.get("model") or {}).get("seed") or 0))
-
-    def points_of(n):
-        p = sparse_path(work, n)
-        if not p.is_file():
-            raise SceneError(f"{p}: sparse points of view {n!r} missing (rerun the SfM stage: force=[sfm])")
-        return load_view_points(p)
-
-    if job["source"] == "baseline":
-        from murre.baseline import baseline_depth
+    tag = f" [{position}]" if position else ""
+    # the views are the stage's unfinished ones: predict_scene writes them all, under the stage's fingerprint
+    common = dict(overwrite=True, progress=bool(job["progress"]), max_resolution=int(job.get("max_resolution") or 0),
+                  log=log, fingerprint=job["fingerprint"], sizes={n: tuple(s) for n, s in job["sizes"].items()},
+                  position=position, leave=False)
+    if job["source"] == "baseline":  # (numpy: nothing to pin for deterministic=true)
+        from murre.baseline import BaselineSource
 
         bopt = _build(BaselineOptions, job["baseline"], "depth.baseline")
         bopt.min_points = min_points
-        for n in tqdm(names, desc=f"depth (baseline){f' [{position}]' if position else ''}", unit="view",
-                      disable=not progress, position=position, leave=False):
-            w, h = out_sizes[n]
-            out = baseline_depth(points_of(n), w, h, bopt)
-            s = {**settings, **asdict(bopt)}
-            if out.note:
-                s["note"] = out.note
-                notes.append(f"warning: view {n!r}: {out.note}")
-                log(notes[-1])
-            write_depth_outputs(work, n, out, s)
-        return notes
+        return predict_scene(BaselineSource(bopt), work, image_dir, names, views_per_batch=1,
+                             desc=f"depth (baseline){tag}", **common).notes
 
     # Murre
-    from murre.predict import check_finite_outputs, pipeline_from_config, resize_view, view_generator
-    from murre.io.images import read_rgb, verify_image
+    from murre.predict import pipeline_from_config
 
+    if job.get("deterministic"):
+        _deterministic_torch(int((job.get("model") or {}).get("seed") or 0))
     mcfg = dict(job["model"])
     if device is not None:
         mcfg["device"] = device
@@ -113,46 +160,9 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
         pipe.register_to_config(use_distance=bool(cond["use_distance"]))
     if cond.get("keep_near_outliers") is not None:
         pipe.register_to_config(keep_near_outliers=bool(cond["keep_near_outliers"]))
-    settings.update({k: v for k, v in kwargs.items() if isinstance(v, (int, float, str, bool, type(None)))})
-    settings.update(seed=seed, scheduler=type(pipe.scheduler).__name__, dtype=str(pipe.unet.dtype),
-                    checkpoint=str(mcfg.get("checkpoint")))
-    bar = tqdm(total=len(names), desc=f"depth (murre){f' [{position}]' if position else ''}", unit="view",
-               disable=not progress, position=position, leave=False)
-    for s in range(0, len(names), vpb):
-        batch, images, points = [], [], []
-        for n in names[s:s + vpb]:
-            vp = points_of(n)
-            w, h = sizes[n]
-            w2, h2 = out_sizes[n]
-            if len(vp) < min_points:
-                note = f"only {len(vp)} SfM point(s) (< min_points={min_points}): no depth"
-                notes.append(f"warning: view {n!r}: {note}")
-                log(notes[-1])
-                write_depth_outputs(work, n, _empty_output(note, (h2, w2)), {**settings, "note": note})
-                bar.update(1)
-                continue
-            try:
-                verify_image(image_dir / n)
-                img = read_rgb(image_dir / n)
-            except ValueError as e:
-                raise SceneError(str(e)) from None
-            if img.shape[:2] != (h, w):
-                raise SceneError(f"{image_dir / n}: image is {img.shape[1]}x{img.shape[0]} but its SfM camera is "
-                                 f"{w}x{h}")
-            if (w2, h2) != (w, h):
-                img, vp = resize_view(img, vp, w2, h2)
-            batch.append(n)
-            images.append(img)
-            points.append(vp)
-        if batch:
-            outs = pipe.predict_views(images, points, generator=[view_generator(seed, n) for n in batch],
-                                      show_progress_bar=False, **kwargs)
-            check_finite_outputs(outs, batch, str(mcfg.get("checkpoint")))
-            for n, out in zip(batch, outs):
-                write_depth_outputs(work, n, out, settings)
-            bar.update(len(batch))
-    bar.close()
-    return notes
+    return predict_scene(pipe, work, image_dir, names, views_per_batch=vpb, seed=seed,
+                         checkpoint=str(mcfg.get("checkpoint")), min_points=min_points, desc=f"depth (murre){tag}",
+                         **common, **kwargs).notes
 
 
 def _deterministic_torch(seed: int) -> None:

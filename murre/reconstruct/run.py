@@ -11,11 +11,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.io.atomic import (OUTPUT_ERRNOS, OutputError, check_free_space, ensure_dir, file_record, is_writable_dir,
-                             os_error_message, record_matches)
+from murre.io.atomic import OUTPUT_ERRNOS, OutputError, ensure_dir, file_record, is_writable_dir, os_error_message, record_matches
 from murre.reconstruct.config import ConfigError, FusionOptions, RunOptions, _resolve_source, load_config, options_from_config
-from murre.reconstruct.depth import (DepthStageError, _depth_done, _depth_follower, _run_depth_views, _run_share,
-                                     _run_sharded)
+from murre.reconstruct.depth import _depth_follower, _depth_stage
 from murre.reconstruct.workdir import _atomic_json, _cleanup_leftovers, _hash, _Lock, _read_json
 from murre.scene import SceneError
 
@@ -201,11 +199,9 @@ def _reconstruct_main(scene: Path, opts: RunOptions, group, log) -> Reconstructi
 
 def _reconstruct(run: _Run) -> ReconstructionResult:
     from murre.evaluation.scene import evaluate_reconstruction, find_ground_truth, similarity_to_gt, write_metrics
-    from murre.predict import depth_files
+    from murre.predict import check_checkpoint, depth_files
     from murre.scene import load_scene, views_from_reconstruction
     from murre.sfm import run_sfm
-
-    from murre.predict import capped_size, check_checkpoint, checkpoint_identity
 
     opts, work, log = run.opts, run.work, run.log
     source = _resolve_source(opts)
@@ -244,65 +240,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         log(f"warning: {len(unregistered)} image(s) not registered by SfM (no depth, not fused), e.g. {unregistered[0]!r}")
 
     # 3-4. depth (+ alignment)
-    t0 = time.perf_counter()
-    if source == "murre":
-        mdl = {k: v for k, v in opts.model.items() if k not in ("views_per_batch", "device", "channels_last")}
-        src_fp = {"model": mdl, "checkpoint": checkpoint_identity(str(opts.model["checkpoint"])),
-                  "conditioning": asdict(opts.conditioning)}
-    else:
-        b = asdict(opts.depth.baseline)
-        if opts.conditioning.knn_k is not None:
-            b["knn_k"] = int(opts.conditioning.knn_k)
-        if opts.conditioning.keep_near_outliers is not None:
-            b["keep_near_outliers"] = bool(opts.conditioning.keep_near_outliers)
-        src_fp = {"baseline": b}
-    cap = int(opts.depth.max_resolution)
-    capped = [v for v in views if cap and max(v.width, v.height) > cap]
-    # the cap changes the depth of the views it shrinks only: their sizes are in the fingerprint
-    depth_fp = _hash([sfm_fp, source, opts.depth.min_points, src_fp]
-                     + ([{v.name: capped_size(v.width, v.height, cap) for v in capped}] if capped else []))
-    todo = [v for v in views if "depth" in opts.force or not _depth_done(work, v.name, depth_fp)]
-    job = {
-        "work_dir": str(work), "image_dir": str(sfm.image_dir), "source": source, "fingerprint": depth_fp,
-        "min_points": opts.depth.min_points, "progress": bool(opts.progress),
-        "sizes": {v.name: [v.width, v.height] for v in views}, "max_resolution": cap,
-        "baseline": src_fp.get("baseline", asdict(opts.depth.baseline)), "model": dict(opts.model),
-        "conditioning": asdict(opts.conditioning), "deterministic": bool(opts.deterministic),
-        "barrier_timeout_s": float(opts.depth.barrier_timeout_s),
-    }
-    names = [v.name for v in todo]
-    if capped:
-        big = max(capped, key=lambda v: v.width * v.height)
-        log(f"[depth] {len(capped)} view(s) larger than depth.max_resolution={cap} px are computed downscaled, e.g. "
-            f"{big.name!r} {big.width}x{big.height} -> {'x'.join(map(str, capped_size(big.width, big.height, cap)))} "
-            f"(depth.max_resolution=0 keeps the full size)")
-    if names:
-        run.require_writable("depth")
-        need = sum(13 * np.prod(capped_size(v.width, v.height, cap)) for v in todo)  # npy + uncertainty + PNGs
-        check_free_space(work / "depth", int(need), f"the depth maps of {len(todo)} view(s)")
-        log(f"[depth] {source}: {len(names)} view(s) to compute, {len(views) - len(names)} finished")
-    if run.group is not None:  # launched (accelerate launch / torchrun): every rank takes its share
-        run.group.broadcast("depth job", {"job": job, "names": names})  # the other ranks wait for it
-        log(f"[depth] {len(names)} view(s) split across {run.group.world} processes (accelerate)")
-        _run_share(run.group, job, names, log)
-    elif names:
-        world = min(opts.depth.num_processes, len(names))
-        if world > 1:
-            _run_sharded(job, names, world, log)
-        else:
-            _run_depth_views(job, names, log=log)
-    missing = [v.name for v in views if not _depth_done(work, v.name, depth_fp)]
-    if missing:
-        raise DepthStageError(f"{depth_files(work, missing[0]).meta}: depth of {len(missing)} view(s) not written")
-    metas = [_read_json(depth_files(work, v.name).meta) or {} for v in views]
-    empty = [m.get("name") for m in metas if m.get("settings", {}).get("note")]
-    al = [m.get("alignment") or {} for m in metas if not m.get("settings", {}).get("note")]
-    inl = [a.get("num_inliers", 0) / a["num_points"] for a in al if a.get("num_points")]
-    fallbacks = sum(1 for a in al if a.get("fallback"))
-    run.done("depth", depth_fp, time.perf_counter() - t0, not todo, source=source, views=len(views),
-             computed=len(todo), empty_views=empty,
-             alignment={"method": al[0].get("method") if al else None,
-                        "mean_inlier_fraction": float(np.mean(inl)) if inl else None, "fallbacks": fallbacks})
+    depth_fp, empty = _depth_stage(run, source, views, sfm.image_dir, sfm_fp)
 
     # 5. fusion
     t0 = time.perf_counter()
