@@ -32,26 +32,19 @@ recon:                      # run=true: how the reconstruction (murre.reconstruc
   scene_key: scene          # override naming the scene folder
   work_key: work_dir        # override naming the work (output) folder
   stream_output: true       # show the reconstruction's log
-  settings:                 # knobs the ablations set; null = the reconstruction's default
-    checkpoint: ${oc.env:MURRE_CHECKPOINT,null}
-    num_inference_steps: null
-    ensemble_size: null
-    alignment: null
-    scheduler: null
-    processing_resolution: null
-    knn_k: null
-    use_distance: null
-    sfm: null
-  keys:                     # how each knob is spelled in configs/reconstruct.yaml (null = not passed)
-    checkpoint: model.checkpoint
-    num_inference_steps: model.num_inference_steps
-    ensemble_size: model.ensemble_size
-    alignment: model.alignment
-    scheduler: model.scheduler
-    processing_resolution: model.processing_resolution
-    knn_k: conditioning.knn_k
-    use_distance: conditioning.use_distance
-    sfm: sfm.matcher
+  settings:                 # the knobs ablations set, under configs/reconstruct.yaml's own keys; null = its default
+    model:
+      checkpoint: ${oc.env:MURRE_CHECKPOINT,null}
+      num_inference_steps: null
+      ensemble_size: null
+      alignment: null
+      scheduler: null
+      processing_resolution: null
+    conditioning:
+      knn_k: null
+      use_distance: null
+    sfm:
+      matcher: null
   overrides: []             # extra raw overrides of configs/reconstruct.yaml (e.g. [report.enabled=false])
 
 ablation: null

@@ -178,3 +178,26 @@ def test_one_spelling_and_one_default_per_knob_in_the_schema():
     for name, where in defaults.items():
         assert len(where) == 1, f"{name} has a default in {where}"
     assert "knn_k" in defaults  # the walk does reach the nested dataclasses
+
+
+def test_evaluation_knobs_are_reconstructs_own_keys():
+    """The evaluation's recon.settings and every ablation variant name a knob by its key in
+    configs/reconstruct.yaml (model.num_inference_steps, conditioning.knn_k, sfm.matcher): one name per knob,
+    no translation table (evaluate.yaml's recon.keys is gone)."""
+    from omegaconf import OmegaConf
+
+    from murre.benchmarks.harness import dotted
+
+    evaluate = _load(CONFIG_DIR / "evaluate.yaml")
+    assert "keys" not in evaluate["recon"], "evaluate.yaml: recon.keys (a translation table) is back"
+    recon = OmegaConf.to_container(load_config(["scene=/x"]))
+    knobs = {k: "evaluate.yaml recon.settings" for k in dotted(evaluate["recon"]["settings"])}
+    assert {"model.checkpoint", "conditioning.knn_k", "sfm.matcher"} <= set(knobs)
+    for p in sorted((CONFIG_DIR / "ablation").glob("*.yaml")):
+        for name, variant in _load(p)["ablation"]["variants"].items():
+            knobs.update({k: f"ablation/{p.name} {name}" for k in dotted(variant)})
+    for key, where in knobs.items():
+        node = recon
+        for part in key.split("."):
+            assert isinstance(node, dict) and part in node, f"{where}: {key} is not a key of configs/reconstruct.yaml"
+            node = node[part]

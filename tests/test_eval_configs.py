@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from murre.benchmarks.harness import BENCHMARKS, open_choices, recon_overrides, scene_specs, to_plain
+from murre.benchmarks.harness import BENCHMARKS, dotted, open_choices, recon_overrides, scene_specs, to_plain
 from murre.benchmarks.paper import paper_ablations, paper_table, waymo_static32
 from murre.reconstruct import load_config, options_from_config
 
@@ -56,7 +56,7 @@ def test_benchmark_config_composes(name):
         for part in key.split("."):
             assert part in node, key
             node = node[part]
-    ckpt = cfg["recon"]["settings"]["checkpoint"]
+    ckpt = cfg["recon"]["settings"]["model"]["checkpoint"]
     assert recon_overrides(cfg) == list(b["recon_overrides"]) + ([f"model.checkpoint={ckpt}"] if ckpt else [])
     # every override is valid for configs/reconstruct.yaml
     options_from_config(load_config(recon_overrides(cfg) + ["scene=/x"]))
@@ -84,18 +84,19 @@ def test_ablation_config_composes(name):
     assert cfg.hydra.callbacks.ablation_table._target_ == "murre.benchmarks.hydra_callbacks.AblationTable"
     paper = {r["variant"] for r in paper_ablations() if r["table"] == cfg.ablation.table}
     assert paper and paper & set(swept)
-    known = set(cfg.recon["keys"])
-    for v in swept:  # every knob of every variant can be passed to the reconstruction
-        assert set(cfg.ablation.variants[v].keys()) <= known
+    from omegaconf import OmegaConf
+
+    for v in swept:  # every knob of every variant is one of recon.settings (reconstruct's own keys, no table)
+        keys = dotted(OmegaConf.to_container(cfg.ablation.variants[v], resolve=False))
+        assert set(keys) <= set(dotted(OmegaConf.to_container(cfg.recon.settings, resolve=False))), v
         ck = [f"ablation.checkpoints.{k}=/ckpt/{k}" for k in (cfg.ablation.get("checkpoints") or {})]
         c = compose([f"ablation={name}", "benchmark=replica", "data_root=/data", f"ablation.variant={v}", *ck])
         plain = _plain(c)
         assert list(plain["ablation"]["variants"]) == [v]  # only the selected variant is resolved
         over = recon_overrides(plain)
         options_from_config(load_config(over + ["scene=/x"]))  # valid keys / values of configs/reconstruct.yaml
-        for knob, value in plain["ablation"]["variants"][v].items():
-            key = plain["recon"]["keys"][knob]
-            assert any(o.startswith(f"{key}=") for o in over), (knob, over)
+        for key, value in dotted(plain["ablation"]["variants"][v]).items():
+            assert f"{key}={str(value).lower() if isinstance(value, bool) else value}" in over, (key, over)
     # unset checkpoints fail loudly, only when a reconstruction would use them
     plain = _plain(compose([f"ablation={name}", "benchmark=replica", "data_root=/data"]))
     if any(v == "???" for v in plain["ablation"]["variants"][plain["ablation"]["variant"]].values()):

@@ -104,7 +104,7 @@ def test_dtu_run_true_reconstructs_and_scores(tmp_path):
 
     write_dtu_fixture(tmp_path / "DTU", scan=24, size=(320, 240), focal=800.0)
     base = ["benchmark=dtu", f"data_root={tmp_path}/DTU", "scenes=[scan24]", f"scene_root={tmp_path}/scenes",
-            "benchmark.protocol.views=[0,1,7]", "recon.stream_output=false", "recon.settings.checkpoint=null",
+            "benchmark.protocol.views=[0,1,7]", "recon.stream_output=false", "recon.settings.model.checkpoint=null",
             "recon.overrides=['report.enabled=false','progress=false']"]
     r = evaluate(compose(base + [f"out_dir={tmp_path}/out", "run=true"]), verbose=False)
     row = r["scenes"][0]

@@ -320,6 +320,57 @@ def test_predict_scene_outputs_and_resume(pipe, tmp_path):
     np.testing.assert_allclose(np.load(depth_files(work, names[1]).depth), old, rtol=1e-5, atol=1e-6)
 
 
+def test_predict_scene_stage_arguments(pipe, tmp_path):
+    """What reconstruct's depth stage passes to the one per-view loop: its own fingerprint, the SfM cameras'
+    sizes (an image of another size is named), depth.min_points (a view below it is written without depth)."""
+    from murre.predict import depth_files, is_finished, predict_scene
+    from murre.scene import SceneError
+    from murre.sparse import load_view_points
+    work, images, names = _scene(tmp_path)
+    counts = {n: len(load_view_points(sparse_path(work, n))) for n in names}
+    few = min(counts, key=counts.get)
+    assert sorted(counts.values())[0] < sorted(counts.values())[1]  # one view below the threshold
+    sizes = {n: (16, 12) for n in names}
+    s = predict_scene(pipe, work, images, names, progress=False, fingerprint="stage-fp", sizes=sizes,
+                      min_points=counts[few] + 1, **KW)
+    assert s.empty == [few] and s.predicted == [n for n in names if n != few]
+    note = f"only {counts[few]} SfM point(s) (< min_points={counts[few] + 1}): no depth"
+    assert s.notes == [f"warning: view {few!r}: {note}"]
+    meta = json.loads(depth_files(work, few).meta.read_text())
+    assert meta["settings"]["note"] == note and meta["settings"]["fingerprint"] == "stage-fp"
+    assert np.load(depth_files(work, few).depth).shape == (12, 16) and not np.load(depth_files(work, few).depth).any()
+    assert all(is_finished(work, n, "stage-fp") for n in names)
+    with pytest.raises(SceneError, match=r"image is 16x12 but its SfM camera is 20x15"):
+        predict_scene(pipe, work, images, names, overwrite=True, progress=False, sizes={n: (20, 15) for n in names},
+                      **KW)
+    (images / names[1]).unlink()
+    with pytest.raises(SceneError, match=f"{names[1]}: image not found"):
+        predict_scene(pipe, work, images, names, overwrite=True, progress=False, **KW)
+
+
+def test_predict_scene_runs_the_baseline(tmp_path):
+    """The KNN baseline goes through the same loop (murre.baseline.BaselineSource): no image is read, the depth
+    is baseline_depth's at the capped size, the sidecar records the baseline's options."""
+    import shutil
+
+    from murre.baseline import BaselineOptions, BaselineSource, baseline_depth
+    from murre.predict import depth_files, predict_scene
+    from murre.sparse import load_view_points
+    work, images, names = _scene(tmp_path)
+    shutil.rmtree(images)
+    with pytest.raises(ValueError, match="needs the views' sizes"):
+        predict_scene(BaselineSource(), work, images, names, progress=False)
+    s = predict_scene(BaselineSource(BaselineOptions(min_points=1)), work, images, names, progress=False,
+                      fingerprint="fp", sizes={n: (16, 12) for n in names}, max_resolution=8)
+    assert s.predicted == names and len(s.capped) == 3
+    for n in names:
+        got = np.load(depth_files(work, n).depth)
+        want = baseline_depth(load_view_points(sparse_path(work, n)), 8, 6, BaselineOptions(min_points=1)).depth
+        assert got.shape == (6, 8) and np.array_equal(got, want)
+        st = json.loads(depth_files(work, n).meta.read_text())["settings"]
+        assert st["source"] == "baseline" and st["knn_k"] == 3 and st["max_resolution"] == 8 and st["fingerprint"] == "fp"
+
+
 def test_predict_depth_script(release, tmp_path, capsys):
     import importlib.util
     from pathlib import Path

@@ -172,10 +172,18 @@ def test_sharded_depth_matches_single_process(done, tmp_path):
         assert np.array_equal(a, b), p.name
 
 
-def test_murre_source_with_tiny_checkpoint(done, tmp_path):
+def test_murre_source_with_tiny_checkpoint(done, tmp_path, monkeypatch):
+    import murre.predict as predict
     from murre.model.tiny import save_tiny_release
 
     scene, res, _ = done
+    real, loops = predict.predict_scene, []
+
+    def spy(pipe, *a, **k):  # the stage's views go through the one per-view loop
+        loops.append(type(pipe).__name__)
+        return real(pipe, *a, **k)
+
+    monkeypatch.setattr(predict, "predict_scene", spy)
     ckpt = save_tiny_release(tmp_path / "tiny", default_denoising_steps=1, default_ensemble_size=2)
     work = _copy_work(done, tmp_path / "w")
     logs = []
@@ -184,6 +192,7 @@ def test_murre_source_with_tiny_checkpoint(done, tmp_path):
                                                  "fusion.tsdf.uncertainty_weights=true", "report.enabled=false"]),
                       log=logs.append)
     assert out.depth_source == "murre" and not any("WARNING: BASELINE" in line for line in logs)
+    assert loops == ["MurrePipeline"]
     assert out.stages["depth"]["computed"] == 6
     meta = json.loads(next((work / "depth").glob("*.png.json")).read_text())
     assert meta["settings"]["source"] == "murre" and meta["has_uncertainty"]

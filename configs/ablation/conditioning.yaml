@@ -16,12 +16,12 @@ ablation:
     k3_nodist: ???
     k3_dist: ${oc.env:MURRE_CHECKPOINT,???}
   variants:
-    k0_nodist: {knn_k: 0, use_distance: false, checkpoint: "${ablation.checkpoints.k0_nodist}"}
-    k0_dist: {knn_k: 0, use_distance: true, checkpoint: "${ablation.checkpoints.k0_dist}"}
-    k1_nodist: {knn_k: 1, use_distance: false, checkpoint: "${ablation.checkpoints.k1_nodist}"}
-    k1_dist: {knn_k: 1, use_distance: true, checkpoint: "${ablation.checkpoints.k1_dist}"}
-    k3_nodist: {knn_k: 3, use_distance: false, checkpoint: "${ablation.checkpoints.k3_nodist}"}
-    k3_dist: {knn_k: 3, use_distance: true, checkpoint: "${ablation.checkpoints.k3_dist}"}
+    k0_nodist: {conditioning: {knn_k: 0, use_distance: false}, model: {checkpoint: "${ablation.checkpoints.k0_nodist}"}}
+    k0_dist: {conditioning: {knn_k: 0, use_distance: true}, model: {checkpoint: "${ablation.checkpoints.k0_dist}"}}
+    k1_nodist: {conditioning: {knn_k: 1, use_distance: false}, model: {checkpoint: "${ablation.checkpoints.k1_nodist}"}}
+    k1_dist: {conditioning: {knn_k: 1, use_distance: true}, model: {checkpoint: "${ablation.checkpoints.k1_dist}"}}
+    k3_nodist: {conditioning: {knn_k: 3, use_distance: false}, model: {checkpoint: "${ablation.checkpoints.k3_nodist}"}}
+    k3_dist: {conditioning: {knn_k: 3, use_distance: true}, model: {checkpoint: "${ablation.checkpoints.k3_dist}"}}
 work_name: murre_${ablation.variant}
 hydra:
   mode: MULTIRUN

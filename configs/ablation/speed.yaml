@@ -11,12 +11,12 @@ ablation:
     base: ${oc.env:MURRE_CHECKPOINT,???}      # the 10-step DDIM checkpoint
     lcm: ${oc.env:MURRE_LCM_CHECKPOINT,???}   # the LCM-distilled checkpoint (1 step)
   variants:
-    s10_e5_ransac: {num_inference_steps: 10, ensemble_size: 5, alignment: ransac, scheduler: ddim, checkpoint: "${ablation.checkpoints.base}"}
-    s10_e1_ransac: {num_inference_steps: 10, ensemble_size: 1, alignment: ransac, scheduler: ddim, checkpoint: "${ablation.checkpoints.base}"}
-    s1_e5_ransac: {num_inference_steps: 1, ensemble_size: 5, alignment: ransac, scheduler: lcm, checkpoint: "${ablation.checkpoints.lcm}"}
-    s1_e1_ransac: {num_inference_steps: 1, ensemble_size: 1, alignment: ransac, scheduler: lcm, checkpoint: "${ablation.checkpoints.lcm}"}
-    s1_e1_lstsq: {num_inference_steps: 1, ensemble_size: 1, alignment: least_squares, scheduler: lcm, checkpoint: "${ablation.checkpoints.lcm}"}
-    s1_e1_none: {num_inference_steps: 1, ensemble_size: 1, alignment: none, scheduler: lcm, checkpoint: "${ablation.checkpoints.lcm}"}
+    s10_e5_ransac: {model: {num_inference_steps: 10, ensemble_size: 5, alignment: ransac, scheduler: ddim, checkpoint: "${ablation.checkpoints.base}"}}
+    s10_e1_ransac: {model: {num_inference_steps: 10, ensemble_size: 1, alignment: ransac, scheduler: ddim, checkpoint: "${ablation.checkpoints.base}"}}
+    s1_e5_ransac: {model: {num_inference_steps: 1, ensemble_size: 5, alignment: ransac, scheduler: lcm, checkpoint: "${ablation.checkpoints.lcm}"}}
+    s1_e1_ransac: {model: {num_inference_steps: 1, ensemble_size: 1, alignment: ransac, scheduler: lcm, checkpoint: "${ablation.checkpoints.lcm}"}}
+    s1_e1_lstsq: {model: {num_inference_steps: 1, ensemble_size: 1, alignment: least_squares, scheduler: lcm, checkpoint: "${ablation.checkpoints.lcm}"}}
+    s1_e1_none: {model: {num_inference_steps: 1, ensemble_size: 1, alignment: none, scheduler: lcm, checkpoint: "${ablation.checkpoints.lcm}"}}
 work_name: murre_${ablation.variant}
 hydra:
   mode: MULTIRUN

@@ -18,7 +18,7 @@ import json
 import re
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Mapping
 
 import numpy as np
 
@@ -129,31 +129,39 @@ def prepare_scene(cfg: dict, spec: SceneSpec, scene_dir: Path) -> Path:
     return scene_dir
 
 
+def dotted(d: Mapping | None, prefix: str = "") -> dict:
+    """A nested mapping of settings as ``{"model.num_inference_steps": 10, ...}`` (the override keys)."""
+    out = {}
+    for k, v in (d or {}).items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, Mapping):
+            out.update(dotted(v, key))
+        else:
+            out[key] = v
+    return out
+
+
 def recon_overrides(cfg: dict) -> list[str]:
-    """Hydra overrides for the reconstruction command: the benchmark's, the knobs of ``recon`` (spelled
-    by ``recon.keys``) and ``recon.overrides``."""
+    """Hydra overrides for the reconstruction command: the benchmark's, the knobs of ``recon.settings`` and of
+    the selected ablation variant (both under configs/reconstruct.yaml's own keys, nested: ``model:
+    {num_inference_steps: 10}`` is ``model.num_inference_steps=10``) and ``recon.overrides``."""
     r = cfg.get("recon") or {}
-    knobs = dict(r.get("settings") or {})
+    knobs = dotted(r.get("settings"))
     ab = cfg.get("ablation") or {}
     if ab.get("variant"):
         variants = ab.get("variants") or {}
         if ab["variant"] not in variants:
             raise EvaluationError(f"ablation variant {ab['variant']!r} not in {sorted(variants)}")
-        knobs.update({k: v for k, v in variants[ab["variant"]].items()})
-    keys = r.get("keys") or {}
+        knobs.update(dotted(variants[ab["variant"]]))
     out = list(cfg["benchmark"].get("recon_overrides") or [])
     for k, v in knobs.items():
         if v is None:
-            continue
-        if k not in keys:
-            raise EvaluationError(f"recon setting {k!r} has no entry in recon.keys (known: {sorted(keys)})")
-        if keys[k] is None:
             continue
         if v == "???":
             raise EvaluationError(f"recon setting {k!r} is not set (for ablations: set ablation.checkpoints.*, "
                                   f"or the environment variable the config names)")
         vv = str(v).lower() if isinstance(v, bool) else v
-        out.append(f"{keys[k]}={vv}")
+        out.append(f"{k}={vv}")
     out += list(r.get("overrides") or [])
     return out
 
@@ -366,7 +374,7 @@ def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> di
         "run": bool(cfg.get("run")),
         "recon_overrides": recon_overrides(cfg) if cfg.get("run") else [],
         "variant": variant,
-        "variant_settings": (ab.get("variants") or {}).get(variant, {}) if variant else {},
+        "variant_settings": dotted((ab.get("variants") or {}).get(variant)) if variant else {},
         "timing": {"seconds_per_view": float(np.mean(times))} if times else {},
         "depth_sources": sorted({r["depth_source"] for r in rows if r.get("depth_source")}),
         "seed": cfg.get("seed", 0),

@@ -193,7 +193,9 @@ def collect_sweep(sweep_dir: Path | str) -> list[dict]:
     return sorted(found, key=lambda r: (r["_job"], r["_path"]))
 
 
-ABLATION_FACTORS = ("num_inference_steps", "ensemble_size", "alignment", "knn_k", "use_distance", "sfm")
+# the ablations' factors, under configs/reconstruct.yaml's keys (the variants' settings, dotted)
+ABLATION_FACTORS = ("model.num_inference_steps", "model.ensemble_size", "model.alignment", "conditioning.knn_k",
+                    "conditioning.use_distance", "sfm.matcher")
 
 
 def ablation_table(results: Sequence[dict], paper_rows: Sequence[dict] | None = None
