@@ -395,6 +395,18 @@ class MurrePipeline(DiffusionPipeline):
         return p.device, p.dtype, p.is_contiguous(memory_format=torch.channels_last) and not p.is_contiguous()
 
     # ------------------------------------------------------------------ inputs
+    def _conditioning(self, knn_k: int | None, use_distance: bool | None, keep_near_outliers: bool | None) -> dict:
+        """build_conditioning's knobs: the call's, else the checkpoint config's.  Raises ``ValueError``."""
+        if knn_k is not None and (isinstance(knn_k, bool) or not isinstance(knn_k, (int, np.integer)) or knn_k < 0):
+            raise ValueError(f"knn_k must be an integer >= 0, got {knn_k!r}")
+        for name, v in (("use_distance", use_distance), ("keep_near_outliers", keep_near_outliers)):
+            if v is not None and not isinstance(v, bool):
+                raise ValueError(f"{name} must be a bool or None, got {v!r}")
+        return {"knn_k": int(self.config.knn_k if knn_k is None else knn_k),
+                "use_distance": bool(self.config.use_distance if use_distance is None else use_distance),
+                "keep_near_outliers": bool(self.config.keep_near_outliers if keep_near_outliers is None
+                                           else keep_near_outliers)}
+
     def check_inputs(self, image: ImageInput, sparse_depth, num_inference_steps: int, ensemble_size: int,
                      processing_resolution: int, match_input_resolution: bool, max_depth: float | None,
                      alignment: str, batch_size: int, generator, latents) -> tuple[int, int]:
@@ -442,7 +454,8 @@ class MurrePipeline(DiffusionPipeline):
         return H, W
 
     def _prepare_view(self, index: int, image: ImageInput, sparse_depth, processing_resolution: int,
-                      match_input_resolution: bool, max_depth: float | None, generator, latents) -> _View:
+                      match_input_resolution: bool, max_depth: float | None, generator, latents,
+                      conditioning: dict) -> _View:
         t0 = time.perf_counter()
         img = image_to_tensor(image)[None]
         H, W = img.shape[-2:]
@@ -458,8 +471,7 @@ class MurrePipeline(DiffusionPipeline):
             else:
                 sp, sp_valid = rasterize(*sparse_map_to_points(raw_map), W, H, w, h)
             raw = (raw_map, raw_map > 0) if match_input_resolution else (sp, sp_valid)
-        cond = build_conditioning(sp, sp_valid, knn_k=self.config.knn_k, use_distance=self.config.use_distance,
-                                  max_depth=max_depth, keep_near_outliers=self.config.keep_near_outliers)
+        cond = build_conditioning(sp, sp_valid, max_depth=max_depth, **conditioning)
         target, target_valid = raw
         if max_depth is not None:  # depths clipped away by the conditioning cannot be predicted
             target_valid = target_valid & (target <= max_depth)
@@ -582,6 +594,9 @@ class MurrePipeline(DiffusionPipeline):
         generator: torch.Generator | Sequence[torch.Generator | None] | None = None,
         latents: Sequence[torch.Tensor | None] | None = None,
         show_progress_bar: bool = True,
+        knn_k: int | None = None,
+        use_distance: bool | None = None,
+        keep_near_outliers: bool | None = None,
     ) -> list[MurrePipelineOutput]:
         """Predict several views; views with the same padded processing size share UNet/VAE batches.
 
@@ -590,6 +605,7 @@ class MurrePipeline(DiffusionPipeline):
         of shape :meth:`latent_shape` (``None`` entries draw from the generator).  ``batch_size``: items
         (view, member) per UNet/VAE call; default ``ensemble_size``.  See :meth:`__call__` for the rest.
         """
+        conditioning = self._conditioning(knn_k, use_distance, keep_near_outliers)
         steps = self.config.default_denoising_steps if num_inference_steps is None else num_inference_steps
         E = self.config.default_ensemble_size if ensemble_size is None else ensemble_size
         res = self.config.default_processing_resolution if processing_resolution is None else processing_resolution
@@ -613,7 +629,7 @@ class MurrePipeline(DiffusionPipeline):
         for img, sp, g, lat in zip(images, sparse_depths, gens, lats):
             self.check_inputs(img, sp, steps, E, res, match_input_resolution, max_depth, align, bs, g, lat)
 
-        views = [self._prepare_view(i, img, sp, res, match_input_resolution, max_depth, g, lat)
+        views = [self._prepare_view(i, img, sp, res, match_input_resolution, max_depth, g, lat, conditioning)
                  for i, (img, sp, g, lat) in enumerate(zip(images, sparse_depths, gens, lats))]
         groups: dict[tuple[int, int], list[_View]] = defaultdict(list)
         for v in views:
@@ -638,6 +654,9 @@ class MurrePipeline(DiffusionPipeline):
         generator: torch.Generator | None = None,
         latents: torch.Tensor | None = None,
         show_progress_bar: bool = True,
+        knn_k: int | None = None,
+        use_distance: bool | None = None,
+        keep_near_outliers: bool | None = None,
     ) -> MurrePipelineOutput:
         """Depth of one view.
 
@@ -649,9 +668,12 @@ class MurrePipeline(DiffusionPipeline):
         ``max_depth``: clip the sparse depth before normalisation (points beyond are left out of the
         alignment).  ``batch_size``: members per UNet/VAE call (default: the whole ensemble).
         ``generator`` / ``latents``: initial noise (``latents`` shape: :meth:`latent_shape`).
+        ``knn_k`` / ``use_distance`` / ``keep_near_outliers``: the conditioning, default from the checkpoint
+        config (an override is a call argument: the loaded config is left as it is).
         """
         return self.predict_views(
             [image], [sparse_depth], num_inference_steps=num_inference_steps, ensemble_size=ensemble_size,
             processing_resolution=processing_resolution, match_input_resolution=match_input_resolution,
             max_depth=max_depth, alignment=alignment, batch_size=batch_size, generator=generator,
-            latents=None if latents is None else [latents], show_progress_bar=show_progress_bar)[0]
+            latents=None if latents is None else [latents], show_progress_bar=show_progress_bar, knn_k=knn_k,
+            use_distance=use_distance, keep_near_outliers=keep_near_outliers)[0]

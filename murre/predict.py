@@ -257,11 +257,14 @@ def checkpoint_identity(path: Path | str) -> dict:
     return {"path": str(p.resolve()), "files": _hash(files)}
 
 
-def source_fingerprint(pipe, checkpoint: Path | str | None, settings: dict) -> str:
+def source_fingerprint(pipe, checkpoint: Path | str | None, settings: dict,
+                       conditioning: Mapping | None = None) -> str:
     """Fingerprint of a Murre depth source: the checkpoint's identity, the pipeline's conditioning
-    settings and ``settings`` (steps, ensemble, resolution, seed, scheduler, dtype, ...)."""
+    settings (the checkpoint config's, or ``conditioning``'s overrides of them) and ``settings`` (steps,
+    ensemble, resolution, seed, scheduler, dtype, ...)."""
     cfg = getattr(pipe, "config", None)
     cond = {k: cfg.get(k) for k in ("knn_k", "use_distance") if hasattr(cfg, "get")} if cfg is not None else {}
+    cond.update({k: v for k, v in (conditioning or {}).items() if k in cond and v is not None})
     ident = checkpoint_identity(checkpoint) if checkpoint is not None else None
     return _hash({"checkpoint": ident, "conditioning": cond, "settings": settings})
 
@@ -297,7 +300,8 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
                   checkpoint: Path | str | None = None, max_resolution: int | None = None,
                   log: Callable[[str], None] | None = None, *, fingerprint: str | None = None,
                   sizes: Mapping[str, Sequence[int]] | None = None, min_points: int | None = None,
-                  desc: str = "depth", position: int = 0, leave: bool = True, **predict_kwargs) -> SceneSummary:
+                  conditioning: Mapping | None = None, desc: str = "depth", position: int = 0, leave: bool = True,
+                  **predict_kwargs) -> SceneSummary:
     """Predict and write depth for ``names`` (images under ``image_dir``, points from
     ``work_dir/sparse/<name>.npz``): the one per-view depth loop (scripts/predict_depth.py and the depth
     stage of :mod:`murre.reconstruct` both run it).
@@ -316,7 +320,9 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
     cameras') makes an image of another size an error; a source that reads no image needs them.  Views
     with fewer than ``min_points`` SfM points are written without depth (a ``note`` in the sidecar and a
     warning, also in ``summary.notes``), and so are views whose source output carries a ``note``.
-    ``desc``/``position``/``leave`` are the progress bar's.  ``predict_kwargs`` go to ``predict_views``
+    ``conditioning`` (``knn_k``, ``use_distance``, ``keep_near_outliers``; None entries: the checkpoint's)
+    overrides the model's conditioning as call arguments of ``predict_views`` (the loaded config is left
+    as it is).  ``desc``/``position``/``leave`` are the progress bar's.  ``predict_kwargs`` go to ``predict_views``
     (num_inference_steps, ensemble_size, processing_resolution, alignment, max_depth, batch_size, ...).
     Non-finite predictions raise :class:`NonFiniteDepthError` before the batch is written; a missing,
     unreadable or truncated image, or one of the wrong size, raises :class:`SceneError` naming it.
@@ -342,7 +348,8 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
     else:
         own, extra = dict(pipe.depth_settings()), {}
     name = str(getattr(pipe, "source_name", "murre"))
-    fp = fingerprint or source_fingerprint(pipe, checkpoint, {**own, "max_resolution": cap})
+    cond = {k: v for k, v in (conditioning or {}).items() if v is not None}
+    fp = fingerprint or source_fingerprint(pipe, checkpoint, {**own, "max_resolution": cap}, cond)
     settings = {"source": name, "fingerprint": fp, "max_resolution": cap, **own, **extra}
     source = str(checkpoint) if checkpoint is not None else ("the model" if reads_images else name)
     summary = SceneSummary()
@@ -391,7 +398,7 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
             continue
         if reads_images:
             outputs = pipe.predict_views(images, points, generator=[view_generator(seed, n) for n in batch],
-                                         **{"show_progress_bar": False, **predict_kwargs})
+                                         **{"show_progress_bar": False, **predict_kwargs, **cond})
         else:  # the points alone, at the depth maps' sizes (the source rasterises them there)
             outputs = pipe.predict_views(None, points, sizes=out_sizes)
         check_finite_outputs(outputs, batch, source)

@@ -348,6 +348,32 @@ def test_predict_scene_stage_arguments(pipe, tmp_path):
         predict_scene(pipe, work, images, names, overwrite=True, progress=False, **KW)
 
 
+def test_conditioning_override_leaves_the_checkpoint_config(pipe, tmp_path, monkeypatch):
+    """reconstruct's conditioning.* overrides reach build_conditioning as call arguments (predict_scene ->
+    predict_views): the loaded pipeline's config is unchanged afterwards (it used to be rewritten with
+    register_to_config)."""
+    import murre.pipeline as mp
+    from murre.predict import predict_scene
+    work, images, names = _scene(tmp_path, names=("a.png",))
+    real, seen = mp.build_conditioning, []
+
+    def spy(*a, **k):
+        seen.append({key: k[key] for key in ("knn_k", "use_distance", "keep_near_outliers")})
+        return real(*a, **k)
+
+    monkeypatch.setattr(mp, "build_conditioning", spy)
+    before = dict(pipe.config)
+    predict_scene(pipe, work, images, names, progress=False, conditioning={"knn_k": 1, "use_distance": False,
+                                                                           "keep_near_outliers": None}, **KW)
+    assert dict(pipe.config) == before
+    assert seen == [{"knn_k": 1, "use_distance": False, "keep_near_outliers": before["keep_near_outliers"]}]
+    seen.clear()
+    pipe(*make_view(12, 16, seed=4), generator=gen(), **KW)  # no override: the checkpoint's
+    assert seen == [{k: before[k] for k in ("knn_k", "use_distance", "keep_near_outliers")}]
+    with pytest.raises(ValueError, match="knn_k must be an integer >= 0"):
+        pipe(*make_view(12, 16, seed=4), generator=gen(), knn_k=-1, **KW)
+
+
 def test_predict_scene_runs_the_baseline(tmp_path):
     """The KNN baseline goes through the same loop (murre.baseline.BaselineSource): no image is read, the depth
     is baseline_depth's at the capped size, the sidecar records the baseline's options."""

@@ -153,16 +153,14 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
     except (CheckpointError, ValueError, OSError) as e:
         raise DepthStageError(f"{mcfg.get('checkpoint')}: cannot load the Murre checkpoint "
                               f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
-    cond = job.get("conditioning") or {}
-    if cond.get("knn_k") is not None:
-        pipe.register_to_config(knn_k=int(cond["knn_k"]))
-    if cond.get("use_distance") is not None:
-        pipe.register_to_config(use_distance=bool(cond["use_distance"]))
-    if cond.get("keep_near_outliers") is not None:
-        pipe.register_to_config(keep_near_outliers=bool(cond["keep_near_outliers"]))
+    cond = job.get("conditioning") or {}  # conditioning.* overrides: call arguments (the loaded config is kept)
+    conditioning = {"knn_k": None if cond.get("knn_k") is None else int(cond["knn_k"]),
+                    "use_distance": None if cond.get("use_distance") is None else bool(cond["use_distance"]),
+                    "keep_near_outliers": None if cond.get("keep_near_outliers") is None
+                    else bool(cond["keep_near_outliers"])}
     return predict_scene(pipe, work, image_dir, names, views_per_batch=vpb, seed=seed,
-                         checkpoint=str(mcfg.get("checkpoint")), min_points=min_points, desc=f"depth (murre){tag}",
-                         **common, **kwargs).notes
+                         checkpoint=str(mcfg.get("checkpoint")), min_points=min_points, conditioning=conditioning,
+                         desc=f"depth (murre){tag}", **common, **kwargs).notes
 
 
 def _deterministic_torch(seed: int) -> None:
