@@ -9,7 +9,7 @@ Config shape (``configs/data/*.yaml``)::
       hypersim_val: {source: <FrameSource>, max_frames: 64, frame_stride: 10}
     resolution: [384, 512]       # default per-entry resolution (H, W)
     batch_size: 16               # per device
-    conditioning: {k: 3, use_distance: true, max_depth: null, keep_near_outliers: false}  # build_conditioning
+    conditioning: {knn_k: 3, use_distance: true, max_depth: null, keep_near_outliers: false}  # build_conditioning
     augmentation: {hflip: 0.5, point_dropout: 0.5, ...}          # murre.datasets.augmentation
 
 ``prepare_data()`` runs each source's ``prepare()`` (rendering/SfM; resumable) when ``prepare: true``.
