@@ -455,7 +455,7 @@ class MurrePipeline(DiffusionPipeline):
 
     def _prepare_view(self, index: int, image: ImageInput, sparse_depth, processing_resolution: int,
                       match_input_resolution: bool, max_depth: float | None, generator, latents,
-                      conditioning: dict) -> _View:
+                      conditioning: dict | None = None) -> _View:
         t0 = time.perf_counter()
         img = image_to_tensor(image)[None]
         H, W = img.shape[-2:]
@@ -471,7 +471,8 @@ class MurrePipeline(DiffusionPipeline):
             else:
                 sp, sp_valid = rasterize(*sparse_map_to_points(raw_map), W, H, w, h)
             raw = (raw_map, raw_map > 0) if match_input_resolution else (sp, sp_valid)
-        cond = build_conditioning(sp, sp_valid, max_depth=max_depth, **conditioning)
+        cond = build_conditioning(sp, sp_valid, max_depth=max_depth,
+                                  **(conditioning or self._conditioning(None, None, None)))
         target, target_valid = raw
         if max_depth is not None:  # depths clipped away by the conditioning cannot be predicted
             target_valid = target_valid & (target <= max_depth)
