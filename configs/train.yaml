@@ -6,6 +6,7 @@ defaults:
   - train_model: tiny
   - data: synthetic
   - trainer: cpu
+  - conditioning: default       # the schema node (no configs/conditioning/ folder): murre.conditioning.ConditioningConfig
   - callbacks: default
   - logger: tensorboard
   - experiment: null
@@ -23,12 +24,9 @@ vae_fit: null                   # fit a stand-in VAE on the training data first 
 teacher: null                   # find or train the distillation teacher first (experiment=tiny_lcm)
 distillation_report: null       # after training, score the student against its teacher (experiment=tiny_lcm)
 
-# One conditioning setting, shared by the data (training samples) and the exported pipeline (inference).
-conditioning:
-  knn_k: 3
-  use_distance: true
-  max_depth: null
-  keep_near_outliers: false     # false: points at or below d_min are dropped, as the released checkpoint saw
+# conditioning (group conditioning/default = murre.conditioning.ConditioningConfig: knn_k, use_distance,
+# max_depth, keep_near_outliers with their one default each): one setting, shared by the data (training
+# samples) and the exported pipeline (inference); override e.g. conditioning.knn_k=1.
 
 module_class: murre.training.module.MurreTrainingModule   # experiment=lcm: murre.training.lcm.MurreLCMModule
 module:

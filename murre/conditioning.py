@@ -36,7 +36,7 @@ import numpy as np
 __all__ = [
     "Normalization", "Conditioning", "EmptyConditioningWarning", "compute_normalization",
     "normalization_of_values",
-    "DEFAULT_KNN_K", "knn_densify", "knn_fill", "knn_densify_reference", "distance_map", "build_conditioning",
+    "DEFAULT_KNN_K", "ConditioningConfig", "knn_densify", "knn_fill", "knn_densify_reference", "distance_map", "build_conditioning",
 ]
 
 # Constants of the released checkpoint's conditioning (method.md section 4).
@@ -47,6 +47,31 @@ HIGH_SCALE = 1.2
 MIN_RANGE = 1e-6
 DISTANCE_SCALE = 10.0
 DEFAULT_KNN_K = 3  # KNN densification neighbours (method.md; the release's k): the one default of ``knn_k``
+
+
+@dataclass
+class ConditioningConfig:
+    """The conditioning knobs a model is trained with and its exported pipeline applies: the schema (keys and
+    defaults) of configs/train.yaml's ``conditioning`` (registered as ``conditioning/default`` by
+    :func:`murre.training.config.register_resolvers`), so the YAML restates none of them.  Inference takes the
+    checkpoint's values (``MurrePipeline``'s config); reconstruct's ``conditioning.*`` overrides them."""
+
+    knn_k: int = DEFAULT_KNN_K
+    use_distance: bool = True
+    max_depth: float | None = None  # metres; points beyond are dropped (None: keep all)
+    keep_near_outliers: bool = False  # False: points at or below d_min are dropped, as the released checkpoint saw
+
+    @classmethod
+    def from_mapping(cls, values) -> "ConditioningConfig":
+        """From a config mapping (None: the defaults); an unknown key is a ``ValueError`` naming it."""
+        from dataclasses import fields
+
+        d = dict(values or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"conditioning: unknown key(s) {unknown} (known: {sorted(known)})")
+        return cls(**d)
 
 
 class EmptyConditioningWarning(UserWarning):

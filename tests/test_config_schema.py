@@ -201,3 +201,37 @@ def test_evaluation_knobs_are_reconstructs_own_keys():
         for part in key.split("."):
             assert isinstance(node, dict) and part in node, f"{where}: {key} is not a key of configs/reconstruct.yaml"
             node = node[part]
+
+
+# ------------------------------------------------------------------------------------------ training
+def _train_yaml_files() -> list[Path]:
+    return [CONFIG_DIR / "train.yaml"] + sorted((CONFIG_DIR / "experiment").glob("*.yaml"))
+
+
+def test_train_conditioning_is_the_dataclass():
+    """configs/train.yaml's conditioning comes from murre.conditioning.ConditioningConfig (the schema node
+    conditioning/default); method.md's values: k = 3 neighbours, the distance map on, near outliers dropped.
+    No training YAML restates one of its defaults, and a misspelt key is refused when composing."""
+    from dataclasses import asdict
+
+    from omegaconf import OmegaConf
+
+    from murre.conditioning import ConditioningConfig
+    from tests.helpers.training import compose
+
+    want = {"knn_k": 3, "use_distance": True, "max_depth": None, "keep_near_outliers": False}
+    assert asdict(ConditioningConfig()) == want
+    cfg = compose(["paths.output_dir=/x"])
+    assert OmegaConf.to_container(cfg.conditioning) == want
+    assert OmegaConf.to_container(cfg.data.conditioning) == want  # the data takes the same node
+    assert compose(["paths.output_dir=/x", "conditioning.knn_k=1"]).conditioning.knn_k == 1
+    with pytest.raises(Exception, match="conditioning.k"):
+        compose(["paths.output_dir=/x", "conditioning.k=1"])
+    for p in _train_yaml_files():
+        doc = _load(p)
+        for key, value in _leaves(doc.get("conditioning") or {}, "conditioning"):
+            field = key.split(".", 1)[1]
+            assert field in want, f"{p.relative_to(CONFIG_DIR)}: {key} is not a ConditioningConfig field"
+            assert value != want[field], f"{p.relative_to(CONFIG_DIR)}: {key}: {value!r} restates the default"
+    with pytest.raises(ValueError, match="unknown key"):
+        ConditioningConfig.from_mapping({"k": 3})

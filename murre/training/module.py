@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import math
 import random
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,7 @@ import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
-from murre.conditioning import DEFAULT_KNN_K
+from murre.conditioning import ConditioningConfig
 from murre.model.codec import encode_depth, vae_scale_factor
 from murre.training.components import Components
 from murre.training.ema import EMA
@@ -125,7 +126,8 @@ class MurreTrainingModule(pl.LightningModule):
         self.lr_scheduler_cfg = {"name": "constant", "warmup_steps": 0, **(lr_scheduler or {})}
         self.ema_cfg = dict(ema or {})
         self.loss_mask_threshold = float(loss_mask_threshold)
-        self.conditioning = dict(conditioning or {})
+        # every key with its one default (murre.conditioning.ConditioningConfig)
+        self.conditioning = asdict(ConditioningConfig.from_mapping(conditioning))
         self.validation_cfg = {"num_inference_steps": 10, "ensemble_size": 1, "alignment": "ransac", "seed": 0,
                                "num_images": 4, "use_ema": True, **(validation or {})}
         self.seed = int(seed)
@@ -146,8 +148,8 @@ class MurreTrainingModule(pl.LightningModule):
         self.pipeline = MurrePipeline(
             unet=self.unet, vae=self.vae, scheduler=DDIMScheduler.from_config(sched_cfg),
             empty_text_embedding=self.empty_text_embedding.detach().cpu(),
-            knn_k=int(self.conditioning.get("knn_k", DEFAULT_KNN_K)), use_distance=bool(self.conditioning.get("use_distance", True)),
-            keep_near_outliers=bool(self.conditioning.get("keep_near_outliers", False)),
+            knn_k=int(self.conditioning["knn_k"]), use_distance=bool(self.conditioning["use_distance"]),
+            keep_near_outliers=bool(self.conditioning["keep_near_outliers"]),
             **defaults)
         self.ema: EMA | None = None
         self._ema_state_to_load: dict | None = None
