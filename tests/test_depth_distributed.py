@@ -270,7 +270,8 @@ def test_bench_depth_scaling_fusion_smoke(capsys):
     out = capsys.readouterr().out
     for name in ("TSDF (per-pixel uncertainty weights, default)", "TSDF (Open3D native integration)", "point cloud"):
         row = next(ln for ln in out.splitlines() if ln.startswith(f"| fusion, {name} | 4 |"))
-        assert float(row.split("|")[3]) > 0
+        # a time and a rate: point fusion of 4 tiny views can take < 5 ms, printed as 0.00 s
+        assert float(row.split("|")[3]) >= 0 and float(row.split("|")[4]) > 0, row
     assert all(int(n) > 100 for n in re.findall(r"TSDF .*: [0-9.]+ s \(([0-9]+) vertices\)", out)), out
     assert len(re.findall(r"vertices\)", out)) == 2 and "CPU: " in out and "load average" in out
 
