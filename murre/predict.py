@@ -21,7 +21,6 @@ on disk is never replaced by NaN.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import zlib
 from dataclasses import asdict, dataclass, field
@@ -30,6 +29,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from murre.fingerprint import fingerprint as _hash
 from murre.io.atomic import atomic_write, file_record, record_matches
 from murre.scene import SceneError
 
@@ -237,10 +237,6 @@ def _load_image(path: Path) -> np.ndarray:
         raise
     except ValueError as e:
         raise SceneError(str(e)) from None
-
-
-def _hash(obj) -> str:
-    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def checkpoint_identity(path: Path | str) -> dict:

@@ -16,7 +16,6 @@ for scenes mapped without known poses use ``gt_scale="median"``.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from murre.fingerprint import fingerprint as _fingerprint
 from murre.datasets.base import (MISSING_SCENES, DataError, FrameRef, FrameSource, check_missing_scenes,
                                  read_split_file)
 from murre.io.images import read_rgb
@@ -40,10 +40,6 @@ def atomic_write_json(path: Path, obj) -> None:
     from murre.io.atomic import atomic_json
 
     atomic_json(path, obj, indent=2)
-
-
-def _fingerprint(obj) -> str:
-    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def prep_fingerprint(sfm_options: dict | None = None) -> str:

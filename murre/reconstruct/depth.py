@@ -144,10 +144,8 @@ def _run_depth_views(job: dict, names: Sequence[str], device: str | None = None,
         mcfg["device"] = device
     vpb = int(mcfg.get("views_per_batch") or 4)
     seed = int(mcfg.get("seed") or 0)
-    try:
-        from murre.model.loading import CheckpointError
-    except ImportError:  # pragma: no cover
-        CheckpointError = ValueError  # type: ignore[misc,assignment]
+    from murre.model.loading import CheckpointError
+
     try:
         pipe, kwargs = pipeline_from_config(mcfg)
     except (CheckpointError, ValueError, OSError) as e:

@@ -2,7 +2,6 @@
 ``WORK/.lock`` of the running process, and the removal of what a run that died left half-written."""
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -11,10 +10,6 @@ from pathlib import Path
 
 from murre.io.atomic import atomic_json
 from murre.scene import SceneError
-
-
-def _hash(obj) -> str:
-    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def _atomic_json(path: Path, obj) -> None:

@@ -13,7 +13,6 @@ and the per-view sparse points in ``WORK/sparse/<name>.npz`` (see :mod:`murre.sp
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -25,6 +24,7 @@ from typing import Callable
 
 import numpy as np
 
+from murre.fingerprint import fingerprint as _hash
 from murre.errors import SfmError
 from murre.scene import Scene, SceneError, load_scene, read_model, write_model
 from murre.sfm.dense import DenseOptions
@@ -151,10 +151,6 @@ def check_free_space_for_sfm(work: Path, image_stats: dict[str, list], options: 
     if undistort:
         need += int(1.2 * sum(st[3] for st in image_stats.values()))
     check_free_space(work, need, "SfM (the COLMAP database and model)")
-
-
-def _hash(obj) -> str:
-    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def check_images(image_dir: Path, names: list[str], known: dict | None = None) -> dict[str, tuple[int, int]]:
