@@ -16,7 +16,8 @@ import numpy as np
 from murre.baseline import BaselineOptions
 from murre.io.atomic import OUTPUT_ERRNOS, OutputError, check_free_space, os_error_message
 from murre.reconstruct.config import RunOptions, _build
-from murre.reconstruct.workdir import _hash, _read_json
+from murre.fingerprint import fingerprint as _hash
+from murre.reconstruct.workdir import _read_json
 from murre.scene import SceneError
 
 

@@ -14,7 +14,8 @@ import numpy as np
 from murre.io.atomic import OUTPUT_ERRNOS, OutputError, ensure_dir, file_record, is_writable_dir, os_error_message, record_matches
 from murre.reconstruct.config import ConfigError, FusionOptions, RunOptions, _resolve_source, load_config, options_from_config
 from murre.reconstruct.depth import _depth_follower, _depth_stage
-from murre.reconstruct.workdir import _atomic_json, _cleanup_leftovers, _hash, _Lock, _read_json
+from murre.fingerprint import fingerprint as _hash
+from murre.reconstruct.workdir import _atomic_json, _cleanup_leftovers, _Lock, _read_json
 from murre.scene import SceneError
 
 STATE_VERSION = 2  # 2: stage records carry their outputs' size/mtime/hash

@@ -1,4 +1,4 @@
-"""The work folder's infrastructure: fingerprints (``_hash``), JSON read back and written atomically, the
+"""The work folder's infrastructure (its fingerprints are :func:`murre.fingerprint.fingerprint`): JSON read back and written atomically, the
 ``WORK/.lock`` of the running process, and the removal of what a run that died left half-written."""
 from __future__ import annotations
 
