@@ -76,30 +76,44 @@ def test_render_depth_single_sided_panels_seen_from_behind():
                                np.where(in2, 1.0, np.where(in1, 2.0, 0.0)), atol=1e-4)
 
 
-def test_refusion_matches_the_legacy_tsdf_volume_on_a_slanted_plane():
-    """The references fuse pyrender depth (rays through u + 0.5) in Open3D's legacy volume (voxel depth from
-    pixel int(u + 0.5)): on a slanted plane that pairing shifts the fused surface by a known amount.  The
-    legacy UniformTSDFVolume (same integration code as the references' ScalableTSDFVolume, which is broken
-    in the pinned Open3D) fed depth computed here by ray-plane intersection is the yardstick."""
+def _legacy_uniform_vertices(frames, K, W, H, voxel, trunc, lo, res):
+    """Open3D's own legacy UniformTSDFVolume (same integration code as the references' ScalableTSDFVolume,
+    which integrates nothing in the pinned Open3D), origin on the voxel grid ``lo * voxel``."""
     import open3d as o3d
 
-    from murre.benchmarks.scannet import refuse
+    vol = o3d.pipelines.integration.UniformTSDFVolume(length=res * voxel, resolution=res, sdf_trunc=trunc,
+                                                      color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor,
+                                                      origin=np.asarray(lo, np.float64) * voxel)
+    intr = o3d.camera.PinholeCameraIntrinsic(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    for d, c2w in frames:
+        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.zeros((H, W, 3), np.uint8)), o3d.geometry.Image(np.asarray(d, np.float32)),
+            depth_scale=1.0, depth_trunc=5.0, convert_rgb_to_intensity=False)
+        vol.integrate(rgbd, intr, np.linalg.inv(c2w))
+    return np.asarray(vol.extract_triangle_mesh().vertices)
 
-    W, H, f, cx, cy = 64, 48, 50.0, 31.5, 23.5
+
+def _nearest(a, b):
+    return cKDTree(b).query(a)[0]
+
+
+def test_refusion_matches_the_legacy_tsdf_volume_on_a_slanted_plane():
+    """The references fuse pyrender depth (rays through u + 0.5) in Open3D's legacy volume (voxel depth from
+    pixel int(u + 0.5), voxel centres at (i + 1/2) voxel, SDF along the ray): on a slanted plane that pairing
+    shifts the fused surface by a known amount.  Open3D's legacy UniformTSDFVolume fed depth computed here by
+    ray-plane intersection is the yardstick."""
+    from murre.benchmarks.scannet import fuse_depth_maps, refuse
+
+    # f = 50.37, not 50: at 50, whole columns of voxel centres (x / z = -0.2) project exactly onto a pixel border
+    # (u + 0.5 = 22.000), where float rounding, not the convention, picks the pixel
+    W, H, f, cx, cy = 64, 48, 50.37, 31.5, 23.5
     K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]])
     n, c = np.array([0.6, 0.0, -0.8]), -1.6  # the plane n . X = c, i.e. z = 2 + 0.75 x (camera at the origin)
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
     rays = np.stack([(u - cx) / f, (v - cy) / f, np.ones_like(u)], -1)
     depth = (c / (rays @ n)).astype(np.float32)
     vox, trunc = 0.02, 0.06
-    vol = o3d.pipelines.integration.UniformTSDFVolume(length=4.0, resolution=200, sdf_trunc=trunc,
-                                                      color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8,
-                                                      origin=np.array([-2.0, -2.0, 0.5]))
-    rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-        o3d.geometry.Image(np.full((H, W, 3), 255, np.uint8)), o3d.geometry.Image(depth), depth_scale=1.0,
-        depth_trunc=5.0, convert_rgb_to_intensity=False)
-    vol.integrate(rgbd, o3d.camera.PinholeCameraIntrinsic(W, H, f, f, cx, cy), np.eye(4))
-    legacy = np.asarray(vol.extract_triangle_mesh().vertices)
+    legacy = _legacy_uniform_vertices([(depth, np.eye(4))], K, W, H, vox, trunc, lo=(-100, -100, 25), res=200)
     a, b, p0 = np.array([0.8, 0, 0.6]), np.array([0, 1.0, 0]), n * c
     corners = np.array([p0 + 5 * (s * a + t * b) for s, t in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
     faces = np.array([[0, 1, 2], [0, 2, 3]])
@@ -114,7 +128,64 @@ def test_refusion_matches_the_legacy_tsdf_volume_on_a_slanted_plane():
 
     ref = offset(legacy)
     assert abs(ref) > 0.25 * vox  # the half-pixel pairing is visible at this slant
-    assert offset(ours) == pytest.approx(ref, rel=0.2)  # integer-centre rays + floor sampling give -ref
+    assert offset(ours) == pytest.approx(ref, rel=0.02)  # (over its own vertices, a subset of the legacy's)
+    # the fusion alone, fed the same depth: the legacy UniformTSDFVolume integrates every voxel of its 4 m cube,
+    # the scalable one (the re-fusion's) only the touched units; inside the cube, the re-fusion's vertices are a
+    # subset of the legacy ones, up to float rounding
+    fused = fuse_depth_maps([(depth, np.eye(4))], K, vox, trunc, 5.0).vertices
+    inside = np.all((fused > np.array([-2.0, -2.0, 0.5]) + 2 * vox) & (fused < np.array([2.0, 2.0, 4.5]) - 2 * vox), 1)
+    assert inside.sum() > 0.9 * len(legacy)
+    assert _nearest(fused[inside], legacy).max() < 1e-3 * vox
+
+
+def _box_on_floor_depth(K, c2w, W, H, lo, hi):
+    """z-depth of an axis-aligned box standing on the floor z = 0, by ray-slab intersection, through the
+    pixel centres of an OpenGL window (u + 0.5), as pyrender renders."""
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3) @ c2w[:3, :3].T
+    o = c2w[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (np.asarray(lo) - o) / d, (np.asarray(hi) - o) / d
+        t_in, t_out = np.nanmax(np.minimum(t1, t2), 1), np.nanmin(np.maximum(t1, t2), 1)
+        t_box = np.where((t_in <= t_out) & (t_in > 0), t_in, np.inf)
+        t_floor = np.where(d[:, 2] < 0, -o[2] / d[:, 2], np.inf)
+    t = np.minimum(t_box, t_floor)  # camera z component of d is 1: t is the z-depth
+    return np.where(np.isfinite(t), t, 0.0).reshape(H, W).astype(np.float32)
+
+
+def test_refusion_grid_is_the_legacy_scalable_volume_at_grazing_views():
+    """The top of a low box seen from the side (cameras 4-6 cm above it): which voxels are observed, and so
+    which cubes become surface, depends on where the voxel centres are ((i + 1/2) voxel in the legacy volume,
+    not i voxel), on which units a depth map touches and on the SDF (along the ray).  Expected: the plain-numpy
+    legacy volume of tests/helpers/legacy_tsdf.py (checked against Open3D's own UniformTSDFVolume here);
+    the re-fusion must give the same vertices, up to float rounding."""
+    from murre.benchmarks.scannet import fuse_depth_maps
+    from tests.helpers import legacy_tsdf
+
+    W, H = 96, 72
+    K = np.array([[80.0, 0, 47.5], [0, 80, 35.5], [0, 0, 1]])
+    lo, hi = (-0.5, -0.4, -0.01), (0.5, 0.4, 0.3)
+    frames = []
+    for i, a in enumerate(np.deg2rad(np.arange(0, 360, 30) + 7)):
+        r = 1.8 + 0.2 * (i % 3)
+        eye = np.array([r * np.cos(a), r * np.sin(a), 0.34 + 0.02 * (i % 2)])
+        c2w = look_at(eye, np.array([0.1 * np.sin(a), 0.0, 0.25]))
+        frames.append((_box_on_floor_depth(K, c2w, W, H, lo, hi), c2w))
+    vox, trunc = 0.04, 0.12
+    # the yardstick is the legacy volume: with every voxel of a box integrated, it is Open3D's UniformTSDFVolume
+    box_lo, res = np.array([-24, -24, -8]), 48
+    o3d_v = _legacy_uniform_vertices(frames, K, W, H, vox, trunc, box_lo, res)
+    np_v = legacy_tsdf.vertices(legacy_tsdf.integrate(frames, K, vox, trunc, 5.0, box=(box_lo, box_lo + res)))
+    assert len(np_v) == len(o3d_v) > 2000
+    assert _nearest(np_v, o3d_v).max() < 1e-3 * vox and _nearest(o3d_v, np_v).max() < 1e-3 * vox
+    # the scalable volume: only the touched units
+    expect = legacy_tsdf.vertices(legacy_tsdf.integrate(frames, K, vox, trunc, 5.0))
+    ours = fuse_depth_maps(frames, K, vox, trunc, 5.0).vertices
+    assert len(ours) == len(expect) > 5000
+    assert _nearest(ours, expect).max() < 1e-3 * vox and _nearest(expect, ours).max() < 1e-3 * vox
+    # the scene tells the conventions apart: the z-difference SDF (the tensor grid's) leaves other vertices
+    zdiff = legacy_tsdf.vertices(legacy_tsdf.integrate(frames, K, vox, trunc, 5.0, along_ray=False))
+    assert abs(len(zdiff) - len(expect)) > 0.01 * len(expect)
 
 
 @pytest.fixture(scope="module")

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -38,7 +38,8 @@ from murre.evaluation.metrics import nn_distances
 from murre.io.importers import import_monosdf
 from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
 
-__all__ = ["voxel_downsample", "render_depth", "refuse", "scannet_prf", "ManhattanFrames", "load_manhattan_frames",
+__all__ = ["voxel_downsample", "render_depth", "legacy_touched_units", "depth_to_distance", "LegacyTsdfVolume",
+           "fuse_depth_maps", "refuse", "scannet_prf", "ManhattanFrames", "load_manhattan_frames",
            "load_monosdf_frames", "evaluate_scannet_scene", "PRESETS"]
 
 PRESETS = {
@@ -150,59 +151,210 @@ def render_depth(scene_or_geom, K: np.ndarray, c2w: np.ndarray, width: int, heig
     return np.where(np.isfinite(depth), depth, 0.0).reshape(height, width).astype(np.float32)
 
 
+LEGACY_UNIT_RESOLUTION = 16  # ScalableTSDFVolume's volume_unit_resolution default (ScalableTSDFVolume.h:52-56)
+LEGACY_DEPTH_STRIDE = 4  # its depth_sampling_stride default: the pixels that choose the touched units
+
+
+def legacy_touched_units(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, voxel: float, sdf_trunc: float,
+                         unit_resolution: int = LEGACY_UNIT_RESOLUTION, stride: int = LEGACY_DEPTH_STRIDE) -> np.ndarray:
+    """(N, 3) int32 indices of the volume units the legacy ``ScalableTSDFVolume`` integrates for one depth map.
+
+    Open3D 0.18, ``ScalableTSDFVolume::Integrate`` (cpp/open3d/pipelines/integration/ScalableTSDFVolume.cpp:
+    70-96): the depth is back-projected at every ``stride``-th pixel (row and column 0, stride, ...; pixel
+    ``(j, i)`` at ``((j - cx) z / fx, (i - cy) z / fy, z)`` with the integer pixel index, PointCloudFactory.cpp:
+    53-61), and every unit that meets the cube ``point +- sdf_trunc`` is
+    touched, unit index ``floor(x / (unit_resolution * voxel))`` (ScalableTSDFVolume.h:83-86).  ``depth``
+    is the z-depth already cut at depth_trunc (0 = none); ``c2w`` maps camera to the volume's frame."""
+    d = np.asarray(depth, np.float64)[::stride, ::stride]
+    i, j = np.nonzero(d > 0)
+    if len(i) == 0:
+        return np.zeros((0, 3), np.int32)
+    K = np.asarray(K, np.float64)
+    z = d[i, j]
+    pc = np.stack([(j * stride - K[0, 2]) * z / K[0, 0], (i * stride - K[1, 2]) * z / K[1, 1], z], 1)
+    c2w = np.asarray(c2w, np.float64)
+    pw = pc @ c2w[:3, :3].T + c2w[:3, 3]
+    unit = unit_resolution * float(voxel)
+    lo = np.floor((pw - sdf_trunc) / unit).astype(np.int64)
+    hi = np.floor((pw + sdf_trunc) / unit).astype(np.int64)
+    span = hi - lo  # 0 or 1 per axis when 2 * sdf_trunc < unit; more in general
+    keys = []
+    for dx in range(int(span[:, 0].max()) + 1):
+        for dy in range(int(span[:, 1].max()) + 1):
+            for dz in range(int(span[:, 2].max()) + 1):
+                k = lo + [dx, dy, dz]
+                keys.append(k[np.all(k <= hi, axis=1)])
+    return np.unique(np.concatenate(keys), axis=0).astype(np.int32)
+
+
+def depth_to_distance(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W) float32 factor from z-depth to the distance along the ray at each integer pixel, as the legacy
+    volume computes it: ``sqrt(((j - cx) / fx)^2 + ((i - cy) / fy)^2 + 1)`` in float32 (Open3D v0.18.0,
+    cpp/open3d/geometry/ImageFactory.cpp:14-42, CreateDepthToCameraDistanceMultiplierFloatImage)."""
+    K = np.asarray(K, np.float64)
+    xx = (np.arange(width, dtype=np.float32) - np.float32(K[0, 2])) * np.float32(1.0 / np.float32(K[0, 0]))
+    yy = (np.arange(height, dtype=np.float32) - np.float32(K[1, 2])) * np.float32(1.0 / np.float32(K[1, 1]))
+    return np.sqrt(xx[None, :] ** 2 + yy[:, None] ** 2 + np.float32(1.0)).astype(np.float32)
+
+
+class LegacyTsdfVolume:
+    """Open3D 0.18's legacy ``ScalableTSDFVolume`` (the volume both ScanNet references fuse with), in numpy:
+    it integrates nothing in the Open3D this project pins (0.20: every extraction is empty).  Its conventions
+    (file:line of Open3D v0.18.0, cpp/open3d/pipelines/integration/):
+
+    * units of ``unit_resolution``^3 voxels, unit ``k`` a UniformTSDFVolume with origin ``k * unit_length``
+      (ScalableTSDFVolume.cpp:364-370) whose voxel ``x`` has its centre at ``half_voxel_length + voxel_length *
+      x + origin`` (UniformTSDFVolume.cpp:395-402): the voxel of global index ``i`` sits at ``(i + 1/2) * voxel``
+      in the volume's frame, and so do the mesh vertices (ScalableTSDFVolume.cpp:305-314);
+    * the units integrated for a depth map are those :func:`legacy_touched_units` finds, each whole
+      (ScalableTSDFVolume.cpp:72-96);
+    * a voxel reads pixel ``int(u + 0.5)``, ``u = fx x / z + cx``, when ``0.0001 <= u + 0.5 < width - 0.0001``
+      (and v) and z > 0 and that pixel has depth (UniformTSDFVolume.cpp:385-386, 408-425);
+    * the SDF is the distance along the ray, ``(d - z) * depth_to_distance`` at that pixel
+      (UniformTSDFVolume.cpp:428-431); integrated when ``sdf > -sdf_trunc`` as ``min(1, sdf / sdf_trunc)``,
+      a running mean with unit weights, in float32 (UniformTSDFVolume.cpp:432-440, 456);
+    * marching cubes over the cubes whose 8 voxels all have weight != 0, vertices linear on the edges
+      (ScalableTSDFVolume.cpp:203-350): Open3D's tensor ``VoxelBlockGrid`` extracts them from these values
+      (the same rule with weight_threshold 0.5 on unit weights; its voxel ``i`` sits at ``i * voxel``, so its
+      vertices are moved by half a voxel).
+    """
+
+    def __init__(self, voxel: float, sdf_trunc: float, unit_resolution: int = LEGACY_UNIT_RESOLUTION):
+        self.voxel, self.sdf_trunc, self.res = float(voxel), float(sdf_trunc), int(unit_resolution)
+        r = self.res
+        z, y, x = np.meshgrid(np.arange(r), np.arange(r), np.arange(r), indexing="ij")
+        self._offsets = np.stack([x.ravel(), y.ravel(), z.ravel()], 1)  # storage order (z, y, x), as the grid's
+        self._slots: dict[tuple[int, int, int], int] = {}
+        self._tsdf = np.zeros((0, r ** 3), np.float32)
+        self._weight = np.zeros((0, r ** 3), np.float32)
+        self._mult: dict[tuple, np.ndarray] = {}
+
+    def _slots_of(self, units: np.ndarray) -> np.ndarray:
+        new = [tuple(u) for u in units.tolist() if tuple(u) not in self._slots]
+        if new:
+            n0 = len(self._slots)
+            for k, u in enumerate(new):
+                self._slots[u] = n0 + k
+            cap = len(self._tsdf)
+            if n0 + len(new) > cap:
+                grow = max(n0 + len(new), 2 * cap, 256) - cap
+                self._tsdf = np.concatenate([self._tsdf, np.zeros((grow, self.res ** 3), np.float32)])
+                self._weight = np.concatenate([self._weight, np.zeros((grow, self.res ** 3), np.float32)])
+        return np.array([self._slots[tuple(u)] for u in units.tolist()], np.int64)
+
+    def integrate(self, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, chunk_units: int = 256) -> None:
+        """One z-depth map (0 = no depth; already cut at depth_trunc), K with integer pixel centres, c2w to
+        the volume's frame (OpenCV axes)."""
+        d = np.asarray(depth, np.float32)
+        H, W = d.shape
+        K = np.asarray(K, np.float64)
+        key = (W, H, *K[:2, :3].ravel().tolist())
+        if key not in self._mult:
+            self._mult[key] = depth_to_distance(K, W, H)
+        mult = self._mult[key]
+        units = legacy_touched_units(d, K, c2w, self.voxel, self.sdf_trunc, self.res)
+        if len(units) == 0:
+            return
+        slots = self._slots_of(units)
+        w2c = np.linalg.inv(np.asarray(c2w, np.float64))
+        R, t = w2c[:3, :3], w2c[:3, 3]
+        fx, fy = np.float32(K[0, 0]), np.float32(K[1, 1])
+        cx, cy = np.float32(K[0, 2]), np.float32(K[1, 2])
+        trunc = np.float32(self.sdf_trunc)
+        n = self.res ** 3
+        for c0 in range(0, len(units), chunk_units):
+            u_k, s_k = units[c0:c0 + chunk_units], slots[c0:c0 + chunk_units]
+            g = (u_k[:, None, :] * self.res + self._offsets[None]).reshape(-1, 3)
+            pc = (((g + 0.5) * self.voxel) @ R.T + t).astype(np.float32)
+            z = pc[:, 2]
+            front = z > 0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uf = pc[:, 0] * fx / z + cx + np.float32(0.5)
+                vf = pc[:, 1] * fy / z + cy + np.float32(0.5)
+            ok = front & (uf >= np.float32(1e-4)) & (uf < np.float32(W - 1e-4)) & (vf >= np.float32(1e-4)) \
+                & (vf < np.float32(H - 1e-4))
+            idx = np.nonzero(ok)[0]
+            ui, vi = uf[idx].astype(np.int64), vf[idx].astype(np.int64)
+            dd = d[vi, ui]
+            has = dd > 0
+            idx, ui, vi, dd = idx[has], ui[has], vi[has], dd[has]
+            sdf = (dd - z[idx]) * mult[vi, ui]
+            keep = sdf > -trunc
+            idx, sdf = idx[keep], sdf[keep]
+            flat = s_k[idx // n] * n + idx % n
+            T, Wt = self._tsdf.reshape(-1), self._weight.reshape(-1)
+            w = Wt[flat]
+            T[flat] = (T[flat] * w + np.minimum(np.float32(1.0), sdf / trunc)) / (w + np.float32(1.0))
+            Wt[flat] = w + np.float32(1.0)
+
+    def extract_triangle_mesh(self) -> Geometry:
+        import open3d as o3d
+        import open3d.core as o3c
+
+        if not self._slots:
+            return Geometry(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+        r = self.res
+        keys = np.array(list(self._slots), np.int32)
+        slots = np.array(list(self._slots.values()), np.int64)
+        vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32),
+                                            attr_channels=((1), (1)), voxel_size=self.voxel, block_resolution=r,
+                                            block_count=len(keys), device=o3c.Device("CPU:0"))
+        hm = vbg.hashmap()
+        hm.activate(o3c.Tensor(keys))
+        buf, found = hm.find(o3c.Tensor(keys))
+        if not bool(found.numpy().all()):
+            raise RuntimeError("voxel block grid: a unit could not be stored")
+        buf = buf.numpy().astype(np.int64)
+        tsdf, weight = vbg.attribute("tsdf").numpy(), vbg.attribute("weight").numpy()  # views of the grid's buffers
+        tsdf[buf] = self._tsdf[slots].reshape(-1, r, r, r, 1)
+        weight[buf] = self._weight[slots].reshape(-1, r, r, r, 1)
+        m = vbg.extract_triangle_mesh(weight_threshold=0.5)  # cubes of observed voxels (unit weights)
+        V = m.vertex.positions.numpy().astype(np.float64).reshape(-1, 3)
+        F = m.triangle.indices.numpy().astype(np.int64).reshape(-1, 3) if len(V) else np.zeros((0, 3), np.int64)
+        return Geometry(V + 0.5 * self.voxel, F.copy())
+
+
+def fuse_depth_maps(frames: Iterable[tuple[np.ndarray, np.ndarray]], K: np.ndarray, voxel: float, sdf_trunc: float,
+                    depth_trunc: float, unit_resolution: int = LEGACY_UNIT_RESOLUTION) -> Geometry:
+    """TSDF-fuse ``(z-depth map, c2w)`` frames (depth 0 = none, beyond ``depth_trunc`` ignored; c2w OpenCV
+    axes; K with integer pixel centres; an iterable, so the maps need not all be in memory) in a
+    :class:`LegacyTsdfVolume`; returns its marching-cubes mesh."""
+    vol = LegacyTsdfVolume(voxel, sdf_trunc, unit_resolution)
+    for d, c2w in frames:
+        d = np.asarray(d, np.float32)
+        vol.integrate(np.where(d > depth_trunc, np.float32(0.0), d), K, c2w)
+    return vol.extract_triangle_mesh()
+
+
 def refuse(geom: Geometry, frames: Sequence[np.ndarray], K: np.ndarray, width: int, height: int,
            voxel: float, sdf_trunc: float, depth_trunc: float, cull_backfaces: bool = True,
-           znear: float = 0.05, zfar: float = 100.0, block_resolution: int = 16,
-           stats: dict | None = None) -> Geometry:
+           znear: float = 0.05, zfar: float = 100.0, stats: dict | None = None) -> Geometry:
     """Render ``geom`` at every c2w of ``frames`` and TSDF-fuse the depth maps; returns the fused mesh.
 
     As the references: depth rendered the way pyrender renders it (rays through the pixel centres of an
     OpenGL window, ``u + 0.5``; clipping planes ``znear``/``zfar``, pyrender's defaults 0.05 / 100 in the
-    frame's units; back faces culled unless ``cull_backfaces=False``), fused into a TSDF volume that takes
-    a voxel's depth from the pixel nearest to its projection (the legacy volume's ``int(u + 0.5)``).
-    The references use Open3D's legacy ``ScalableTSDFVolume``, which integrates nothing in the Open3D
-    build this project pins (0.20: every extraction is empty); the tensor ``VoxelBlockGrid`` implements
-    the same volume (hashed blocks, truncated SDF averaged with unit weights, depth beyond ``depth_trunc``
-    ignored, marching cubes over the observed voxels).  It samples pixel ``floor(u)``, so it is given K
-    with the principal point moved by half a pixel: ``floor(u + 0.5)``, the legacy rounding.
-    ``stats`` (optional dict) receives ``frames_integrated`` and the counts of :func:`render_depth`.
+    frame's units; back faces culled unless ``cull_backfaces=False``), cut at ``depth_trunc`` and fused as
+    the legacy ``ScalableTSDFVolume`` fuses it (:func:`fuse_depth_maps`: its voxel grid, touched units and
+    pixel lookup).  ``stats`` (optional dict) receives ``frames_integrated`` and the counts of
+    :func:`render_depth`.
     """
-    import open3d as o3d
-    import open3d.core as o3c
-
     if not geom.is_mesh:
         raise EvaluationError("ScanNet re-fusion needs a triangle mesh (got a point cloud); set refuse=false")
     stats = {} if stats is None else stats
     scene = _scene(geom)
-    mult = float(sdf_trunc) / float(voxel)
-    vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32),
-                                        attr_channels=((1), (1)), voxel_size=float(voxel),
-                                        block_resolution=int(block_resolution), block_count=1024,  # grows on demand
-                                        device=o3c.Device("CPU:0"))
-    K = np.asarray(K, np.float64)[:3, :3]
-    K_round = K.copy()
-    K_round[0, 2] += 0.5
-    K_round[1, 2] += 0.5
-    Kt = o3c.Tensor(K_round)
-    stats["frames_integrated"] = 0
     fn = _face_normals(geom)
-    for c2w in frames:
-        d = render_depth(scene, K, c2w, width, height, cull_backfaces=cull_backfaces, geom=geom, pixel_offset=0.5,
-                         znear=znear, zfar=zfar, stats=stats, face_normals=fn)
-        d[d > depth_trunc] = 0.0
-        if not (d > 0).any():
-            continue
-        img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d, np.float32)))
-        ext = o3c.Tensor(np.linalg.inv(np.asarray(c2w, np.float64)))
-        bc = vbg.compute_unique_block_coordinates(img, Kt, ext, 1.0, float(depth_trunc), mult)
-        vbg.integrate(bc, img, Kt, ext, 1.0, float(depth_trunc), mult)
-        stats["frames_integrated"] += 1
-    if vbg.hashmap().size() == 0:
-        return Geometry(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
-    m = vbg.extract_triangle_mesh(weight_threshold=0.5)  # observed voxels (unit weights)
-    V = m.vertex.positions.numpy().astype(np.float64).reshape(-1, 3)
-    F = m.triangle.indices.numpy().astype(np.int64).reshape(-1, 3) if len(V) else np.zeros((0, 3), np.int64)
-    return Geometry(V.copy(), F.copy())
+    stats["frames_integrated"] = 0
+
+    def rendered():
+        for c2w in frames:
+            d = render_depth(scene, K, c2w, width, height, cull_backfaces=cull_backfaces, geom=geom,
+                             pixel_offset=0.5, znear=znear, zfar=zfar, stats=stats, face_normals=fn)
+            d[d > depth_trunc] = 0.0
+            if (d > 0).any():
+                stats["frames_integrated"] += 1
+                yield d, c2w
+
+    return fuse_depth_maps(rendered(), K, voxel, sdf_trunc, depth_trunc)
 
 
 def scannet_prf(pred_vertices: np.ndarray, gt_vertices: np.ndarray, threshold: float = 0.05,
