@@ -51,3 +51,28 @@ def test_replica_harness_fscore_around_threshold(replica, tmp_path):
                             "benchmark.protocol.mesh_space=normalized"]), verbose=False)
     assert r_n["scenes"][0]["metrics"]["fscore"] == 1.0
     assert r_n["scenes"][0]["metrics"]["accuracy"] == pytest.approx(m["room_1"]["accuracy"], rel=1e-6)
+
+
+def test_open_choices_record_the_scenes_that_ran(replica, tmp_path):
+    """``scenes=[room_1]`` limits the run: the open-choices note records that scene, not the config's three."""
+    from murre.benchmarks.harness import merge_results
+
+    full = compose(["benchmark=replica", "data_root=/d"]).benchmark.scenes
+    assert list(full) == ["room_1", "office_0", "office_2"]
+    runs = {}
+    for scene in ("room_1", "office_0"):
+        runs[scene] = evaluate(compose(["benchmark=replica", f"data_root={replica}/Replica",
+                                        f"pred_root={replica}/recons", f"out_dir={tmp_path}/{scene}",
+                                        f"scenes=[{scene}]", "scene_root=unused", "plots=false",
+                                        "benchmark.protocol.n_samples=5000"]), verbose=False)
+        oc = runs[scene]["open_choices"]["benchmark.scenes"]
+        assert oc["value"] == [scene] and oc["config_value"] == list(full)
+        text = (tmp_path / scene / "replica.md").read_text()
+        assert f'`benchmark.scenes` = `["{scene}"]` (the scenes this run was limited to' in text
+    merged = merge_results(list(runs.values()))["open_choices"]["benchmark.scenes"]
+    assert merged["value"] == ["room_1", "office_0"] and merged["config_value"] == list(full)
+    from murre.benchmarks.harness import open_choices, scene_specs, to_plain
+
+    cfg = to_plain(compose(["benchmark=replica", "data_root=/d", "scene_root=s", "out_dir=o"]))  # not limited: the config's list, as it is
+    assert open_choices(cfg, [s.key for s in scene_specs(cfg)])["benchmark.scenes"] == {"value": list(full),
+                                                                                       "note": merged["note"]}

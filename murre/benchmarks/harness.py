@@ -18,7 +18,7 @@ import json
 import re
 import time
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -251,11 +251,18 @@ def _scene_departures(rows: list[dict], n_scored: int) -> list[dict]:
     return [{"what": d, "key": None, "scenes": None if len(labels) == n_scored else labels} for d, labels in by.items()]
 
 
-def open_choices(cfg: dict) -> dict:
-    """``{dotted key: {value, note}}`` for every open protocol choice the benchmark config marks."""
+def open_choices(cfg: dict, scenes: Sequence[str] | None = None) -> dict:
+    """``{dotted key: {value, note}}`` for every open protocol choice the benchmark config marks.
+
+    ``scenes``: the keys of the scenes the run covered; ``benchmark.scenes`` records them, not the config's
+    list, when ``scenes=[...]`` limited the run (with the config's list beside them as ``config_value``)."""
     out = {}
     for k, note in (cfg["benchmark"].get("open_choices") or {}).items():
         out[k] = {"value": config_get(cfg, k), "note": note}
+        if k == "benchmark.scenes" and scenes is not None:
+            ran = [str(s) for s in scenes]
+            if ran != [str(s) for s in out[k]["value"] or []]:
+                out[k] = {"value": ran, "config_value": out[k]["value"], "note": note}
     return out
 
 
@@ -367,7 +374,7 @@ def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> di
         "paper_columns": paper_cols,
         "scenes": rows,
         "average": _average(bench, rows, metric, paper, paper_cols, len(specs)),
-        "open_choices": open_choices(cfg),
+        "open_choices": open_choices(cfg, [s.key for s in specs]),
         "departures": config_departures(cfg) + _scene_departures(rows, sum(r["status"] == "ok" for r in rows)),
         "protocol": cfg["benchmark"].get("protocol", {}),
         "geometry": cfg["benchmark"].get("geometry"),
@@ -425,6 +432,14 @@ def merge_results(results: list[dict]) -> dict:
         wall_s=float(sum(r.get("wall_s", 0.0) for r in results)),
         merged_jobs=[r.get("_path") for r in results],
     )
+    oc = {k: dict(v) for k, v in (first.get("open_choices") or {}).items()}
+    if "benchmark.scenes" in oc:  # the scenes the jobs ran, not one job's
+        ran = [row["scene"] for row in rows]
+        cfg_list = oc["benchmark.scenes"].pop("config_value", oc["benchmark.scenes"]["value"])
+        oc["benchmark.scenes"]["value"] = ran
+        if [str(s) for s in ran] != [str(s) for s in cfg_list or []]:
+            oc["benchmark.scenes"]["config_value"] = cfg_list
+        merged["open_choices"] = oc
     merged.pop("outputs", None)
     return merged
 

@@ -148,7 +148,9 @@ def _notes(result: dict) -> list[str]:
     if oc:
         lines.append("Open protocol choices (value used - why it is open):")
         for k, v in oc.items():
-            lines.append(f"- `{k}` = `{json.dumps(v['value'])}` - {v['note']}")
+            limited = (f" (the scenes this run was limited to; the config lists `{json.dumps(v['config_value'])}`)"
+                       if "config_value" in v else "")
+            lines.append(f"- `{k}` = `{json.dumps(v['value'])}`{limited} - {v['note']}")
     return lines
 
 
