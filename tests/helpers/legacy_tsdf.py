@@ -90,36 +90,43 @@ def integrate(frames: Iterable[tuple[np.ndarray, np.ndarray]], K: np.ndarray, vo
         per_frame = [None] * len(frames)
     shape = tuple(hi - lo)
     tsdf, weight = np.zeros(shape), np.zeros(shape)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    off = np.stack(np.meshgrid(np.arange(UNIT), np.arange(UNIT), np.arange(UNIT), indexing="ij"), -1).reshape(-1, 3)
     for (d, T), units in zip(frames, per_frame):
-        H, W = d.shape
         if units is None:
             g = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 3)
+            _integrate_voxels(tsdf, weight, lo, g, d, T, K, voxel, sdf_trunc, along_ray)
         else:
-            off = np.stack(np.meshgrid(np.arange(UNIT), np.arange(UNIT), np.arange(UNIT), indexing="ij"), -1).reshape(-1, 3)
-            g = (units[:, None, :] * UNIT + off[None]).reshape(-1, 3)
-        X = (g + 0.5) * voxel
-        w2c = np.linalg.inv(T)
-        pc = X @ w2c[:3, :3].T + w2c[:3, 3]
-        z = pc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uf = pc[:, 0] * fx / z + cx + 0.5
-            vf = pc[:, 1] * fy / z + cy + 0.5
-        ok = (z > 0) & (uf >= 0.0001) & (uf < W - 0.0001) & (vf >= 0.0001) & (vf < H - 0.0001)
-        g, z, u, v = g[ok], z[ok], uf[ok].astype(int), vf[ok].astype(int)
-        dd = d[v, u]
-        ok = dd > 0
-        g, z, u, v, dd = g[ok], z[ok], u[ok], v[ok], dd[ok]
-        sdf = dd - z
-        if along_ray:
-            sdf = sdf * np.sqrt(((u - cx) / fx) ** 2 + ((v - cy) / fy) ** 2 + 1.0)
-        ok = sdf > -sdf_trunc
-        idx = tuple((g[ok] - lo).T)
-        t = np.minimum(1.0, sdf[ok] / sdf_trunc)
-        w = weight[idx]
-        tsdf[idx] = (tsdf[idx] * w + t) / (w + 1.0)
-        weight[idx] = w + 1.0
+            for c0 in range(0, len(units), 512):  # (memory)
+                g = (units[c0:c0 + 512, None, :] * UNIT + off[None]).reshape(-1, 3)
+                _integrate_voxels(tsdf, weight, lo, g, d, T, K, voxel, sdf_trunc, along_ray)
     return LegacyVolume(tsdf, weight, lo, float(voxel))
+
+
+def _integrate_voxels(tsdf, weight, lo, g, d, T, K, voxel, sdf_trunc, along_ray) -> None:
+    """One depth map into the voxels of global indices ``g`` (each at most once)."""
+    H, W = d.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    X = (g + 0.5) * voxel
+    w2c = np.linalg.inv(T)
+    pc = X @ w2c[:3, :3].T + w2c[:3, 3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uf = pc[:, 0] * fx / z + cx + 0.5
+        vf = pc[:, 1] * fy / z + cy + 0.5
+    ok = (z > 0) & (uf >= 0.0001) & (uf < W - 0.0001) & (vf >= 0.0001) & (vf < H - 0.0001)
+    g, z, u, v = g[ok], z[ok], uf[ok].astype(int), vf[ok].astype(int)
+    dd = d[v, u]
+    ok = dd > 0
+    g, z, u, v, dd = g[ok], z[ok], u[ok], v[ok], dd[ok]
+    sdf = dd - z
+    if along_ray:
+        sdf = sdf * np.sqrt(((u - cx) / fx) ** 2 + ((v - cy) / fy) ** 2 + 1.0)
+    ok = sdf > -sdf_trunc
+    idx = tuple((g[ok] - lo).T)
+    t = np.minimum(1.0, sdf[ok] / sdf_trunc)
+    w = weight[idx]
+    tsdf[idx] = (tsdf[idx] * w + t) / (w + 1.0)
+    weight[idx] = w + 1.0
 
 
 def vertices(vol: LegacyVolume) -> np.ndarray:
