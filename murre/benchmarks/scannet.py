@@ -183,8 +183,14 @@ def legacy_touched_units(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray, voxe
         for dy in range(int(span[:, 1].max()) + 1):
             for dz in range(int(span[:, 2].max()) + 1):
                 k = lo + [dx, dy, dz]
-                keys.append(k[np.all(k <= hi, axis=1)])
-    return np.unique(np.concatenate(keys), axis=0).astype(np.int32)
+                k = k[np.all(k <= hi, axis=1)] + _KEY_OFFSET  # one int64 per unit: a 1-D unique is fast
+                keys.append((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2])
+    u = np.unique(np.concatenate(keys))
+    mask = (1 << 21) - 1
+    return (np.stack([u >> 42, (u >> 21) & mask, u & mask], 1) - _KEY_OFFSET).astype(np.int32)
+
+
+_KEY_OFFSET = 1 << 20  # unit indices within +-2^20 (units of 16 voxels: far beyond any scene)
 
 
 def depth_to_distance(K: np.ndarray, width: int, height: int) -> np.ndarray:
