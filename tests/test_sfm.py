@@ -218,3 +218,30 @@ def test_changed_image_invalidates_features(tmp_path):
     assert not again.summary["stages"]["features"].get("cached")
     third = run_sfm(syn.root, opts, log=lambda s: None)
     assert all(v.get("cached") for v in third.summary["stages"].values())
+
+
+def test_bench_sfm_judges_defaults_against_the_best_value_per_scene(tmp_path):
+    """murre.sfm.bench: a default passes when it is within 1 % of the best F (relative) and 2 % of the best AbsRel
+    on the scene, knob by knob; grid sweeps are in cells along the longest side, the automatic step as 0."""
+    from murre.sfm.bench import BenchScene, Run, choice_rows, grid_steps
+
+    sc = BenchScene("s", tmp_path, mesh=tmp_path / "m.ply", thresholds=[0.05])
+
+    def run(value, f, absrel, knob="min_triangulation_angle"):
+        return Run("s", "sift", knob, value, {}, {"F@0.05": f, "absrel": absrel})
+
+    defaults = {"min_triangulation_angle": 5.0, "two_view_tracks": True}
+    # F 0.5 % below the best, AbsRel 1 % above: within both bounds
+    rows = choice_rows(sc, [run(1.5, 0.400, 0.101), run(5.0, 0.398, 0.102)], defaults)
+    assert len(rows) == 1 and rows[0]["ok"] and rows[0]["f_best"] == 1.5 and rows[0]["e_best"] == 1.5
+    assert rows[0]["f_loss"] == pytest.approx(0.005) and rows[0]["e_loss"] == pytest.approx(0.102 / 0.101 - 1)
+    # 1.5 % of F lost: out of bounds, although the AbsRel is the best
+    assert not choice_rows(sc, [run(1.5, 0.400, 0.12), run(5.0, 0.394, 0.10)], defaults)[0]["ok"]
+    # 3 % more AbsRel: out of bounds, although the F is the best
+    assert not choice_rows(sc, [run(1.5, 0.39, 0.100), run(5.0, 0.40, 0.103)], defaults)[0]["ok"]
+    # knobs are judged separately; a knob whose default was not measured is not judged
+    rows = choice_rows(sc, [run(5.0, 0.4, 0.1), run(True, 0.4, 0.1, "two_view_tracks"),
+                            run(False, 0.3, 0.2, "two_view_tracks")], defaults)
+    assert [r["knob"] for r in rows] == ["min_triangulation_angle", "two_view_tracks"] and all(r["ok"] for r in rows)
+    assert choice_rows(sc, [run(1.5, 0.4, 0.1)], defaults) == []
+    assert grid_steps(640) == [0, 5, 4] and grid_steps(384) == [0, 3, 2] and grid_steps(1600) == [0, 13, 10]
