@@ -6,7 +6,7 @@ defaults:
   - train_model: tiny
   - data: synthetic
   - trainer: cpu
-  - conditioning: default       # the schema node (no configs/conditioning/ folder): murre.conditioning.ConditioningConfig
+  - conditioning: default       # the schema node (no configs/conditioning/ folder): murre.depth.conditioning.ConditioningConfig
   - callbacks: default
   - logger: tensorboard
   - experiment: null
@@ -24,7 +24,7 @@ vae_fit: null                   # fit a stand-in VAE on the training data first 
 teacher: null                   # find or train the distillation teacher first (experiment=tiny_lcm)
 distillation_report: null       # after training, score the student against its teacher (experiment=tiny_lcm)
 
-# conditioning (group conditioning/default = murre.conditioning.ConditioningConfig: knn_k, use_distance,
+# conditioning (group conditioning/default = murre.depth.conditioning.ConditioningConfig: knn_k, use_distance,
 # max_depth, keep_near_outliers with their one default each): one setting, shared by the data (training
 # samples) and the exported pipeline (inference); override e.g. conditioning.knn_k=1.
 

@@ -46,7 +46,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from murre.evaluation.scene import Similarity
-from murre.scene import SceneError
+from murre.core.errors import UsageError
 
 __all__ = ["ExportOptions", "MetricTransform", "ExportView", "export", "export_nerfstudio", "export_colmap",
            "export_depth", "metric_transform", "export_views", "sample_surface", "load_export_points",
@@ -56,7 +56,7 @@ FORMATS = ("nerfstudio", "colmap", "depth")
 PNG16_MAX = 65535
 
 
-class ExportError(SceneError):
+class ExportError(UsageError):
     """An export cannot be written (one line naming the file)."""
 
 

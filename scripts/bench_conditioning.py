@@ -56,7 +56,8 @@ def main():
     ap.add_argument("--no-reference", action="store_true")
     a = ap.parse_args()
 
-    from murre.conditioning import build_conditioning, distance_map, knn_densify, knn_densify_reference
+    from murre.depth.conditioning import build_conditioning, distance_map
+    from murre.depth.knn import knn_densify, knn_densify_reference
 
     rng = np.random.default_rng(0)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
@@ -93,7 +94,7 @@ def main():
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("no figures were printed"):
         main()

@@ -140,7 +140,7 @@ def time_variants(variants: list[Variant], inputs: tuple, repeats: int, log) -> 
 
 
 def cpu_line() -> str:
-    from murre.model.runtime import detect_cpu
+    from murre.depth.model.runtime import detect_cpu
 
     return detect_cpu().describe()
 
@@ -169,8 +169,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
-    from murre.model.configs import SD2_TEXT_TOKENS, sd2_unet_config, sd_vae_config
-    from murre.model.tiny import TINY_MAX_TOKENS, tiny_unet_config, tiny_vae_config
+    from murre.depth.model.configs import SD2_TEXT_TOKENS, sd2_unet_config, sd_vae_config
+    from murre.depth.model.tiny import TINY_MAX_TOKENS, tiny_unet_config, tiny_vae_config
 
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("rerun the benchmark"):
         sys.exit(main())

@@ -49,8 +49,8 @@ def _cpu() -> str:
 # ------------------------------------------------------------------------------------------ depth worker
 def _worker(scene: Path, ckpt: Path, out: Path) -> None:
     """Recompute the depth stage of ``scene`` (as reconstruct's depth stage does), timed between barriers."""
-    from murre.distributed import view_group
-    from murre.reconstruct.depth import _run_depth_views, _run_share
+    from murre.depth.distributed import view_group
+    from murre.depth.stage import run_share, run_views
 
     doc = json.loads((scene / "bench_job.json").read_text())
     job, names = doc["job"], doc["names"]
@@ -59,9 +59,9 @@ def _worker(scene: Path, ckpt: Path, out: Path) -> None:
         group.barrier()
     t0 = time.perf_counter()
     if group is None:
-        _run_depth_views(job, names, log=lambda s: None)
+        run_views(job, names, log=lambda s: None)
     else:
-        _run_share(group, job, names, lambda s: None)
+        run_share(group, job, names, lambda s: None)
     dt = time.perf_counter() - t0
     if group is None or group.is_main:
         out.write_text(json.dumps({"seconds": dt, "views": len(names), "processes": 1 if group is None else group.world}))
@@ -82,9 +82,9 @@ def _port() -> str:
 
 
 def bench_depth(root: Path, n_views: int, repeats: int) -> list[tuple]:
-    from murre.model.tiny import save_tiny_release
+    from murre.depth.model.tiny import save_tiny_release
     from murre.reconstruct import load_config, reconstruct
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     scene = root / "scene"
     print(f"synthetic scene: {n_views} views at 224x168, SfM with the known cameras ...", flush=True)
@@ -152,7 +152,7 @@ def bench_fusion(root: Path, n_views: int, repeats: int, width: int = 320, heigh
     import open3d as o3d
 
     from murre.fusion import FusionView, PointFusionOptions, TsdfOptions, fuse_points, fuse_tsdf, scene_bounds
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     print(f"synthetic room: {n_views} views at {width}x{height} ...", flush=True)
     syn = generate_scene(root / "room", SyntheticSceneConfig(seed=11, kind="room", num_views=n_views, width=width,
@@ -234,7 +234,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("rerun the benchmark"):
         sys.exit(main())

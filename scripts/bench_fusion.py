@@ -61,7 +61,7 @@ def _prepare(folder: Path, n: int, width: int, height: int) -> float:
     import numpy as np
     import open3d as o3d
 
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     t0 = time.perf_counter()
     syn = generate_scene(folder / "scene", SyntheticSceneConfig(seed=11, kind="room", num_views=n, width=width,
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("rerun the benchmark"):
         sys.exit(main())

@@ -4,8 +4,8 @@ Both use the same full-size SD2 UNet (13 input channels) and SD VAE, built from 
 weights (nothing is downloaded), the same inputs and the same initial noise:
 
 * ours: ``MurrePipeline.__call__`` with the runtime chosen for this machine (``--dtype/--channels-last/
-  --compile/--decode-batch-size auto``: :func:`murre.model.runtime.runtime_plan`): the conditioning of
-  :func:`murre.conditioning.build_conditioning`, image and condition latents encoded once per view,
+  --compile/--decode-batch-size auto``: :func:`murre.depth.model.runtime.runtime_plan`): the conditioning of
+  :func:`murre.depth.conditioning.build_conditioning`, image and condition latents encoded once per view,
   ensemble members denoised in batches;
 * reference, what the released code does on a CPU: float32, contiguous, eager; its conditioning (the whole
   map clipped and normalised, n <= 0 treated as empty, a KD-tree query for every empty pixel, OpenCV's
@@ -97,8 +97,8 @@ def count_flops(fn) -> tuple[float, object]:
 def build_models(tiny: bool, seed: int):
     from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
 
-    from murre.model.configs import SD2_TEXT_TOKENS, ddim_scheduler_config, sd2_unet_config, sd_vae_config
-    from murre.model.tiny import TINY_MAX_TOKENS, tiny_unet_config, tiny_vae_config
+    from murre.depth.model.configs import SD2_TEXT_TOKENS, ddim_scheduler_config, sd2_unet_config, sd_vae_config
+    from murre.depth.model.tiny import TINY_MAX_TOKENS, tiny_unet_config, tiny_vae_config
 
     torch.manual_seed(seed)
     ucfg, vcfg = (tiny_unet_config(), tiny_vae_config()) if tiny else (sd2_unet_config(), sd_vae_config())
@@ -124,7 +124,8 @@ def release_conditioning(sparse: np.ndarray, k: int = 3) -> tuple[np.ndarray, np
     clipped to (0.8 P2, 1.2 P98) of the valid depths and normalised, every pixel with n <= 0 treated as
     empty, a KD-tree query for every empty pixel (k = 3, inverse-distance weights), OpenCV's distance map.
     Returns (dense, distance), (H, W) float32."""
-    from murre.conditioning import distance_map, knn_densify_reference, normalization_of_values
+    from murre.depth.conditioning import distance_map, normalization_of_values
+    from murre.depth.knn import knn_densify_reference
 
     norm = normalization_of_values(sparse[sparse > 0])
     n = ((np.clip(sparse, norm.d_min, norm.d_max) - norm.d_min) / norm.range).astype(np.float32)
@@ -135,8 +136,8 @@ def release_conditioning(sparse: np.ndarray, k: int = 3) -> tuple[np.ndarray, np
 def reference_predict(ref, image, sparse, steps: int, ensemble: int, noise: torch.Tensor, clock_device):
     """The release's CPU behaviour on fp32 contiguous modules: its conditioning (per-pixel KD-tree), then
     for every member: VAE-encode image and condition, denoise alone (batch 1), decode."""
-    from murre.model.codec import decode_depth
-    from murre.pipeline import _Clock, ensemble_median, image_to_tensor, pad_to_multiple, unpad
+    from murre.depth.model.codec import decode_depth
+    from murre.depth.pipeline import _Clock, ensemble_median, image_to_tensor, pad_to_multiple, unpad
 
     clock = _Clock(clock_device)
     H, W = sparse.shape
@@ -281,7 +282,7 @@ def format_table(rows: list[Row], header: str) -> str:
 
 
 def machine_line(device: torch.device, threads: int) -> str:
-    from murre.model.runtime import detect_cpu
+    from murre.depth.model.runtime import detect_cpu
 
     line = f"torch {torch.__version__}; CPU: {detect_cpu().describe()}; {threads} threads"
     if device.type == "cuda":
@@ -293,7 +294,7 @@ def machine_line(device: torch.device, threads: int) -> str:
 def default_min_speedup(device: torch.device) -> float:
     """The targets of the release comparison (256x320, 2 steps x 3 members): 4x on AMX CPUs, 2x on other
     CPUs; no target elsewhere."""
-    from murre.model.runtime import detect_cpu
+    from murre.depth.model.runtime import detect_cpu
 
     if device.type != "cpu":
         return 0.0
@@ -325,8 +326,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
-    from murre.model.runtime import resolve_device
-    from murre.pipeline import MurrePipeline
+    from murre.depth.model.runtime import resolve_device
+    from murre.depth.pipeline import MurrePipeline
 
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore", module=r"murre\.align")  # alignment fallbacks: random weights, random depth
@@ -396,7 +397,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("rerun the benchmark"):
         sys.exit(main())

@@ -39,7 +39,7 @@ def make_scene(out: Path, mode: str) -> Path:
     import numpy as np
 
     from murre.scene import KnownView, write_known_model
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     syn = generate_scene(out, SyntheticSceneConfig(seed=0, kind="object", num_views=12, width=320, height=240))
     views = []
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
         if not (scene / "images").is_dir():
             print(f"building the {mode} scene in {scene} ...", flush=True)
             if mode == "demo":
-                from murre.synthetic import SyntheticSceneConfig, generate_scene
+                from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
                 generate_scene(scene, SyntheticSceneConfig(seed=0, kind="object", num_views=12, width=320, height=240))
             else:
@@ -146,7 +146,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("rerun the benchmark"):
         sys.exit(main())

@@ -7,8 +7,8 @@
 Scenes (the real ones are skipped when ``--data`` lacks them):
   fountain    fountain_small, 33 views, known poses; error vs the sensor depth (pairs by sorted order)
   dtu24       DTU scan24 (MonoSDF crops 384x384), views 22/25/28 with known poses; no ground truth
-  synthetic   murre.synthetic object scene, 8 views 320x240, exact depth
-  synthetic3  murre.synthetic object scene, 3 wide-baseline views 384x384 (a DTU-like sparse set)
+  synthetic   murre.scene.synthetic object scene, 8 views 320x240, exact depth
+  synthetic3  murre.scene.synthetic object scene, 3 wide-baseline views 384x384 (a DTU-like sparse set)
 
 Each variant is ``SfmOptions`` overrides (see VARIANTS; ``dense.*`` / ``loftr.*`` for the nested ones).
 Per run: 3D points, observed points per view, the median / 90th percentile of the relative error of the
@@ -84,9 +84,9 @@ def prepare_scenes(names: list[str], data: Path, work: Path) -> dict[str, tuple[
     """name -> (scene folder, gt(name) -> depth or None)."""
     import cv2
 
-    from murre.io.importers import import_cameras, import_scene, populate_scene_images
+    from murre.scene.importers import import_cameras, import_scene, populate_scene_images
     from murre.scene import write_known_model
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     out = {}
     for name in names:
@@ -120,7 +120,7 @@ def prepare_scenes(names: list[str], data: Path, work: Path) -> dict[str, tuple[
             if not (folder / "sparse").exists():
                 syn = generate_scene(folder, cfg)
             else:
-                from murre.synthetic import load_synthetic_scene
+                from murre.scene.synthetic import load_synthetic_scene
 
                 syn = load_synthetic_scene(folder)
             out[name] = (folder, syn.load_depth)
@@ -131,7 +131,7 @@ def prepare_scenes(names: list[str], data: Path, work: Path) -> dict[str, tuple[
 
 def measure(folder: Path, gt, overrides: dict, work: Path) -> dict:
     from murre.sfm import run_sfm
-    from murre.sparse import load_view_points, sparse_path
+    from murre.depth.sparse import load_view_points, sparse_path
 
     t0 = time.perf_counter()
     res = run_sfm(folder, _options(overrides), work_dir=work, force=True, log=lambda s: None)
@@ -209,7 +209,7 @@ def _parse(v: str):
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("rerun the benchmark"):
         sys.exit(main())

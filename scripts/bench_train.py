@@ -200,7 +200,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
     with signals.cli("rerun the benchmark"):

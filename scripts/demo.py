@@ -33,12 +33,13 @@ def main(argv=None) -> int:
     ap.add_argument("overrides", nargs="*", help="extra reconstruct overrides (key=value)")
     a = ap.parse_args(argv)
 
-    from murre.geometry import umeyama
+    from murre.core.geometry import umeyama
     from murre.reconstruct import load_config, reconstruct
-    from murre.scene import SceneError, invert_pose, views_from_reconstruction
+    from murre.core.errors import UsageError
+    from murre.scene import invert_pose, views_from_reconstruction
     from murre.sfm import load_sfm
-    from murre.sparse import load_view_points, sparse_path
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    from murre.depth.sparse import load_view_points, sparse_path
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     t0 = time.perf_counter()
     scene_dir = a.out / "scene"
@@ -51,7 +52,7 @@ def main(argv=None) -> int:
     print(f"[demo] reconstructing from the images alone: scripts/reconstruct.py {scene_dir} {' '.join(overrides)}")
     try:
         res = reconstruct(scene_dir, load_config(overrides))
-    except SceneError as e:
+    except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
@@ -100,7 +101,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("rerun to resume"):
         sys.exit(main())

@@ -50,7 +50,7 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("finished scenes are kept; rerun to resume"):
         main()

@@ -21,7 +21,7 @@ if str(REPO) not in sys.path:
 
 def main(argv=None) -> int:
     from murre.export import FORMATS, ExportOptions, export
-    from murre.scene import SceneError
+    from murre.core.errors import UsageError
 
     d = ExportOptions()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -45,14 +45,14 @@ def main(argv=None) -> int:
                          track_tolerance=args.track_tolerance, seed=args.seed)
     try:
         export(args.work_dir, args.format, args.out, opts)
-    except (SceneError, ValueError) as e:  # SceneError, SfmError, ExportError: one line naming the file
+    except (UsageError, ValueError) as e:  # SceneError, SfmError, ExportError: one line naming the file
         print(f"error: {str(e).splitlines()[0]}", file=sys.stderr)
         return 2
     return 0
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("the export is built in a temporary folder and renamed into place; rerun to export"):
         sys.exit(main())

@@ -41,7 +41,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("nothing was written; rerun to export"):
         sys.exit(main())

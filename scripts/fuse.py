@@ -37,14 +37,14 @@ def main(argv=None) -> int:
         print(__doc__)
         return 0
     from murre.reconstruct import fuse_work_dir
-    from murre.scene import SceneError
+    from murre.core.errors import SceneError, UsageError
 
     try:
         scene_dir, work, fusion, progress = parse(argv)
         if not scene_dir.is_dir():
             raise SceneError(f"{scene_dir}: scene folder does not exist")
         stats = fuse_work_dir(work, fusion, progress=progress)
-    except (SceneError, ValueError) as e:
+    except (UsageError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     for kind, name in (("tsdf", "mesh.ply"), ("points", "points.ply")):
@@ -54,7 +54,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("the outputs are written atomically; rerun to fuse again"):
         sys.exit(main())

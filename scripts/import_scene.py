@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from murre.io.importers import import_scene
-from murre.scene import SceneError
+from murre.scene.importers import import_scene
+from murre.core.errors import UsageError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = import_scene(args.format, args.input, args.scene, image_dir=args.images,
                                images_mode=args.images_mode, text=args.text, **kwargs)
-    except SceneError as e:
+    except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(summary.line())
@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("rerun to import again"):
         sys.exit(main())

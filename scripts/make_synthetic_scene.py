@@ -13,7 +13,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from murre.synthetic import SCENE_KINDS, SyntheticSceneConfig, generate_scene  # noqa: E402
+from murre.scene.synthetic import SCENE_KINDS, SyntheticSceneConfig, generate_scene  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("rerun to generate again"):
         sys.exit(main())

@@ -1,4 +1,4 @@
-"""Predict Murre depth for every view of a scene (resumable; see murre/predict.py for the files).
+"""Predict Murre depth for every view of a scene (resumable; see murre/depth/predict.py for the files).
 
 Images come from the SfM stage's pinhole/undistorted image folder (``murre.sfm.load_sfm(work_dir)``),
 per-view points from ``WORK/sparse/<name>.npz``.  ``--image-dir`` skips the SfM lookup: the views are then
@@ -13,7 +13,7 @@ Example:
 
 The model flags are the keys of the model group of scripts/reconstruct.py (configs/model/murre.yaml:
 ``--num-inference-steps`` is ``model.num_inference_steps``), with its defaults, and the model is built by
-the same ``murre.predict.pipeline_from_config``; ``--max-resolution`` is ``depth.max_resolution``.
+the same ``murre.depth.predict.pipeline_from_config``; ``--max-resolution`` is ``depth.max_resolution``.
 
 Across processes and nodes (one per GPU; the views are split with accelerate's state, each process writes
 its own views, finished views are skipped on a rerun):
@@ -105,12 +105,12 @@ def main(argv: list[str] | None = None) -> int:
     if model["checkpoint"] is None:
         ap.error("--checkpoint is required (or set MURRE_CHECKPOINT)")
     args.checkpoint = model["checkpoint"] = Path(str(model["checkpoint"]))
-    from murre.predict import check_checkpoint
-    from murre.scene import SceneError
+    from murre.depth.predict import check_checkpoint
+    from murre.core.errors import UsageError
 
     try:  # before anything else: a missing or broken checkpoint is found at once
         check_checkpoint(args.checkpoint)
-    except SceneError as e:
+    except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     work_dir = args.work_dir or args.scene_dir / "murre"
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     if not names:
         raise SystemExit(f"error: no views to predict in {work_dir}")
 
-    from murre.distributed import GroupError, view_group
+    from murre.depth.distributed import GroupError, view_group
 
     # under a launcher the ranks meet twice (views listed, views written); a rank's error reaches the others
     group = view_group(args.barrier_timeout_s, steps=2, timeout_key="--barrier-timeout-s")
@@ -141,9 +141,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _predict(args, model: dict, group, work_dir: Path, image_dir: Path, names: list[str]) -> int:
-    from murre.model.loading import CheckpointError
-    from murre.predict import is_finished, pipeline_from_config, predict_scene, scene_fingerprint
-    from murre.scene import SceneError
+    from murre.depth.model.loading import CheckpointError
+    from murre.depth.predict import is_finished, pipeline_from_config, predict_scene, scene_fingerprint
+    from murre.core.errors import UsageError
 
     all_names = list(names)
     if group is not None and group.device is not None and str(model["device"]) in ("auto", "cuda"):
@@ -163,7 +163,7 @@ def _predict(args, model: dict, group, work_dir: Path, image_dir: Path, names: l
         summary = predict_scene(pipe, work_dir, image_dir, names, views_per_batch=views_per_batch,
                                 overwrite=args.overwrite, seed=seed, progress=not args.quiet,
                                 checkpoint=args.checkpoint, max_resolution=args.max_resolution, log=print, **kwargs)
-    except SceneError as e:  # non-finite predictions, unwritable outputs, truncated images
+    except UsageError as e:  # non-finite predictions, unwritable outputs, truncated images
         print(f"error: {e}", file=sys.stderr)
         if group is not None:
             group.fail(e)  # the other processes stop at their next meeting point
@@ -187,7 +187,7 @@ def _predict(args, model: dict, group, work_dir: Path, image_dir: Path, names: l
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("finished views are kept; rerun to resume"):
         sys.exit(main())

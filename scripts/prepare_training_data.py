@@ -58,7 +58,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("prepared scenes are kept; rerun to resume"):
         sys.exit(main())

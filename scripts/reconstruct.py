@@ -37,7 +37,7 @@ def _rewrite_argv(argv: list[str]) -> list[str]:
 def main() -> None:
     import hydra
 
-    from murre import signals
+    from murre.core import signals
     from murre.reconstruct import register_configs
 
     register_configs()  # the config groups' schemas (their defaults) live in the dataclasses
@@ -45,11 +45,11 @@ def main() -> None:
     @hydra.main(config_path=str(REPO / "configs"), config_name="reconstruct", version_base=None)
     def _app(cfg) -> None:
         from murre.reconstruct import reconstruct
-        from murre.scene import SceneError
+        from murre.core.errors import UsageError
 
         try:
             reconstruct(None, cfg)
-        except SceneError as e:
+        except UsageError as e:
             print(f"error: {e}", file=sys.stderr)
             sys.exit(2)
 

@@ -24,20 +24,20 @@ def main(argv=None) -> int:
         print(__doc__)
         return 0
     from murre.reconstruct import options_from_argv
-    from murre.scene import SceneError
+    from murre.core.errors import UsageError
     from murre.sfm import run_sfm
 
     try:
         scene_dir, opts = options_from_argv(argv, "python scripts/run_sfm.py SCENE_DIR [sfm.matcher=dense] ...")
         run_sfm(scene_dir, opts.sfm, work_dir=opts.work_dir, force="sfm" in opts.force)
-    except (SceneError, ValueError) as e:
+    except (UsageError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("finished SfM stages are kept; rerun to resume"):
         sys.exit(main())

@@ -53,7 +53,7 @@ def main(cfg) -> None:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core import signals
 
     with signals.cli("the last checkpoint is kept; resume with ckpt_path=.../last.ckpt"):
         main()

@@ -25,7 +25,7 @@ def fountain_sfm(tmp_path_factory):
     """fountain_small imported with its known poses and triangulated once per test session.
 
     Returns (source folder, scene folder, SfmResult); tests must not modify the scene."""
-    from murre.io.importers import import_scene
+    from murre.scene.importers import import_scene
     from murre.sfm import SfmOptions, run_sfm
 
     src = shared_dataset("fountain_small")

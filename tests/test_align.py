@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from murre.align import AlignmentWarning, align_depth, fit_alignment
+from murre.depth.align import AlignmentWarning, align_depth, fit_alignment
 
 
 def _data(n=3000, scale=2.5, shift=0.7, outliers=0.3, noise=1e-4, seed=0):

@@ -19,7 +19,7 @@ import pytest
 
 from murre.reconstruct import load_config, reconstruct
 from murre.scene import KnownView, SceneError, read_model, reconstruction_from_views, write_known_model, write_model
-from murre.synthetic import SyntheticSceneConfig, generate_scene
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 REPO = Path(__file__).resolve().parents[1]
 FAST = ["fusion=coarse", "evaluation.num_samples=30000", "progress=false"]
@@ -102,7 +102,7 @@ def test_grayscale_rgba_and_16bit_pngs_work(awkward):
     rec = read_model(res.work_dir / "sfm" / "model")
     names = {im.name for im in rec.images.values()}
     assert all(v.name in names for v in views)
-    from murre.io.images import read_rgb
+    from murre.scene.images import read_rgb
 
     for i in (0, 1, 2):
         img = read_rgb(scene / "images" / views[i].name)
@@ -121,7 +121,7 @@ def test_exif_rotated_jpeg_keeps_the_raw_pixel_grid(awkward):
     v = views[3]
     with Image.open(scene / "images" / v.name) as im:
         assert im.getexif().get(0x0112) == 6
-    from murre.io.images import read_rgb
+    from murre.scene.images import read_rgb
 
     assert read_rgb(scene / "images" / v.name).shape[:2] == (v.height, v.width)  # not transposed
     rec = read_model(res.work_dir / "sfm" / "model")
@@ -264,7 +264,7 @@ def test_truncated_jpeg(tmp_path):
 
 def test_jpeg_with_trailing_data_is_fine(tmp_path):
     """Bytes after the end-of-image marker (phones append motion-photo data) do not make a JPEG truncated."""
-    from murre.io.images import verify_image
+    from murre.scene.images import verify_image
 
     images = _jpeg_scene(tmp_path, 1)
     p = images / "v0.jpg"

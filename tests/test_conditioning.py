@@ -6,11 +6,12 @@ import pytest
 import scipy.spatial
 from scipy.spatial import cKDTree
 
-import murre.conditioning as cond
+import murre.depth.conditioning as cond
+import murre.depth.knn as knn
 
-from murre.conditioning import (EmptyConditioningWarning, Normalization, build_conditioning,
-                                compute_normalization, distance_map, knn_densify, knn_densify_reference,
-                                knn_fill)
+from murre.depth.conditioning import (EmptyConditioningWarning, Normalization, build_conditioning,
+                                      compute_normalization, distance_map)
+from murre.depth.knn import knn_densify, knn_densify_reference, knn_fill
 
 
 def _random_sparse(H, W, n, seed=0, clustered=False, centres=8, sigma=10.0):
@@ -230,9 +231,9 @@ def test_knn_far_points_use_wide_keys():
     vals, valid = _random_sparse(700, 900, 6, seed=5)
     _assert_matches_reference(vals, valid, k=3, chunk=1 << 20)
     dtypes = []
-    real = cond._Workspace.int_buffers
+    real = knn._Workspace.int_buffers
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(cond._Workspace, "int_buffers",
+        mp.setattr(knn._Workspace, "int_buffers",
                    lambda self, shape, dtype: dtypes.append(dtype) or real(self, shape, dtype))
         knn_densify(vals, valid, chunk=1 << 20)
     assert np.int64 in dtypes and np.int32 in dtypes  # both key widths were exercised
@@ -250,7 +251,7 @@ class _TreeSpy:
     def __init__(self, mp):
         self.trees = 0
         self.per_pixel = 0
-        real_tree, real_fill = scipy.spatial.cKDTree, cond._fill_by_query
+        real_tree, real_fill = scipy.spatial.cKDTree, knn._fill_by_query
 
         def tree(*a, **kw):
             self.trees += 1
@@ -261,7 +262,7 @@ class _TreeSpy:
             return real_fill(tree_, pvals, ox, oy, s, k)
 
         mp.setattr(scipy.spatial, "cKDTree", tree)
-        mp.setattr(cond, "_fill_by_query", fill)
+        mp.setattr(knn, "_fill_by_query", fill)
 
 
 def test_knn_kdtree_search_and_per_pixel_fallback():
@@ -269,7 +270,7 @@ def test_knn_kdtree_search_and_per_pixel_fallback():
     # blocks cannot be proven and take per-pixel queries.  The result must not change.
     vals, valid = _random_sparse(120, 160, 400, seed=7, clustered=True)
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(cond, "_grid_candidates", _without_grid)
+        mp.setattr(knn, "_grid_candidates", _without_grid)
         spy = _TreeSpy(mp)
         _assert_matches_reference(vals, valid, k=3, candidates=10, block=8)  # some blocks proven, some not
         assert spy.trees >= 1 and 0 < spy.per_pixel
@@ -284,8 +285,8 @@ def test_knn_grid_settles_typical_views_without_kdtree():
     with pytest.MonkeyPatch.context() as mp:
         spy = _TreeSpy(mp)
         dtypes = []
-        real = cond._Workspace.int_buffers
-        mp.setattr(cond._Workspace, "int_buffers",
+        real = knn._Workspace.int_buffers
+        mp.setattr(knn._Workspace, "int_buffers",
                    lambda self, shape, dtype: dtypes.append(dtype) or real(self, shape, dtype))
         _assert_matches_reference(vals, valid, k=3)
         assert spy.trees == 1  # the reference's own tree only: the grid proved every block

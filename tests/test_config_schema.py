@@ -209,14 +209,14 @@ def _train_yaml_files() -> list[Path]:
 
 
 def test_train_conditioning_is_the_dataclass():
-    """configs/train.yaml's conditioning comes from murre.conditioning.ConditioningConfig (the schema node
+    """configs/train.yaml's conditioning comes from murre.depth.conditioning.ConditioningConfig (the schema node
     conditioning/default); method.md's values: k = 3 neighbours, the distance map on, near outliers dropped.
     No training YAML restates one of its defaults, and a misspelt key is refused when composing."""
     from dataclasses import asdict
 
     from omegaconf import OmegaConf
 
-    from murre.conditioning import ConditioningConfig
+    from murre.depth.conditioning import ConditioningConfig
     from tests.helpers.training import compose
 
     want = {"knn_k": 3, "use_distance": True, "max_depth": None, "keep_near_outliers": False}

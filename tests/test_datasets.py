@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from murre.conditioning import build_conditioning
+from murre.depth.conditioning import build_conditioning
 from murre.datasets.augmentation import AugmentationConfig, drop_points, hflip
 from murre.datasets.base import FrameDataset, SampleError, fit_geometry, make_sample
 from murre.datasets.exr import ExrError, read_exr, read_exr_channel
 from murre.datasets.sampler import MixtureBatchSampler, MixtureDataset
-from murre.sparse import ViewPoints
+from murre.depth.sparse import ViewPoints
 from tests.helpers.exr import write_exr
 
 torch.set_num_threads(1)
@@ -26,8 +26,8 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="module")
 def synth_scene(tmp_path_factory):
-    """A small object scene rendered by murre.synthetic (GT cameras, planar depth, images)."""
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    """A small object scene rendered by murre.scene.synthetic (GT cameras, planar depth, images)."""
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     root = tmp_path_factory.mktemp("synth") / "scene"
     return generate_scene(root, SyntheticSceneConfig(seed=7, kind="object", num_views=6, width=160, height=120, arc_deg=100.0,
@@ -145,7 +145,7 @@ def test_sample_normalisation_uses_the_sfm_range_and_inference_conditioning():
 
 def test_training_conditioning_equals_pipeline_conditioning():
     """The dense / distance maps the model trains on are the ones the pipeline builds at inference."""
-    from murre.model.tiny import build_tiny_pipeline
+    from murre.depth.model.tiny import build_tiny_pipeline
 
     pipe = build_tiny_pipeline(0)
     image, depth, pts = _plane_frame(H=48, W=64)
@@ -282,7 +282,7 @@ def test_prepared_scene_is_prepared_again_when_an_sfm_default_changes(synth_scen
 def _write_hypersim(scene, root, mpu=0.0254):
     import h5py
 
-    from murre.io.images import read_rgb
+    from murre.scene.images import read_rgb
     from murre.scene import invert_pose
 
     sd = root / "ai_001_001"
@@ -375,9 +375,9 @@ def test_hypersim_reader_on_published_layout(synth_scene, tmp_path):
 # ----------------------------------------------------------------------------------------------
 
 def test_kenburns_reader_on_published_layout(tmp_path):
-    from murre.io.images import read_rgb
+    from murre.scene.images import read_rgb
     from murre.datasets.kenburns import KenBurnsSource, kenburns_intrinsics
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     scene = generate_scene(tmp_path / "src", SyntheticSceneConfig(seed=11, kind="object", num_views=8, width=192,
                                                                   height=192, fov_deg=65.0))

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from murre.reconstruct import load_config, reconstruct
-from murre.synthetic import SyntheticSceneConfig, generate_scene
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 REPO = Path(__file__).resolve().parents[1]
 FAST = ["progress=false", "report.enabled=false", "evaluation.enabled=false", "fusion=coarse", "fusion.method=points"]
@@ -77,7 +77,7 @@ def _same_depth_files(a: Path, b: Path) -> int:
 
 KILL_RANK1 = '''
 import os, runpy, signal, sys
-import murre.predict as P
+import murre.depth.predict as P
 real, n = P.write_depth_outputs, [0]
 def write(*a, **k):
     if os.environ.get("RANK") == "1" and n[0] == 1:
@@ -124,7 +124,7 @@ def _predict_main():
 
 
 def test_predict_depth_script_across_processes(single, tmp_path):
-    from murre.model.tiny import save_tiny_release
+    from murre.depth.model.tiny import save_tiny_release
 
     ckpt = save_tiny_release(tmp_path / "tiny", default_denoising_steps=1, default_ensemble_size=2)
     # one view per batch: a view's numbers then do not depend on which views share its UNet batch
@@ -158,7 +158,7 @@ def test_predict_depth_script_across_processes(single, tmp_path):
 # ------------------------------------------------------------------------------------------ failures
 ON_RANK1 = '''
 import os, runpy, signal, sys, time
-import murre.predict as P
+import murre.depth.predict as P
 real, n = P.write_depth_outputs, [0]
 def write(*a, **k):
     if os.environ.get("RANK") == "1" and n[0] == 1:
@@ -279,7 +279,7 @@ def test_bench_depth_scaling_fusion_smoke(capsys):
 MEET_TWICE = '''
 import sys, time
 import torch.distributed as dist
-from murre.distributed import view_group
+from murre.depth.distributed import view_group
 g = view_group(60, steps=2)
 g.exchange("first", g.rank)
 if g.rank == 1:

@@ -190,7 +190,7 @@ def test_fused_tsdf_mesh_faces_the_cameras(tmp_path):
     import open3d as o3d
 
     from murre.fusion import FusionView, TsdfOptions, fuse_tsdf, scene_bounds
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     syn = generate_scene(tmp_path / "scene",
                          SyntheticSceneConfig(seed=3, kind="room", num_views=6, width=96, height=72))

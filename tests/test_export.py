@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from murre.reconstruct import load_config, reconstruct
-from murre.synthetic import SyntheticSceneConfig, generate_scene
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 REPO = Path(__file__).resolve().parents[1]
 FAST = ["fusion=coarse", "evaluation.num_samples=20000", "progress=false", "report.enabled=false"]

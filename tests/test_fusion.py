@@ -7,7 +7,7 @@ import pytest
 from murre.fusion import (Bounds, FusionView, PointFusionOptions, PointStreamWriter, TsdfOptions, fuse_points,
                           fuse_tsdf, read_depth_file, read_mesh_ply, read_points_ply, scene_bounds, write_mesh_ply)
 from murre.scene import SceneError
-from murre.synthetic import SyntheticSceneConfig, generate_scene
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 QUIET = dict(log=lambda s: None, progress=False)
 

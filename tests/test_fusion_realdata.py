@@ -17,7 +17,7 @@ pytestmark = pytest.mark.realdata
 
 
 def _scene(request, name: str, fmt: str, src_arg) -> Path:
-    from murre.io.importers import import_scene
+    from murre.scene.importers import import_scene
 
     root = Path(request.config.cache.mkdir(f"murre-{name}"))
     scene = root / "scene"
@@ -57,7 +57,7 @@ def _sensor_reference(scene: Path, src: Path, out: Path, voxel: float) -> Path:
     import cv2
 
     from murre.fusion import FusionView, TsdfOptions, fuse_tsdf, scene_bounds
-    from murre.io.importers import import_7scenes, read_intrinsics
+    from murre.scene.importers import import_7scenes, read_intrinsics
     from murre.scene import opencv_to_colmap_K
 
     if out.is_file():

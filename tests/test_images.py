@@ -1,4 +1,4 @@
-"""One image decoder for training and inference (murre.io.images.read_rgb).
+"""One image decoder for training and inference (murre.scene.images.read_rgb).
 
 Training used to read a 16-bit image as value / 65535 while inference rounded it to 8 bits first
 (value / 257 -> uint8 -> / 255): the same file reached the model with different values.  Every path that
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from murre.io.images import read_rgb, to_uint8
+from murre.scene.images import read_rgb, to_uint8
 
 H, W = 12, 16
 
@@ -82,10 +82,10 @@ def test_training_sources_read_16_bits(tmp_path):
 
 def test_inference_reads_16_bits(tmp_path, monkeypatch):
     """predict_scene hands the pipeline value / 65535, and the pipeline's input conversion keeps it."""
-    from murre.model.tiny import build_tiny_pipeline
-    from murre.pipeline import image_to_tensor
-    from murre.predict import predict_scene
-    from murre.sparse import ViewPoints, save_view_points, sparse_path
+    from murre.depth.model.tiny import build_tiny_pipeline
+    from murre.depth.pipeline import image_to_tensor
+    from murre.depth.predict import predict_scene
+    from murre.depth.sparse import ViewPoints, save_view_points, sparse_path
 
     rgb16 = _rgb16(3)
     (tmp_path / "images").mkdir()

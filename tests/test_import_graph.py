@@ -129,6 +129,6 @@ def test_layers():
     for m, deps in graph.items():
         if not m.startswith("murre.benchmarks"):
             assert not {d for d in deps if d.startswith("murre.benchmarks")}, (m, deps)
-    for m in ("murre.evaluation.metrics", "murre.evaluation.common", "murre.errors", "murre.io.images"):
-        assert graph[m] <= {"murre.errors", "murre.scene", "murre.io.importers", "murre.io.atomic",
+    for m in ("murre.evaluation.metrics", "murre.evaluation.common", "murre.core.errors", "murre.scene.images"):
+        assert graph[m] <= {"murre.core.errors", "murre.scene", "murre.scene.importers", "murre.core.atomic",
                             "murre.evaluation.common"}, (m, graph[m])

@@ -11,7 +11,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from murre.io.importers import (
+from murre.scene.importers import (
     decompose_projection,
     import_7scenes,
     import_cameras,

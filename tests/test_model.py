@@ -1,4 +1,4 @@
-"""murre.model: conv_in expansion, UNet construction, latent codec, empty embedding, loading errors."""
+"""murre.depth.model: conv_in expansion, UNet construction, latent codec, empty embedding, loading errors."""
 from __future__ import annotations
 
 import json
@@ -6,14 +6,14 @@ import json
 import pytest
 import torch
 
-from murre.model import codec
-from murre.model.loading import CheckpointError, load_murre_parts
-from murre.model.runtime import cpu_has_amx_bf16, default_channels_last, resolve_dtype
-from murre.model.text import EMBEDDING_FILE, encode_empty_prompt, load_empty_embedding, save_empty_embedding
-from murre.model.tiny import (build_tiny_text_encoder, build_tiny_tokenizer, build_tiny_unet, build_tiny_vae,
+from murre.depth.model import codec
+from murre.depth.model.loading import CheckpointError, load_murre_parts
+from murre.depth.model.runtime import cpu_has_amx_bf16, default_channels_last, resolve_dtype
+from murre.depth.model.text import EMBEDDING_FILE, encode_empty_prompt, load_empty_embedding, save_empty_embedding
+from murre.depth.model.tiny import (build_tiny_text_encoder, build_tiny_tokenizer, build_tiny_unet, build_tiny_vae,
                               save_tiny_release, save_tiny_stable_diffusion)
-from murre.model.loading import build_unet_from_sd
-from murre.model.unet import check_unet, expand_conv_in, input_layout
+from murre.depth.model.loading import build_unet_from_sd
+from murre.depth.model.unet import check_unet, expand_conv_in, input_layout
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -8,11 +8,11 @@ import pytest
 import torch
 
 from murre import MurrePipeline, MurrePipelineOutput
-from murre.model.codec import decode_depth
-from murre.model.text import encode_empty_prompt
-from murre.model.tiny import save_tiny_release, save_tiny_stable_diffusion
-from murre.pipeline import ensemble_median, pad_to_multiple, processing_size, unpad
-from murre.sparse import ViewPoints, save_view_points, sparse_path
+from murre.depth.model.codec import decode_depth
+from murre.depth.model.text import encode_empty_prompt
+from murre.depth.model.tiny import save_tiny_release, save_tiny_stable_diffusion
+from murre.depth.pipeline import ensemble_median, pad_to_multiple, processing_size, unpad
+from murre.depth.sparse import ViewPoints, save_view_points, sparse_path
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -45,7 +45,7 @@ def pipe(release):
 
 
 def test_release_layout_loads_offline_and_drops_text_encoder(release, pipe):
-    from murre.model.loading import load_text_encoder, load_tokenizer
+    from murre.depth.model.loading import load_text_encoder, load_tokenizer
     assert isinstance(pipe, MurrePipeline) and pipe.text_encoder is None and pipe.tokenizer is None
     expected = encode_empty_prompt(load_tokenizer(release / "tokenizer"), load_text_encoder(release / "text_encoder"))
     torch.testing.assert_close(pipe.empty_text_embedding, expected)
@@ -267,7 +267,7 @@ def test_from_stable_diffusion(tmp_path):
 
 
 def test_from_pretrained_errors(tmp_path):
-    from murre.model.loading import CheckpointError
+    from murre.depth.model.loading import CheckpointError
     with pytest.raises(CheckpointError, match="does not exist"):
         MurrePipeline.from_pretrained(tmp_path / "missing")
     save_tiny_release(tmp_path / "four", unet_in_channels=4)
@@ -293,7 +293,7 @@ def _scene(tmp_path, names=("a.png", "sub/b.png", "c.png")):
 
 def test_predict_scene_outputs_and_resume(pipe, tmp_path):
     import cv2
-    from murre.predict import depth_files, predict_scene
+    from murre.depth.predict import depth_files, predict_scene
     work, images, names = _scene(tmp_path)
     s1 = predict_scene(pipe, work, images, names, views_per_batch=2, progress=False, **KW)
     assert s1.predicted == names and not s1.skipped
@@ -323,9 +323,9 @@ def test_predict_scene_outputs_and_resume(pipe, tmp_path):
 def test_predict_scene_stage_arguments(pipe, tmp_path):
     """What reconstruct's depth stage passes to the one per-view loop: its own fingerprint, the SfM cameras'
     sizes (an image of another size is named), depth.min_points (a view below it is written without depth)."""
-    from murre.predict import depth_files, is_finished, predict_scene
+    from murre.depth.predict import depth_files, is_finished, predict_scene
     from murre.scene import SceneError
-    from murre.sparse import load_view_points
+    from murre.depth.sparse import load_view_points
     work, images, names = _scene(tmp_path)
     counts = {n: len(load_view_points(sparse_path(work, n))) for n in names}
     few = min(counts, key=counts.get)
@@ -352,8 +352,8 @@ def test_conditioning_override_leaves_the_checkpoint_config(pipe, tmp_path, monk
     """reconstruct's conditioning.* overrides reach build_conditioning as call arguments (predict_scene ->
     predict_views): the loaded pipeline's config is unchanged afterwards (it used to be rewritten with
     register_to_config)."""
-    import murre.pipeline as mp
-    from murre.predict import predict_scene
+    import murre.depth.pipeline as mp
+    from murre.depth.predict import predict_scene
     work, images, names = _scene(tmp_path, names=("a.png",))
     real, seen = mp.build_conditioning, []
 
@@ -375,13 +375,13 @@ def test_conditioning_override_leaves_the_checkpoint_config(pipe, tmp_path, monk
 
 
 def test_predict_scene_runs_the_baseline(tmp_path):
-    """The KNN baseline goes through the same loop (murre.baseline.BaselineSource): no image is read, the depth
+    """The KNN baseline goes through the same loop (murre.depth.baseline.BaselineSource): no image is read, the depth
     is baseline_depth's at the capped size, the sidecar records the baseline's options."""
     import shutil
 
-    from murre.baseline import BaselineOptions, BaselineSource, baseline_depth
-    from murre.predict import depth_files, predict_scene
-    from murre.sparse import load_view_points
+    from murre.depth.baseline import BaselineOptions, BaselineSource, baseline_depth
+    from murre.depth.predict import depth_files, predict_scene
+    from murre.depth.sparse import load_view_points
     work, images, names = _scene(tmp_path)
     shutil.rmtree(images)
     with pytest.raises(ValueError, match="needs the views' sizes"):
@@ -426,7 +426,7 @@ def test_model_config_yaml(release):
 
     from omegaconf import OmegaConf
 
-    from murre.predict import pipeline_from_config
+    from murre.depth.predict import pipeline_from_config
     cfg = OmegaConf.load(Path(__file__).resolve().parents[1] / "configs" / "model" / "murre.yaml")
     cfg.checkpoint, cfg.dtype, cfg.ensemble_size = str(release), "fp32", 2
     p, kwargs = pipeline_from_config(OmegaConf.to_container(cfg, resolve=True))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from murre.reconstruct import ConfigError, load_config, options_from_config, reconstruct, shard
-from murre.synthetic import SyntheticSceneConfig, generate_scene
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 REPO = Path(__file__).resolve().parents[1]
 FAST = ["fusion=coarse", "evaluation.num_samples=40000", "progress=false"]
@@ -136,7 +136,7 @@ def test_second_run_is_cached(done, tmp_path):
 
 
 def test_interrupted_depth_stage_resumes(done, tmp_path, monkeypatch):
-    import murre.predict as predict
+    import murre.depth.predict as predict
 
     scene, res, _ = done
     work = _copy_work(done, tmp_path / "w")
@@ -173,8 +173,8 @@ def test_sharded_depth_matches_single_process(done, tmp_path):
 
 
 def test_murre_source_with_tiny_checkpoint(done, tmp_path, monkeypatch):
-    import murre.predict as predict
-    from murre.model.tiny import save_tiny_release
+    import murre.depth.predict as predict
+    from murre.depth.model.tiny import save_tiny_release
 
     scene, res, _ = done
     real, loops = predict.predict_scene, []
@@ -202,7 +202,7 @@ def test_murre_source_with_tiny_checkpoint(done, tmp_path, monkeypatch):
 @pytest.mark.parametrize("case", ["missing", "empty", "no_unet", "truncated_weights"])
 def test_checkpoint_is_checked_before_any_stage(done, tmp_path, case):
     """A bad model.checkpoint used to surface after SfM (minutes on real scenes)."""
-    from murre.model.tiny import save_tiny_release
+    from murre.depth.model.tiny import save_tiny_release
     from murre.scene import SceneError
 
     scene, res, _ = done
@@ -249,7 +249,7 @@ def _nan_weights(ckpt: Path) -> None:
 def test_predict_depth_source_and_nonfinite_weights(done, tmp_path, capsys):
     """predict_depth.py: a second run with other settings or another checkpoint recomputes (it used to say
     "skipped N finished"); NaN weights stop the run naming the checkpoint, and the good depth stays."""
-    from murre.model.tiny import save_tiny_release
+    from murre.depth.model.tiny import save_tiny_release
 
     scene, res, _ = done
     work = _copy_work(done, tmp_path / "w")
@@ -282,8 +282,8 @@ def test_predict_depth_source_and_nonfinite_weights(done, tmp_path, capsys):
 
 
 def test_nonfinite_weights_in_reconstruct(done, tmp_path):
-    from murre.model.tiny import save_tiny_release
-    from murre.predict import NonFiniteDepthError
+    from murre.depth.model.tiny import save_tiny_release
+    from murre.depth.predict import NonFiniteDepthError
 
     scene, res, _ = done
     ckpt = save_tiny_release(tmp_path / "bad", default_denoising_steps=1, default_ensemble_size=1)
@@ -303,7 +303,7 @@ def test_workers_die_with_their_parent(done, tmp_path):
     import signal
     import time
 
-    from murre.model.tiny import save_tiny_release
+    from murre.depth.model.tiny import save_tiny_release
 
     scene, res, _ = done
     ckpt = save_tiny_release(tmp_path / "tiny", default_denoising_steps=1, default_ensemble_size=1)
@@ -433,8 +433,8 @@ def test_cli_bad_override_and_missing_scene(tmp_path):
 
 
 def test_baseline_depth_unit():
-    from murre.baseline import BaselineOptions, baseline_depth, knn_spread
-    from murre.sparse import ViewPoints
+    from murre.depth.baseline import BaselineOptions, baseline_depth, knn_spread
+    from murre.depth.sparse import ViewPoints
 
     rng = np.random.default_rng(0)
     u, v = rng.uniform(0, 64, 40), rng.uniform(0, 48, 40)

@@ -5,7 +5,7 @@ loaded with ``MurrePipeline.from_pretrained``; the UNet's input is captured with
 compared, channel by channel, with values this file computes itself from the formulas -- numpy and scipy
 for the conditioning (percentiles, inverse-distance weights, a 5x5 chamfer distance by Dijkstra), and
 diffusers / transformers models loaded straight from the folder for the VAE, the DDIM loop and the text
-encoder -- never with ``murre.conditioning`` or the pipeline's own helpers.
+encoder -- never with ``murre.depth.conditioning`` or the pipeline's own helpers.
 """
 from __future__ import annotations
 
@@ -20,10 +20,10 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from murre import MurrePipeline
-from murre.align import AlignmentWarning
-from murre.model.loading import CheckpointError
-from murre.model.text import EMBEDDING_FILE, encode_empty_prompt, save_empty_embedding
-from murre.model.tiny import save_tiny_release, save_tiny_stable_diffusion
+from murre.depth.align import AlignmentWarning
+from murre.depth.model.loading import CheckpointError
+from murre.depth.model.text import EMBEDDING_FILE, encode_empty_prompt, save_empty_embedding
+from murre.depth.model.tiny import save_tiny_release, save_tiny_stable_diffusion
 
 H, W = 16, 20  # a multiple of the tiny model's pad multiple (4): no padding
 STEPS = 2
@@ -272,7 +272,7 @@ def _padded_embedding(models) -> torch.Tensor:
 def test_padded_stored_embedding_is_recomputed_from_the_text_encoder(tmp_path, models, caplog):
     folder = save_tiny_release(tmp_path / "old")
     save_empty_embedding(_padded_embedding(models), folder)  # what murre wrote before the fix
-    with caplog.at_level(logging.WARNING, logger="murre.model.loading"):
+    with caplog.at_level(logging.WARNING, logger="murre.depth.model.loading"):
         p = MurrePipeline.from_pretrained(folder, device="cpu", dtype="fp32")
     assert p.empty_text_embedding.shape == (1, 2, 32)
     torch.testing.assert_close(p.empty_text_embedding, expected_embedding(models))

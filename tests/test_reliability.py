@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 from murre.reconstruct import load_config, reconstruct
-from murre.synthetic import SyntheticSceneConfig, generate_scene
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 REPO = Path(__file__).resolve().parents[1]
 FAST = ["fusion=coarse", "evaluation.num_samples=20000", "report.enabled=false", "progress=false"]
@@ -327,19 +327,19 @@ def test_sigterm_during_a_long_native_call(tmp_path):
 
 
 def test_every_entry_point_installs_the_handlers():
-    """Each script runs its main inside murre.signals.cli() (which installs the handlers after pycolmap)."""
+    """Each script runs its main inside murre.core.signals.cli() (which installs the handlers after pycolmap)."""
     missing = []
     for path in sorted((REPO / "scripts").glob("*.py")):
         tree = ast.parse(path.read_text())
         calls = [c for c in ast.walk(tree) if isinstance(c, ast.Call)
-                 and ast.unparse(c.func) in ("signals.cli", "murre.signals.cli")]
+                 and ast.unparse(c.func) in ("signals.cli", "murre.core.signals.cli")]
         if not calls or not any(isinstance(n, ast.If) and "__main__" in ast.unparse(n.test) for n in tree.body):
             missing.append(path.name)
     assert not missing, missing
 
 
 def test_signal_handlers_win_over_glog(tmp_path):
-    code = ("from murre import signals; signals.install(); import pycolmap, open3d, signal, os, time\n"
+    code = ("from murre.core import signals; signals.install(); import pycolmap, open3d, signal, os, time\n"
             "import cv2, numpy as np\n"  # (pycolmap's libz loaded before OpenCV's libpng broke PNG writing)
             f"assert cv2.imwrite({str(tmp_path / 'x.png')!r}, np.zeros((64, 64), np.uint8))\n"
             "assert signals.installed()\n"

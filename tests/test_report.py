@@ -8,7 +8,7 @@ import subprocess
 import pytest
 
 from murre.reconstruct import load_config, reconstruct
-from murre.synthetic import SyntheticSceneConfig, generate_scene
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 FAST = ["fusion=coarse", "evaluation.num_samples=30000", "progress=false"]
 
@@ -42,7 +42,7 @@ def test_report_sections_and_per_view_images(run):
 
 
 def test_report_embedded_images(run, tmp_path):
-    from murre.report import ReportOptions, write_report
+    from murre.reconstruct.report import ReportOptions, write_report
     from murre.scene import views_from_reconstruction
     from murre.sfm import load_sfm
 

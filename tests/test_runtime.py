@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from murre.model import runtime
-from murre.model.runtime import CpuInfo, detect_cpu, runtime_plan
+from murre.depth.model import runtime
+from murre.depth.model.runtime import CpuInfo, detect_cpu, runtime_plan
 
 CPU = torch.device("cpu")
 SPR_FLAGS = "fpu sse4_2 avx avx2 fma avx512f avx512dq avx512cd avx512bw avx512vl avx512_bf16 avx512_vnni amx_bf16 amx_tile amx_int8"
@@ -92,7 +92,7 @@ def test_runtime_plan_per_cpu_kind(fake_cpu):
 
 
 def test_set_runtime_gives_each_module_its_memory_format(fake_cpu):
-    from murre.pipeline import MurrePipeline
+    from murre.depth.pipeline import MurrePipeline
     from murre.training.components import tiny
 
     fake_cpu("AMD EPYC 7B13", EPYC_FLAGS, aten="AVX2")

@@ -16,14 +16,14 @@ from murre.sfm.dense import (DenseOptions, _sgbm, auto_grid_step, lr_check, pair
                              sample_disparity, select_pairs)
 from murre.sfm.features import resolve_sift_settings
 from murre.sfm.learned import LearnedMatcherError, LoftrOptions, find_weights, loftr_grid
-from murre.sparse import load_view_points, sparse_path
-from murre.synthetic import SyntheticSceneConfig, generate_scene
+from murre.depth.sparse import load_view_points, sparse_path
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _look_at(center, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """world-to-camera 3x4 (OpenCV axes), written out here independently of murre.synthetic."""
+    """world-to-camera 3x4 (OpenCV axes), written out here independently of murre.scene.synthetic."""
     z = np.asarray(target, float) - center
     z /= np.linalg.norm(z)
     x = np.cross(z, up)

@@ -13,12 +13,12 @@ import cv2
 import numpy as np
 import pytest
 
-from murre.conditioning import build_conditioning
-from murre.geometry import apply_similarity, umeyama
-from murre.io.importers import import_scene
+from murre.depth.conditioning import build_conditioning
+from murre.core.geometry import apply_similarity, umeyama
+from murre.scene.importers import import_scene
 from murre.scene import read_model, views_from_reconstruction
 from murre.sfm import SfmOptions, load_sfm, run_sfm
-from murre.sparse import load_view_points, sparse_path
+from murre.depth.sparse import load_view_points, sparse_path
 from tests.conftest import shared_dataset
 
 pytestmark = pytest.mark.realdata
@@ -166,7 +166,7 @@ def test_fountain_dense_matcher(fountain, tmp_path):
 @pytest.fixture(scope="module")
 def dtu3(tmp_path_factory):
     """DTU scan24 (MonoSDF crops), the paper's 3 views 22/25/28, imported as a new user would."""
-    from murre.io.importers import import_cameras, populate_scene_images
+    from murre.scene.importers import import_cameras, populate_scene_images
     from murre.scene import write_known_model
 
     src = shared_dataset("dtu_scan24_monosdf")
@@ -217,8 +217,8 @@ def test_dtu_sift_and_dense_depths_agree(dtu3):
 
 @pytest.mark.parametrize("kind, views, arc", [("object", 8, 360.0), ("object", 3, 105.0)])
 def test_synthetic_error_distribution_both_modes(tmp_path, kind, views, arc):
-    """murre.synthetic scenes with exact depth: the error distribution of the sparse points, SIFT and dense."""
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    """murre.scene.synthetic scenes with exact depth: the error distribution of the sparse points, SIFT and dense."""
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=3 if views > 3 else 7, kind=kind, num_views=views,
                                                               arc_deg=arc, write_known_cameras=True))

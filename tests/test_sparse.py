@@ -2,7 +2,7 @@ import numpy as np
 import pycolmap
 
 from murre.scene import KnownView, reconstruction_from_views
-from murre.sparse import (ViewPoints, all_view_points, load_view_points, rasterize, save_view_points, sparse_path,
+from murre.depth.sparse import (ViewPoints, all_view_points, load_view_points, rasterize, save_view_points, sparse_path,
                           view_points)
 
 

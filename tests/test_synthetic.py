@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from murre.scene import invert_pose, project_points
-from murre.synthetic import SyntheticSceneConfig, generate_scene, load_synthetic_scene
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene, load_synthetic_scene
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -89,7 +89,7 @@ def test_callback_and_logger_configs_instantiate(tmp_path, group):
 
 
 def test_train_model_configs_instantiate(tmp_path):
-    from murre.model.tiny import save_tiny_release, save_tiny_stable_diffusion
+    from murre.depth.model.tiny import save_tiny_release, save_tiny_stable_diffusion
 
     sd = save_tiny_stable_diffusion(tmp_path / "sd2")
     rel = save_tiny_release(tmp_path / "murre")

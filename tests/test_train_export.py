@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
-from murre.pipeline import MurrePipeline
+from murre.depth.pipeline import MurrePipeline
 from murre.training.run import run
 from tests.helpers.training import compose, debug_overrides
 

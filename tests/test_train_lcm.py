@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from murre.pipeline import MurrePipeline
+from murre.depth.pipeline import MurrePipeline
 from murre.training.lcm import MurreLCMModule, predicted_x0_eps
 from murre.training.run import run
 from tests.helpers.training import compose, debug_overrides
@@ -129,7 +129,7 @@ def test_teacher_output_pool_is_the_teachers_pipeline_output(debug_data, debug_t
     pipeline's normalised depth run with the same noise)."""
     from torch.utils.data import default_collate
 
-    from murre.model.codec import decode_depth, encode_depth
+    from murre.depth.model.codec import decode_depth, encode_depth
     from murre.training.components import from_murre
     from murre.training.teacher import ensure_teacher
 

@@ -1,4 +1,4 @@
-# Scenes from murre.synthetic, rendered and triangulated on first use (prepare: true; cached under
+# Scenes from murre.scene.synthetic, rendered and triangulated on first use (prepare: true; cached under
 # paths.data_dir).  Split files: data/splits/<name>_{train,val}.txt, one "<room|object> <seed>" per line.
 _target_: murre.datasets.datamodule.MurreDataModule
 train:

@@ -1,4 +1,4 @@
-# Murre depth model: murre.predict.pipeline_from_config(cfg) -> (MurrePipeline, predict kwargs).
+# Murre depth model: murre.depth.predict.pipeline_from_config(cfg) -> (MurrePipeline, predict kwargs).
 # null = the checkpoint's stored default (model_index.json; the release: 10 DDIM steps, ensemble 5).
 checkpoint: ${oc.env:MURRE_CHECKPOINT,null}   # local checkpoint folder (never downloaded)
 device: auto            # auto (cuda > mps > cpu) | cpu | cuda | cuda:N | mps

@@ -38,7 +38,7 @@ from murre.benchmarks.base import SceneSpec, geometry_file, gt_root
 from murre.evaluation.common import (EvaluationError, Geometry, NpzCameras, compact, load_geometry,
                                      merge_duplicate_vertices, read_npz_cameras, save_geometry)
 from murre.evaluation.metrics import nn_distances
-from murre.io.importers import import_monosdf, import_neus
+from murre.scene.importers import import_monosdf, import_neus
 
 __all__ = ["DTU_SCANS", "DTU_VIEWS", "DTUGroundTruth", "load_dtu_gt", "read_dtu_mask", "load_dtu_masks", "dilate_mask",
            "cull_dtu", "densify_mesh", "radius_downsample", "dtu_chamfer", "evaluate_dtu_scene",

@@ -28,9 +28,10 @@ from murre.benchmarks.paper import PAPER_TABLES, paper_table
 from murre.benchmarks.plots import error_histogram, scene_bar_chart
 from murre.benchmarks.tables import text_report, write_benchmark_tables
 from murre.evaluation.common import EvaluationError
-from murre.io.importers import populate_scene_images
+from murre.scene.importers import populate_scene_images
 from murre.reconstruct import reconstruct
-from murre.scene import SceneError, write_known_model
+from murre.core.errors import UsageError
+from murre.scene import write_known_model
 
 __all__ = ["SceneSpec", "BENCHMARKS", "evaluate", "scene_specs", "prediction_path", "open_choices",
            "config_departures", "prepare_scene", "reconstruct_scene", "to_plain", "merge_results"]
@@ -121,7 +122,7 @@ def prepare_scene(cfg: dict, spec: SceneSpec, scene_dir: Path) -> Path:
         _remove_stale_images(scene_dir, {v.name for v in views})
         populate_scene_images(scene_dir, views, image_dir, mode=cfg["benchmark"]["prepare"].get("link_mode", "link"))
         write_known_model(scene_dir, views)
-    except SceneError as e:
+    except UsageError as e:
         raise EvaluationError(str(e)) from None
     (scene_dir / "benchmark_scene.json").write_text(json.dumps(
         {"benchmark": cfg["benchmark"]["name"], "scene": spec.key, "source": str(spec.data_dir),
@@ -182,7 +183,7 @@ def reconstruct_scene(cfg: dict, scene_dir: Path, work_dir: Path) -> dict:
         log = print if r.get("stream_output", True) else (lambda msg: None)
         try:
             res = reconstruct(scene_dir, overrides=overrides, log=log)
-        except SceneError as e:
+        except UsageError as e:
             raise EvaluationError(f"reconstruction of {scene_dir} failed: {e}") from None
         return {"seconds": time.perf_counter() - t0, "depth_source": res.depth_source, "overrides": overrides}
     _reconstruct_subprocess(cfg, scene_dir, overrides)

@@ -35,7 +35,7 @@ from murre.benchmarks.paper import scannet_scenes
 from murre.evaluation.common import (EvaluationError, Geometry, load_geometry, merge_duplicate_vertices, read_matrix,
                                      read_npz_cameras, save_geometry)
 from murre.evaluation.metrics import nn_distances
-from murre.io.importers import import_monosdf
+from murre.scene.importers import import_monosdf
 from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
 
 __all__ = ["voxel_downsample", "render_depth", "refuse", "scannet_prf", "ManhattanFrames", "load_manhattan_frames",

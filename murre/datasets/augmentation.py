@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from murre.sparse import ViewPoints
+from murre.depth.sparse import ViewPoints
 
 __all__ = ["AugmentationConfig", "hflip", "drop_points", "color_jitter"]
 

@@ -2,7 +2,7 @@
 
 A :class:`FrameSource` knows a dataset's published layout: it lists frames and reads, per frame, the
 image (float RGB in [0, 1]), the GT *planar* depth (0 or non-finite = invalid) and the view's sparse
-SfM points (:class:`murre.sparse.ViewPoints`, written once by ``scripts/prepare_training_data.py``).
+SfM points (:class:`murre.depth.sparse.ViewPoints`, written once by ``scripts/prepare_training_data.py``).
 :func:`make_sample` turns these into a training sample, identically for every dataset:
 
 1. scale so the frame covers the training resolution, then crop (centre, or random when asked); the
@@ -12,7 +12,7 @@ SfM points (:class:`murre.sparse.ViewPoints`, written once by ``scripts/prepare_
 3. rasterise the points at the training resolution (nearest point wins a pixel);
 4. when the source's GT and SfM units differ (SfM with unknown scale), scale the GT by the median of
    ``z_sfm / z_gt`` over the points (``gt_scale="median"``);
-5. :func:`murre.conditioning.build_conditioning` -- the same code inference runs -- gives the
+5. :func:`murre.depth.conditioning.build_conditioning` -- the same code inference runs -- gives the
    normalisation range (d_min, d_max), the KNN-densified map and the distance map;
 6. the GT depth is normalised with *that view's SfM range* (clipped to [0, 1]), so the model learns to
    predict at the SfM scale; invalid GT pixels are filled with the densified conditioning (they are
@@ -26,9 +26,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from murre.conditioning import build_conditioning
+from murre.depth.conditioning import build_conditioning
 from murre.datasets.augmentation import AugmentationConfig, color_jitter, drop_points, hflip
-from murre.sparse import ViewPoints
+from murre.depth.sparse import ViewPoints
 
 __all__ = ["FrameRef", "FrameSource", "SampleError", "DataError", "MISSING_SCENES", "make_sample", "FrameDataset",
            "read_split_file",

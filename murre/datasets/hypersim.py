@@ -56,7 +56,7 @@ import numpy as np
 from murre.datasets.base import (MISSING_SCENES, DataError, FrameRef, FrameSource, SampleError,
                                  check_missing_scenes, read_split_file)
 from murre.datasets.scene_folder import prepare_scene
-from murre.sparse import ViewPoints, load_view_points, sparse_path
+from murre.depth.sparse import ViewPoints, load_view_points, sparse_path
 
 __all__ = ["HypersimSource", "hypersim_tonemap", "distance_to_planar", "hypersim_intrinsics",
            "hypersim_cam_from_world", "read_hdf5", "HYPERSIM_WIDTH", "HYPERSIM_HEIGHT", "HYPERSIM_FOV_X_DEG"]

@@ -33,8 +33,8 @@ from murre.datasets.base import (MISSING_SCENES, DataError, FrameRef, FrameSourc
                                  read_split_file)
 from murre.datasets.exr import read_exr_channel
 from murre.datasets.scene_folder import PREP_FILE, prepare_scene
-from murre.io.images import read_rgb
-from murre.sparse import ViewPoints, load_view_points, sparse_path
+from murre.scene.images import read_rgb
+from murre.depth.sparse import ViewPoints, load_view_points, sparse_path
 
 __all__ = ["KenBurnsSource", "KENBURNS_VIEWS", "KENBURNS_DEFAULT_SFM", "kenburns_intrinsics"]
 

@@ -1,4 +1,4 @@
-"""The project's own scene-folder format as a training source (what ``murre.synthetic`` writes).
+"""The project's own scene-folder format as a training source (what ``murre.scene.synthetic`` writes).
 
 Per scene::
 
@@ -23,11 +23,11 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.fingerprint import fingerprint as _fingerprint
+from murre.core.fingerprint import fingerprint as _fingerprint
 from murre.datasets.base import (MISSING_SCENES, DataError, FrameRef, FrameSource, check_missing_scenes,
                                  read_split_file)
-from murre.io.images import read_rgb
-from murre.sparse import ViewPoints, load_view_points, sparse_path
+from murre.scene.images import read_rgb
+from murre.depth.sparse import ViewPoints, load_view_points, sparse_path
 
 __all__ = ["SceneFolderSource", "prepare_scene", "prep_fingerprint", "PREP_FILE", "PREP_FAILED_FILE", "atomic_write_json"]
 
@@ -37,7 +37,7 @@ PREP_VERSION = 2  # 2: the fingerprint covers every SfM option, defaults include
 
 
 def atomic_write_json(path: Path, obj) -> None:
-    from murre.io.atomic import atomic_json
+    from murre.core.atomic import atomic_json
 
     atomic_json(path, obj, indent=2)
 

@@ -2,7 +2,7 @@
 
 A split file lists one scene per line, ``<kind> <seed>`` (``kind`` = room | object), e.g.
 ``data/splits/tiny_synthetic_train.txt``.  ``prepare()`` renders each missing scene with
-:func:`murre.synthetic.generate_scene` (with its GT cameras written as ``sparse/0``) into
+:func:`murre.scene.synthetic.generate_scene` (with its GT cameras written as ``sparse/0``) into
 ``root/<kind>_<seed>`` and runs the foundation SfM in triangulation mode from those cameras, exactly
 as Hypersim is prepared; both steps are skipped when already done with the same settings.  Frames are
 then read as scene folders (:class:`murre.datasets.scene_folder.SceneFolderSource`).
@@ -31,7 +31,7 @@ def parse_synthetic_split(path) -> list[tuple[str, int]]:
 
 class SyntheticSource(SceneFolderSource):
     """Synthetic scenes rendered on demand.  ``scenes``: list of ``(kind, seed)`` or ``split_file``;
-    ``width`` / ``height`` / ``num_views`` / ``generator``: :class:`murre.synthetic.SyntheticSceneConfig`
+    ``width`` / ``height`` / ``num_views`` / ``generator``: :class:`murre.scene.synthetic.SyntheticSceneConfig`
     fields (``generator`` holds any further ones)."""
 
     def __init__(self, root, split_file=None, scenes: Sequence | None = None, name: str = "synthetic",
@@ -51,7 +51,7 @@ class SyntheticSource(SceneFolderSource):
         return f"{kind}_{seed:04d}"
 
     def scene_config(self, kind: str, seed: int):
-        from murre.synthetic import SyntheticSceneConfig
+        from murre.scene.synthetic import SyntheticSceneConfig
 
         return SyntheticSceneConfig(seed=seed, kind=kind, num_views=self.num_views, width=self.width,
                                     height=self.height, write_known_cameras=True, **self.generator)
@@ -68,7 +68,7 @@ class SyntheticSource(SceneFolderSource):
         return all(stored.get(k) == v for k, v in want.items())
 
     def prepare(self, log: Callable[[str], None] = print, force: bool = False, shard: tuple[int, int] = (0, 1)) -> dict:
-        from murre.synthetic import generate_scene
+        from murre.scene.synthetic import generate_scene
 
         stats = {"generated": 0, "done": 0, "cached": 0, "failed": 0}
         self.root.mkdir(parents=True, exist_ok=True)

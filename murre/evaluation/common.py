@@ -138,7 +138,7 @@ def compact(geom: Geometry, keep_vertex: np.ndarray) -> Geometry:
 
 
 def read_matrix(path: Path | str, shape: tuple[int, int], what: str = "matrix") -> np.ndarray:
-    from murre.io.importers import read_matrix_text
+    from murre.scene.importers import read_matrix_text
     from murre.scene import SceneError
 
     try:
@@ -185,7 +185,7 @@ class NpzCameras:
 
     def camera(self, i: int, normalized: bool) -> tuple[np.ndarray, np.ndarray]:
         """(K 3x3 with K[2,2]=1, integer pixel centres; world-to-camera 3x4) of camera i."""
-        from murre.io.importers import decompose_projection
+        from murre.scene.importers import decompose_projection
 
         K, R, t = decompose_projection(self.projection(i, normalized))
         return K, np.concatenate([R, t[:, None]], 1)

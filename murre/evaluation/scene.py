@@ -28,9 +28,9 @@ import numpy as np
 
 from murre.evaluation.metrics import depth_metrics, sample_mesh_points
 from murre.fusion.views import read_depth_file
-from murre.geometry import umeyama
-from murre.io.atomic import atomic_json
-from murre.predict import depth_files, is_finished
+from murre.core.geometry import umeyama
+from murre.core.atomic import atomic_json
+from murre.depth.predict import depth_files, is_finished
 from murre.scene import SceneError, project_points, read_model, views_from_reconstruction
 from murre.sfm import load_sfm
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from murre.io.atomic import OutputError, atomic_open, ensure_dir, os_error_message
+from murre.core.atomic import OutputError, atomic_open, ensure_dir, os_error_message
 
 __all__ = ["write_mesh_ply", "write_points_ply", "PointStreamWriter", "read_mesh_ply", "read_points_ply"]
 

@@ -123,7 +123,7 @@ class FusionView:
             return None
         import cv2
 
-        from murre.io.images import read_rgb
+        from murre.scene.images import read_rgb
 
         try:
             rgb = read_rgb(self.image_path)
@@ -141,7 +141,7 @@ def fusion_views(work_dir: Path | str, names: Sequence[str] | None = None, log: 
     Views without depth are left out with one log line (or raise with ``require_all``).
     ``max_resolution``: see :attr:`FusionView.max_resolution`.
     """
-    from murre.predict import depth_files, is_finished
+    from murre.depth.predict import depth_files, is_finished
     from murre.scene import views_from_reconstruction
     from murre.sfm import load_sfm
 

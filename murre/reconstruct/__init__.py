@@ -19,10 +19,10 @@ resumable per view: a view is finished when its JSON sidecar (written last) carr
 fingerprint.  Every file is written to a temporary sibling and renamed into place, so nothing
 half-written is ever read back; leftovers of a run that died are removed at the next start.
 
-Depth sources: ``model.checkpoint=PATH`` runs the Murre pipeline (``murre.predict.pipeline_from_config``);
-without a checkpoint the KNN-densified SfM depth baseline (:mod:`murre.baseline`) runs, and the log,
+Depth sources: ``model.checkpoint=PATH`` runs the Murre pipeline (``murre.depth.predict.pipeline_from_config``);
+without a checkpoint the KNN-densified SfM depth baseline (:mod:`murre.depth.baseline`) runs, and the log,
 the summary and the report say so.  Under ``accelerate launch`` / ``torchrun`` the depth stage runs on every
-rank (views split with accelerate's state, :mod:`murre.distributed`); rank 0 runs SfM before and fusion
+rank (views split with accelerate's state, :mod:`murre.depth.distributed`); rank 0 runs SfM before and fusion
 after the ranks' two meeting points, where an error on any rank stops every rank with one line naming it
 (``depth.barrier_timeout_s`` bounds the wait for a lost process).  ``depth.num_processes > 1`` without a launcher spawns that many local processes that
 run the same code (one GPU each when there are enough GPUs).
@@ -35,13 +35,16 @@ The package, one module per job::
     config.py    the options dataclasses (the one schema, registered in Hydra's ConfigStore), the strict
                  builder (types checked, keys named), load_config / options_from_config / options_from_argv
     workdir.py   the work folder's infrastructure: fingerprints, atomic JSON, the pid lock, leftovers
-    depth.py     the depth stage: views through murre.predict.predict_scene, sharding, launched ranks
+    depth.py     the depth stage of a run: fingerprint, views to compute, record (the views themselves run in
+                 murre.depth.stage: one process, spawned processes or launched ranks)
+    report.py    report.html: one self-contained page per run
     run.py       reconstruct(): the stages in order, run.json, fuse_work_dir, the end-of-run summary
 """
-from murre.reconstruct.config import (CONFIG_DIR, GROUP_SCHEMAS, STAGES, ConditioningOptions, ConfigError, DepthOptions,
-                                     FusionOptions, RunOptions, load_config, options_from_argv, options_from_config,
-                                     register_configs)
-from murre.reconstruct.depth import DepthStageError, shard
+from murre.core.errors import ConfigError
+from murre.reconstruct.config import (CONFIG_DIR, GROUP_SCHEMAS, STAGES, ConditioningOptions, DepthOptions,
+                                      FusionOptions, RunOptions, load_config, options_from_argv, options_from_config,
+                                      register_configs)
+from murre.depth.stage import DepthStageError, shard
 from murre.reconstruct.run import BASELINE_NOTE, ReconstructionResult, format_run_summary, fuse_work_dir, reconstruct
 
 __all__ = ["reconstruct", "load_config", "options_from_config", "options_from_argv", "RunOptions", "DepthOptions",

@@ -2,31 +2,24 @@
 the strict builder that checks types and names the key, and composing ``configs/reconstruct.yaml``."""
 from __future__ import annotations
 
-import json
-import types
-import typing
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence, Union
+from typing import Any, Sequence
 
-from murre.baseline import BaselineOptions
+from murre.core.errors import ConfigError
+from murre.core.schema import build_options, to_plain
+from murre.depth.baseline import BaselineOptions
 from murre.evaluation.scene import EvaluationOptions
 from murre.fusion.points import PointFusionOptions
 from murre.fusion.tsdf import TsdfOptions
-from murre.predict import DEFAULT_MAX_RESOLUTION
-from murre.report import ReportOptions
-from murre.scene import SceneError
+from murre.depth.predict import DEFAULT_MAX_RESOLUTION
+from murre.reconstruct.report import ReportOptions
 from murre.sfm import SfmOptions
 
 STAGES = ("sfm", "depth", "fusion", "evaluation", "report")
 DEPTH_SOURCES = ("auto", "murre", "baseline")
 FUSION_METHODS = ("both", "tsdf", "points")
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
-
-
-class ConfigError(SceneError):
-    """A configuration value or key is wrong (one line)."""
-
 
 
 # ------------------------------------------------------------------------------------------ options
@@ -92,97 +85,7 @@ class RunOptions:
     evaluation: EvaluationOptions = field(default_factory=EvaluationOptions)
     report: ReportOptions = field(default_factory=ReportOptions)
     conditioning: ConditioningOptions = field(default_factory=ConditioningOptions)
-    model: dict = field(default_factory=dict)  # the model group (configs/model/, murre.predict.validate_model_config)
-
-
-_TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list",
-               dict: "a mapping", type(None): "null"}
-
-
-def _type_words(tp) -> str:
-    if typing.get_origin(tp) in (Union, types.UnionType):
-        return " or ".join(_type_words(a) for a in typing.get_args(tp))
-    return _TYPE_WORDS.get(typing.get_origin(tp) or tp, getattr(tp, "__name__", str(tp)))
-
-
-def _coerce(value, tp, key: str):
-    """``value`` checked against the field's annotation ``tp`` (ints are accepted for floats, tuples for
-    lists); raises ConfigError naming the key.  This is the one place config *types* are checked; each
-    options class's ``validate()`` checks ranges and choices."""
-    origin = typing.get_origin(tp)
-    if tp is Any:
-        return value
-    if origin in (Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(value, a, key)
-            except ConfigError:
-                pass
-    elif tp is bool:
-        if isinstance(value, bool):
-            return value
-    elif tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    elif tp is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-    elif tp is str:
-        if isinstance(value, str):
-            return value
-    elif (origin or tp) is list:
-        if isinstance(value, (list, tuple)):
-            return list(value)
-    elif (origin or tp) is dict:
-        if isinstance(value, Mapping):
-            return dict(value)
-    else:
-        return value
-    raise ConfigError(f"{key} must be {_type_words(tp)}, got {value!r}")
-
-
-def _build(cls, data: Mapping | None, where: str):
-    """Instantiate dataclass ``cls`` from a mapping, recursively; unknown keys and values of the wrong
-    type raise ConfigError naming the key."""
-    if data is not None and not isinstance(data, Mapping):
-        raise ConfigError(f"{where or 'the config'} must be a mapping of options, got {data!r}")
-    data = dict(data or {})
-    names = {f.name: f for f in fields(cls)}
-    unknown = sorted(set(data) - set(names))
-    if unknown:
-        raise ConfigError(f"unknown config key(s) {', '.join(f'{where}.{k}' if where else k for k in unknown)} "
-                          f"(known: {', '.join(names)})")
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    defaults = cls()
-    for k, v in data.items():
-        cur = getattr(defaults, k)
-        key = f"{where}.{k}" if where else k
-        if is_dataclass(cur):
-            kwargs[k] = _build(type(cur), v, key)
-        else:
-            kwargs[k] = _coerce(v, hints.get(k, Any), key)
-    return cls(**kwargs)
-
-
-def _to_plain(cfg) -> dict:
-    if cfg is None:
-        return {}
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(cfg, DictConfig):
-            return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
-    except ImportError:  # pragma: no cover
-        pass
-    if is_dataclass(cfg):
-        return asdict(cfg)
-    return json.loads(json.dumps(dict(cfg), default=str))
+    model: dict = field(default_factory=dict)  # the model group (configs/model/, murre.depth.predict.validate_model_config)
 
 
 def options_from_config(cfg) -> RunOptions:
@@ -190,10 +93,10 @@ def options_from_config(cfg) -> RunOptions:
     if isinstance(cfg, RunOptions):
         opts = cfg
     else:
-        d = _to_plain(cfg)
+        d = to_plain(cfg)
         d.pop("hydra", None)
         model = d.pop("model", None) or {}
-        opts = _build(RunOptions, d, "")
+        opts = build_options(RunOptions, d, "")
         opts.model = dict(model)
     force = opts.force
     if isinstance(force, str):
@@ -208,7 +111,7 @@ def options_from_config(cfg) -> RunOptions:
     try:
         for part in (opts.sfm, opts.depth, opts.fusion, opts.evaluation, opts.report):
             part.validate()
-        from murre.predict import validate_model_config
+        from murre.depth.predict import validate_model_config
 
         validate_model_config(opts.model)
     except ConfigError:
@@ -221,7 +124,7 @@ def options_from_config(cfg) -> RunOptions:
 # The schema of each config group: its ``default`` option is the dataclass's defaults, registered in Hydra's
 # ConfigStore, so the group's YAML files under configs/ hold only what differs from the defaults
 # (tests/test_config_schema.py walks them).  The nodes carry the dataclass's keys and default values but
-# not its annotations: types are checked by :func:`_build`, which names the key in a one-line message
+# not its annotations: types are checked by :func:`murre.core.schema.build_options`, which names the key in a one-line message
 # (OmegaConf's own validation would stop ``hydra.main`` with a multi-line error before any murre code runs).
 GROUP_SCHEMAS = {"sfm": SfmOptions, "depth": DepthOptions, "fusion": FusionOptions, "evaluation": EvaluationOptions,
                  "report": ReportOptions}

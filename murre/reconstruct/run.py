@@ -11,10 +11,11 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.io.atomic import OUTPUT_ERRNOS, OutputError, ensure_dir, file_record, is_writable_dir, os_error_message, record_matches
+from murre.core.atomic import OUTPUT_ERRNOS, OutputError, ensure_dir, file_record, is_writable_dir, os_error_message, record_matches
 from murre.reconstruct.config import ConfigError, FusionOptions, RunOptions, _resolve_source, load_config, options_from_config
-from murre.reconstruct.depth import _depth_follower, _depth_stage
-from murre.fingerprint import fingerprint as _hash
+from murre.depth.stage import follow_depth_job
+from murre.reconstruct.depth import _depth_stage
+from murre.core.fingerprint import fingerprint as _hash
 from murre.reconstruct.workdir import _atomic_json, _cleanup_leftovers, _Lock, _read_json
 from murre.scene import SceneError
 
@@ -52,7 +53,7 @@ class _Run:
         self.stages: dict[str, dict] = {}
         self.invalid = False
         self.log_file = None
-        self.group = None  # murre.distributed.ViewGroup of a launched run (rank 0 here)
+        self.group = None  # murre.depth.distributed.ViewGroup of a launched run (rank 0 here)
         self.readonly = False  # the work folder cannot be written: only finished stages can be reused
 
     def log(self, msg: str) -> None:
@@ -149,13 +150,13 @@ def reconstruct(scene_dir: Path | str | None = None, cfg=None, *, overrides: Seq
     scene = Path(opts.scene)
     if not scene.is_dir():
         raise SceneError(f"{scene}: scene folder does not exist")
-    from murre.distributed import view_group
+    from murre.depth.distributed import view_group
 
     # launched: the ranks meet twice (rank 0's depth job after SfM, all views written); an error on any rank
-    # reaches the others there (murre.distributed.ViewGroup.guard)
+    # reaches the others there (murre.depth.distributed.ViewGroup.guard)
     group = view_group(opts.depth.barrier_timeout_s, steps=2)
     if group is not None and not group.is_main:
-        return _depth_follower(scene, opts, group, log)  # type: ignore[return-value]
+        return follow_depth_job(group, log)  # type: ignore[return-value]
     if group is not None:
         with group.guard():
             return _reconstruct_main(scene, opts, group, log)
@@ -200,7 +201,7 @@ def _reconstruct_main(scene: Path, opts: RunOptions, group, log) -> Reconstructi
 
 def _reconstruct(run: _Run) -> ReconstructionResult:
     from murre.evaluation.scene import evaluate_reconstruction, find_ground_truth, similarity_to_gt, write_metrics
-    from murre.predict import check_checkpoint, depth_files
+    from murre.depth.predict import check_checkpoint, depth_files
     from murre.scene import load_scene, views_from_reconstruction
     from murre.sfm import run_sfm
 
@@ -299,7 +300,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         if run.fresh("report", rep_fp, report_path):
             run.done("report", rep_fp, time.perf_counter() - t0, True)
         else:
-            from murre.report import write_report
+            from murre.reconstruct.report import write_report
 
             stage_times = {k: v for k, v in run.stages.items()}
             sim = similarity_to_gt(views, str(sfm.summary.get("mode", "")).startswith("triangulation"), gt) if gt.any else None
@@ -337,7 +338,7 @@ def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, lo
     from murre.fusion.points import fuse_points, neighbors_by_distance, neighbors_from_point_ids
     from murre.fusion.tsdf import fuse_tsdf, resolve_geometry
     from murre.fusion.views import fusion_views, scene_bounds, sfm_points
-    from murre.sparse import load_view_points, sparse_path
+    from murre.depth.sparse import load_view_points, sparse_path
 
     work = Path(work_dir)
     fo = options or FusionOptions()

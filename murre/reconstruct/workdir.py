@@ -1,14 +1,13 @@
-"""The work folder's infrastructure (its fingerprints are :func:`murre.fingerprint.fingerprint`): JSON read back and written atomically, the
+"""The work folder's infrastructure (its fingerprints are :func:`murre.core.fingerprint.fingerprint`): JSON read back and written atomically, the
 ``WORK/.lock`` of the running process, and the removal of what a run that died left half-written."""
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import socket
 from pathlib import Path
 
-from murre.io.atomic import atomic_json
+from murre.core.atomic import atomic_json, read_json
 from murre.scene import SceneError
 
 
@@ -17,24 +16,22 @@ def _atomic_json(path: Path, obj) -> None:
 
 
 def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
+    doc = read_json(path)
+    return doc if isinstance(doc, dict) else None
 
 
 
 class _Lock:
     """``WORK/.lock`` with the owner's pid: a second run on the same folder stops with a one-line error;
     the lock of a run that died (its pid is gone) is taken over.  While held, the release is registered
-    with :mod:`murre.signals`, so even a stop that cannot unwind (a long native call) removes it."""
+    with :mod:`murre.core.signals`, so even a stop that cannot unwind (a long native call) removes it."""
 
     def __init__(self, work: Path):
         self.path = work / ".lock"
         self._unregister = None
 
     def acquire(self) -> None:
-        from murre import signals
+        from murre.core import signals
 
         me = {"pid": os.getpid(), "host": socket.gethostname()}
         if self.path.exists():

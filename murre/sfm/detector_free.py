@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from murre.errors import SceneError, SfmError
+from murre.core.errors import SceneError, SfmError
 from murre.sfm.correspondences import assemble, verify_known_poses, write_correspondences
 from murre.sfm.dense import dense_pair_matches, known_view_pairs
 from murre.sfm.learned import learned_pair_matches

@@ -9,7 +9,7 @@ Everything lives in ``WORK/sfm`` (``WORK`` defaults to ``SCENE/murre``):
 ``state.json``           per-stage fingerprints: a stage whose inputs and options are unchanged is reused
 ``summary.json``         registered/total images, points, mean track length, mean reprojection error, timings
 
-and the per-view sparse points in ``WORK/sparse/<name>.npz`` (see :mod:`murre.sparse`).
+and the per-view sparse points in ``WORK/sparse/<name>.npz`` (see :mod:`murre.depth.sparse`).
 """
 from __future__ import annotations
 
@@ -24,8 +24,8 @@ from typing import Callable
 
 import numpy as np
 
-from murre.fingerprint import fingerprint as _hash
-from murre.errors import SfmError
+from murre.core.fingerprint import fingerprint as _hash
+from murre.core.errors import SfmError
 from murre.scene import Scene, SceneError, load_scene, read_model, write_model
 from murre.sfm.dense import DenseOptions
 from murre.sfm.features import CAMERA_MODES, extract_features, resolve_sift_settings, seed_database_from_model
@@ -121,7 +121,7 @@ class SfmResult:
 
 
 def _atomic_write_json(path: Path, obj) -> None:
-    from murre.io.atomic import atomic_json
+    from murre.core.atomic import atomic_json
 
     atomic_json(path, obj, indent=2, sort_keys=True)
 
@@ -135,7 +135,7 @@ def check_free_space_for_sfm(work: Path, image_stats: dict[str, list], options: 
     each) plus the matched pairs' matches and inlier matches (a quarter of the features, 8 bytes each,
     twice), times 1.5 for SQLite's journal; plus, when a camera may be distorted, the undistorted images
     (written in the input format: 1.2 x the input files)."""
-    from murre.io.atomic import check_free_space
+    from murre.core.atomic import check_free_space
 
     def grid(w: int, h: int) -> int:
         step = options.dense.grid_step or max(2, max(w, h) // 80)
@@ -161,7 +161,7 @@ def check_images(image_dir: Path, names: list[str], known: dict | None = None) -
     """
     import cv2
 
-    from murre.io.images import verify_image
+    from murre.scene.images import verify_image
 
     sizes = {}
     for n in names:
@@ -227,7 +227,7 @@ def run_sfm(
     log: Callable[[str], None] = print,
 ) -> SfmResult:
     """Run (or reuse) the SfM stage of a scene and write the per-view sparse points."""
-    from murre.sparse import all_view_points, save_view_points, sparse_path
+    from murre.depth.sparse import all_view_points, save_view_points, sparse_path
 
     options = options or SfmOptions()
     options.validate()
@@ -506,7 +506,7 @@ def _clear_matches(db: Path) -> None:
 def _undistort(model_dir: Path, image_dir: Path, out_dir: Path) -> None:
     import pycolmap
 
-    from murre.io.atomic import apply_default_mode
+    from murre.core.atomic import apply_default_mode
 
     tmp = Path(tempfile.mkdtemp(prefix=".tmp_und_", dir=out_dir.parent))
     apply_default_mode(tmp, directory=True)  # mkdtemp makes it 0700

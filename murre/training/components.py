@@ -3,11 +3,11 @@
 Builders (each a Hydra ``_target_`` in ``configs/train_model/``):
 
 * :func:`from_stable_diffusion` -- the paper: SD2 weights, ``conv_in`` widened 4 -> 13
-  (:func:`murre.model.expand_conv_in` via :meth:`MurrePipeline.from_stable_diffusion`), the empty-prompt
+  (:func:`murre.depth.model.expand_conv_in` via :meth:`MurrePipeline.from_stable_diffusion`), the empty-prompt
   CLIP embedding computed once;
 * :func:`from_murre` -- continue from a Murre checkpoint folder;
 * :func:`random_sd2` -- the SD2 architecture with random weights (benchmarks, GPU smoke tests);
-* :func:`tiny` -- tiny random models from :mod:`murre.model.tiny` (tests, the CPU learning proof);
+* :func:`tiny` -- tiny random models from :mod:`murre.depth.model.tiny` (tests, the CPU learning proof);
   ``vae_path`` loads a VAE fitted by :mod:`murre.training.vae_fit` instead of a random one.
 """
 from __future__ import annotations
@@ -37,7 +37,7 @@ def _random_embedding(tokens: int, dim: int, seed: int) -> torch.Tensor:
 
 
 def from_stable_diffusion(path, scheduler_overrides: dict | None = None, allow_bin_weights: bool = False) -> Components:
-    from murre.pipeline import MurrePipeline
+    from murre.depth.pipeline import MurrePipeline
 
     pipe = MurrePipeline.from_stable_diffusion(path, scheduler_config=dict(scheduler_overrides or {}),
                                                allow_bin_weights=allow_bin_weights)
@@ -46,7 +46,7 @@ def from_stable_diffusion(path, scheduler_overrides: dict | None = None, allow_b
 
 
 def from_murre(path, allow_bin_weights: bool = False) -> Components:
-    from murre.pipeline import MurrePipeline
+    from murre.depth.pipeline import MurrePipeline
 
     if path is None:
         raise ValueError("train_model=murre needs a checkpoint folder: set model.path=... or $MURRE_CHECKPOINT")
@@ -59,7 +59,7 @@ def from_murre(path, allow_bin_weights: bool = False) -> Components:
 def random_sd2(seed: int = 0, prediction_type: str = "epsilon") -> Components:
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
-    from murre.model.configs import SD2_CROSS_ATTENTION_DIM, SD2_TEXT_TOKENS, ddim_scheduler_config, sd2_unet_config, sd_vae_config
+    from murre.depth.model.configs import SD2_CROSS_ATTENTION_DIM, SD2_TEXT_TOKENS, ddim_scheduler_config, sd2_unet_config, sd_vae_config
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -82,17 +82,17 @@ def _merged(base: dict, overrides: dict | None) -> dict:
 
 def tiny(seed: int = 0, unet: dict | None = None, vae: dict | None = None, vae_path=None,
          text_tokens: int = 2, prediction_type: str = "epsilon") -> Components:
-    """Tiny random UNet (``murre.model.tiny.tiny_unet_config`` + ``unet`` overrides) and VAE (random from
+    """Tiny random UNet (``murre.depth.model.tiny.tiny_unet_config`` + ``unet`` overrides) and VAE (random from
     ``tiny_vae_config`` + ``vae`` overrides, or loaded from ``vae_path``); a random (1, ``text_tokens``,
     dim) stand-in for the empty-prompt embedding (2 tokens, like the real unpadded one)."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
-    from murre.model.configs import ddim_scheduler_config
-    from murre.model.tiny import tiny_unet_config, tiny_vae_config
-    from murre.model.unet import input_layout
+    from murre.depth.model.configs import ddim_scheduler_config
+    from murre.depth.model.tiny import tiny_unet_config, tiny_vae_config
+    from murre.depth.model.unet import input_layout
 
     if vae_path is not None:
-        from murre.model.loading import load_diffusers_model
+        from murre.depth.model.loading import load_diffusers_model
 
         vae_model = load_diffusers_model(AutoencoderKL, Path(vae_path))
     else:
@@ -112,7 +112,7 @@ def tiny(seed: int = 0, unet: dict | None = None, vae: dict | None = None, vae_p
 
 def vae_architecture(overrides: dict | None = None, base: str = "tiny") -> dict:
     """The VAE config a builder would use (for :mod:`murre.training.vae_fit`)."""
-    from murre.model.configs import sd_vae_config
-    from murre.model.tiny import tiny_vae_config
+    from murre.depth.model.configs import sd_vae_config
+    from murre.depth.model.tiny import tiny_vae_config
 
     return _merged(tiny_vae_config() if base == "tiny" else sd_vae_config(), overrides)

@@ -52,14 +52,14 @@ def accumulation_steps(effective, per_device, devices=1, nodes=1) -> int:
 
 def register_resolvers() -> None:
     """The resolvers configs/train.yaml uses, and its schema nodes in Hydra's ConfigStore: ``conditioning/default``
-    (:class:`murre.conditioning.ConditioningConfig`, the keys and defaults of train.yaml's ``conditioning``).
+    (:class:`murre.depth.conditioning.ConditioningConfig`, the keys and defaults of train.yaml's ``conditioning``).
     Idempotent; call it before Hydra composes train.yaml."""
     from dataclasses import asdict
 
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
 
-    from murre.conditioning import ConditioningConfig
+    from murre.depth.conditioning import ConditioningConfig
 
     ConfigStore.instance().store(group="conditioning", name="default", node=asdict(ConditioningConfig()))
 

@@ -35,8 +35,8 @@ def pipeline_from_checkpoint(ckpt: dict | Path | str, weights: str = "auto", **p
     import diffusers
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
-    from murre.model.text import EMPTY_PROMPT_TOKENS, is_unpadded
-    from murre.pipeline import MurrePipeline
+    from murre.depth.model.text import EMPTY_PROMPT_TOKENS, is_unpadded
+    from murre.depth.pipeline import MurrePipeline
 
     where = "the checkpoint"
     if not isinstance(ckpt, dict):

@@ -197,8 +197,8 @@ class MurreLCMModule(MurreTrainingModule):
         from diffusers import DDIMScheduler
         from torch.utils.data import default_collate
 
-        from murre.model.codec import decode_depth, encode_depth
-        from murre.pipeline import ensemble_median
+        from murre.depth.model.codec import decode_depth, encode_depth
+        from murre.depth.pipeline import ensemble_median
 
         to = self.lcm_cfg["teacher_output"]
         S, E, seed, bs = int(to["num_inference_steps"]), int(to["ensemble_size"]), int(to["seed"]), max(1, int(to["batch_size"]))
@@ -294,7 +294,7 @@ def student_pipeline(module: MurreLCMModule):
     """The distilled model as it is exported: the target UNet with the LCM scheduler (float32, CPU copy)."""
     from diffusers import LCMScheduler
 
-    from murre.pipeline import MurrePipeline
+    from murre.depth.pipeline import MurrePipeline
 
     cfg = {k: v for k, v in dict(module.pipeline.config).items() if not k.startswith("_")
            and k not in ("unet", "vae", "scheduler", "text_encoder", "tokenizer")}

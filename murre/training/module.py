@@ -3,11 +3,11 @@
 One training step (paper section 3.4; ``../shared/docs/method.md`` section 6):
 
 1. the batch holds, per view, the image in [-1, 1], the KNN-densified sparse depth and distance map from
-   :func:`murre.conditioning.build_conditioning` (the inference code path) and the GT depth normalised
+   :func:`murre.depth.conditioning.build_conditioning` (the inference code path) and the GT depth normalised
    with *that view's SfM range* (:mod:`murre.datasets.base`);
 2. the condition latents come from :meth:`MurrePipeline.encode_conditions` -- the very function inference
    uses: image latent | densified-depth latent | distance map resized (nearest) to latent size -- and the
-   GT latent from :func:`murre.model.codec.encode_depth` (2n - 1, 3 channels, VAE mean x scaling);
+   GT latent from :func:`murre.depth.model.codec.encode_depth` (2n - 1, 3 channels, VAE mean x scaling);
 3. DDPM forward process: ``t ~ U{0..T-1}``, ``x_t = sqrt(a_t) x_0 + sqrt(1 - a_t) eps``;
 4. the UNet sees ``[condition | x_t]`` (13 channels for SD) and the empty-text embedding; the target is
    the scheduler's prediction type (``epsilon`` as in the paper, ``v_prediction`` or ``sample``);
@@ -32,8 +32,8 @@ import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
-from murre.conditioning import ConditioningConfig
-from murre.model.codec import encode_depth, vae_scale_factor
+from murre.depth.conditioning import ConditioningConfig
+from murre.depth.model.codec import encode_depth, vae_scale_factor
 from murre.training.components import Components
 from murre.training.ema import EMA
 
@@ -104,7 +104,7 @@ class MurreTrainingModule(pl.LightningModule):
         super().__init__()
         from diffusers import DDIMScheduler, DDPMScheduler
 
-        from murre.pipeline import MurrePipeline
+        from murre.depth.pipeline import MurrePipeline
 
         if prediction_type not in PREDICTION_TYPES:
             raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
@@ -126,7 +126,7 @@ class MurreTrainingModule(pl.LightningModule):
         self.lr_scheduler_cfg = {"name": "constant", "warmup_steps": 0, **(lr_scheduler or {})}
         self.ema_cfg = dict(ema or {})
         self.loss_mask_threshold = float(loss_mask_threshold)
-        # every key with its one default (murre.conditioning.ConditioningConfig)
+        # every key with its one default (murre.depth.conditioning.ConditioningConfig)
         self.conditioning = asdict(ConditioningConfig.from_mapping(conditioning))
         self.validation_cfg = {"num_inference_steps": 10, "ensemble_size": 1, "alignment": "ransac", "seed": 0,
                                "num_images": 4, "use_ema": True, **(validation or {})}
@@ -141,7 +141,7 @@ class MurreTrainingModule(pl.LightningModule):
             torch.nn.Module.to(self.unet, memory_format=torch.channels_last)
             torch.nn.Module.to(self.vae, memory_format=torch.channels_last)
         if frozen_dtype:
-            from murre.model.runtime import DTYPE_NAMES
+            from murre.depth.model.runtime import DTYPE_NAMES
 
             torch.nn.Module.to(self.vae, dtype=DTYPE_NAMES[frozen_dtype])
         defaults = {"default_denoising_steps": 10, "default_ensemble_size": 5, **(pipeline_defaults or {})}

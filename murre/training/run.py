@@ -124,7 +124,7 @@ def run(cfg) -> dict[str, Any]:
 
 def _distillation_report(cfg, module, dm, components) -> dict:
     """experiment=tiny_lcm: the student in 1 step against the teacher (1 step, default) and the KNN input."""
-    from murre.pipeline import MurrePipeline
+    from murre.depth.pipeline import MurrePipeline
     from murre.training.lcm import MurreLCMModule, distillation_report
 
     if not isinstance(module, MurreLCMModule):

@@ -3,7 +3,7 @@
 SD's VAE cannot be downloaded here and a random VAE is not an autoencoder, so the tiny learning proof
 first fits an ``AutoencoderKL`` on the same frames the UNet trains on, with the inputs the codec will
 give it: images in [-1, 1] and normalised GT depth maps as ``2n - 1`` replicated to 3 channels
-(:func:`murre.model.codec.encode_depth`).  Loss: MSE reconstruction (of the posterior sample) +
+(:func:`murre.depth.model.codec.encode_depth`).  Loss: MSE reconstruction (of the posterior sample) +
 ``kl_weight`` x KL, as latent-diffusion VAEs are trained (minus the perceptual/GAN terms).  Afterwards
 ``scaling_factor`` is set to 1 / std of the latent means (SD's 0.18215 plays that role), and the
 model is saved as a diffusers folder.  The result is cached under a fingerprint of the architecture,
@@ -43,7 +43,7 @@ def _collect(datasets: Sequence, num_samples: int, seed: int) -> tuple[torch.Ten
 
 def codec_depth_error(vae, depths: torch.Tensor, batch_size: int = 32) -> float:
     """Mean |decode(encode(n)) - n| over normalised depth maps (B, 1, H, W): how well the codec carries depth."""
-    from murre.model.codec import decode_depth, encode_depth
+    from murre.depth.model.codec import decode_depth, encode_depth
 
     errs = []
     with torch.no_grad():

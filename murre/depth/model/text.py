@@ -8,7 +8,7 @@ cross-attention attends over these 2 tokens; 77 padding tokens would change ever
 Stored beside the pipeline as ``empty_text_embedding.safetensors`` (one float32 tensor, key
 ``empty_text_embedding``, shape (1, 2, cross_attention_dim)), so inference needs no text encoder.
 Folders written by this project before that fix hold a padded embedding (more than 2 tokens):
-:func:`is_unpadded` tells them apart and :mod:`murre.model.loading` recomputes or refuses them.
+:func:`is_unpadded` tells them apart and :mod:`murre.depth.model.loading` recomputes or refuses them.
 """
 from __future__ import annotations
 

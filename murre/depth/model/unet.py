@@ -109,7 +109,7 @@ def check_unet(unet, latent_channels: int, where: str = "unet") -> InputLayout:
     conv_in = int(unet.conv_in.in_channels)
     if cfg_in != layout.in_channels or conv_in != layout.in_channels:
         hint = (" (this looks like a plain Stable Diffusion UNet: build one with "
-                "MurrePipeline.from_stable_diffusion / murre.model.build_unet_from_sd)"
+                "MurrePipeline.from_stable_diffusion / murre.depth.model.build_unet_from_sd)"
                 if conv_in == latent_channels else "")
         raise ValueError(f"{where}: conv_in has {conv_in} input channels (config in_channels={cfg_in}); a Murre "
                          f"UNet needs {layout.in_channels} = 3 x {latent_channels} latent + 1 distance{hint}")

@@ -19,8 +19,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from murre.errors import SceneError
-from murre.io.atomic import OutputError, atomic_dir
+from murre.core.errors import SceneError
+from murre.core.atomic import OutputError, atomic_dir
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
 

@@ -23,8 +23,9 @@ from typing import Any
 
 import torch
 
-from murre.model.text import EMBEDDING_FILE, EMPTY_PROMPT_TOKENS, is_unpadded, load_empty_embedding
-from murre.model.unet import check_unet, expand_conv_in, input_layout
+from murre.core.errors import CheckpointError
+from murre.depth.model.text import EMBEDDING_FILE, EMPTY_PROMPT_TOKENS, is_unpadded, load_empty_embedding
+from murre.depth.model.unet import check_unet, expand_conv_in, input_layout
 
 __all__ = ["CheckpointError", "PIPELINE_CLASS", "read_model_index", "load_diffusers_model", "build_unet_from_sd",
            "load_text_encoder", "load_tokenizer", "load_scheduler", "PipelineParts", "load_murre_parts",
@@ -36,10 +37,6 @@ PIPELINE_CLASS = "MurrePipeline"
 SCHEDULER_CLASSES = ("DDIMScheduler", "LCMScheduler")
 REQUIRED = ("unet", "vae", "scheduler")
 OPTIONAL = ("text_encoder", "tokenizer")
-
-
-class CheckpointError(ValueError):
-    """A checkpoint folder is missing, malformed or incompatible; the message names what is wrong."""
 
 
 def _read_json(path: Path) -> dict:
@@ -214,7 +211,7 @@ def _stale_embedding(folder: Path, index: dict, embedding: torch.Tensor) -> None
     if any(_component_class(index, name) is None or not (folder / name).is_dir() for name in OPTIONAL):
         raise CheckpointError(f"{path}: {what} (written by murre before the fix); delete it and add the Stable "
                               f"Diffusion 2 text_encoder/ and tokenizer/ folders (listed in model_index.json) so "
-                              f"it is recomputed, or compute it with murre.model.text.encode_empty_prompt")
+                              f"it is recomputed, or compute it with murre.depth.model.text.encode_empty_prompt")
     log.warning("%s: %s (written by murre before the fix); recomputing it from text_encoder/ and tokenizer/ "
                 "(save the pipeline again to update the file)", path, what)
     return None

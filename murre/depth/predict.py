@@ -1,6 +1,6 @@
 """Depth for every view of a scene, written to the work folder (resumable, atomic writes).
 
-Per view ``<name>`` (names keep their sub-folders, like ``murre.sparse.sparse_path``)::
+Per view ``<name>`` (names keep their sub-folders, like ``murre.depth.sparse.sparse_path``)::
 
     OUT/depth/<name>.npy              float32 (H, W) depth in SfM units (what fusion reads)
     OUT/depth/<name>.uncertainty.npy  float32 (H, W) ensemble MAD in SfM units (ensemble_size > 1)
@@ -9,7 +9,7 @@ Per view ``<name>`` (names keep their sub-folders, like ``murre.sparse.sparse_pa
     OUT/depth/<name>.json             scale, normalisation, alignment, settings, timings; written last,
                                       so its presence marks the view as finished
 
-Every file is written to a temporary sibling and renamed into place (:mod:`murre.io.atomic`), so an
+Every file is written to a temporary sibling and renamed into place (:mod:`murre.core.atomic`), so an
 interrupted run never leaves a half-written file.  The sidecar records the depth source's fingerprint
 (checkpoint files and every option that changes the result, :func:`source_fingerprint`) and each
 array file's size and hash: a rerun skips a view only when both still match, so depth from another
@@ -29,9 +29,9 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from murre.fingerprint import fingerprint as _hash
-from murre.io.atomic import atomic_write, file_record, record_matches
-from murre.scene import SceneError
+from murre.core.fingerprint import fingerprint as _hash
+from murre.core.atomic import atomic_write, file_record, record_matches
+from murre.core.errors import SceneError, UsageError
 
 __all__ = ["DepthFiles", "depth_files", "is_finished", "depth_to_png16", "colorize_depth", "write_depth_outputs",
            "load_depth", "view_generator", "predict_scene", "SceneSummary", "pipeline_from_config",
@@ -45,7 +45,7 @@ PNG16_MAX = 65535
 DEFAULT_MAX_RESOLUTION = 2048
 
 
-class NonFiniteDepthError(SceneError):
+class NonFiniteDepthError(UsageError):
     """A depth prediction has NaN/inf values (one line naming the checkpoint and the view)."""
 
 
@@ -224,9 +224,9 @@ class SceneSummary:
 
 def _load_image(path: Path) -> np.ndarray:
     """RGB float32 in [0, 1] on COLMAP's pixel grid (EXIF ignored; grayscale/RGBA/16-bit handled): see
-    :func:`murre.io.images.read_rgb`.  A missing, unreadable or truncated image is a :class:`SceneError`
-    naming the file (:func:`murre.io.images.verify_image`)."""
-    from murre.io.images import read_rgb, verify_image
+    :func:`murre.scene.images.read_rgb`.  A missing, unreadable or truncated image is a :class:`SceneError`
+    naming the file (:func:`murre.scene.images.verify_image`)."""
+    from murre.scene.images import read_rgb, verify_image
 
     if not path.is_file():
         raise SceneError(f"{path}: image not found")
@@ -283,9 +283,9 @@ def scene_fingerprint(pipe, checkpoint: Path | str | None = None, seed: int = 0,
 
 def _empty_output(note: str, shape: tuple[int, int]):
     """An all-invalid depth map (a view with too few SfM points): what the sidecar records, no depth."""
-    from murre.align import Alignment
-    from murre.baseline import DepthOutput
-    from murre.conditioning import Normalization
+    from murre.depth.align import Alignment
+    from murre.depth.baseline import DepthOutput
+    from murre.depth.conditioning import Normalization
 
     return DepthOutput(np.zeros(shape, np.float32), None, Normalization(0.0, 1.0), Alignment(method="none"),
                        {}, note=note)
@@ -303,7 +303,7 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
     stage of :mod:`murre.reconstruct` both run it).
 
     ``pipe`` is the depth source: a :class:`murre.MurrePipeline`, or a source that reads no image
-    (``reads_images = False``, e.g. :class:`murre.baseline.BaselineSource`), whose ``predict_views(None,
+    (``reads_images = False``, e.g. :class:`murre.depth.baseline.BaselineSource`), whose ``predict_views(None,
     points, sizes=...)`` gives the depth from the points alone and whose ``depth_settings()`` are its
     settings.
 
@@ -325,7 +325,7 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
     """
     from tqdm.auto import tqdm
 
-    from murre.sparse import load_view_points, sparse_path
+    from murre.depth.sparse import load_view_points, sparse_path
 
     if views_per_batch < 1:
         raise ValueError(f"views_per_batch must be >= 1, got {views_per_batch}")
@@ -410,7 +410,7 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
 
 def resize_view(image: np.ndarray, points, width: int, height: int):
     """(image, ViewPoints) at (width, height): INTER_AREA for the image; the points' continuous pixel
-    positions scale exactly (COLMAP's convention, see :mod:`murre.sparse`)."""
+    positions scale exactly (COLMAP's convention, see :mod:`murre.depth.sparse`)."""
     import cv2
 
     img = cv2.resize(image, (int(width), int(height)), interpolation=cv2.INTER_AREA)
@@ -427,7 +427,7 @@ def pipeline_from_config(cfg) -> tuple:
 
     ``None`` values keep the checkpoint's defaults; unknown keys raise ``ValueError``.
     """
-    from murre.pipeline import MurrePipeline
+    from murre.depth.pipeline import MurrePipeline
 
     cfg = dict(cfg)
     validate_model_config(cfg)
@@ -447,7 +447,7 @@ _DTYPES = ("auto", "fp32", "float32", "fp16", "float16", "half", "bf16", "bfloat
 def validate_model_config(cfg: dict, where: str = "model") -> None:
     """Types and ranges of the model group's keys (``configs/model/murre.yaml``); raises ``ValueError``
     naming the key.  Called before any stage runs, so a typo does not surface after SfM."""
-    from murre.align import ALIGNMENT_METHODS
+    from murre.depth.align import ALIGNMENT_METHODS
 
     def is_int(v):
         return isinstance(v, int) and not isinstance(v, bool)
@@ -501,7 +501,7 @@ def check_checkpoint(path: Path | str) -> Path:
     """A quick structural check of a Murre checkpoint folder (no weights are loaded): it exists, is not
     empty, has a Murre ``model_index.json``, ``unet/`` and ``vae/`` with a config and complete
     safetensors weights, and a scheduler config.  Raises :class:`SceneError` naming what is wrong."""
-    from murre.model.loading import CheckpointError, _check_weights, read_model_index
+    from murre.depth.model.loading import CheckpointError, _check_weights, read_model_index
 
     folder = Path(path).expanduser()
     if folder.is_dir() and not any(folder.iterdir()):

@@ -5,7 +5,7 @@ real size, which is what ``scripts/bench_inference.py`` times.
 """
 from __future__ import annotations
 
-from murre.model.unet import input_layout
+from murre.depth.model.unet import input_layout
 
 __all__ = ["sd2_unet_config", "sd_vae_config", "ddim_scheduler_config", "SD2_CROSS_ATTENTION_DIM",
            "SD2_TEXT_TOKENS"]

@@ -126,7 +126,7 @@ def sparse_path(work_dir: Path | str, name: str) -> Path:
 
 def save_view_points(vp: ViewPoints, path: Path | str) -> Path:
     """Atomic write (temporary file + rename), so an interrupted run never leaves a half file."""
-    from murre.io.atomic import atomic_write
+    from murre.core.atomic import atomic_write
 
     def write(tmp: str) -> None:
         np.savez(tmp, name=np.array(vp.name), size=np.array([vp.width, vp.height]), u=vp.u, v=vp.v,

@@ -26,7 +26,7 @@ seeded: the same config gives byte-identical files.
 
 Example::
 
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
     scene = generate_scene("data/synth_room", SyntheticSceneConfig(seed=3, kind="room"))
     depth0 = scene.load_depth(scene.views[0].name)
 """

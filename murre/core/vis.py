@@ -42,7 +42,7 @@ def save_rgb(path: Path | str, rgb: np.ndarray) -> Path:
     """Write an RGB uint8 image atomically (PNG/JPEG by extension)."""
     import cv2
 
-    from murre.io.atomic import atomic_write
+    from murre.core.atomic import atomic_write
 
     path = Path(path)
 

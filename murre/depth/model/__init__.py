@@ -1,6 +1,6 @@
 """The Murre depth model: UNet construction, latent codec, empty-text embedding, loading, runtime.
 
-Import-light: submodules import torch/diffusers; ``murre.model`` re-exports their public names lazily.
+Import-light: submodules import torch/diffusers; ``murre.depth.model`` re-exports their public names lazily.
 """
 from __future__ import annotations
 
@@ -21,5 +21,5 @@ __all__ = sorted(_EXPORTS)
 
 def __getattr__(name):
     if name in _EXPORTS:
-        return getattr(importlib.import_module(f"murre.model.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module 'murre.model' has no attribute {name!r}")
+        return getattr(importlib.import_module(f"murre.depth.model.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module 'murre.depth.model' has no attribute {name!r}")

@@ -2,14 +2,14 @@
 
 Per view: the sparse points (``WORK/sparse/<name>.npz``, optionally filtered by reprojection error and
 track length) are rasterised at the image resolution and go through the very conditioning code the
-model sees (:func:`murre.conditioning.build_conditioning`: normalise, k-nearest inverse-distance
+model sees (:func:`murre.depth.conditioning.build_conditioning`: normalise, k-nearest inverse-distance
 densification), then are de-normalised back to SfM units.  The result already agrees with the SfM depth
 at the points, so the alignment is the identity.  ``uncertainty="knn_spread"`` also writes, as the
 "uncertainty", the inverse-distance weighted standard deviation of the ``k`` neighbours' depths: large
 across depth discontinuities, where the interpolation is least trustworthy.
 
 Views with fewer than ``min_points`` points get an empty (all-invalid) depth map and a warning.
-The files are the depth model's: :class:`BaselineSource` runs through :func:`murre.predict.predict_scene`, the
+The files are the depth model's: :class:`BaselineSource` runs through :func:`murre.depth.predict.predict_scene`, the
 loop the model's views go through, so fusion reads both alike.
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
-from murre.conditioning import DEFAULT_KNN_K
+from murre.depth.conditioning import DEFAULT_KNN_K
 
 __all__ = ["BaselineOptions", "DepthOutput", "baseline_depth", "knn_spread", "BaselineSource", "UNCERTAINTY_MODES"]
 
@@ -49,7 +49,7 @@ class BaselineOptions:
 
 @dataclass
 class DepthOutput:
-    """What :func:`murre.predict.write_depth_outputs` needs (the fields of ``MurrePipelineOutput`` it reads)."""
+    """What :func:`murre.depth.predict.write_depth_outputs` needs (the fields of ``MurrePipelineOutput`` it reads)."""
 
     depth: np.ndarray
     uncertainty: np.ndarray | None
@@ -84,9 +84,9 @@ def knn_spread(depth: np.ndarray, valid: np.ndarray, k: int = DEFAULT_KNN_K) -> 
 
 
 def baseline_depth(points, width: int, height: int, options: BaselineOptions | None = None) -> DepthOutput:
-    """KNN-densified SfM depth of one view (``points``: :class:`murre.sparse.ViewPoints`) at (width, height)."""
-    from murre.align import Alignment
-    from murre.conditioning import EmptyConditioningWarning, Normalization, build_conditioning
+    """KNN-densified SfM depth of one view (``points``: :class:`murre.depth.sparse.ViewPoints`) at (width, height)."""
+    from murre.depth.align import Alignment
+    from murre.depth.conditioning import EmptyConditioningWarning, Normalization, build_conditioning
 
     opt = options or BaselineOptions()
     t0 = time.perf_counter()
@@ -112,7 +112,7 @@ def baseline_depth(points, width: int, height: int, options: BaselineOptions | N
 
 
 class BaselineSource:
-    """The baseline as a depth source of :func:`murre.predict.predict_scene` (the one per-view loop): depth
+    """The baseline as a depth source of :func:`murre.depth.predict.predict_scene` (the one per-view loop): depth
     from each view's SfM points alone, no image is read."""
 
     source_name = "baseline"

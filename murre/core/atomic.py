@@ -25,19 +25,15 @@ import tempfile
 from pathlib import Path
 from typing import IO, Callable, Iterator
 
-from murre.errors import SceneError
+from murre.core.errors import OutputError
 
-__all__ = ["OutputError", "atomic_write", "atomic_open", "atomic_json", "atomic_dir", "default_mode",
+__all__ = ["OutputError", "atomic_write", "atomic_open", "atomic_json", "read_json", "atomic_dir", "default_mode",
            "apply_default_mode", "os_error_message", "file_record", "record_matches", "ensure_dir",
            "is_writable_dir", "check_free_space", "OUTPUT_ERRNOS"]
 
 #: errno values that mean "the output cannot be written here" (as opposed to a programming error)
 OUTPUT_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG, errno.ENAMETOOLONG,
                  errno.ENOTDIR, errno.EISDIR, errno.ENOENT, errno.EIO}
-
-
-class OutputError(SceneError):
-    """An output could not be written (one line naming the path and the cause)."""
 
 
 def _umask() -> int:
@@ -151,6 +147,14 @@ def atomic_json(path: Path | str, obj, **dump_kwargs) -> Path:
     with atomic_open(path, "w", encoding="utf-8") as f:
         json.dump(obj, f, **kw)
     return Path(path)
+
+
+def read_json(path: Path | str) -> dict | list | None:
+    """A JSON file written by :func:`atomic_json`, or None when it is missing or unreadable (a cache miss)."""
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
 
 
 @contextlib.contextmanager

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import torch
 
-from murre.model.configs import ddim_scheduler_config
-from murre.model.unet import input_layout
+from murre.depth.model.configs import ddim_scheduler_config
+from murre.depth.model.unet import input_layout
 
 __all__ = [
     "TINY_LATENT_CHANNELS", "TINY_TEXT_DIM", "tiny_unet_config", "tiny_vae_config", "tiny_text_config",
@@ -139,13 +139,13 @@ def _scheduler():
 
 
 def build_tiny_pipeline(seed: int = 0, tokenizer_dir: Path | str | None = None, **config):
-    """An in-memory fp32 CPU :class:`~murre.pipeline.MurrePipeline` with tiny random components.
+    """An in-memory fp32 CPU :class:`~murre.depth.pipeline.MurrePipeline` with tiny random components.
 
     With ``tokenizer_dir`` the empty embedding is computed from a tiny text encoder + tokenizer (kept on
     the pipeline); without, a random embedding of the right shape is stored instead.
     """
-    from murre.model.text import EMPTY_PROMPT_TOKENS
-    from murre.pipeline import MurrePipeline
+    from murre.depth.model.text import EMPTY_PROMPT_TOKENS
+    from murre.depth.pipeline import MurrePipeline
 
     unet, vae = build_tiny_unet(seed), build_tiny_vae(seed)
     if tokenizer_dir is not None:

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from contextlib import contextmanager
 from typing import Any, Callable, Iterator, Sequence
 
-from murre.scene import SceneError
+from murre.core.errors import UsageError
 
 __all__ = ["GroupError", "ViewGroup", "launched", "view_group", "spawn_group", "LAUNCH_ENV", "DEFAULT_TIMEOUT_S"]
 
@@ -39,21 +39,21 @@ LAUNCH_ENV = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE", "MASTER_AD
 DEFAULT_TIMEOUT_S = 6 * 3600.0  # the other ranks wait at the first exchange while rank 0 runs SfM
 
 
-class GroupError(SceneError):
+class GroupError(UsageError):
     """Another process of the group failed, died or stopped answering (one line naming it)."""
 
 
 def error_line(e: BaseException) -> str:
     """The one-line message a rank hands to the others for its error."""
     if isinstance(e, KeyboardInterrupt):
-        from murre.signals import interrupt_message
+        from murre.core.signals import interrupt_message
 
         return interrupt_message(int(getattr(e, "signum", 2)))
     msg = str(e).splitlines()[0].strip() if str(e).strip() else ""
     if isinstance(e, SystemExit):
         msg = msg.removeprefix("error: ") if msg else f"exit status {e.code}"
         return msg
-    if isinstance(e, (SceneError, ValueError)):
+    if isinstance(e, ValueError):  # UsageError and plain ValueErrors: their one-line message
         return msg or type(e).__name__
     return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
 

@@ -13,7 +13,7 @@ Per view (method.md sections 4, 5, 7)::
       -> resize to the input resolution, de-normalise with the view's (d_min, d_max)
       -> align (RANSAC / least squares / none) to the raw sparse depth at the output resolution.
 
-Loading is offline and safe (see :mod:`murre.model.loading`); the empty-prompt embedding is stored with
+Loading is offline and safe (see :mod:`murre.depth.model.loading`); the empty-prompt embedding is stored with
 the pipeline so inference needs no text encoder.
 """
 from __future__ import annotations
@@ -34,12 +34,12 @@ from diffusers import DiffusionPipeline
 from diffusers.utils import BaseOutput
 from tqdm.auto import tqdm
 
-from murre.align import ALIGNMENT_METHODS, Alignment, align_depth
-from murre.conditioning import DEFAULT_KNN_K, Conditioning, Normalization, build_conditioning
-from murre.model.codec import decode_depth, encode_depth, encode_image, vae_scale_factor
-from murre.model.text import encode_empty_prompt, save_empty_embedding
-from murre.model.unet import check_unet, unet_downsampling_factor
-from murre.sparse import ViewPoints, rasterize
+from murre.depth.align import ALIGNMENT_METHODS, Alignment, align_depth
+from murre.depth.conditioning import DEFAULT_KNN_K, Conditioning, Normalization, build_conditioning
+from murre.depth.model.codec import decode_depth, encode_depth, encode_image, vae_scale_factor
+from murre.depth.model.text import encode_empty_prompt, save_empty_embedding
+from murre.depth.model.unet import check_unet, unet_downsampling_factor
+from murre.depth.sparse import ViewPoints, rasterize
 
 __all__ = ["MurrePipeline", "MurrePipelineOutput", "ensemble_median", "processing_size", "pad_to_multiple",
            "unpad", "sparse_map_to_points", "image_to_tensor"]
@@ -268,9 +268,9 @@ class MurrePipeline(DiffusionPipeline):
         once and the text encoder dropped unless ``keep_text_encoder``) and :meth:`save_pretrained`
         output.  ``device``/``dtype``/``channels_last``: see :meth:`set_runtime` (``torch_dtype`` is an
         alias of ``dtype``).  ``config`` overrides stored pipeline defaults (e.g. ``default_ensemble_size``).
-        Raises :class:`murre.model.loading.CheckpointError` naming what is wrong.
+        Raises :class:`murre.depth.model.loading.CheckpointError` naming what is wrong.
         """
-        from murre.model.loading import load_murre_parts
+        from murre.depth.model.loading import load_murre_parts
 
         parts = load_murre_parts(pretrained_model_name_or_path, with_text_encoder=True if keep_text_encoder else None,
                                  allow_bin_weights=allow_bin_weights)
@@ -293,14 +293,14 @@ class MurrePipeline(DiffusionPipeline):
                               **config) -> "MurrePipeline":
         """A trainable float32 CPU pipeline initialised from a Stable Diffusion v2 folder.
 
-        ``conv_in`` is widened 4 -> 13 by :func:`murre.model.expand_conv_in` (everything else unchanged),
+        ``conv_in`` is widened 4 -> 13 by :func:`murre.depth.model.expand_conv_in` (everything else unchanged),
         the scheduler becomes a DDIM scheduler with SD's config (``scheduler_config`` overrides entries,
         e.g. ``{"timestep_spacing": "trailing"}``), and the empty-prompt embedding is computed once.
         """
         from diffusers import DDIMScheduler
 
-        from murre.model.loading import load_stable_diffusion_parts
-        from murre.model.loading import build_unet_from_sd
+        from murre.depth.model.loading import load_stable_diffusion_parts
+        from murre.depth.model.loading import build_unet_from_sd
 
         parts = load_stable_diffusion_parts(path, allow_bin_weights=allow_bin_weights)
         embedding = encode_empty_prompt(parts.tokenizer, parts.text_encoder)
@@ -337,9 +337,9 @@ class MurrePipeline(DiffusionPipeline):
         ``device``: None/"auto" = CUDA > MPS > CPU.  ``dtype``: "auto" = bf16 on CPUs with AMX-BF16 (else
         fp32), bf16/fp16 on CUDA, fp16 on MPS; or "fp32"/"fp16"/"bf16"/a torch dtype.  ``channels_last``,
         ``compile`` (``torch.compile`` of the UNet and the VAE) and ``decode_batch_size`` (members per
-        decoder call): None = chosen per device and CPU kind by :func:`murre.model.runtime.runtime_plan`.
+        decoder call): None = chosen per device and CPU kind by :func:`murre.depth.model.runtime.runtime_plan`.
         """
-        from murre.model.runtime import runtime_plan
+        from murre.depth.model.runtime import runtime_plan
 
         plan = runtime_plan(device, dtype, channels_last, compile, decode_batch_size)
         for module, cl in ((self.unet, plan.channels_last), (self.vae, plan.vae_memory_format_channels_last)):
