@@ -6,7 +6,7 @@ __all__ = ["MurrePipeline", "MurrePipelineOutput", "__version__"]
 
 def __getattr__(name):  # lazy: importing murre must not import torch/diffusers
     if name in ("MurrePipeline", "MurrePipelineOutput"):
-        from murre.depth import pipeline
+        from murre.depth import pipeline  # lazy: diffusers, torch, tqdm
 
         return getattr(pipeline, name)
     raise AttributeError(f"module 'murre' has no attribute {name!r}")

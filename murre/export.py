@@ -45,8 +45,12 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.evaluation.scene import Similarity
+import murre
 from murre.core.errors import UsageError
+from murre.evaluation.scene import Similarity
+from murre.fusion.ply import read_mesh_ply, read_points_ply, write_points_ply
+from murre.fusion.views import fusion_views, read_depth_file
+from murre.sfm import load_sfm
 
 __all__ = ["ExportOptions", "MetricTransform", "ExportView", "export", "export_nerfstudio", "export_colmap",
            "export_depth", "metric_transform", "export_views", "sample_surface", "load_export_points",
@@ -150,7 +154,6 @@ class ExportView:
 
     def load_depth(self) -> np.ndarray:
         """float32 (height, width) z-depth in the export frame's units, 0 = none."""
-        from murre.fusion.views import read_depth_file
 
         d = read_depth_file(self.depth_path)
         if d.shape != (self.height, self.width):
@@ -163,7 +166,6 @@ class ExportView:
 def export_views(work_dir: Path | str, transform: MetricTransform | None = None,
                  log: Callable[[str], None] = print) -> list[ExportView]:
     """The registered views with a finished depth map, in the SfM frame or (``transform``) the metric one."""
-    from murre.fusion.views import fusion_views
 
     out = []
     for v in fusion_views(work_dir, log=log):
@@ -215,7 +217,6 @@ def sample_surface(V: np.ndarray, F: np.ndarray, colors: np.ndarray | None, n: i
 def load_export_points(work_dir: Path | str, options: ExportOptions) -> tuple[np.ndarray, np.ndarray, str]:
     """(points (N, 3) in the SfM frame, colours (N, 3) uint8, source) from the fused mesh, the fused point
     cloud or the SfM points (``options.points``; auto: the first that exists)."""
-    from murre.fusion.ply import read_mesh_ply, read_points_ply
 
     work = Path(work_dir)
     order = {"auto": ("mesh", "points", "sfm")}.get(options.points, (options.points,))
@@ -236,7 +237,6 @@ def load_export_points(work_dir: Path | str, options: ExportOptions) -> tuple[np
             keep = np.sort(rng.choice(len(P), options.num_points, replace=False)) if len(P) > options.num_points else slice(None)
             return np.asarray(P)[keep], _u8(None if C is None else np.asarray(C)[keep], len(np.asarray(P)[keep])), "points"
         if src == "sfm":
-            from murre.sfm import load_sfm
 
             rec = load_sfm(work).reconstruction
             pts = list(rec.points3D.values())
@@ -349,8 +349,6 @@ def _resolve_frame(work: Path, options: ExportOptions) -> tuple[MetricTransform 
 
 
 def _provenance(work: Path, options: ExportOptions, transform: MetricTransform | None, **extra) -> dict:
-    import murre
-
     return {"murre_version": murre.__version__, "work_dir": str(work.resolve()), "frame": options.frame,
             "units": "metres" if transform is not None else "sfm",
             "transform_from_sfm": transform.to_dict() if transform is not None else None, **extra}
@@ -375,7 +373,6 @@ def _scene_for_export(work_dir: Path | str, options: ExportOptions | None, log: 
 def export_nerfstudio(work_dir: Path | str, out_dir: Path | str, options: ExportOptions | None = None,
                       log: Callable[[str], None] = print) -> Path:
     """``OUT/transforms.json`` + ``OUT/images/`` + ``OUT/depth/<stem>.npy`` + ``OUT/points3D.ply``."""
-    from murre.fusion.ply import write_points_ply
 
     o, work, transform, views, stems, (P, C, src) = _scene_for_export(work_dir, options, log)
     stage = _Staging(Path(out_dir))

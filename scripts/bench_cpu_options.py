@@ -37,8 +37,6 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 OPTIONS = ("eager", "cl", "compile", "freeze", "jit", "math", "bf16")
 

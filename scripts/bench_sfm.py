@@ -29,8 +29,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 # name -> SfmOptions overrides.  "colmap" is the project's former default (before two-view tracks etc.); the
 # "+..." variants add the known-pose choices one at a time, at COLMAP's 1.5 deg minimum triangulation angle.
@@ -84,8 +82,8 @@ def prepare_scenes(names: list[str], data: Path, work: Path) -> dict[str, tuple[
     """name -> (scene folder, gt(name) -> depth or None)."""
     import cv2
 
-    from murre.scene.importers import import_cameras, import_scene, populate_scene_images
     from murre.scene import write_known_model
+    from murre.scene.importers import import_cameras, import_scene, populate_scene_images
     from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     out = {}
@@ -130,8 +128,8 @@ def prepare_scenes(names: list[str], data: Path, work: Path) -> dict[str, tuple[
 
 
 def measure(folder: Path, gt, overrides: dict, work: Path) -> dict:
-    from murre.sfm import run_sfm
     from murre.depth.sparse import load_view_points, sparse_path
+    from murre.sfm import run_sfm
 
     t0 = time.perf_counter()
     res = run_sfm(folder, _options(overrides), work_dir=work, force=True, log=lambda s: None)

@@ -31,8 +31,6 @@ from contextlib import nullcontext
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 PAPER_SAMPLES_PER_S_PER_GPU = 86_386 * 50 / (25 * 3600) / 8
 DEFAULT_CONFIGS = ("fp32", "bf16", "bf16+cl", "bf16+cl+gc", "bf16+cl+gc+ema")

@@ -16,8 +16,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 
 def main(argv=None) -> int:
@@ -33,13 +31,13 @@ def main(argv=None) -> int:
     ap.add_argument("overrides", nargs="*", help="extra reconstruct overrides (key=value)")
     a = ap.parse_args(argv)
 
-    from murre.core.geometry import umeyama
-    from murre.reconstruct import load_config, reconstruct
     from murre.core.errors import UsageError
-    from murre.scene import invert_pose, views_from_reconstruction
-    from murre.sfm import load_sfm
+    from murre.core.geometry import umeyama
     from murre.depth.sparse import load_view_points, sparse_path
+    from murre.reconstruct import load_config, reconstruct
+    from murre.scene import invert_pose, views_from_reconstruction
     from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
+    from murre.sfm import load_sfm
 
     t0 = time.perf_counter()
     scene_dir = a.out / "scene"

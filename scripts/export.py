@@ -15,13 +15,11 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 
 def main(argv=None) -> int:
-    from murre.export import FORMATS, ExportOptions, export
     from murre.core.errors import UsageError
+    from murre.export import FORMATS, ExportOptions, export
 
     d = ExportOptions()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

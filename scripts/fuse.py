@@ -17,8 +17,6 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 
 def parse(argv: list[str]):
@@ -36,8 +34,8 @@ def main(argv=None) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         return 0
-    from murre.reconstruct import fuse_work_dir
     from murre.core.errors import SceneError, UsageError
+    from murre.reconstruct import fuse_work_dir
 
     try:
         scene_dir, work, fusion, progress = parse(argv)

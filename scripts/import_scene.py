@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from murre.scene.importers import import_scene
 from murre.core.errors import UsageError
+from murre.scene.importers import import_scene
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,9 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from murre.scene.synthetic import SCENE_KINDS, SyntheticSceneConfig, generate_scene  # noqa: E402
+from murre.scene.synthetic import SCENE_KINDS, SyntheticSceneConfig, generate_scene
 
 
 def main(argv: list[str] | None = None) -> int:

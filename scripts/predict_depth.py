@@ -105,8 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     if model["checkpoint"] is None:
         ap.error("--checkpoint is required (or set MURRE_CHECKPOINT)")
     args.checkpoint = model["checkpoint"] = Path(str(model["checkpoint"]))
-    from murre.depth.predict import check_checkpoint
     from murre.core.errors import UsageError
+    from murre.depth.predict import check_checkpoint
 
     try:  # before anything else: a missing or broken checkpoint is found at once
         check_checkpoint(args.checkpoint)
@@ -141,9 +141,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _predict(args, model: dict, group, work_dir: Path, image_dir: Path, names: list[str]) -> int:
+    from murre.core.errors import UsageError
     from murre.depth.model.loading import CheckpointError
     from murre.depth.predict import is_finished, pipeline_from_config, predict_scene, scene_fingerprint
-    from murre.core.errors import UsageError
 
     all_names = list(names)
     if group is not None and group.device is not None and str(model["device"]) in ("auto", "cuda"):

@@ -13,8 +13,6 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 
 def _quote(value: str) -> str:
@@ -44,8 +42,8 @@ def main() -> None:
 
     @hydra.main(config_path=str(REPO / "configs"), config_name="reconstruct", version_base=None)
     def _app(cfg) -> None:
-        from murre.reconstruct import reconstruct
         from murre.core.errors import UsageError
+        from murre.reconstruct import reconstruct
 
         try:
             reconstruct(None, cfg)

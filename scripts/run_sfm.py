@@ -14,8 +14,6 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 
 def main(argv=None) -> int:
@@ -23,8 +21,8 @@ def main(argv=None) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         return 0
-    from murre.reconstruct import options_from_argv
     from murre.core.errors import UsageError
+    from murre.reconstruct import options_from_argv
     from murre.sfm import run_sfm
 
     try:

@@ -12,15 +12,12 @@ import os
 import sys
 from pathlib import Path
 
+import hydra
+
+from murre.training.config import register_resolvers
+
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("MURRE_ROOT", str(REPO))
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-
-import hydra  # noqa: E402
-
-from murre.training.config import register_resolvers  # noqa: E402
-
 register_resolvers()
 
 

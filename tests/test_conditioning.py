@@ -8,9 +8,7 @@ from scipy.spatial import cKDTree
 
 import murre.depth.conditioning as cond
 import murre.depth.knn as knn
-
-from murre.depth.conditioning import (EmptyConditioningWarning, Normalization, build_conditioning,
-                                      compute_normalization, distance_map)
+from murre.depth.conditioning import EmptyConditioningWarning, Normalization, build_conditioning, compute_normalization, distance_map
 from murre.depth.knn import knn_densify, knn_densify_reference, knn_fill
 
 

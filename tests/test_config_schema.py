@@ -12,8 +12,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from murre.reconstruct import (CONFIG_DIR, GROUP_SCHEMAS, ConditioningOptions, RunOptions, load_config,
-                               options_from_config)
+from murre.reconstruct import CONFIG_DIR, GROUP_SCHEMAS, ConditioningOptions, RunOptions, load_config, options_from_config
 
 MISSING = object()
 

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from murre.depth.conditioning import build_conditioning
 from murre.datasets.augmentation import AugmentationConfig, drop_points, hflip
 from murre.datasets.base import FrameDataset, SampleError, fit_geometry, make_sample
 from murre.datasets.exr import ExrError, read_exr, read_exr_channel
 from murre.datasets.sampler import MixtureBatchSampler, MixtureDataset
+from murre.depth.conditioning import build_conditioning
 from murre.depth.sparse import ViewPoints
 from tests.helpers.exr import write_exr
 
@@ -282,8 +282,8 @@ def test_prepared_scene_is_prepared_again_when_an_sfm_default_changes(synth_scen
 def _write_hypersim(scene, root, mpu=0.0254):
     import h5py
 
-    from murre.scene.images import read_rgb
     from murre.scene import invert_pose
+    from murre.scene.images import read_rgb
 
     sd = root / "ai_001_001"
     img_dir, geo_dir, cam_dir = (sd / "images" / "scene_cam_00_final_hdf5", sd / "images" / "scene_cam_00_geometry_hdf5",
@@ -375,8 +375,8 @@ def test_hypersim_reader_on_published_layout(synth_scene, tmp_path):
 # ----------------------------------------------------------------------------------------------
 
 def test_kenburns_reader_on_published_layout(tmp_path):
-    from murre.scene.images import read_rgb
     from murre.datasets.kenburns import KenBurnsSource, kenburns_intrinsics
+    from murre.scene.images import read_rgb
     from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     scene = generate_scene(tmp_path / "src", SyntheticSceneConfig(seed=11, kind="object", num_views=8, width=192,

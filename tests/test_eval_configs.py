@@ -18,7 +18,8 @@ ABL = sorted(p.stem for p in (CONFIGS / "ablation").glob("*.yaml"))
 
 
 def compose(overrides, hydra_cfg=False):
-    from hydra import compose as _compose, initialize_config_dir
+    from hydra import compose as _compose
+    from hydra import initialize_config_dir
 
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
         return _compose("evaluate", overrides=overrides, return_hydra_config=hydra_cfg)

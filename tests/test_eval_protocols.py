@@ -3,13 +3,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from murre.evaluation import Geometry, mesh_metrics, nn_distances
-from murre.benchmarks import (cull_frustum, densify_mesh, obb_crop, project_lidar, radius_downsample, render_depth,
-                              rmse_frame, voxel_downsample)
+from murre.benchmarks import cull_frustum, densify_mesh, obb_crop, project_lidar, radius_downsample, render_depth, rmse_frame, voxel_downsample
 from murre.benchmarks.dtu import DTUGroundTruth, cull_dtu, dilate_mask, dtu_chamfer
-from tests.helpers.benchmarks import box_room, grid_plane, look_at
 from murre.benchmarks.scannet import scannet_prf
 from murre.benchmarks.waymo import frame_errors, scale_intrinsics
+from murre.evaluation import Geometry, mesh_metrics, nn_distances
+from tests.helpers.benchmarks import box_room, grid_plane, look_at
 
 
 def _naive_radius_downsample(P, r, seed):

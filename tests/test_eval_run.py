@@ -12,7 +12,8 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
 def compose(overrides):
-    from hydra import compose as _compose, initialize_config_dir
+    from hydra import compose as _compose
+    from hydra import initialize_config_dir
 
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
         return _compose("evaluate", overrides=overrides)
@@ -46,8 +47,8 @@ def test_prepare_dtu_selects_the_views_in_the_normalised_frame(tmp_path):
 
 
 def test_prepare_replica_scannet_waymo_cameras(tmp_path):
-    from tests.helpers.benchmarks import write_replica_fixture, write_scannet_fixture, write_waymo_fixture
     from murre.benchmarks.waymo import OPENCV_TO_WAYMO, load_lidar, project_lidar
+    from tests.helpers.benchmarks import write_replica_fixture, write_scannet_fixture, write_waymo_fixture
 
     # Replica: MonoSDF 384x384 crops of the 1200x680 frames, world frame (metres)
     rinfo = write_replica_fixture(tmp_path / "Replica", scan="scan2", gt_name="room1")
@@ -99,8 +100,8 @@ def test_dtu_run_true_reconstructs_and_scores(tmp_path):
     cameras, baseline depth without a checkpoint, point fusion) -> DTU Chamfer (the fused points as they are,
     as the reference's pcd mode; then, re-scored, culled by the masks: a departure the output names)."""
     pytest.importorskip("murre.reconstruct")
-    from tests.helpers.benchmarks import write_dtu_fixture
     from murre.benchmarks.harness import evaluate
+    from tests.helpers.benchmarks import write_dtu_fixture
 
     write_dtu_fixture(tmp_path / "DTU", scan=24, size=(320, 240), focal=800.0)
     base = ["benchmark=dtu", f"data_root={tmp_path}/DTU", "scenes=[scan24]", f"scene_root={tmp_path}/scenes",

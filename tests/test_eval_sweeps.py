@@ -85,8 +85,8 @@ def test_launcher_configs_compose(launcher, target):
 
 
 def test_merge_refuses_mixed_benchmarks_and_duplicate_scenes():
-    from murre.evaluation.common import EvaluationError
     from murre.benchmarks.harness import merge_results
+    from murre.evaluation.common import EvaluationError
 
     row = {"scene": "003", "label": "003", "status": "ok", "metrics": {"rmse": 1.0}, "paper": {}}
     a = {"benchmark": "waymo", "metric": "rmse", "variant": None, "scenes": [row], "paper_columns": []}

@@ -4,8 +4,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from murre.fusion import (Bounds, FusionView, PointFusionOptions, PointStreamWriter, TsdfOptions, fuse_points,
-                          fuse_tsdf, read_depth_file, read_mesh_ply, read_points_ply, scene_bounds, write_mesh_ply)
+from murre.fusion import (
+    Bounds,
+    FusionView,
+    PointFusionOptions,
+    PointStreamWriter,
+    TsdfOptions,
+    fuse_points,
+    fuse_tsdf,
+    read_depth_file,
+    read_mesh_ply,
+    read_points_ply,
+    scene_bounds,
+    write_mesh_ply,
+)
 from murre.scene import SceneError
 from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 

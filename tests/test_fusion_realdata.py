@@ -57,8 +57,8 @@ def _sensor_reference(scene: Path, src: Path, out: Path, voxel: float) -> Path:
     import cv2
 
     from murre.fusion import FusionView, TsdfOptions, fuse_tsdf, scene_bounds
-    from murre.scene.importers import import_7scenes, read_intrinsics
     from murre.scene import opencv_to_colmap_K
+    from murre.scene.importers import import_7scenes, read_intrinsics
 
     if out.is_file():
         return out

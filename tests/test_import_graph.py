@@ -6,6 +6,7 @@ was kept working).  The graph is built from the source with ``ast``: every ``imp
 ``from murre... import`` anywhere in a module is an edge to the deepest murre module it names.
 """
 import ast
+import sys
 from pathlib import Path
 
 import pytest
@@ -122,13 +123,83 @@ def test_murre_has_no_import_cycle():
         pytest.fail("import cycles in murre/:\n" + "\n".join(lines))
 
 
-def test_layers():
-    """Metrics at the bottom, benchmark drivers at the top: nothing below imports murre.benchmarks, and
-    murre.evaluation's metrics import no pipeline stage."""
+# The packages in layers, bottom first: a module imports its own package and the layers below it, never one
+# above or beside it.  ``murre`` itself (the version and the lazy ``MurrePipeline``) is the package's face.
+# sfm sits above depth because SfM's last step writes each view's points with murre.depth.sparse, the
+# depth stage's input format; depth knows nothing of SfM.
+LAYERS = [
+    ["murre.core"],
+    ["murre.scene"],
+    ["murre.depth"],
+    ["murre.sfm"],
+    ["murre.fusion"],
+    ["murre.evaluation"],
+    ["murre.export", "murre.datasets"],
+    ["murre.training", "murre.reconstruct"],
+    ["murre.benchmarks"],
+]
+RANK = {pkg: i for i, layer in enumerate(LAYERS) for pkg in layer}
+
+
+def _package(module: str) -> str:
+    return ".".join(module.split(".")[:2])
+
+
+def test_every_package_has_a_layer():
     graph = import_graph()
-    for m, deps in graph.items():
-        if not m.startswith("murre.benchmarks"):
-            assert not {d for d in deps if d.startswith("murre.benchmarks")}, (m, deps)
-    for m in ("murre.evaluation.metrics", "murre.evaluation.common", "murre.core.errors", "murre.scene.images"):
-        assert graph[m] <= {"murre.core.errors", "murre.scene", "murre.scene.importers", "murre.core.atomic",
-                            "murre.evaluation.common"}, (m, graph[m])
+    assert {_package(m) for m in graph} - {"murre"} == set(RANK)
+
+
+def test_layers():
+    """Shared infrastructure at the bottom, the stages in pipeline order above it, benchmark drivers at the
+    top: every import between packages goes down."""
+    bad = []
+    for m, deps in import_graph().items():
+        if m == "murre":
+            continue
+        for d in deps:
+            a, b = _package(m), _package(d)
+            if a != b and b != "murre" and RANK[b] >= RANK[a]:
+                bad.append(f"{m} -> {d} ({a} is layer {RANK[a]}, {b} layer {RANK[b]})")
+    assert not bad, "imports that do not go down a layer:\n" + "\n".join(sorted(bad))
+    graph = import_graph()
+    assert graph["murre.core.errors"] == set()
+    assert {_package(d) for m in graph if _package(m) == "murre.core" for d in graph[m]} <= {"murre.core"}
+
+
+def _local_imports(path: Path):
+    """(line, statement, comment) of the imports of murre's own modules and the stdlib inside functions."""
+    src = path.read_text()
+    lines = src.splitlines()
+    out = []
+    for fn in ast.walk(ast.parse(src)):
+        if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        for node in ast.walk(fn):
+            if not isinstance(node, (ast.Import, ast.ImportFrom)):
+                continue
+            top = (node.names[0].name if isinstance(node, ast.Import) else node.module or "").split(".")[0]
+            if top == "murre" or top in sys.stdlib_module_names:
+                text = " ".join(lines[node.lineno - 1:node.end_lineno])
+                out.append((node.lineno, ast.unparse(node), text.partition("#")[2].strip()))
+    return sorted(set(out))
+
+
+def test_function_local_imports_say_why():
+    """Lazy loading of torch/diffusers/open3d/pycolmap is a feature; an import of murre's own modules or the
+    stdlib inside a function is not, unless its line says why (``# lazy: diffusers``: the module it names
+    imports a heavy library the importing module does not already import)."""
+    bad = []
+    for p in sorted((ROOT / "murre").rglob("*.py")):
+        for line, stmt, why in _local_imports(p):
+            if not why.startswith("lazy:"):
+                bad.append(f"{p.relative_to(ROOT)}:{line}: {stmt}")
+    assert not bad, "function-local imports without a '# lazy: <why>' comment:\n" + "\n".join(bad)
+
+
+def test_the_local_import_check_reads_comments(tmp_path):
+    f = tmp_path / "m.py"
+    f.write_text("def f():\n    import json\n    from murre.depth import pipeline  # lazy: diffusers\n"
+                 "    import torch\n")
+    assert [(stmt, why) for _, stmt, why in _local_imports(f)] == [
+        ("import json", ""), ("from murre.depth import pipeline", "lazy: diffusers")]

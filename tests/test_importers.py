@@ -11,6 +11,7 @@ import numpy as np
 import pycolmap
 import pytest
 
+from murre.scene import SceneError, invert_pose, load_scene, write_known_model
 from murre.scene.importers import (
     decompose_projection,
     import_7scenes,
@@ -22,7 +23,6 @@ from murre.scene.importers import (
     import_scene,
     read_log_trajectory,
 )
-from murre.scene import SceneError, invert_pose, load_scene, write_known_model
 from tests.conftest import REPO, shared_dataset
 
 W, H = 80, 60

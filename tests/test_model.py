@@ -7,14 +7,11 @@ import pytest
 import torch
 
 from murre.depth.model import codec
-from murre.depth.model.loading import CheckpointError, load_murre_parts
+from murre.depth.model.loading import CheckpointError, build_unet_from_sd, load_murre_parts
 from murre.depth.model.runtime import cpu_has_amx_bf16, default_channels_last, resolve_dtype
 from murre.depth.model.text import EMBEDDING_FILE, encode_empty_prompt, load_empty_embedding, save_empty_embedding
-from murre.depth.model.tiny import (build_tiny_text_encoder, build_tiny_tokenizer, build_tiny_unet, build_tiny_vae,
-                              save_tiny_release, save_tiny_stable_diffusion)
-from murre.depth.model.loading import build_unet_from_sd
+from murre.depth.model.tiny import build_tiny_text_encoder, build_tiny_tokenizer, build_tiny_unet, build_tiny_vae, save_tiny_release, save_tiny_stable_diffusion
 from murre.depth.model.unet import check_unet, expand_conv_in, input_layout
-
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

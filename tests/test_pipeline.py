@@ -293,6 +293,7 @@ def _scene(tmp_path, names=("a.png", "sub/b.png", "c.png")):
 
 def test_predict_scene_outputs_and_resume(pipe, tmp_path):
     import cv2
+
     from murre.depth.predict import depth_files, predict_scene
     work, images, names = _scene(tmp_path)
     s1 = predict_scene(pipe, work, images, names, views_per_batch=2, progress=False, **KW)
@@ -324,8 +325,8 @@ def test_predict_scene_stage_arguments(pipe, tmp_path):
     """What reconstruct's depth stage passes to the one per-view loop: its own fingerprint, the SfM cameras'
     sizes (an image of another size is named), depth.min_points (a view below it is written without depth)."""
     from murre.depth.predict import depth_files, is_finished, predict_scene
-    from murre.scene import SceneError
     from murre.depth.sparse import load_view_points
+    from murre.scene import SceneError
     work, images, names = _scene(tmp_path)
     counts = {n: len(load_view_points(sparse_path(work, n))) for n in names}
     few = min(counts, key=counts.get)

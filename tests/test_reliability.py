@@ -149,8 +149,8 @@ def test_cached_stage_whose_output_changed_runs_again(finished, tmp_path, damage
     work = scene / "murre"
     mesh = work / "mesh.ply"
     if damage == "replaced":  # what `fusion=default` interrupted during point fusion leaves behind
-        from murre.reconstruct import FusionOptions, fuse_work_dir
         from murre.fusion.tsdf import TsdfOptions
+        from murre.reconstruct import FusionOptions, fuse_work_dir
 
         fuse_work_dir(work, FusionOptions(method="tsdf", tsdf=TsdfOptions(voxel_divisions=64)), log=lambda s: None,
                       progress=False)

@@ -65,9 +65,8 @@ def test_invalid_options():
 
 # ---------------------------------------------------------------- synthetic scenes with ground truth
 from murre.core.geometry import apply_similarity, umeyama  # noqa: E402
-from murre.scene import (KnownView, colmap_to_opencv_K, views_from_reconstruction,  # noqa: E402
-                         write_known_model)
 from murre.depth.sparse import load_view_points, sparse_path  # noqa: E402
+from murre.scene import KnownView, colmap_to_opencv_K, views_from_reconstruction, write_known_model  # noqa: E402
 from murre.scene.synthetic import SyntheticSceneConfig, generate_scene  # noqa: E402
 
 

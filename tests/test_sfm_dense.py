@@ -9,15 +9,14 @@ import numpy as np
 import pycolmap
 import pytest
 
+from murre.depth.sparse import load_view_points, sparse_path
 from murre.scene import KnownView, colmap_to_opencv_K, write_known_model
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 from murre.sfm import SfmError, SfmOptions, run_sfm
 from murre.sfm.correspondences import PairMatches, assemble, grid_points
-from murre.sfm.dense import (DenseOptions, _sgbm, auto_grid_step, lr_check, pair_angles, rectify_pair,
-                             sample_disparity, select_pairs)
+from murre.sfm.dense import DenseOptions, _sgbm, auto_grid_step, lr_check, pair_angles, rectify_pair, sample_disparity, select_pairs
 from murre.sfm.features import resolve_sift_settings
 from murre.sfm.learned import LearnedMatcherError, LoftrOptions, find_weights, loftr_grid
-from murre.depth.sparse import load_view_points, sparse_path
-from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -13,12 +13,12 @@ import cv2
 import numpy as np
 import pytest
 
-from murre.depth.conditioning import build_conditioning
 from murre.core.geometry import apply_similarity, umeyama
-from murre.scene.importers import import_scene
-from murre.scene import read_model, views_from_reconstruction
-from murre.sfm import SfmOptions, load_sfm, run_sfm
+from murre.depth.conditioning import build_conditioning
 from murre.depth.sparse import load_view_points, sparse_path
+from murre.scene import read_model, views_from_reconstruction
+from murre.scene.importers import import_scene
+from murre.sfm import SfmOptions, load_sfm, run_sfm
 from tests.conftest import shared_dataset
 
 pytestmark = pytest.mark.realdata
@@ -166,8 +166,8 @@ def test_fountain_dense_matcher(fountain, tmp_path):
 @pytest.fixture(scope="module")
 def dtu3(tmp_path_factory):
     """DTU scan24 (MonoSDF crops), the paper's 3 views 22/25/28, imported as a new user would."""
-    from murre.scene.importers import import_cameras, populate_scene_images
     from murre.scene import write_known_model
+    from murre.scene.importers import import_cameras, populate_scene_images
 
     src = shared_dataset("dtu_scan24_monosdf")
     scene = tmp_path_factory.mktemp("dtu24")

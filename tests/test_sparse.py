@@ -1,9 +1,8 @@
 import numpy as np
 import pycolmap
 
+from murre.depth.sparse import ViewPoints, all_view_points, load_view_points, rasterize, save_view_points, sparse_path, view_points
 from murre.scene import KnownView, reconstruction_from_views
-from murre.depth.sparse import (ViewPoints, all_view_points, load_view_points, rasterize, save_view_points, sparse_path,
-                          view_points)
 
 
 def _rec_with_points():

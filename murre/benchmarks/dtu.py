@@ -35,8 +35,7 @@ from typing import Sequence
 import numpy as np
 
 from murre.benchmarks.base import SceneSpec, geometry_file, gt_root
-from murre.evaluation.common import (EvaluationError, Geometry, NpzCameras, compact, load_geometry,
-                                     merge_duplicate_vertices, read_npz_cameras, save_geometry)
+from murre.evaluation.common import EvaluationError, Geometry, NpzCameras, compact, load_geometry, merge_duplicate_vertices, read_npz_cameras, save_geometry
 from murre.evaluation.metrics import nn_distances
 from murre.scene.importers import import_monosdf, import_neus
 

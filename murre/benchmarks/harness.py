@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Callable, Mapping
@@ -27,11 +29,11 @@ from murre.benchmarks.base import SceneSpec, config_get, fill_template
 from murre.benchmarks.paper import PAPER_TABLES, paper_table
 from murre.benchmarks.plots import error_histogram, scene_bar_chart
 from murre.benchmarks.tables import text_report, write_benchmark_tables
-from murre.evaluation.common import EvaluationError
-from murre.scene.importers import populate_scene_images
-from murre.reconstruct import reconstruct
 from murre.core.errors import UsageError
+from murre.evaluation.common import EvaluationError
+from murre.reconstruct import reconstruct
 from murre.scene import write_known_model
+from murre.scene.importers import populate_scene_images
 
 __all__ = ["SceneSpec", "BENCHMARKS", "evaluate", "scene_specs", "prediction_path", "open_choices",
            "config_departures", "prepare_scene", "reconstruct_scene", "to_plain", "merge_results"]
@@ -195,9 +197,6 @@ def reconstruct_scene(cfg: dict, scene_dir: Path, work_dir: Path) -> dict:
 
 
 def _reconstruct_subprocess(cfg: dict, scene_dir: Path, overrides: list[str]) -> None:
-    import subprocess
-    import sys
-
     r = cfg.get("recon") or {}
     script = Path(r.get("script") or "scripts/reconstruct.py")
     if not script.is_absolute():

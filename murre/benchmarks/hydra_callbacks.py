@@ -1,15 +1,14 @@
 """Hydra callback that prints and writes the ablation table when a sweep ends (configs/ablation/*.yaml)."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 from murre.benchmarks.harness import _json_default, merge_results
 from murre.benchmarks.paper import paper_ablations
 from murre.benchmarks.plots import ablation_bar_chart, scene_bar_chart
-from murre.benchmarks.tables import (ablation_table, collect_sweep, text_report, write_ablation_tables,
-                                     write_benchmark_tables)
-
+from murre.benchmarks.tables import ablation_table, collect_sweep, text_report, write_ablation_tables, write_benchmark_tables
 
 try:
     from hydra.experimental.callback import Callback
@@ -44,7 +43,6 @@ def write_merged_tables(sweep_dir: Path | str, plots: bool = True) -> dict[str, 
     ``<stem>.md/.csv/_results.json`` in ``sweep_dir`` (stem: ``<benchmark>[_<variant>]``).  Groups of one
     job (an ablation sweep: one job per variant) are left to :class:`AblationTable`.  Same result with any
     Hydra launcher (basic, submitit_local, submitit_slurm): it reads the jobs' ``results.json`` files."""
-    import json
 
 
     groups: dict[tuple, list[dict]] = {}

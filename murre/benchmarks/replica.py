@@ -27,8 +27,8 @@ from murre.benchmarks.base import SceneSpec, fill_template, geometry_file
 from murre.benchmarks.paper import replica_scenes
 from murre.evaluation.common import EvaluationError, Geometry, filter_faces, load_geometry, read_npz_cameras, read_traj
 from murre.evaluation.metrics import mesh_metrics, sample_mesh_points
-from murre.scene.importers import import_monosdf
 from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
+from murre.scene.importers import import_monosdf
 
 __all__ = ["REPLICA_CAMERA", "OBB_METHODS", "cull_frustum", "oriented_box", "obb_crop", "replica_metrics",
            "evaluate_replica_scene", "normal_consistency"]

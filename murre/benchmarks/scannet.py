@@ -32,11 +32,10 @@ import numpy as np
 
 from murre.benchmarks.base import SceneSpec, fill_template, geometry_file
 from murre.benchmarks.paper import scannet_scenes
-from murre.evaluation.common import (EvaluationError, Geometry, load_geometry, merge_duplicate_vertices, read_matrix,
-                                     read_npz_cameras, save_geometry)
+from murre.evaluation.common import EvaluationError, Geometry, load_geometry, merge_duplicate_vertices, read_matrix, read_npz_cameras, save_geometry
 from murre.evaluation.metrics import nn_distances
-from murre.scene.importers import import_monosdf
 from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
+from murre.scene.importers import import_monosdf
 
 __all__ = ["voxel_downsample", "render_depth", "refuse", "scannet_prf", "ManhattanFrames", "load_manhattan_frames",
            "load_monosdf_frames", "evaluate_scannet_scene", "PRESETS"]

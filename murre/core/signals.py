@@ -23,6 +23,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from typing import Callable, Iterator
 
 __all__ = ["Terminated", "install", "installed", "on_terminate", "cli", "exit_status", "interrupt_message"]
@@ -80,8 +81,6 @@ def _run_cleanups() -> None:
 
 
 def _watchdog(signum: int, grace: float) -> None:
-    import time
-
     deadline = time.monotonic() + grace
     while time.monotonic() < deadline and _state["signalled"] == signum:
         time.sleep(0.1)

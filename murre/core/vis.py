@@ -5,6 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
+from murre.core.atomic import atomic_write
+
 
 def colorize(values: np.ndarray, valid: np.ndarray | None = None, vmin: float | None = None,
              vmax: float | None = None, cmap: str = "turbo", invalid_color=(0, 0, 0)) -> np.ndarray:
@@ -42,7 +44,6 @@ def save_rgb(path: Path | str, rgb: np.ndarray) -> Path:
     """Write an RGB uint8 image atomically (PNG/JPEG by extension)."""
     import cv2
 
-    from murre.core.atomic import atomic_write
 
     path = Path(path)
 

@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from murre.depth.conditioning import build_conditioning
 from murre.datasets.augmentation import AugmentationConfig, color_jitter, drop_points, hflip
+from murre.depth.conditioning import build_conditioning
 from murre.depth.sparse import ViewPoints
 
 __all__ = ["FrameRef", "FrameSource", "SampleError", "DataError", "MISSING_SCENES", "make_sample", "FrameDataset",
@@ -125,7 +126,6 @@ class FrameSource:
 
 def read_split_file(path, comment: str = "#") -> list[list[str]]:
     """Non-empty, non-comment lines of a split file, split on whitespace."""
-    from pathlib import Path
 
     p = Path(path)
     if not p.is_file():

@@ -44,6 +44,7 @@ and runs the foundation SfM in triangulation mode, so points land in ``PREP/<sce
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import re
 import shutil
@@ -53,10 +54,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.datasets.base import (MISSING_SCENES, DataError, FrameRef, FrameSource, SampleError,
-                                 check_missing_scenes, read_split_file)
-from murre.datasets.scene_folder import prepare_scene
+from murre.datasets.base import MISSING_SCENES, DataError, FrameRef, FrameSource, SampleError, check_missing_scenes, read_split_file
+from murre.datasets.scene_folder import PREP_FILE, prep_fingerprint, prepare_scene
 from murre.depth.sparse import ViewPoints, load_view_points, sparse_path
+from murre.scene import KnownView, write_known_model
 
 __all__ = ["HypersimSource", "hypersim_tonemap", "distance_to_planar", "hypersim_intrinsics",
            "hypersim_cam_from_world", "read_hdf5", "HYPERSIM_WIDTH", "HYPERSIM_HEIGHT", "HYPERSIM_FOV_X_DEG"]
@@ -324,7 +325,6 @@ class HypersimSource(FrameSource):
 
     def known_views(self, scene: str, frames: Sequence[tuple[str, int]]):
         """murre KnownViews (metres, OpenCV) of ``frames`` [(cam, frame_id)] of one scene."""
-        from murre.scene import KnownView
 
         meta = _read_scene_metadata(self.root / scene)
         if "meters_per_asset_unit" not in meta:
@@ -352,7 +352,6 @@ class HypersimSource(FrameSource):
         """Per scene: tone-mapped PNGs + known cameras -> triangulation (resumable)."""
         import cv2
 
-        from murre.scene import write_known_model
 
         by_scene: dict[str, list[tuple[str, int]]] = {}
         for scene, cam, fid in self.selected():
@@ -394,9 +393,6 @@ class HypersimSource(FrameSource):
 
 
 def _prep_up_to_date(scene_dir: Path, sfm_options: dict) -> bool:
-    import json
-
-    from murre.datasets.scene_folder import PREP_FILE, prep_fingerprint
 
     p = scene_dir / "murre" / PREP_FILE
     if not p.is_file():

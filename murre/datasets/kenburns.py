@@ -29,12 +29,11 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.datasets.base import (MISSING_SCENES, DataError, FrameRef, FrameSource, check_missing_scenes,
-                                 read_split_file)
+from murre.datasets.base import MISSING_SCENES, DataError, FrameRef, FrameSource, check_missing_scenes, read_split_file
 from murre.datasets.exr import read_exr_channel
 from murre.datasets.scene_folder import PREP_FILE, prepare_scene
-from murre.scene.images import read_rgb
 from murre.depth.sparse import ViewPoints, load_view_points, sparse_path
+from murre.scene.images import read_rgb
 
 __all__ = ["KenBurnsSource", "KENBURNS_VIEWS", "KENBURNS_DEFAULT_SFM", "kenburns_intrinsics"]
 

@@ -16,6 +16,7 @@ for scenes mapped without known poses use ``gt_scale="median"``.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -23,11 +24,13 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from murre.core.atomic import atomic_json
 from murre.core.fingerprint import fingerprint as _fingerprint
-from murre.datasets.base import (MISSING_SCENES, DataError, FrameRef, FrameSource, check_missing_scenes,
-                                 read_split_file)
-from murre.scene.images import read_rgb
+from murre.datasets.base import MISSING_SCENES, DataError, FrameRef, FrameSource, check_missing_scenes, read_split_file
 from murre.depth.sparse import ViewPoints, load_view_points, sparse_path
+from murre.scene import SceneError, list_images
+from murre.scene.images import read_rgb
+from murre.sfm import SfmOptions, run_sfm
 
 __all__ = ["SceneFolderSource", "prepare_scene", "prep_fingerprint", "PREP_FILE", "PREP_FAILED_FILE", "atomic_write_json"]
 
@@ -37,8 +40,6 @@ PREP_VERSION = 2  # 2: the fingerprint covers every SfM option, defaults include
 
 
 def atomic_write_json(path: Path, obj) -> None:
-    from murre.core.atomic import atomic_json
-
     atomic_json(path, obj, indent=2)
 
 
@@ -47,9 +48,7 @@ def prep_fingerprint(sfm_options: dict | None = None) -> str:
     resolve it, *defaults included*, so that a change of a default (e.g. a new feature count) prepares the
     scene again instead of reusing the old triangulation.  A change of SfM's behaviour behind the same options
     must bump ``PREP_VERSION``."""
-    import dataclasses
 
-    from murre.sfm import SfmOptions
 
     return _fingerprint({"v": PREP_VERSION, "sfm": dataclasses.asdict(SfmOptions(**dict(sfm_options or {})))})
 
@@ -57,8 +56,6 @@ def prep_fingerprint(sfm_options: dict | None = None) -> str:
 def prepare_scene(scene_dir: Path, sfm_options: dict | None = None, work_dir: Path | None = None,
                   force: bool = False, log: Callable[[str], None] = print) -> dict:
     """Run SfM for one scene folder once; returns the marker dict (``status``: done | failed | cached)."""
-    from murre.scene import SceneError
-    from murre.sfm import SfmOptions, run_sfm
 
     scene_dir = Path(scene_dir)
     work = Path(work_dir) if work_dir is not None else scene_dir / "murre"
@@ -165,8 +162,6 @@ class SceneFolderSource(FrameSource):
 
     # -- frames ---------------------------------------------------------------------------------
     def list_frames(self) -> list[FrameRef]:
-        from murre.scene import list_images
-
         frames = []
         if self._scene_names is not None:
             if not self.root.is_dir():

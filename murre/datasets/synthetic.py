@@ -16,6 +16,7 @@ from typing import Callable, Sequence
 
 from murre.datasets.base import FrameRef, read_split_file
 from murre.datasets.scene_folder import SceneFolderSource, prepare_scene
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 __all__ = ["SyntheticSource", "parse_synthetic_split"]
 
@@ -51,8 +52,6 @@ class SyntheticSource(SceneFolderSource):
         return f"{kind}_{seed:04d}"
 
     def scene_config(self, kind: str, seed: int):
-        from murre.scene.synthetic import SyntheticSceneConfig
-
         return SyntheticSceneConfig(seed=seed, kind=kind, num_views=self.num_views, width=self.width,
                                     height=self.height, write_known_cameras=True, **self.generator)
 
@@ -68,8 +67,6 @@ class SyntheticSource(SceneFolderSource):
         return all(stored.get(k) == v for k, v in want.items())
 
     def prepare(self, log: Callable[[str], None] = print, force: bool = False, shard: tuple[int, int] = (0, 1)) -> dict:
-        from murre.scene.synthetic import generate_scene
-
         stats = {"generated": 0, "done": 0, "cached": 0, "failed": 0}
         self.root.mkdir(parents=True, exist_ok=True)
         for i, (kind, seed) in enumerate(self.specs):

@@ -21,7 +21,8 @@ from typing import Sequence
 
 import numpy as np
 
-from murre.depth.conditioning import DEFAULT_KNN_K
+from murre.depth.align import Alignment
+from murre.depth.conditioning import DEFAULT_KNN_K, EmptyConditioningWarning, Normalization, build_conditioning
 
 __all__ = ["BaselineOptions", "DepthOutput", "baseline_depth", "knn_spread", "BaselineSource", "UNCERTAINTY_MODES"]
 
@@ -85,8 +86,6 @@ def knn_spread(depth: np.ndarray, valid: np.ndarray, k: int = DEFAULT_KNN_K) -> 
 
 def baseline_depth(points, width: int, height: int, options: BaselineOptions | None = None) -> DepthOutput:
     """KNN-densified SfM depth of one view (``points``: :class:`murre.depth.sparse.ViewPoints`) at (width, height)."""
-    from murre.depth.align import Alignment
-    from murre.depth.conditioning import EmptyConditioningWarning, Normalization, build_conditioning
 
     opt = options or BaselineOptions()
     t0 = time.perf_counter()

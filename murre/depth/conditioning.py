@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import warnings
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -57,7 +57,6 @@ class ConditioningConfig:
     @classmethod
     def from_mapping(cls, values) -> "ConditioningConfig":
         """From a config mapping (None: the defaults); an unknown key is a ``ValueError`` naming it."""
-        from dataclasses import fields
 
         d = dict(values or {})
         known = {f.name for f in fields(cls)}

@@ -22,16 +22,22 @@ Multi-node: the work folder must be on a file system every node sees.
 """
 from __future__ import annotations
 
+import atexit
+import ctypes
 import datetime
+import multiprocessing as mp
 import os
+import signal
 import socket
 import sys
+import threading
 import time
-from dataclasses import dataclass
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
 from murre.core.errors import UsageError
+from murre.core.signals import interrupt_message
 
 __all__ = ["GroupError", "ViewGroup", "launched", "view_group", "spawn_group", "LAUNCH_ENV", "DEFAULT_TIMEOUT_S"]
 
@@ -46,7 +52,6 @@ class GroupError(UsageError):
 def error_line(e: BaseException) -> str:
     """The one-line message a rank hands to the others for its error."""
     if isinstance(e, KeyboardInterrupt):
-        from murre.core.signals import interrupt_message
 
         return interrupt_message(int(getattr(e, "signum", 2)))
     msg = str(e).splitlines()[0].strip() if str(e).strip() else ""
@@ -196,7 +201,6 @@ def _exit_without_teardown() -> None:
     without an active exception``, SIGABRT instead of the error's exit status).  So this process ends, once
     its error has been reported and its ``finally`` blocks have run, with ``os._exit`` at interpreter exit
     (streams flushed; exit status 2, the status of the scripts' one-line errors)."""
-    import atexit
 
     def leave() -> None:
         for f in (sys.stdout, sys.stderr):
@@ -248,15 +252,10 @@ def _die_with_parent(parent: int) -> None:
     """A spawned worker must not outlive its parent (``kill -9`` of the parent would leave it running):
     on Linux the kernel sends it SIGKILL when the parent dies (``PR_SET_PDEATHSIG``); everywhere a daemon
     thread also checks the parent pid once a second."""
-    import threading
-
     if sys.platform.startswith("linux"):
         try:
-            import ctypes
-            import signal as _signal
-
             libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(1, int(_signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
         except (OSError, AttributeError):  # pragma: no cover - no prctl
             pass
     if os.getppid() != parent:  # the parent died before the line above
@@ -299,7 +298,6 @@ def spawn_group(world: int, fn: Callable, *args, timeout_s: float = DEFAULT_TIME
     (:func:`_die_with_parent`), even after a ``kill -9`` of it.  A process that fails or dies raises
     ``RuntimeError`` with its one-line message (the failed process's own, before the others' reports of
     it); the others are stopped."""
-    import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
     queue = ctx.SimpleQueue()

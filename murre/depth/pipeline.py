@@ -18,6 +18,7 @@ the pipeline so inference needs no text encoder.
 """
 from __future__ import annotations
 
+import inspect
 import logging
 import math
 import numbers
@@ -37,6 +38,8 @@ from tqdm.auto import tqdm
 from murre.depth.align import ALIGNMENT_METHODS, Alignment, align_depth
 from murre.depth.conditioning import DEFAULT_KNN_K, Conditioning, Normalization, build_conditioning
 from murre.depth.model.codec import decode_depth, encode_depth, encode_image, vae_scale_factor
+from murre.depth.model.loading import build_unet_from_sd, load_murre_parts, load_stable_diffusion_parts
+from murre.depth.model.runtime import runtime_plan
 from murre.depth.model.text import encode_empty_prompt, save_empty_embedding
 from murre.depth.model.unet import check_unet, unet_downsampling_factor
 from murre.depth.sparse import ViewPoints, rasterize
@@ -270,7 +273,6 @@ class MurrePipeline(DiffusionPipeline):
         alias of ``dtype``).  ``config`` overrides stored pipeline defaults (e.g. ``default_ensemble_size``).
         Raises :class:`murre.depth.model.loading.CheckpointError` naming what is wrong.
         """
-        from murre.depth.model.loading import load_murre_parts
 
         parts = load_murre_parts(pretrained_model_name_or_path, with_text_encoder=True if keep_text_encoder else None,
                                  allow_bin_weights=allow_bin_weights)
@@ -299,8 +301,6 @@ class MurrePipeline(DiffusionPipeline):
         """
         from diffusers import DDIMScheduler
 
-        from murre.depth.model.loading import load_stable_diffusion_parts
-        from murre.depth.model.loading import build_unet_from_sd
 
         parts = load_stable_diffusion_parts(path, allow_bin_weights=allow_bin_weights)
         embedding = encode_empty_prompt(parts.tokenizer, parts.text_encoder)
@@ -311,8 +311,6 @@ class MurrePipeline(DiffusionPipeline):
 
     @classmethod
     def _config_keys(cls) -> set[str]:
-        import inspect
-
         params = inspect.signature(cls.__init__).parameters
         return {k for k in params if k not in ("self", "unet", "vae", "scheduler", "text_encoder", "tokenizer",
                                                "empty_text_embedding")}
@@ -339,7 +337,6 @@ class MurrePipeline(DiffusionPipeline):
         ``compile`` (``torch.compile`` of the UNet and the VAE) and ``decode_batch_size`` (members per
         decoder call): None = chosen per device and CPU kind by :func:`murre.depth.model.runtime.runtime_plan`.
         """
-        from murre.depth.model.runtime import runtime_plan
 
         plan = runtime_plan(device, dtype, channels_last, compile, decode_batch_size)
         for module, cl in ((self.unet, plan.channels_last), (self.vae, plan.vae_memory_format_channels_last)):

@@ -29,9 +29,14 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from murre.core.fingerprint import fingerprint as _hash
 from murre.core.atomic import atomic_write, file_record, record_matches
 from murre.core.errors import SceneError, UsageError
+from murre.core.fingerprint import fingerprint as _hash
+from murre.depth.align import ALIGNMENT_METHODS, Alignment
+from murre.depth.baseline import DepthOutput
+from murre.depth.conditioning import Normalization
+from murre.depth.sparse import load_view_points, sparse_path
+from murre.scene.images import read_rgb, verify_image
 
 __all__ = ["DepthFiles", "depth_files", "is_finished", "depth_to_png16", "colorize_depth", "write_depth_outputs",
            "load_depth", "view_generator", "predict_scene", "SceneSummary", "pipeline_from_config",
@@ -226,7 +231,6 @@ def _load_image(path: Path) -> np.ndarray:
     """RGB float32 in [0, 1] on COLMAP's pixel grid (EXIF ignored; grayscale/RGBA/16-bit handled): see
     :func:`murre.scene.images.read_rgb`.  A missing, unreadable or truncated image is a :class:`SceneError`
     naming the file (:func:`murre.scene.images.verify_image`)."""
-    from murre.scene.images import read_rgb, verify_image
 
     if not path.is_file():
         raise SceneError(f"{path}: image not found")
@@ -283,9 +287,6 @@ def scene_fingerprint(pipe, checkpoint: Path | str | None = None, seed: int = 0,
 
 def _empty_output(note: str, shape: tuple[int, int]):
     """An all-invalid depth map (a view with too few SfM points): what the sidecar records, no depth."""
-    from murre.depth.align import Alignment
-    from murre.depth.baseline import DepthOutput
-    from murre.depth.conditioning import Normalization
 
     return DepthOutput(np.zeros(shape, np.float32), None, Normalization(0.0, 1.0), Alignment(method="none"),
                        {}, note=note)
@@ -325,7 +326,6 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
     """
     from tqdm.auto import tqdm
 
-    from murre.depth.sparse import load_view_points, sparse_path
 
     if views_per_batch < 1:
         raise ValueError(f"views_per_batch must be >= 1, got {views_per_batch}")
@@ -427,7 +427,7 @@ def pipeline_from_config(cfg) -> tuple:
 
     ``None`` values keep the checkpoint's defaults; unknown keys raise ``ValueError``.
     """
-    from murre.depth.pipeline import MurrePipeline
+    from murre.depth.pipeline import MurrePipeline  # lazy: diffusers, torch, tqdm
 
     cfg = dict(cfg)
     validate_model_config(cfg)
@@ -447,7 +447,6 @@ _DTYPES = ("auto", "fp32", "float32", "fp16", "float16", "half", "bf16", "bfloat
 def validate_model_config(cfg: dict, where: str = "model") -> None:
     """Types and ranges of the model group's keys (``configs/model/murre.yaml``); raises ``ValueError``
     naming the key.  Called before any stage runs, so a typo does not surface after SfM."""
-    from murre.depth.align import ALIGNMENT_METHODS
 
     def is_int(v):
         return isinstance(v, int) and not isinstance(v, bool)
@@ -501,7 +500,7 @@ def check_checkpoint(path: Path | str) -> Path:
     """A quick structural check of a Murre checkpoint folder (no weights are loaded): it exists, is not
     empty, has a Murre ``model_index.json``, ``unet/`` and ``vae/`` with a config and complete
     safetensors weights, and a scheduler config.  Raises :class:`SceneError` naming what is wrong."""
-    from murre.depth.model.loading import CheckpointError, _check_weights, read_model_index
+    from murre.depth.model.loading import CheckpointError, _check_weights, read_model_index  # lazy: torch
 
     folder = Path(path).expanduser()
     if folder.is_dir() and not any(folder.iterdir()):

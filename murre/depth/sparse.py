@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from murre.core.atomic import atomic_write
 from murre.scene import View, views_from_reconstruction
 
 __all__ = ["ViewPoints", "view_points", "all_view_points", "save_view_points", "load_view_points",
@@ -126,7 +127,6 @@ def sparse_path(work_dir: Path | str, name: str) -> Path:
 
 def save_view_points(vp: ViewPoints, path: Path | str) -> Path:
     """Atomic write (temporary file + rename), so an interrupted run never leaves a half file."""
-    from murre.core.atomic import atomic_write
 
     def write(tmp: str) -> None:
         np.savez(tmp, name=np.array(vp.name), size=np.array([vp.width, vp.height]), u=vp.u, v=vp.v,

@@ -6,10 +6,15 @@ half-pixel convention except :func:`npz_known_views` (via the importers).
 """
 from __future__ import annotations
 
+import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from murre.scene import SceneError
+from murre.scene.importers import decompose_projection, read_matrix_text
 
 __all__ = ["Geometry", "load_geometry", "merge_duplicate_vertices", "save_geometry", "load_points", "apply_transform",
            "similarity_from", "read_npz_cameras", "NpzCameras", "filter_faces", "read_matrix", "read_traj",
@@ -138,9 +143,6 @@ def compact(geom: Geometry, keep_vertex: np.ndarray) -> Geometry:
 
 
 def read_matrix(path: Path | str, shape: tuple[int, int], what: str = "matrix") -> np.ndarray:
-    from murre.scene.importers import read_matrix_text
-    from murre.scene import SceneError
-
     try:
         return read_matrix_text(path, shape, what)
     except SceneError as e:
@@ -185,15 +187,12 @@ class NpzCameras:
 
     def camera(self, i: int, normalized: bool) -> tuple[np.ndarray, np.ndarray]:
         """(K 3x3 with K[2,2]=1, integer pixel centres; world-to-camera 3x4) of camera i."""
-        from murre.scene.importers import decompose_projection
 
         K, R, t = decompose_projection(self.projection(i, normalized))
         return K, np.concatenate([R, t[:, None]], 1)
 
 
 def read_npz_cameras(path: Path | str) -> NpzCameras:
-    import re
-
     path = Path(path)
     if not path.is_file():
         raise EvaluationError(f"{path}: camera file does not exist")
@@ -216,7 +215,6 @@ def read_npz_cameras(path: Path | str) -> NpzCameras:
 
 def repo_data_dir() -> Path:
     """``data/benchmarks`` of the repository (paper numbers and scene lists)."""
-    import os
 
     env = os.environ.get("MURRE_BENCHMARK_DATA")
     if env:

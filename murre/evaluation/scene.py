@@ -26,14 +26,13 @@ from typing import Callable
 
 import numpy as np
 
+from murre.core.atomic import atomic_json
+from murre.core.geometry import umeyama
+from murre.depth.predict import depth_files, is_finished
 from murre.evaluation.metrics import depth_metrics, sample_mesh_points
 from murre.fusion.views import read_depth_file
-from murre.core.geometry import umeyama
-from murre.core.atomic import atomic_json
-from murre.depth.predict import depth_files, is_finished
 from murre.scene import SceneError, project_points, read_model, views_from_reconstruction
 from murre.sfm import load_sfm
-
 
 __all__ = ["EvaluationOptions", "GroundTruth", "find_ground_truth", "similarity_to_gt", "evaluate_reconstruction",
            "load_gt_depth", "Similarity"]

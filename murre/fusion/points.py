@@ -27,6 +27,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from murre.fusion.ply import PointStreamWriter
 from murre.fusion.views import FusionView
 from murre.scene import SceneError
 
@@ -232,7 +233,6 @@ def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: Poin
     consistent pixel is a point."""
     from tqdm.auto import tqdm
 
-    from murre.fusion.ply import PointStreamWriter
 
     opt = options or PointFusionOptions()
     opt.validate()

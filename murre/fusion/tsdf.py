@@ -47,6 +47,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from murre.fusion.ply import write_mesh_ply
 from murre.fusion.views import Bounds, FusionView
 from murre.scene import SceneError
 
@@ -150,8 +151,6 @@ class FusedMesh:
     stats: dict = field(default_factory=dict)
 
     def write(self, path) -> None:
-        from murre.fusion.ply import write_mesh_ply
-
         write_mesh_ply(path, self.vertices, self.triangles, self.colors, self.normals)
 
     def canonical(self) -> "FusedMesh":

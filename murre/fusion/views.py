@@ -13,7 +13,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.scene import SceneError, invert_pose
+from murre.depth.predict import depth_files, is_finished
+from murre.scene import SceneError, invert_pose, views_from_reconstruction
+from murre.scene.images import read_rgb
+from murre.sfm import load_sfm
 
 __all__ = ["FusionView", "fusion_views", "scene_bounds", "Bounds", "read_depth_file"]
 
@@ -123,7 +126,6 @@ class FusionView:
             return None
         import cv2
 
-        from murre.scene.images import read_rgb
 
         try:
             rgb = read_rgb(self.image_path)
@@ -141,9 +143,6 @@ def fusion_views(work_dir: Path | str, names: Sequence[str] | None = None, log: 
     Views without depth are left out with one log line (or raise with ``require_all``).
     ``max_resolution``: see :attr:`FusionView.max_resolution`.
     """
-    from murre.depth.predict import depth_files, is_finished
-    from murre.scene import views_from_reconstruction
-    from murre.sfm import load_sfm
 
     res = load_sfm(work_dir)
     views = views_from_reconstruction(res.reconstruction)
@@ -199,7 +198,6 @@ def scene_bounds(points: np.ndarray, percentile: float = 1.0, margin: float = 0.
 
 def sfm_points(work_dir: Path | str) -> np.ndarray:
     """The 3D points of the SfM model in ``work_dir`` (N, 3)."""
-    from murre.sfm import load_sfm
 
     rec = load_sfm(work_dir).reconstruction
     if rec.num_points3D() == 0:

@@ -41,10 +41,20 @@ The package, one module per job::
     run.py       reconstruct(): the stages in order, run.json, fuse_work_dir, the end-of-run summary
 """
 from murre.core.errors import ConfigError
-from murre.reconstruct.config import (CONFIG_DIR, GROUP_SCHEMAS, STAGES, ConditioningOptions, DepthOptions,
-                                      FusionOptions, RunOptions, load_config, options_from_argv, options_from_config,
-                                      register_configs)
 from murre.depth.stage import DepthStageError, shard
+from murre.reconstruct.config import (
+                                      CONFIG_DIR,
+                                      GROUP_SCHEMAS,
+                                      STAGES,
+                                      ConditioningOptions,
+                                      DepthOptions,
+                                      FusionOptions,
+                                      RunOptions,
+                                      load_config,
+                                      options_from_argv,
+                                      options_from_config,
+                                      register_configs,
+)
 from murre.reconstruct.run import BASELINE_NOTE, ReconstructionResult, format_run_summary, fuse_work_dir, reconstruct
 
 __all__ = ["reconstruct", "load_config", "options_from_config", "options_from_argv", "RunOptions", "DepthOptions",

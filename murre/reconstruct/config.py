@@ -9,10 +9,10 @@ from typing import Any, Sequence
 from murre.core.errors import ConfigError
 from murre.core.schema import build_options, to_plain
 from murre.depth.baseline import BaselineOptions
+from murre.depth.predict import DEFAULT_MAX_RESOLUTION, validate_model_config
 from murre.evaluation.scene import EvaluationOptions
 from murre.fusion.points import PointFusionOptions
 from murre.fusion.tsdf import TsdfOptions
-from murre.depth.predict import DEFAULT_MAX_RESOLUTION
 from murre.reconstruct.report import ReportOptions
 from murre.sfm import SfmOptions
 
@@ -111,8 +111,6 @@ def options_from_config(cfg) -> RunOptions:
     try:
         for part in (opts.sfm, opts.depth, opts.fusion, opts.evaluation, opts.report):
             part.validate()
-        from murre.depth.predict import validate_model_config
-
         validate_model_config(opts.model)
     except ConfigError:
         raise

@@ -12,7 +12,7 @@ import numpy as np
 from murre.core.atomic import check_free_space, read_json
 from murre.core.fingerprint import fingerprint as _hash
 from murre.depth.predict import capped_size, checkpoint_identity, depth_files, is_finished
-from murre.depth.stage import DepthStageError, run_share, run_sharded, run_views
+from murre.depth.stage import DepthStageError, run_sharded, run_share, run_views
 
 
 def _depth_done(work: Path, name: str, fp: str) -> bool:

@@ -18,15 +18,14 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from murre.core.atomic import OutputError, apply_default_mode, atomic_open, os_error_message
+from murre.core.vis import colorize, draw_points
+from murre.depth.predict import depth_files, is_finished
+from murre.depth.sparse import load_view_points, sparse_path
 from murre.evaluation.scene import depth_pair, load_gt_depth
 from murre.fusion.views import read_depth_file
-from murre.core.atomic import OutputError, apply_default_mode, atomic_open, os_error_message
 from murre.scene.images import read_rgb, to_uint8
-from murre.depth.predict import depth_files, is_finished
 from murre.sfm import format_summary, load_sfm
-from murre.depth.sparse import load_view_points, sparse_path
-from murre.core.vis import colorize, draw_points
-
 
 __all__ = ["ReportOptions", "write_report"]
 

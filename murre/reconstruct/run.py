@@ -11,13 +11,23 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+import murre
 from murre.core.atomic import OUTPUT_ERRNOS, OutputError, ensure_dir, file_record, is_writable_dir, os_error_message, record_matches
-from murre.reconstruct.config import ConfigError, FusionOptions, RunOptions, _resolve_source, load_config, options_from_config
-from murre.depth.stage import follow_depth_job
-from murre.reconstruct.depth import _depth_stage
 from murre.core.fingerprint import fingerprint as _hash
+from murre.depth.distributed import view_group
+from murre.depth.predict import check_checkpoint, depth_files
+from murre.depth.sparse import load_view_points, sparse_path
+from murre.depth.stage import follow_depth_job
+from murre.evaluation.scene import evaluate_reconstruction, find_ground_truth, similarity_to_gt, write_metrics
+from murre.fusion.points import fuse_points, neighbors_by_distance, neighbors_from_point_ids
+from murre.fusion.tsdf import fuse_tsdf, resolve_geometry
+from murre.fusion.views import fusion_views, scene_bounds, sfm_points
+from murre.reconstruct.config import ConfigError, FusionOptions, RunOptions, _resolve_source, load_config, options_from_config
+from murre.reconstruct.depth import _depth_stage
+from murre.reconstruct.report import write_report
 from murre.reconstruct.workdir import _atomic_json, _cleanup_leftovers, _Lock, _read_json
-from murre.scene import SceneError
+from murre.scene import SceneError, load_scene, views_from_reconstruction
+from murre.sfm import run_sfm
 
 STATE_VERSION = 2  # 2: stage records carry their outputs' size/mtime/hash
 
@@ -110,8 +120,6 @@ class _Run:
         self.save()
 
     def save(self, **extra) -> None:
-        import murre
-
         if self.readonly:
             return
 
@@ -150,7 +158,6 @@ def reconstruct(scene_dir: Path | str | None = None, cfg=None, *, overrides: Seq
     scene = Path(opts.scene)
     if not scene.is_dir():
         raise SceneError(f"{scene}: scene folder does not exist")
-    from murre.depth.distributed import view_group
 
     # launched: the ranks meet twice (rank 0's depth job after SfM, all views written); an error on any rank
     # reaches the others there (murre.depth.distributed.ViewGroup.guard)
@@ -200,11 +207,6 @@ def _reconstruct_main(scene: Path, opts: RunOptions, group, log) -> Reconstructi
 
 
 def _reconstruct(run: _Run) -> ReconstructionResult:
-    from murre.evaluation.scene import evaluate_reconstruction, find_ground_truth, similarity_to_gt, write_metrics
-    from murre.depth.predict import check_checkpoint, depth_files
-    from murre.scene import load_scene, views_from_reconstruction
-    from murre.sfm import run_sfm
-
     opts, work, log = run.opts, run.work, run.log
     source = _resolve_source(opts)
     if source == "baseline":
@@ -300,7 +302,6 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         if run.fresh("report", rep_fp, report_path):
             run.done("report", rep_fp, time.perf_counter() - t0, True)
         else:
-            from murre.reconstruct.report import write_report
 
             stage_times = {k: v for k, v in run.stages.items()}
             sim = similarity_to_gt(views, str(sfm.summary.get("mode", "")).startswith("triangulation"), gt) if gt.any else None
@@ -335,10 +336,6 @@ def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, lo
     The views are the SfM model's registered views with a finished depth map, in the SfM frame.  Depth
     maps larger than ``options.max_resolution`` are read downscaled; the fused points are voxel-downsampled
     to the TSDF voxel unless ``points.keep_all``."""
-    from murre.fusion.points import fuse_points, neighbors_by_distance, neighbors_from_point_ids
-    from murre.fusion.tsdf import fuse_tsdf, resolve_geometry
-    from murre.fusion.views import fusion_views, scene_bounds, sfm_points
-    from murre.depth.sparse import load_view_points, sparse_path
 
     work = Path(work_dir)
     fo = options or FusionOptions()

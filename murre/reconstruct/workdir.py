@@ -7,6 +7,7 @@ import shutil
 import socket
 from pathlib import Path
 
+from murre.core import signals
 from murre.core.atomic import atomic_json, read_json
 from murre.scene import SceneError
 
@@ -31,8 +32,6 @@ class _Lock:
         self._unregister = None
 
     def acquire(self) -> None:
-        from murre.core import signals
-
         me = {"pid": os.getpid(), "host": socket.gethostname()}
         if self.path.exists():
             other = _read_json(self.path) or {}

@@ -13,14 +13,15 @@ Conventions used throughout murre
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 
-from murre.core.errors import SceneError
 from murre.core.atomic import OutputError, atomic_dir
+from murre.core.errors import SceneError
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
 
@@ -219,7 +220,6 @@ def read_model(model_dir: Path | str):
 
 def list_images(image_dir: Path | str) -> list[str]:
     """Relative image names (posix, sorted) under ``image_dir``, recursively."""
-    import os
 
     image_dir = Path(image_dir)
     if not image_dir.is_dir():

@@ -32,6 +32,7 @@ Example::
 """
 from __future__ import annotations
 
+import colorsys
 import json
 import os
 import shutil
@@ -191,8 +192,6 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 def _hsv_to_rgb(h: float, s: float, v: float) -> np.ndarray:
-    import colorsys
-
     return np.array(colorsys.hsv_to_rgb(h % 1.0, s, v))
 
 

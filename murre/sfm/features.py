@@ -7,6 +7,8 @@ from typing import Sequence
 
 import numpy as np
 
+from murre.scene import list_images
+
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
 SPARSE_VIEWS = 5  # known-pose scenes with at most this many images get the sparse-view SIFT settings ("auto")
 SPARSE_VIEW_FEATURES = 32768
@@ -126,7 +128,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--camera-mode", default="auto", choices=CAMERA_MODES)
     ap.add_argument("--max-num-features", type=int, default=8192)
     a = ap.parse_args(argv)
-    from murre.scene import list_images
 
     import cv2
 

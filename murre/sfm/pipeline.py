@@ -24,12 +24,16 @@ from typing import Callable
 
 import numpy as np
 
-from murre.core.fingerprint import fingerprint as _hash
+from murre.core.atomic import apply_default_mode, atomic_json, check_free_space
 from murre.core.errors import SfmError
+from murre.core.fingerprint import fingerprint as _hash
+from murre.depth.sparse import all_view_points, save_view_points, sparse_path
 from murre.scene import Scene, SceneError, load_scene, read_model, write_model
+from murre.scene.images import verify_image
 from murre.sfm.dense import DenseOptions
+from murre.sfm.detector_free import match_detector_free
 from murre.sfm.features import CAMERA_MODES, extract_features, resolve_sift_settings, seed_database_from_model
-from murre.sfm.learned import LoftrOptions
+from murre.sfm.learned import LearnedMatcherError, LoftrOptions, check_loftr, find_weights
 from murre.sfm.matching import DETECTOR_FREE_MATCHERS, MATCHERS, match_features, resolve_matcher
 from murre.sfm.reconstruction import MAPPERS, map_unknown, triangulate_known
 
@@ -121,8 +125,6 @@ class SfmResult:
 
 
 def _atomic_write_json(path: Path, obj) -> None:
-    from murre.core.atomic import atomic_json
-
     atomic_json(path, obj, indent=2, sort_keys=True)
 
 
@@ -135,7 +137,6 @@ def check_free_space_for_sfm(work: Path, image_stats: dict[str, list], options: 
     each) plus the matched pairs' matches and inlier matches (a quarter of the features, 8 bytes each,
     twice), times 1.5 for SQLite's journal; plus, when a camera may be distorted, the undistorted images
     (written in the input format: 1.2 x the input files)."""
-    from murre.core.atomic import check_free_space
 
     def grid(w: int, h: int) -> int:
         step = options.dense.grid_step or max(2, max(w, h) // 80)
@@ -161,7 +162,6 @@ def check_images(image_dir: Path, names: list[str], known: dict | None = None) -
     """
     import cv2
 
-    from murre.scene.images import verify_image
 
     sizes = {}
     for n in names:
@@ -227,7 +227,6 @@ def run_sfm(
     log: Callable[[str], None] = print,
 ) -> SfmResult:
     """Run (or reuse) the SfM stage of a scene and write the per-view sparse points."""
-    from murre.depth.sparse import all_view_points, save_view_points, sparse_path
 
     options = options or SfmOptions()
     options.validate()
@@ -259,7 +258,6 @@ def run_sfm(
         raise SfmError(f"{scene.root}: sfm.matcher={options.matcher} needs known cameras ({why}); use a SIFT "
                        f"matcher (auto, exhaustive, sequential) to estimate the poses")
     if options.matcher == "loftr":
-        from murre.sfm.learned import check_loftr
 
         check_loftr(options.loftr)  # weights and kornia, before any work
     state_path = sfm / "state.json"
@@ -361,7 +359,6 @@ def run_sfm(
         _clear_matches(db)
         stats = None
         if detector_free:
-            from murre.sfm.detector_free import match_detector_free
 
             stats = match_detector_free(known, image_dir, db, matcher, options.dense, options.loftr,
                                         num_threads=options.num_threads, log=log)
@@ -467,7 +464,6 @@ def _read_json_or_none(path: Path) -> dict | None:
 
 def _weights_fingerprint(opts: LoftrOptions):
     """The LoFTR weight file with its size and mtime (a replaced file re-runs the matching)."""
-    from murre.sfm.learned import LearnedMatcherError, find_weights
 
     if not opts.weights:
         return None
@@ -506,7 +502,6 @@ def _clear_matches(db: Path) -> None:
 def _undistort(model_dir: Path, image_dir: Path, out_dir: Path) -> None:
     import pycolmap
 
-    from murre.core.atomic import apply_default_mode
 
     tmp = Path(tempfile.mkdtemp(prefix=".tmp_und_", dir=out_dir.parent))
     apply_default_mode(tmp, directory=True)  # mkdtemp makes it 0700

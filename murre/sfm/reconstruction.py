@@ -6,6 +6,8 @@ import shutil
 from pathlib import Path
 from typing import Sequence
 
+from murre.scene import read_model, write_model
+
 MAPPERS = ("incremental", "global")
 
 
@@ -70,7 +72,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--known", type=Path, help="COLMAP model with known poses: triangulate only")
     ap.add_argument("--mapper", default="incremental", choices=MAPPERS)
     a = ap.parse_args(argv)
-    from murre.scene import read_model, write_model
 
     if a.known:
         rec = triangulate_known(read_model(a.known), a.database, a.images, a.output / "tmp")

@@ -18,6 +18,11 @@ from pathlib import Path
 
 import torch
 
+from murre.depth.model.configs import SD2_CROSS_ATTENTION_DIM, SD2_TEXT_TOKENS, ddim_scheduler_config, sd2_unet_config, sd_vae_config
+from murre.depth.model.loading import load_diffusers_model
+from murre.depth.model.tiny import tiny_unet_config, tiny_vae_config
+from murre.depth.model.unet import input_layout
+
 __all__ = ["Components", "from_stable_diffusion", "from_murre", "random_sd2", "tiny"]
 
 
@@ -37,7 +42,7 @@ def _random_embedding(tokens: int, dim: int, seed: int) -> torch.Tensor:
 
 
 def from_stable_diffusion(path, scheduler_overrides: dict | None = None, allow_bin_weights: bool = False) -> Components:
-    from murre.depth.pipeline import MurrePipeline
+    from murre.depth.pipeline import MurrePipeline  # lazy: diffusers, tqdm
 
     pipe = MurrePipeline.from_stable_diffusion(path, scheduler_config=dict(scheduler_overrides or {}),
                                                allow_bin_weights=allow_bin_weights)
@@ -46,7 +51,7 @@ def from_stable_diffusion(path, scheduler_overrides: dict | None = None, allow_b
 
 
 def from_murre(path, allow_bin_weights: bool = False) -> Components:
-    from murre.depth.pipeline import MurrePipeline
+    from murre.depth.pipeline import MurrePipeline  # lazy: diffusers, tqdm
 
     if path is None:
         raise ValueError("train_model=murre needs a checkpoint folder: set model.path=... or $MURRE_CHECKPOINT")
@@ -59,7 +64,6 @@ def from_murre(path, allow_bin_weights: bool = False) -> Components:
 def random_sd2(seed: int = 0, prediction_type: str = "epsilon") -> Components:
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
-    from murre.depth.model.configs import SD2_CROSS_ATTENTION_DIM, SD2_TEXT_TOKENS, ddim_scheduler_config, sd2_unet_config, sd_vae_config
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -87,12 +91,8 @@ def tiny(seed: int = 0, unet: dict | None = None, vae: dict | None = None, vae_p
     dim) stand-in for the empty-prompt embedding (2 tokens, like the real unpadded one)."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
-    from murre.depth.model.configs import ddim_scheduler_config
-    from murre.depth.model.tiny import tiny_unet_config, tiny_vae_config
-    from murre.depth.model.unet import input_layout
 
     if vae_path is not None:
-        from murre.depth.model.loading import load_diffusers_model
 
         vae_model = load_diffusers_model(AutoencoderKL, Path(vae_path))
     else:
@@ -112,7 +112,5 @@ def tiny(seed: int = 0, unet: dict | None = None, vae: dict | None = None, vae_p
 
 def vae_architecture(overrides: dict | None = None, base: str = "tiny") -> dict:
     """The VAE config a builder would use (for :mod:`murre.training.vae_fit`)."""
-    from murre.depth.model.configs import sd_vae_config
-    from murre.depth.model.tiny import tiny_vae_config
 
     return _merged(tiny_vae_config() if base == "tiny" else sd_vae_config(), overrides)

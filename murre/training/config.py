@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import datetime
 import os
+from dataclasses import asdict
 from pathlib import Path
+
+from murre.depth.conditioning import ConditioningConfig
 
 __all__ = ["register_resolvers", "accumulation_steps", "ddp_strategy", "repo_root", "CONFIG_DIR"]
 
@@ -54,12 +57,10 @@ def register_resolvers() -> None:
     """The resolvers configs/train.yaml uses, and its schema nodes in Hydra's ConfigStore: ``conditioning/default``
     (:class:`murre.depth.conditioning.ConditioningConfig`, the keys and defaults of train.yaml's ``conditioning``).
     Idempotent; call it before Hydra composes train.yaml."""
-    from dataclasses import asdict
 
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
 
-    from murre.depth.conditioning import ConditioningConfig
 
     ConfigStore.instance().store(group="conditioning", name="default", node=asdict(ConditioningConfig()))
 

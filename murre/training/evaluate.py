@@ -14,6 +14,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from murre.core.vis import colorize, draw_points
 from murre.depth.align import align_depth
 from murre.evaluation.metrics import depth_metrics
 
@@ -87,7 +88,6 @@ def evaluate_dataset(pipe, dataset, batch_size: int = 4, num_inference_steps: in
 
 def visual_row(r: dict, height: int | None = None) -> np.ndarray:
     """image | sparse points | condition | prediction | GT | AbsRel error, as one uint8 RGB row."""
-    from murre.core.vis import colorize, draw_points
 
     img = (np.clip(r["image"], 0, 1) * 255).astype(np.uint8)
     gt, valid = r["gt"], r["gt"] > 0

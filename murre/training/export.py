@@ -12,6 +12,8 @@ from pathlib import Path
 
 import torch
 
+from murre.depth.model.text import EMPTY_PROMPT_TOKENS, is_unpadded
+
 __all__ = ["load_training_checkpoint", "pipeline_from_checkpoint", "export_pipeline"]
 
 
@@ -35,8 +37,7 @@ def pipeline_from_checkpoint(ckpt: dict | Path | str, weights: str = "auto", **p
     import diffusers
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
-    from murre.depth.model.text import EMPTY_PROMPT_TOKENS, is_unpadded
-    from murre.depth.pipeline import MurrePipeline
+    from murre.depth.pipeline import MurrePipeline  # lazy: diffusers, tqdm
 
     where = "the checkpoint"
     if not isinstance(ckpt, dict):

@@ -36,7 +36,9 @@ import time
 import numpy as np
 import torch
 
+from murre.depth.model.codec import decode_depth, encode_depth
 from murre.training.components import Components
+from murre.training.evaluate import evaluate_batch
 from murre.training.module import MurreTrainingModule, latent_mask
 
 TEACHER_OUTPUT_DEFAULTS = {"weight": 0.0, "num_inference_steps": 10, "ensemble_size": 5, "views": None, "seed": 0, "batch_size": 40}
@@ -197,8 +199,7 @@ class MurreLCMModule(MurreTrainingModule):
         from diffusers import DDIMScheduler
         from torch.utils.data import default_collate
 
-        from murre.depth.model.codec import decode_depth, encode_depth
-        from murre.depth.pipeline import ensemble_median
+        from murre.depth.pipeline import ensemble_median  # lazy: diffusers, tqdm
 
         to = self.lcm_cfg["teacher_output"]
         S, E, seed, bs = int(to["num_inference_steps"]), int(to["ensemble_size"]), int(to["seed"]), max(1, int(to["batch_size"]))
@@ -294,7 +295,7 @@ def student_pipeline(module: MurreLCMModule):
     """The distilled model as it is exported: the target UNet with the LCM scheduler (float32, CPU copy)."""
     from diffusers import LCMScheduler
 
-    from murre.depth.pipeline import MurrePipeline
+    from murre.depth.pipeline import MurrePipeline  # lazy: diffusers, tqdm
 
     cfg = {k: v for k, v in dict(module.pipeline.config).items() if not k.startswith("_")
            and k not in ("unet", "vae", "scheduler", "text_encoder", "tokenizer")}
@@ -308,7 +309,6 @@ def _score(pipe, datasets, steps: int, ensemble: int, seed: int, batch_size: int
            max_views: int | None = None) -> list[dict]:
     from torch.utils.data import default_collate
 
-    from murre.training.evaluate import evaluate_batch
 
     results: list[dict] = []
     for ds in datasets:

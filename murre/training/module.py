@@ -34,8 +34,10 @@ import torch.nn.functional as F
 
 from murre.depth.conditioning import ConditioningConfig
 from murre.depth.model.codec import encode_depth, vae_scale_factor
+from murre.depth.model.runtime import DTYPE_NAMES
 from murre.training.components import Components
 from murre.training.ema import EMA
+from murre.training.evaluate import evaluate_batch, visual_row
 
 __all__ = ["MurreTrainingModule", "NonFiniteLossError", "CHECKPOINT_FORMAT", "latent_mask", "masked_mse",
            "training_target"]
@@ -104,7 +106,7 @@ class MurreTrainingModule(pl.LightningModule):
         super().__init__()
         from diffusers import DDIMScheduler, DDPMScheduler
 
-        from murre.depth.pipeline import MurrePipeline
+        from murre.depth.pipeline import MurrePipeline  # lazy: diffusers, tqdm
 
         if prediction_type not in PREDICTION_TYPES:
             raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
@@ -141,7 +143,6 @@ class MurreTrainingModule(pl.LightningModule):
             torch.nn.Module.to(self.unet, memory_format=torch.channels_last)
             torch.nn.Module.to(self.vae, memory_format=torch.channels_last)
         if frozen_dtype:
-            from murre.depth.model.runtime import DTYPE_NAMES
 
             torch.nn.Module.to(self.vae, dtype=DTYPE_NAMES[frozen_dtype])
         defaults = {"default_denoising_steps": 10, "default_ensemble_size": 5, **(pipeline_defaults or {})}
@@ -308,8 +309,6 @@ class MurreTrainingModule(pl.LightningModule):
             self.ema.copy_to(self.unet)
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
-        from murre.training.evaluate import evaluate_batch, visual_row
-
         v = self.validation_cfg
         pad = batch.get("val_padding")
         if pad is not None and bool(pad.all()):

@@ -16,7 +16,11 @@ from typing import Any
 
 __all__ = ["run", "build", "NonFiniteLossError"]
 
-from murre.training.module import NonFiniteLossError
+from murre.training.components import vae_architecture
+from murre.training.lcm import MurreLCMModule, distillation_report
+from murre.training.module import MurreTrainingModule, NonFiniteLossError, describe
+from murre.training.teacher import ensure_teacher
+from murre.training.vae_fit import fit_vae
 
 log = logging.getLogger(__name__)
 
@@ -42,8 +46,6 @@ def build(cfg) -> dict[str, Any]:
     import torch
     from hydra.utils import instantiate
 
-    from murre.training.components import vae_architecture
-    from murre.training.module import MurreTrainingModule
 
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.threads))
@@ -54,7 +56,6 @@ def build(cfg) -> dict[str, Any]:
     datamodule = instantiate(cfg.data, _recursive_=True)
     model_kw: dict[str, Any] = {}
     if cfg.get("vae_fit"):
-        from murre.training.vae_fit import fit_vae
 
         vf = _container(cfg.vae_fit)
         datamodule.prepare_data()
@@ -63,7 +64,6 @@ def build(cfg) -> dict[str, Any]:
         out_dir = vf.pop("cache_dir")
         model_kw["vae_path"] = str(fit_vae(datamodule.train_sets, out_dir, arch, log=_say, **vf))
     if cfg.get("teacher") and cfg.model.get("path") is None:  # experiment=tiny_lcm: find or train the teacher
-        from murre.training.teacher import ensure_teacher
 
         model_kw["path"] = str(ensure_teacher(_container(cfg.teacher), datamodule, data_dir=str(cfg.paths.data_dir),
                                               log=_say))
@@ -74,7 +74,6 @@ def build(cfg) -> dict[str, Any]:
     if not issubclass(module_cls, MurreTrainingModule):
         raise TypeError(f"module_class must be a MurreTrainingModule, got {module_cls}")
     module = module_cls(components, **_container(cfg.module))
-    from murre.training.module import describe
 
     d = describe(module)
     _say(f"model: {d['source']}, UNet {d['unet_trainable_params'] / 1e6:.2f} M trainable parameters, frozen VAE "
@@ -124,8 +123,7 @@ def run(cfg) -> dict[str, Any]:
 
 def _distillation_report(cfg, module, dm, components) -> dict:
     """experiment=tiny_lcm: the student in 1 step against the teacher (1 step, default) and the KNN input."""
-    from murre.depth.pipeline import MurrePipeline
-    from murre.training.lcm import MurreLCMModule, distillation_report
+    from murre.depth.pipeline import MurrePipeline  # lazy: diffusers, tqdm
 
     if not isinstance(module, MurreLCMModule):
         raise TypeError("distillation_report needs module_class=murre.training.lcm.MurreLCMModule")

@@ -27,6 +27,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from murre.training.config import repo_root
+
 __all__ = ["ensure_teacher", "teacher_fingerprint", "samples_digest"]
 
 SAMPLE_KEYS = ("image", "dense", "distance", "depth", "depth_valid", "sparse_depth")
@@ -72,7 +74,7 @@ def _env(repo: Path) -> dict:
 
 
 def _export(ckpt: Path, out: Path) -> Path:
-    from murre.training.export import export_pipeline
+    from murre.training.export import export_pipeline  # lazy: torch
 
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -90,7 +92,6 @@ def ensure_teacher(spec: dict, datamodule=None, data_dir: str | None = None, rep
     ``datamodule``: the distillation run's (prepared here) for the samples digest; ``data_dir``: the
     teacher run's ``paths.data_dir``.
     """
-    from murre.training.config import repo_root
 
     repo = Path(repo or repo_root())
     ckpt = spec.get("checkpoint")

@@ -21,6 +21,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from murre.depth.model.codec import decode_depth, encode_depth
+
 __all__ = ["fit_vae", "codec_depth_error"]
 
 
@@ -43,7 +45,6 @@ def _collect(datasets: Sequence, num_samples: int, seed: int) -> tuple[torch.Ten
 
 def codec_depth_error(vae, depths: torch.Tensor, batch_size: int = 32) -> float:
     """Mean |decode(encode(n)) - n| over normalised depth maps (B, 1, H, W): how well the codec carries depth."""
-    from murre.depth.model.codec import decode_depth, encode_depth
 
     errs = []
     with torch.no_grad():

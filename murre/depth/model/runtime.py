@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import os
+import platform
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -137,7 +138,6 @@ def _cpuinfo_fields() -> tuple[str | None, set[str] | None]:
 @functools.lru_cache(maxsize=1)
 def detect_cpu() -> CpuInfo:
     """This machine's :class:`CpuInfo` (cached; ``detect_cpu.cache_clear()`` after changing the env vars)."""
-    import platform
 
     model, flags = _cpuinfo_fields()
     if flags is None:  # no /proc/cpuinfo (macOS, Windows): torch's own probes

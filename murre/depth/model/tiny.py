@@ -14,6 +14,7 @@ from pathlib import Path
 import torch
 
 from murre.depth.model.configs import ddim_scheduler_config
+from murre.depth.model.text import EMPTY_PROMPT_TOKENS
 from murre.depth.model.unet import input_layout
 
 __all__ = [
@@ -144,8 +145,7 @@ def build_tiny_pipeline(seed: int = 0, tokenizer_dir: Path | str | None = None, 
     With ``tokenizer_dir`` the empty embedding is computed from a tiny text encoder + tokenizer (kept on
     the pipeline); without, a random embedding of the right shape is stored instead.
     """
-    from murre.depth.model.text import EMPTY_PROMPT_TOKENS
-    from murre.depth.pipeline import MurrePipeline
+    from murre.depth.pipeline import MurrePipeline  # lazy: diffusers, tqdm
 
     unet, vae = build_tiny_unet(seed), build_tiny_vae(seed)
     if tokenizer_dir is not None:
