@@ -256,6 +256,7 @@ def test_prepared_scene_is_prepared_again_when_an_sfm_default_changes(synth_scen
     import dataclasses
     import shutil
 
+    import murre.datasets.scene_folder
     import murre.sfm
     from murre.datasets.scene_folder import prepare_scene
 
@@ -271,7 +272,7 @@ def test_prepared_scene_is_prepared_again_when_an_sfm_default_changes(synth_scen
     class NewDefaults(murre.sfm.SfmOptions):
         min_triangulation_angle: float = angle + 1.0
 
-    monkeypatch.setattr(murre.sfm, "SfmOptions", NewDefaults)
+    monkeypatch.setattr(murre.datasets.scene_folder, "SfmOptions", NewDefaults)
     assert prepare_scene(scene, {}, **quiet)["status"] == "done"
 
 

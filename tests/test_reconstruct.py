@@ -173,17 +173,17 @@ def test_sharded_depth_matches_single_process(done, tmp_path):
 
 
 def test_murre_source_with_tiny_checkpoint(done, tmp_path, monkeypatch):
-    import murre.depth.predict as predict
+    import murre.depth.stage as stage
     from murre.depth.model.tiny import save_tiny_release
 
     scene, res, _ = done
-    real, loops = predict.predict_scene, []
+    real, loops = stage.predict_scene, []
 
     def spy(pipe, *a, **k):  # the stage's views go through the one per-view loop
         loops.append(type(pipe).__name__)
         return real(pipe, *a, **k)
 
-    monkeypatch.setattr(predict, "predict_scene", spy)
+    monkeypatch.setattr(stage, "predict_scene", spy)
     ckpt = save_tiny_release(tmp_path / "tiny", default_denoising_steps=1, default_ensemble_size=2)
     work = _copy_work(done, tmp_path / "w")
     logs = []
