@@ -208,22 +208,43 @@ def _mb(n: int) -> str:
 
 
 # ------------------------------------------------------------------------------------------ records
-def _sha256(path: Path, chunk: int = 1 << 22) -> str:
+#: SQLite's header fields that every write transaction moves, even one that changes nothing (COLMAP opens its
+#: database with one): the file change counter (bytes 24-27), version-valid-for and the writer's library
+#: version (92-99).  A record of an SQLite file hashes it with them zeroed, so opening it is not a change.
+SQLITE_MAGIC = b"SQLite format 3\x00"
+SQLITE_COUNTERS = ((24, 28), (92, 100))
+
+
+def _sha256(path: Path, chunk: int = 1 << 22, sqlite: bool = False) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
+        first = True
         while True:
             b = f.read(chunk)
             if not b:
                 break
+            if first and sqlite:
+                b = bytearray(b)
+                for lo, hi in SQLITE_COUNTERS:
+                    b[lo:hi] = bytes(len(b[lo:hi]))
+            first = False
             h.update(b)
     return h.hexdigest()
 
 
+def _is_sqlite(path: Path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(len(SQLITE_MAGIC)) == SQLITE_MAGIC
+
+
 def file_record(path: Path | str) -> dict:
-    """``{"size", "mtime_ns", "sha256"}`` of a finished output (what :func:`record_matches` checks)."""
+    """``{"size", "mtime_ns", "sha256"}`` of a finished output (what :func:`record_matches` checks); an SQLite
+    database's also says ``"sqlite": true`` (its hash leaves out the header's change counters)."""
     p = Path(path)
     st = p.stat()
-    return {"size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns), "sha256": _sha256(p)}
+    sqlite = _is_sqlite(p)
+    return {"size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns), "sha256": _sha256(p, sqlite=sqlite),
+            **({"sqlite": True} if sqlite else {})}
 
 
 def record_matches(path: Path | str, record: dict | None) -> bool:
@@ -244,6 +265,6 @@ def record_matches(path: Path | str, record: dict | None) -> bool:
     if st.st_mtime_ns == record.get("mtime_ns"):
         return True
     try:
-        return _sha256(p) == record.get("sha256")
+        return _sha256(p, sqlite=bool(record.get("sqlite"))) == record.get("sha256")
     except OSError:
         return False
