@@ -12,12 +12,14 @@ resolution: with COLMAP's pixel convention a continuous position scales exactly 
 """
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from murre.core.atomic import atomic_write
+from murre.core.errors import SceneError
 from murre.scene import View, views_from_reconstruction
 
 __all__ = ["ViewPoints", "view_points", "all_view_points", "save_view_points", "load_view_points",
@@ -136,8 +138,18 @@ def save_view_points(vp: ViewPoints, path: Path | str) -> Path:
 
 
 def load_view_points(path: Path | str) -> ViewPoints:
-    with np.load(path, allow_pickle=False) as f:
-        w, h = (int(x) for x in f["size"])
-        pid = f["point3D_id"]
-        return ViewPoints(str(f["name"]), w, h, f["u"], f["v"], f["z"], f["error"], f["track"],
-                          pid if pid.size == f["u"].size else None)
+    """A view's points as :func:`save_view_points` wrote them; a truncated or foreign file is a
+    :class:`SceneError` naming it."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            w, h = (int(x) for x in f["size"])
+            pid = f["point3D_id"]
+            vp = ViewPoints(str(f["name"]), w, h, f["u"], f["v"], f["z"], f["error"], f["track"],
+                            pid if pid.size == f["u"].size else None)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        raise SceneError(f"{path}: cannot read the view's sparse points ({str(e).splitlines()[0] if str(e) else type(e).__name__}); "
+                         f"rerun SfM (force=[sfm])") from None
+    n = vp.u.size
+    if any(a.shape != (n,) for a in (vp.v, vp.z, vp.error, vp.track)):
+        raise SceneError(f"{path}: the view's sparse points have arrays of different lengths; rerun SfM (force=[sfm])")
+    return vp

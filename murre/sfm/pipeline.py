@@ -6,10 +6,13 @@ Everything lives in ``WORK/sfm`` (``WORK`` defaults to ``SCENE/murre``):
 ``reconstruction/``      the triangulated (known poses) or mapped (largest) model, original camera models
 ``undistorted/``         pinhole images + model, only when a camera has distortion
 ``model/``               the final pinhole model every later stage reads
-``state.json``           per-stage fingerprints: a stage whose inputs and options are unchanged is reused
+``state.json``           the stage records (:mod:`murre.core.stages`): a stage whose inputs, options and
+                         recorded outputs are unchanged is reused, otherwise one line says why it runs
+                         again, and so do the stages after it
 ``summary.json``         registered/total images, points, mean track length, mean reprojection error, timings
 
-and the per-view sparse points in ``WORK/sparse/<name>.npz`` (see :mod:`murre.depth.sparse`).
+and the per-view sparse points in ``WORK/sparse/<name>.npz`` (see :mod:`murre.depth.sparse`), recorded like
+every other output.  :func:`run_sfm` holds the work folder's lock (:mod:`murre.core.lock`) while it writes.
 """
 from __future__ import annotations
 
@@ -24,9 +27,11 @@ from typing import Callable
 
 import numpy as np
 
-from murre.core.atomic import apply_default_mode, atomic_json, check_free_space
+from murre.core.atomic import apply_default_mode, atomic_json, check_free_space, ensure_dir, is_writable_dir, read_json
 from murre.core.errors import SfmError
 from murre.core.fingerprint import fingerprint as _hash
+from murre.core.lock import work_lock
+from murre.core.stages import StageRecords
 from murre.depth.sparse import all_view_points, save_view_points, sparse_path
 from murre.scene import Scene, SceneError, load_scene, read_model, write_model
 from murre.scene.images import verify_image
@@ -115,6 +120,7 @@ class SfmResult:
     model_dir: Path  # final pinhole model
     image_dir: Path  # the images matching that model (undistorted when needed)
     summary: dict = field(default_factory=dict)
+    fingerprint: str = ""  # what later stages key on (sfm_fingerprint)
     _rec: object = None
 
     @property
@@ -124,34 +130,50 @@ class SfmResult:
         return self._rec
 
 
-def _atomic_write_json(path: Path, obj) -> None:
-    atomic_json(path, obj, indent=2, sort_keys=True)
+#: the COLMAP database's size and peak, measured on synthetic scenes (docs/measurements/sfm_disk.md): each
+#: SIFT keypoint takes 159-170 B in the database (24 B keypoint, 128 B descriptor, SQLite's pages), SIFT
+#: finds one keypoint per 38-40 pixels of textured image, and while COLMAP writes, the database and its
+#: write-ahead log (``database.db-wal``) together reach 3.2x the final database
+DB_BYTES_PER_FEATURE = 170
+PIXELS_PER_FEATURE = 32  # (measured 38-40: the bound keeps a margin)
+WAL_PEAK_FACTOR = 3.3
 
 
-def check_free_space_for_sfm(work: Path, image_stats: dict[str, list], options: "SfmOptions", matcher: str,
-                             undistort: bool, num_features: int | None) -> None:
-    """Stop with a one-line error before COLMAP runs out of disk: COLMAP aborts the process (SQLite "disk
-    is full", a native stack dump) instead of raising.  The estimate bounds the database: every image's
-    keypoints and descriptors (SIFT: at most ``num_features``, the resolved ``max_num_features``, and about
-    one per 64 pixels; ``num_features=None`` for a detector-free matcher: its keypoint grid; 152 bytes
-    each) plus the matched pairs' matches and inlier matches (a quarter of the features, 8 bytes each,
-    twice), times 1.5 for SQLite's journal; plus, when a camera may be distorted, the undistorted images
-    (written in the input format: 1.2 x the input files)."""
+def sfm_space_needs(image_stats: dict[str, list], options: "SfmOptions", matcher: str, undistort: bool,
+                    num_features: int | None) -> dict[str, int]:
+    """Bytes each SfM stage may need on the work folder's disk, so that a full disk is a one-line error before
+    COLMAP starts: COLMAP aborts the process when SQLite finds the disk full (a native stack dump) instead of
+    raising.
+
+    * features: every image's keypoints (SIFT: at most ``num_features``, the resolved ``max_num_features``,
+      and one per :data:`PIXELS_PER_FEATURE` pixels of the image as SIFT sees it, at most ``max_image_size``
+      on the long side; ``num_features=None`` for a detector-free matcher: its keypoint grid) at
+      :data:`DB_BYTES_PER_FEATURE`, times :data:`WAL_PEAK_FACTOR` for the write-ahead log;
+    * matching: the matched pairs' matches and inlier matches (a quarter of the features, 8 bytes each,
+      twice), times the same factor;
+    * reconstruction and undistortion: the models (32 bytes per keypoint, written beside the old one), and
+      when a camera may be distorted the undistorted images (written in the input format: 1.2 x the inputs);
+    * sparse: the per-view points (40 bytes per keypoint at most)."""
 
     def grid(w: int, h: int) -> int:
         step = options.dense.grid_step or max(2, max(w, h) // 80)
         return (w // step + 1) * (h // step + 1)
 
-    feats = [min(num_features, max(64, w * h // 64)) if num_features is not None else grid(w, h)
-             for w, h, *_ in image_stats.values()]
-    n = len(feats)
+    def sift(w: int, h: int) -> int:
+        scale = min(1.0, options.max_image_size / max(w, h, 1))
+        return min(int(num_features), max(64, int(w * h * scale * scale) // PIXELS_PER_FEATURE))
+
+    feats = [sift(w, h) if num_features is not None else grid(w, h) for w, h, *_ in image_stats.values()]
+    n, total = len(feats), sum(feats)
     pairs = {"exhaustive": n * (n - 1) // 2, "sequential": n * options.sequential_overlap,
              "spatial": n * options.spatial_max_neighbors}.get(matcher, n * (n - 1) // 2)
     per_pair = 2 * 8 * (min(feats) // 4 if feats else 0)
-    need = int(1.5 * (sum(feats) * 152 + pairs * per_pair))
-    if undistort:
-        need += int(1.2 * sum(st[3] for st in image_stats.values()))
-    check_free_space(work, need, "SfM (the COLMAP database and model)")
+    model = 2 * 32 * total
+    return {"features": int(WAL_PEAK_FACTOR * total * DB_BYTES_PER_FEATURE),
+            "matching": int(WAL_PEAK_FACTOR * pairs * per_pair),
+            "reconstruction": model,
+            "undistortion": model + (int(1.2 * sum(st[3] for st in image_stats.values())) if undistort else 0),
+            "sparse": 40 * total}
 
 
 def check_images(image_dir: Path, names: list[str], known: dict | None = None) -> dict[str, tuple[int, int]]:
@@ -226,7 +248,10 @@ def run_sfm(
     force: bool = False,
     log: Callable[[str], None] = print,
 ) -> SfmResult:
-    """Run (or reuse) the SfM stage of a scene and write the per-view sparse points."""
+    """Run (or reuse) the SfM stage of a scene and write the per-view sparse points.
+
+    Holds the work folder's lock (:mod:`murre.core.lock`) while it runs, unless the folder is read-only (then
+    only finished stages can be reused)."""
 
     options = options or SfmOptions()
     options.validate()
@@ -235,8 +260,14 @@ def run_sfm(
     elif work_dir is not None:
         scene.work_dir = Path(work_dir)
     work = Path(scene.work_dir)
-    sfm = work / "sfm"
-    sfm.mkdir(parents=True, exist_ok=True)
+    if work.is_dir() and not is_writable_dir(work):
+        return _run_sfm(scene, options, work, force, log)
+    with work_lock(work):
+        return _run_sfm(scene, options, work, force, log)
+
+
+def _run_sfm(scene: Scene, options: SfmOptions, work: Path, force: bool, log: Callable[[str], None]) -> SfmResult:
+    sfm = ensure_dir(work / "sfm")
     image_dir = scene.image_dir
     names = scene.image_names
 
@@ -258,12 +289,13 @@ def run_sfm(
         raise SfmError(f"{scene.root}: sfm.matcher={options.matcher} needs known cameras ({why}); use a SIFT "
                        f"matcher (auto, exhaustive, sequential) to estimate the poses")
     if options.matcher == "loftr":
-
         check_loftr(options.loftr)  # weights and kornia, before any work
-    state_path = sfm / "state.json"
-    state = {} if force or not state_path.exists() else json.loads(state_path.read_text())
-    sizes = check_images(image_dir, names, state.get("images"))
+    records = StageRecords(sfm / "state.json", work, log=log, force=STAGES if force else (), chained=True,
+                           readonly=not is_writable_dir(sfm), prefix="sfm", legacy_outputs=True)
+    prev_images = None if force else records.previous.get("images")
+    sizes = check_images(image_dir, names, prev_images if isinstance(prev_images, dict) else None)
     image_stats = {n: [*sizes[n], (image_dir / n).stat().st_mtime_ns, (image_dir / n).stat().st_size] for n in names}
+    records.header = {"images": image_stats}
     if known is not None:
         for im in known.images.values():
             cam = known.cameras[im.camera_id]
@@ -271,7 +303,6 @@ def run_sfm(
                 raise SceneError(f"{image_dir / im.name}: image is {sizes[im.name][0]}x{sizes[im.name][1]} but its "
                                  f"known camera is {cam.width}x{cam.height}")
 
-    stages_state = state.get("stages", {})
     timings: dict[str, dict] = {}
     fp: dict[str, str] = {}
     o = asdict(options)
@@ -302,89 +333,87 @@ def run_sfm(
     fp["undistortion"] = _hash([fp["reconstruction"], options.undistort])
     fp["sparse"] = _hash([fp["undistortion"], 1])
 
-    invalid = False
+    may_undistort = options.undistort and (
+        any(c.model.name not in PINHOLE_MODELS for c in known.cameras.values()) if known is not None
+        else options.camera_model not in PINHOLE_MODELS)
+    needs = sfm_space_needs(image_stats, options, matcher, may_undistort, None if detector_free else num_features)
 
-    def fresh(stage: str, *outputs: Path) -> bool:
-        nonlocal invalid
-        ok = (not invalid and stages_state.get(stage, {}).get("fingerprint") == fp[stage]
-              and all(p.exists() for p in outputs))
-        if not ok:
-            invalid = True
-            if not os.access(sfm, os.W_OK):  # COLMAP would abort on a read-only database
-                raise SfmError(f"{sfm}: read-only, but the SfM {stage} stage has to run; use a writable work folder")
-        return ok
+    def fresh(stage: str, outputs: list[Path]) -> bool:
+        if records.fresh(stage, fp[stage], outputs):
+            rec = records.records[stage]
+            timings[stage] = {"seconds": rec.get("seconds", 0.0), "cached": True,
+                              **({"stats": rec["stats"]} if "stats" in rec else {})}
+            return True
+        if len(records.ran) == 1:  # the first stage to run: the space of every stage from here on
+            later = STAGES[STAGES.index(stage):]
+            check_free_space(work, sum(needs[s] for s in later),
+                             f"SfM's {', '.join(later)} stage(s) (the COLMAP database with its write-ahead log, "
+                             f"the models and the sparse points)")
+        return False
 
-    def done(stage: str, seconds: float, stats: dict | None = None) -> None:
-        stages_state[stage] = {"fingerprint": fp[stage], "seconds": seconds, **({"stats": stats} if stats else {})}
-        _atomic_write_json(state_path, {"stages": stages_state, "images": image_stats})
+    def running(stage: str, *outputs: Path):
+        return records.running(stage, list(outputs), need_bytes=needs[stage])
+
+    def done(stage: str, t0: float, outputs: list[Path], stats: dict | None = None) -> None:
+        seconds = time.perf_counter() - t0
+        records.done(stage, fp[stage], seconds, outputs=outputs, **({"stats": stats} if stats else {}))
         timings[stage] = {"seconds": seconds, **({"stats": stats} if stats else {})}
-
-    def reuse(stage: str) -> None:
-        st = stages_state[stage]
-        timings[stage] = {"seconds": st["seconds"], "cached": True, **({"stats": st["stats"]} if "stats" in st else {})}
 
     db = sfm / "database.db"
     # 1. features
-    if fresh("features", db):
-        reuse("features")
-    else:
+    if not fresh("features", [db]):
         t0 = time.perf_counter()
-        for p in (db, Path(str(db) + "-wal"), Path(str(db) + "-shm")):
-            if p.exists():
-                p.unlink()
-        may_undistort = options.undistort and (
-            any(c.model.name not in PINHOLE_MODELS for c in known.cameras.values()) if known is not None
-            else options.camera_model not in PINHOLE_MODELS)
-        check_free_space_for_sfm(work, image_stats, options, matcher, may_undistort,
-                                 None if detector_free else num_features)
-        if known is not None:
-            seed_database_from_model(db, known)
-        if detector_free:
-            log(f"[sfm] {len(names)} known cameras in the database (the {matcher} matcher makes its own keypoints)")
-        else:
-            log(f"[sfm] extracting SIFT features from {len(names)} images ({num_features} per image"
-                f"{', affine shape' if affine else ''})")
-            extract_features(db, image_dir, names, sizes, camera_model=options.camera_model,
-                             camera_mode=options.camera_mode, max_num_features=num_features,
-                             max_image_size=options.max_image_size, num_threads=options.num_threads,
-                             affine_shape=affine)
-            _check_database(db, names, image_dir)
-        done("features", time.perf_counter() - t0)
+        with running("features", db):
+            for p in (db, Path(str(db) + "-wal"), Path(str(db) + "-shm")):
+                if p.exists():
+                    p.unlink()
+            if known is not None:
+                seed_database_from_model(db, known)
+            if detector_free:
+                log(f"[sfm] {len(names)} known cameras in the database (the {matcher} matcher makes its own "
+                    f"keypoints)")
+            else:
+                log(f"[sfm] extracting SIFT features from {len(names)} images ({num_features} per image"
+                    f"{', affine shape' if affine else ''})")
+                extract_features(db, image_dir, names, sizes, camera_model=options.camera_model,
+                                 camera_mode=options.camera_mode, max_num_features=num_features,
+                                 max_image_size=options.max_image_size, num_threads=options.num_threads,
+                                 affine_shape=affine)
+                _check_database(db, names, image_dir)
+        done("features", t0, [db])
 
     # 2. matching
-    if fresh("matching", db):
-        reuse("matching")
-    else:
+    if not fresh("matching", [db]):
         t0 = time.perf_counter()
-        _clear_matches(db)
         stats = None
-        if detector_free:
-
-            stats = match_detector_free(known, image_dir, db, matcher, options.dense, options.loftr,
-                                        num_threads=options.num_threads, log=log)
-            if stats["verified_matches"] == 0:
-                raise SfmError(f"{image_dir}: sfm.matcher={matcher} found no correspondence consistent with the "
-                               f"known poses in {stats['pairs']} view pairs")
-        else:
-            log(f"[sfm] matching features ({matcher}, ratio {ratio:g}{', guided' if options.guided_matching else ''}, "
-                f"{'verified against the known poses' if verification == 'known_poses' else 'RANSAC verification'})")
-            if matcher == "spatial" and known is None:
-                raise SfmError(f"{scene.root}: the spatial matcher needs known camera positions (sparse/0)")
-            match_features(db, matcher, num_threads=options.num_threads,
-                           sequential_overlap=options.sequential_overlap,
-                           spatial_max_neighbors=options.spatial_max_neighbors, spatial_max_distance=1e12,
-                           guided_matching=options.guided_matching, max_error=options.max_epipolar_error,
-                           max_ratio=ratio, known_rec=known if verification == "known_poses" else None)
-        done("matching", time.perf_counter() - t0, stats)
+        with running("matching", db):
+            _clear_matches(db)
+            if detector_free:
+                stats = match_detector_free(known, image_dir, db, matcher, options.dense, options.loftr,
+                                            num_threads=options.num_threads, log=log)
+                if stats["verified_matches"] == 0:
+                    raise SfmError(f"{image_dir}: sfm.matcher={matcher} found no correspondence consistent with "
+                                   f"the known poses in {stats['pairs']} view pairs")
+            else:
+                log(f"[sfm] matching features ({matcher}, ratio {ratio:g}"
+                    f"{', guided' if options.guided_matching else ''}, "
+                    f"{'verified against the known poses' if verification == 'known_poses' else 'RANSAC verification'})")
+                if matcher == "spatial" and known is None:
+                    raise SfmError(f"{scene.root}: the spatial matcher needs known camera positions (sparse/0)")
+                match_features(db, matcher, num_threads=options.num_threads,
+                               sequential_overlap=options.sequential_overlap,
+                               spatial_max_neighbors=options.spatial_max_neighbors, spatial_max_distance=1e12,
+                               guided_matching=options.guided_matching, max_error=options.max_epipolar_error,
+                               max_ratio=ratio, known_rec=known if verification == "known_poses" else None)
+        done("matching", t0, [db], stats)
 
     # 3. triangulation / mapping
     raw_dir = sfm / "reconstruction"
-    if fresh("reconstruction", raw_dir):
-        reuse("reconstruction")
+    if fresh("reconstruction", [raw_dir]):
         rec = read_model(raw_dir)
     else:
         t0 = time.perf_counter()
-        with tempfile.TemporaryDirectory(dir=sfm, prefix=".tmp_rec_") as tmp:
+        with running("reconstruction", raw_dir), tempfile.TemporaryDirectory(dir=sfm, prefix=".tmp_rec_") as tmp:
             if known is not None:
                 log("[sfm] triangulating points from the known poses")
                 rec = triangulate_known(known, db, image_dir, tmp, two_view_tracks=options.two_view_tracks,
@@ -394,46 +423,45 @@ def run_sfm(
                 rec = map_unknown(db, image_dir, Path(tmp) / "models", options.mapper, options.seed,
                                   options.num_threads, min_num_matches=options.min_num_matches,
                                   abs_pose_min_num_inliers=options.abs_pose_min_num_inliers)
-        if rec is None or rec.num_reg_images() < 2:
-            raise SfmError(f"{image_dir}: SfM registered no model (not enough matches between the images)")
-        if rec.num_points3D() == 0:
-            raise SfmError(f"{image_dir}: SfM triangulated no 3D point (no verified matches between the images)")
-        write_model(rec, raw_dir)
-        done("reconstruction", time.perf_counter() - t0)
+            if rec is None or rec.num_reg_images() < 2:
+                raise SfmError(f"{image_dir}: SfM registered no model (not enough matches between the images)")
+            if rec.num_points3D() == 0:
+                raise SfmError(f"{image_dir}: SfM triangulated no 3D point (no verified matches between the images)")
+            write_model(rec, raw_dir)
+        done("reconstruction", t0, [raw_dir])
 
     # 4. undistortion to pinhole
     model_dir = sfm / "model"
     needs_undistort = options.undistort and any(c.model.name not in PINHOLE_MODELS for c in rec.cameras.values())
     und_dir = sfm / "undistorted"
     final_image_dir = und_dir / "images" if needs_undistort else image_dir
-    if fresh("undistortion", model_dir, final_image_dir):
-        reuse("undistortion")
-    else:
+    und_outputs = [model_dir, und_dir] if needs_undistort else [model_dir]
+    if not fresh("undistortion", und_outputs):
         t0 = time.perf_counter()
-        if needs_undistort:
-            log("[sfm] undistorting images to pinhole cameras")
-            _undistort(raw_dir, image_dir, und_dir)
-            write_model(read_model(und_dir / "sparse"), model_dir)
-        else:
-            if und_dir.exists():
-                shutil.rmtree(und_dir)
-            write_model(rec, model_dir)
-        done("undistortion", time.perf_counter() - t0)
+        with running("undistortion", model_dir):
+            if needs_undistort:
+                log("[sfm] undistorting images to pinhole cameras")
+                _undistort(raw_dir, image_dir, und_dir)
+                write_model(read_model(und_dir / "sparse"), model_dir)
+            else:
+                if und_dir.exists():
+                    shutil.rmtree(und_dir)
+                write_model(rec, model_dir)
+        done("undistortion", t0, und_outputs)
 
     result = SfmResult(work, model_dir, final_image_dir)
     final = result.reconstruction
 
     # 5. per-view sparse points
     sparse_dir = work / "sparse"
-    if fresh("sparse", sparse_dir):
-        reuse("sparse")
-    else:
+    if not fresh("sparse", [sparse_dir]):
         t0 = time.perf_counter()
-        if sparse_dir.exists():
-            shutil.rmtree(sparse_dir)
-        for vp in all_view_points(final):
-            save_view_points(vp, sparse_path(work, vp.name))
-        done("sparse", time.perf_counter() - t0)
+        with running("sparse", sparse_dir):
+            if sparse_dir.exists():
+                shutil.rmtree(sparse_dir)
+            for vp in all_view_points(final):
+                save_view_points(vp, sparse_path(work, vp.name))
+        done("sparse", t0, [sparse_dir])
 
     summary = {
         "mode": "triangulation from known poses" if known is not None else f"{options.mapper} mapping",
@@ -445,21 +473,24 @@ def run_sfm(
         "stages": timings,
         "options": o,
     }
-    prev_summary = _read_json_or_none(sfm / "summary.json")
-    computed = any(not t.get("cached") for t in timings.values())
-    if computed or prev_summary is None or {k: v for k, v in prev_summary.items() if k != "stages"} != \
+    prev_summary = read_json(sfm / "summary.json")
+    if records.ran or not isinstance(prev_summary, dict) or {k: v for k, v in prev_summary.items() if k != "stages"} != \
             json.loads(json.dumps({k: v for k, v in summary.items() if k != "stages"})):
-        _atomic_write_json(sfm / "summary.json", summary)  # (not rewritten by a fully cached run)
+        if not records.readonly:
+            atomic_json(sfm / "summary.json", summary)  # (not rewritten by a fully cached run)
     result.summary = summary
+    result.fingerprint = sfm_fingerprint(records.records, model_dir)
     log(format_summary(summary))
     return result
 
 
-def _read_json_or_none(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
+def sfm_fingerprint(stage_records: dict, model_dir: Path) -> str:
+    """The fingerprint later stages key their results on: the SfM stages' records (fingerprint, seconds,
+    stats: a stage that ran again has a new record) and the final model's files.  It is the value earlier
+    versions computed from ``state.json``, so their finished depth maps stay valid."""
+    legacy = {k: {f: r[f] for f in ("fingerprint", "seconds", "stats") if f in r} for k, r in stage_records.items()}
+    files = [(p.name, p.stat().st_mtime_ns, p.stat().st_size) for p in sorted(Path(model_dir).glob("*"))]
+    return _hash([legacy, files])
 
 
 def _weights_fingerprint(opts: LoftrOptions):
@@ -516,11 +547,21 @@ def _undistort(model_dir: Path, image_dir: Path, out_dir: Path) -> None:
 
 
 def load_sfm(work_dir: Path | str) -> SfmResult:
-    """The SfM result of a finished run (raises SfmError when there is none)."""
+    """The SfM result of a finished run (raises SfmError when there is none, or when its model or sparse
+    points are no longer the files SfM recorded: edited, truncated or removed since)."""
     work = Path(work_dir)
-    summary_path = work / "sfm" / "summary.json"
-    if not summary_path.exists() or not (work / "sfm" / "model").is_dir():
+    sfm = work / "sfm"
+    summary = read_json(sfm / "summary.json")
+    if not isinstance(summary, dict) or not (sfm / "model").is_dir():
         raise SfmError(f"{work}: no finished SfM run here (run scripts/run_sfm.py first)")
-    summary = json.loads(summary_path.read_text())
+    records = StageRecords(sfm / "state.json", work, log=lambda s: None, readonly=True, legacy_outputs=True)
+    und = sfm / "undistorted"
+    for stage, outputs in (("undistortion", [sfm / "model", *([und] if und.is_dir() else [])]),
+                           ("sparse", [work / "sparse"])):
+        rec = records.records.get(stage) or {}
+        why = records.reason(stage, rec.get("fingerprint", ""), outputs) if rec else None
+        if why:
+            raise SfmError(f"{work}: the SfM results changed since SfM wrote them ({why}); rerun SfM "
+                           f"(scripts/run_sfm.py, or reconstruct.py recomputes it)")
     image_dir = (work / summary["image_dir"]).resolve()
-    return SfmResult(work, work / "sfm" / "model", image_dir, summary)
+    return SfmResult(work, sfm / "model", image_dir, summary, sfm_fingerprint(records.records, sfm / "model"))
