@@ -17,14 +17,13 @@ for scenes mapped without known poses use ``gt_scale="median"``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.core.atomic import atomic_json
+from murre.core.atomic import atomic_json, read_json
 from murre.core.fingerprint import fingerprint as _fingerprint
 from murre.datasets.base import MISSING_SCENES, DataError, FrameRef, FrameSource, check_missing_scenes, read_split_file
 from murre.depth.sparse import ViewPoints, load_view_points, sparse_path
@@ -32,15 +31,11 @@ from murre.scene import SceneError, list_images
 from murre.scene.images import read_rgb
 from murre.sfm import SfmOptions, run_sfm
 
-__all__ = ["SceneFolderSource", "prepare_scene", "prep_fingerprint", "PREP_FILE", "PREP_FAILED_FILE", "atomic_write_json"]
+__all__ = ["SceneFolderSource", "prepare_scene", "prep_fingerprint", "PREP_FILE", "PREP_FAILED_FILE"]
 
 PREP_FILE = "prep.json"
 PREP_FAILED_FILE = "prep_failed.json"
 PREP_VERSION = 2  # 2: the fingerprint covers every SfM option, defaults included (1 hashed the overrides only)
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    atomic_json(path, obj, indent=2)
 
 
 def prep_fingerprint(sfm_options: dict | None = None) -> str:
@@ -64,20 +59,16 @@ def prepare_scene(scene_dir: Path, sfm_options: dict | None = None, work_dir: Pa
     fp = prep_fingerprint(opts)
     if not force:
         for path, status in ((marker, "cached"), (failed, "failed")):
-            if path.is_file():
-                try:
-                    doc = json.loads(path.read_text())
-                except json.JSONDecodeError:
-                    continue
-                if doc.get("fingerprint") == fp:
-                    return {**doc, "status": status}
+            doc = read_json(path)
+            if isinstance(doc, dict) and doc.get("fingerprint") == fp:
+                return {**doc, "status": status}
     t0 = time.perf_counter()
     try:
         res = run_sfm(scene_dir, SfmOptions(**opts), work_dir=work, force=force, log=lambda s: None)
     except (SceneError, ValueError, RuntimeError) as e:
         doc = {"fingerprint": fp, "error": str(e).splitlines()[0] if str(e) else type(e).__name__,
                "scene": str(scene_dir)}
-        atomic_write_json(failed, doc)
+        atomic_json(failed, doc)
         if marker.exists():
             marker.unlink()
         log(f"[prepare] {scene_dir.name}: SfM failed: {doc['error']}")
@@ -90,7 +81,7 @@ def prepare_scene(scene_dir: Path, sfm_options: dict | None = None, work_dir: Pa
     if doc["undistorted"]:
         log(f"[prepare] {scene_dir.name}: warning: SfM undistorted the images, so its points do not match the "
             f"original images the GT depth belongs to; use a pinhole camera model (sfm.camera_model=PINHOLE)")
-    atomic_write_json(marker, doc)
+    atomic_json(marker, doc)
     if failed.exists():
         failed.unlink()
     log(f"[prepare] {scene_dir.name}: {doc['registered_images']}/{doc['total_images']} images registered "

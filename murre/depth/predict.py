@@ -29,7 +29,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from murre.core.atomic import atomic_write, file_record, record_matches
+from murre.core.atomic import atomic_json, atomic_write, file_record, read_json, record_matches
 from murre.core.errors import SceneError, UsageError
 from murre.core.fingerprint import fingerprint as _hash
 from murre.depth.align import ALIGNMENT_METHODS, Alignment
@@ -78,13 +78,6 @@ def depth_files(work_dir: Path | str, name: str) -> DepthFiles:
                       meta=Path(f"{base}.json"))
 
 
-def _read_meta(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def is_finished(work_dir: Path | str, name: str, fingerprint: str | None = None) -> bool:
     """Whether view ``name`` has finished depth files.
 
@@ -97,8 +90,8 @@ def is_finished(work_dir: Path | str, name: str, fingerprint: str | None = None)
         return False
     if fingerprint is None:
         return True
-    meta = _read_meta(f.meta)
-    if not meta or meta.get("settings", {}).get("fingerprint") != fingerprint:
+    meta = read_json(f.meta)
+    if not isinstance(meta, dict) or meta.get("settings", {}).get("fingerprint") != fingerprint:
         return False
     files = meta.get("files") or {}
     if not record_matches(f.depth, files.get("depth")):
@@ -202,7 +195,7 @@ def write_depth_outputs(work_dir: Path | str, name: str, output, settings: dict 
         "files": files,
         "timings": output.timings,
     }
-    atomic_write(f.meta, lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2)))
+    atomic_json(f.meta, meta, indent=2, sort_keys=False)
     return f
 
 

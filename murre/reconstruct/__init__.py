@@ -13,8 +13,9 @@
     WORK/run.json                 config, versions, per-stage fingerprints and timings
     WORK/reconstruct.log          the log of every run
 
-Caching: each stage has a fingerprint of its inputs and options (chained: a change re-runs what
-depends on it); a stage whose fingerprint and outputs are unchanged is reused.  The depth stage is
+Caching (:mod:`murre.core.stages`, the engine SfM's stages use too): each stage has a fingerprint of its
+inputs and options (chained: a change re-runs what depends on it); a stage whose fingerprint and recorded
+outputs are unchanged is reused, otherwise one log line says why it runs again.  The depth stage is
 resumable per view: a view is finished when its JSON sidecar (written last) carries the current
 fingerprint.  Every file is written to a temporary sibling and renamed into place, so nothing
 half-written is ever read back; leftovers of a run that died are removed at the next start.
@@ -34,11 +35,14 @@ The package, one module per job::
 
     config.py    the options dataclasses (the one schema, registered in Hydra's ConfigStore), the strict
                  builder (types checked, keys named), load_config / options_from_config / options_from_argv
-    workdir.py   the work folder's infrastructure: fingerprints, atomic JSON, the pid lock, leftovers
     depth.py     the depth stage of a run: fingerprint, views to compute, record (the views themselves run in
                  murre.depth.stage: one process, spawned processes or launched ranks)
     report.py    report.html: one self-contained page per run
-    run.py       reconstruct(): the stages in order, run.json, fuse_work_dir, the end-of-run summary
+    run.py       reconstruct(): the options, each stage given its own, run.json, fuse_work_dir, the summary
+
+The work folder's infrastructure lives in murre.core, shared with SfM and the scripts: the stage engine
+(murre.core.stages: fingerprints, records, outputs, why a stage runs again), the lock (murre.core.lock) and
+the atomic writes (murre.core.atomic).
 """
 from murre.core.errors import ConfigError
 from murre.depth.stage import DepthStageError, shard

@@ -1,5 +1,5 @@
 """reconstruct's depth stage: the stage's fingerprint, the views still to compute, their depth on this process,
-spawned processes or the launched ranks (:mod:`murre.depth.stage`), the stage's record."""
+spawned processes or the launched ranks (:mod:`murre.depth.stage`), the stage's record (:mod:`murre.core.stages`)."""
 from __future__ import annotations
 
 import time
@@ -13,43 +13,43 @@ from murre.core.atomic import check_free_space, read_json
 from murre.core.fingerprint import fingerprint as _hash
 from murre.depth.predict import capped_size, checkpoint_identity, depth_files, is_finished
 from murre.depth.stage import DepthStageError, run_sharded, run_share, run_views
+from murre.reconstruct.config import ConditioningOptions, DepthOptions
 
 
-def _depth_done(work: Path, name: str, fp: str) -> bool:
-    return is_finished(work, name, fp)
-
-
-def _depth_stage(run, source: str, views: Sequence, image_dir: Path, sfm_fp: str) -> tuple[str, list[str]]:
+def depth_stage(run, source: str, views: Sequence, image_dir: Path, sfm_fp: str, options: DepthOptions,
+                model: dict, conditioning: ConditioningOptions, progress: bool = True,
+                deterministic: bool = False) -> tuple[str, list[str]]:
     """The depth stage of a run (rank 0's part, or the only process's): the stage's fingerprint, the views
     still to compute (a view is finished when its sidecar carries the fingerprint), their depth on this
-    process, spawned processes or the launched ranks, the stage's record.  Returns (fingerprint, the views
-    written without depth)."""
-    opts, work, log = run.opts, run.work, run.log
+    process, spawned processes or the launched ranks, the stage's record in ``run.records``.  Returns
+    (fingerprint, the views written without depth)."""
+    work, log = run.work, run.log
     t0 = time.perf_counter()
     if source == "murre":
-        mdl = {k: v for k, v in opts.model.items() if k not in ("views_per_batch", "device", "channels_last")}
-        src_fp = {"model": mdl, "checkpoint": checkpoint_identity(str(opts.model["checkpoint"])),
-                  "conditioning": asdict(opts.conditioning)}
+        mdl = {k: v for k, v in model.items() if k not in ("views_per_batch", "device", "channels_last")}
+        src_fp = {"model": mdl, "checkpoint": checkpoint_identity(str(model["checkpoint"])),
+                  "conditioning": asdict(conditioning)}
     else:
-        b = asdict(opts.depth.baseline)
-        if opts.conditioning.knn_k is not None:
-            b["knn_k"] = int(opts.conditioning.knn_k)
-        if opts.conditioning.keep_near_outliers is not None:
-            b["keep_near_outliers"] = bool(opts.conditioning.keep_near_outliers)
+        b = asdict(options.baseline)
+        if conditioning.knn_k is not None:
+            b["knn_k"] = int(conditioning.knn_k)
+        if conditioning.keep_near_outliers is not None:
+            b["keep_near_outliers"] = bool(conditioning.keep_near_outliers)
         src_fp = {"baseline": b}
-    cap = int(opts.depth.max_resolution)
+    cap = int(options.max_resolution)
     capped = [v for v in views if cap and max(v.width, v.height) > cap]
     # the cap changes the depth of the views it shrinks only: their sizes are in the fingerprint
-    depth_fp = _hash([sfm_fp, source, opts.depth.min_points, src_fp]
+    depth_fp = _hash([sfm_fp, source, options.min_points, src_fp]
                      + ([{v.name: capped_size(v.width, v.height, cap) for v in capped}] if capped else []))
-    todo = [v for v in views if "depth" in opts.force or not _depth_done(work, v.name, depth_fp)]
+    forced = "depth" in run.records.force
+    todo = [v for v in views if forced or not is_finished(work, v.name, depth_fp)]
     job = {
         "work_dir": str(work), "image_dir": str(image_dir), "source": source, "fingerprint": depth_fp,
-        "min_points": opts.depth.min_points, "progress": bool(opts.progress),
+        "min_points": options.min_points, "progress": bool(progress),
         "sizes": {v.name: [v.width, v.height] for v in views}, "max_resolution": cap,
-        "baseline": src_fp.get("baseline", asdict(opts.depth.baseline)), "model": dict(opts.model),
-        "conditioning": asdict(opts.conditioning), "deterministic": bool(opts.deterministic),
-        "barrier_timeout_s": float(opts.depth.barrier_timeout_s),
+        "baseline": src_fp.get("baseline", asdict(options.baseline)), "model": dict(model),
+        "conditioning": asdict(conditioning), "deterministic": bool(deterministic),
+        "barrier_timeout_s": float(options.barrier_timeout_s),
     }
     names = [v.name for v in todo]
     if capped:
@@ -58,21 +58,22 @@ def _depth_stage(run, source: str, views: Sequence, image_dir: Path, sfm_fp: str
             f"{big.name!r} {big.width}x{big.height} -> {'x'.join(map(str, capped_size(big.width, big.height, cap)))} "
             f"(depth.max_resolution=0 keeps the full size)")
     if names:
-        run.require_writable("depth")
+        run.records.require("depth")
         need = sum(13 * np.prod(capped_size(v.width, v.height, cap)) for v in todo)  # npy + uncertainty + PNGs
         check_free_space(work / "depth", int(need), f"the depth maps of {len(todo)} view(s)")
         log(f"[depth] {source}: {len(names)} view(s) to compute, {len(views) - len(names)} finished")
-    if run.group is not None:  # launched (accelerate launch / torchrun): every rank takes its share
-        run.group.broadcast("depth job", {"job": job, "names": names})  # the other ranks wait for it
-        log(f"[depth] {len(names)} view(s) split across {run.group.world} processes (accelerate)")
-        run_share(run.group, job, names, log)
-    elif names:
-        world = min(opts.depth.num_processes, len(names))
-        if world > 1:
-            run_sharded(job, names, world, log)
-        else:
-            run_views(job, names, log=log)
-    missing = [v.name for v in views if not _depth_done(work, v.name, depth_fp)]
+    with run.records.running("depth", [work / "depth"]):
+        if run.group is not None:  # launched (accelerate launch / torchrun): every rank takes its share
+            run.group.broadcast("depth job", {"job": job, "names": names})  # the other ranks wait for it
+            log(f"[depth] {len(names)} view(s) split across {run.group.world} processes (accelerate)")
+            run_share(run.group, job, names, log)
+        elif names:
+            world = min(options.num_processes, len(names))
+            if world > 1:
+                run_sharded(job, names, world, log)
+            else:
+                run_views(job, names, log=log)
+    missing = [v.name for v in views if not is_finished(work, v.name, depth_fp)]
     if missing:
         raise DepthStageError(f"{depth_files(work, missing[0]).meta}: depth of {len(missing)} view(s) not written")
     metas = [read_json(depth_files(work, v.name).meta) or {} for v in views]
@@ -80,8 +81,8 @@ def _depth_stage(run, source: str, views: Sequence, image_dir: Path, sfm_fp: str
     al = [m.get("alignment") or {} for m in metas if not m.get("settings", {}).get("note")]
     inl = [a.get("num_inliers", 0) / a["num_points"] for a in al if a.get("num_points")]
     fallbacks = sum(1 for a in al if a.get("fallback"))
-    run.done("depth", depth_fp, time.perf_counter() - t0, not todo, source=source, views=len(views),
-             computed=len(todo), empty_views=empty,
-             alignment={"method": al[0].get("method") if al else None,
-                        "mean_inlier_fraction": float(np.mean(inl)) if inl else None, "fallbacks": fallbacks})
+    run.records.done("depth", depth_fp, time.perf_counter() - t0, cached=not todo, source=source, views=len(views),
+                     computed=len(todo), empty_views=empty,
+                     alignment={"method": al[0].get("method") if al else None,
+                                "mean_inlier_fraction": float(np.mean(inl)) if inl else None, "fallbacks": fallbacks})
     return depth_fp, empty

@@ -2,7 +2,7 @@
 (per-stage fingerprints, outputs, timings), fusion of a work folder and the end-of-run summary."""
 from __future__ import annotations
 
-import json
+import contextlib
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -12,24 +12,26 @@ from typing import Callable, Sequence
 import numpy as np
 
 import murre
-from murre.core.atomic import OUTPUT_ERRNOS, OutputError, ensure_dir, file_record, is_writable_dir, os_error_message, record_matches
+from murre.core.atomic import OUTPUT_ERRNOS, OutputError, ensure_dir, is_writable_dir, os_error_message, read_json
+from murre.core.errors import ConfigError, SceneError
 from murre.core.fingerprint import fingerprint as _hash
+from murre.core.lock import work_lock
+from murre.core.stages import StageRecords, remove_leftovers
 from murre.depth.distributed import view_group
 from murre.depth.predict import check_checkpoint, depth_files
 from murre.depth.sparse import load_view_points, sparse_path
 from murre.depth.stage import follow_depth_job
-from murre.evaluation.scene import evaluate_reconstruction, find_ground_truth, similarity_to_gt, write_metrics
+from murre.evaluation.scene import EvaluationOptions, evaluate_reconstruction, find_ground_truth, similarity_to_gt, write_metrics
 from murre.fusion.points import fuse_points, neighbors_by_distance, neighbors_from_point_ids
 from murre.fusion.tsdf import fuse_tsdf, resolve_geometry
 from murre.fusion.views import fusion_views, scene_bounds, sfm_points
-from murre.reconstruct.config import ConfigError, FusionOptions, RunOptions, _resolve_source, load_config, options_from_config
-from murre.reconstruct.depth import _depth_stage
-from murre.reconstruct.report import write_report
-from murre.reconstruct.workdir import _atomic_json, _cleanup_leftovers, _Lock, _read_json
-from murre.scene import SceneError, load_scene, views_from_reconstruction
-from murre.sfm import run_sfm
+from murre.reconstruct.config import FusionOptions, RunOptions, _resolve_source, load_config, options_from_config
+from murre.reconstruct.depth import depth_stage
+from murre.reconstruct.report import ReportOptions, write_report
+from murre.scene import load_scene, views_from_reconstruction
+from murre.sfm import SfmOptions, run_sfm
 
-STATE_VERSION = 2  # 2: stage records carry their outputs' size/mtime/hash
+STATE_VERSION = 2  # 2: stage records carry their outputs' size/mtime/hash (murre.core.stages)
 
 
 @dataclass
@@ -52,19 +54,17 @@ class ReconstructionResult:
 
 # ------------------------------------------------------------------------------------------ the run
 class _Run:
-    def __init__(self, scene_dir: Path, opts: RunOptions, log: Callable[[str], None]):
-        self.scene_dir = scene_dir
-        self.opts = opts
-        self.work = Path(opts.work_dir) if opts.work_dir else scene_dir / "murre"
+    """A run's infrastructure: the work folder, the log (and ``reconstruct.log``), the stage records
+    (``WORK/run.json``, :class:`murre.core.stages.StageRecords`), the launched group.  The options do not
+    live here: :func:`_reconstruct` hands each stage its own."""
+
+    def __init__(self, scene_dir: Path, work: Path, force: Sequence[str], log: Callable[[str], None],
+                 group=None, readonly: bool = False):
+        self.scene_dir, self.work, self.group, self.readonly = scene_dir, work, group, readonly
         self._log = log
-        self.state_path = self.work / "run.json"
-        prev = _read_json(self.state_path) or {}
-        self.prev_stages = prev.get("stages", {}) if prev.get("version") == STATE_VERSION else {}
-        self.stages: dict[str, dict] = {}
-        self.invalid = False
         self.log_file = None
-        self.group = None  # murre.depth.distributed.ViewGroup of a launched run (rank 0 here)
-        self.readonly = False  # the work folder cannot be written: only finished stages can be reused
+        self.records = StageRecords(work / "run.json", work, log=self.log, version=STATE_VERSION, force=force,
+                                    readonly=readonly)
 
     def log(self, msg: str) -> None:
         self._log(msg)
@@ -76,63 +76,14 @@ class _Run:
                 f, self.log_file = self.log_file, None
                 raise OutputError(os_error_message(e, Path(f.name))) from None
 
-    def _rel(self, path: Path) -> str:
-        try:
-            return Path(path).relative_to(self.work).as_posix()
-        except ValueError:
-            return str(path)
-
-    def fresh(self, stage: str, fp: str, *outputs: Path) -> bool:
-        """Whether ``stage`` can be reused: same fingerprint, finished, and every output still the file the
-        stage recorded (size, then hash when the mtime moved): a replaced, truncated or emptied output,
-        or one another run left half-way, makes the stage run again."""
-        p = self.prev_stages.get(stage, {})
-        ok = stage not in self.opts.force and p.get("fingerprint") == fp and bool(p.get("finished"))
-        if ok:
-            recs = p.get("outputs") or {}
-            for o in outputs:
-                if not record_matches(o, recs.get(self._rel(o))):
-                    self.log(f"[{stage}] {o} is not the file this stage wrote "
-                             f"({'missing' if not Path(o).exists() else 'replaced, truncated or emptied since'}): "
-                             f"running the stage again")
-                    ok = False
-                    break
-        if not ok:
-            self.require_writable(stage)
-        return ok
-
-    def require_writable(self, stage: str) -> None:
-        if self.readonly:
-            raise OutputError(f"{self.work}: the work folder is read-only but the {stage} stage has to run "
-                              f"(not finished, options or inputs changed); use a writable work_dir=PATH")
-
-    def done(self, stage: str, fp: str, seconds: float, cached: bool, outputs: Sequence[Path] = (), **extra) -> None:
-        prev = self.prev_stages.get(stage, {})
-        rec = {"fingerprint": fp, "seconds": prev.get("seconds", seconds) if cached else seconds, "cached": cached,
-               "finished": True, **({k: v for k, v in prev.items() if k not in ("fingerprint", "seconds", "cached",
-                                                                                  "finished")} if cached else {}),
-               **extra}
-        if not cached:
-            rec["outputs"] = {self._rel(o): file_record(o) for o in outputs if Path(o).is_file()}
-        if cached:
-            rec["wall_seconds"] = seconds
-        self.stages[stage] = rec
-        self.save()
-
-    def save(self, **extra) -> None:
-        if self.readonly:
-            return
-
+    def header(self, opts: RunOptions) -> dict:
         versions = {"murre": murre.__version__, "python": sys.version.split()[0]}
         for mod in ("numpy", "open3d", "pycolmap", "torch"):
             m = sys.modules.get(mod)
             if m is not None:
                 versions[mod] = getattr(m, "__version__", "?")
-        stages = {**self.prev_stages, **self.stages}
-        doc = {"version": STATE_VERSION, "scene": str(self.scene_dir), "work_dir": str(self.work),
-               "config": {**asdict(self.opts)}, "versions": versions, "stages": stages, **extra}
-        _atomic_json(self.state_path, doc)
-        self.prev_stages = stages
+        return {"scene": str(self.scene_dir), "work_dir": str(self.work), "config": asdict(opts),
+                "versions": versions}
 
 
 BASELINE_NOTE = ("BASELINE DEPTH: no model.checkpoint given, so this is the KNN-densified SfM depth "
@@ -144,7 +95,7 @@ def reconstruct(scene_dir: Path | str | None = None, cfg=None, *, overrides: Seq
     """Reconstruct ``scene_dir`` (or ``cfg.scene``) with config ``cfg`` (DictConfig / mapping /
     :class:`RunOptions`; default: ``configs/reconstruct.yaml`` composed with ``overrides``).
 
-    Raises :class:`murre.scene.SceneError` (one-line message naming the file) on bad input.
+    Raises :class:`murre.core.errors.UsageError` (one-line message naming the file or option) on bad input.
     """
     if cfg is None:
         cfg = load_config(overrides)
@@ -159,55 +110,51 @@ def reconstruct(scene_dir: Path | str | None = None, cfg=None, *, overrides: Seq
     if not scene.is_dir():
         raise SceneError(f"{scene}: scene folder does not exist")
 
-    # launched: the ranks meet twice (rank 0's depth job after SfM, all views written); an error on any rank
-    # reaches the others there (murre.depth.distributed.ViewGroup.guard)
+    # launched: the ranks meet twice (rank 0's depth job after SfM, all views written); the other ranks take
+    # their share of the depth job rank 0 sends; an error on any rank reaches the others there
     group = view_group(opts.depth.barrier_timeout_s, steps=2)
     if group is not None and not group.is_main:
         return follow_depth_job(group, log)  # type: ignore[return-value]
-    if group is not None:
-        with group.guard():
-            return _reconstruct_main(scene, opts, group, log)
-    return _reconstruct_main(scene, opts, None, log)
+    with group.guard() if group is not None else contextlib.nullcontext():
+        return _reconstruct_main(scene, opts, group, log)
 
 
 def _reconstruct_main(scene: Path, opts: RunOptions, group, log) -> ReconstructionResult:
     """Rank 0 of a launched run, or the only process: lock, log, every stage."""
-    run = _Run(scene, opts, log)
-    run.group = group
+    work = Path(opts.work_dir) if opts.work_dir else scene / "murre"
     try:
-        if run.work.is_dir() and not is_writable_dir(run.work):
-            run.readonly = True  # a finished run still gives its summary
-            run.log(f"[reconstruct] {run.work} is read-only: finished stages are reused and nothing is written "
+        if work.is_dir() and not is_writable_dir(work):  # a finished run still gives its summary
+            run = _Run(scene, work, opts.force, log, group, readonly=True)
+            run.log(f"[reconstruct] {work} is read-only: finished stages are reused and nothing is written "
                     f"(no lock, log or run.json)")
-            return _reconstruct(run)
-        ensure_dir(run.work)
-        lock = _Lock(run.work)
-        lock.acquire()
-        try:
+            return _reconstruct(run, opts)
+        ensure_dir(work)
+        with work_lock(work):
+            run = _Run(scene, work, opts.force, log, group)
             try:
-                run.log_file = open(run.work / "reconstruct.log", "a", encoding="utf-8")
+                run.log_file = open(work / "reconstruct.log", "a", encoding="utf-8")
             except OSError as e:
-                raise OutputError(os_error_message(e, run.work / "reconstruct.log")) from None
-            run.log(f"==== murre reconstruct {time.strftime('%Y-%m-%d %H:%M:%S')}: {scene} -> {run.work}")
-            n = _cleanup_leftovers(run.work)
-            if n:
-                run.log(f"[reconstruct] removed {n} temporary file(s) left by an interrupted run")
-            return _reconstruct(run)
-        finally:
-            if run.log_file is not None:
-                try:
+                raise OutputError(os_error_message(e, work / "reconstruct.log")) from None
+            try:
+                run.log(f"==== murre reconstruct {time.strftime('%Y-%m-%d %H:%M:%S')}: {scene} -> {work}")
+                n = remove_leftovers([work, work / "sfm", work / "sparse", work / "report_files"],
+                                     recursive=[work / "depth"])
+                if n:
+                    run.log(f"[reconstruct] removed {n} temporary file(s) left by an interrupted run")
+                return _reconstruct(run, opts)
+            finally:
+                with contextlib.suppress(OSError):
                     run.log_file.close()
-                except OSError:
-                    pass
-            lock.release()
     except OSError as e:  # disk full, read-only, permissions: one line naming the path and the cause
         if e.errno in OUTPUT_ERRNOS and not isinstance(e, FileNotFoundError):
-            raise OutputError(os_error_message(e)) from None
+            raise OutputError(os_error_message(e, e.filename or work)) from None
         raise
 
 
-def _reconstruct(run: _Run) -> ReconstructionResult:
-    opts, work, log = run.opts, run.work, run.log
+def _reconstruct(run: _Run, opts: RunOptions) -> ReconstructionResult:
+    """The stages in order, each given its own options."""
+    log = run.log
+    run.records.header = run.header(opts)
     source = _resolve_source(opts)
     if source == "baseline":
         bar = "=" * 100
@@ -223,110 +170,153 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         opts.sfm.num_threads = 1
     t_total = time.perf_counter()
 
-    # 1-2. SfM + sparse depth
+    scene, sfm, views, unregistered = _sfm_stage(run, opts.sfm)
+    depth_fp, empty = depth_stage(run, source, views, sfm.image_dir, sfm.fingerprint, opts.depth, opts.model,
+                                  opts.conditioning, progress=bool(opts.progress),
+                                  deterministic=bool(opts.deterministic))
+    fus_fp, (mesh_path, points_path), fusion_stats = _fusion_stage(run, opts.fusion, depth_fp, views,
+                                                                   bool(opts.progress))
+    gt, eval_fp, metrics = _evaluation_stage(run, opts.evaluation, fus_fp, mesh_path, points_path)
+    report_path = _report_stage(run, opts.report, eval_fp, source, opts.model.get("checkpoint"), sfm, views, gt,
+                                metrics, fusion_stats, opts.evaluation.gt_depth_scale, bool(opts.progress))
+
+    summary = {"scene": str(run.scene_dir), "work_dir": str(run.work), "depth_source": source,
+               "registered": len(views), "images": len(scene.image_names), "unregistered": unregistered,
+               "empty_views": empty, "sfm": sfm.summary.get("reconstruction", {}), "sfm_mode": sfm.summary.get("mode"),
+               "fusion": fusion_stats, "total_seconds": time.perf_counter() - t_total}
+    run.records.header = run.header(opts)
+    run.records.save(summary=summary)
+    result = ReconstructionResult(run.scene_dir, run.work, mesh_path if mesh_path and mesh_path.exists() else None,
+                                  points_path if points_path and points_path.exists() else None, report_path,
+                                  metrics, source, dict(run.records.current), summary)
+    for line in format_run_summary(result).splitlines():
+        log(line)
+    return result
+
+
+def _sfm_stage(run: _Run, options: SfmOptions):
+    """SfM and the per-view sparse points (:func:`murre.sfm.run_sfm`, its own stage records in
+    ``WORK/sfm/state.json``); this run's record of it.  Returns (scene, SfmResult, registered views, the names
+    of the images SfM did not register)."""
     t0 = time.perf_counter()
-    scene = load_scene(run.scene_dir, work)
-    if run.readonly and not (work / "sfm" / "summary.json").is_file():
-        run.require_writable("sfm")
-    sfm = run_sfm(scene, opts.sfm, work_dir=work, force="sfm" in opts.force, log=log)
-    rec = sfm.reconstruction
-    views = views_from_reconstruction(rec)
+    scene = load_scene(run.scene_dir, run.work)
+    sfm = run_sfm(scene, options, work_dir=run.work, force="sfm" in run.records.force, log=run.log)
+    views = views_from_reconstruction(sfm.reconstruction)
     if not views:
         raise SceneError(f"{run.scene_dir}: SfM registered no view")
-    model_files = sorted((work / "sfm" / "model").glob("*"))
-    sfm_fp = _hash([json.loads((work / "sfm" / "state.json").read_text()).get("stages"),
-                    [(p.name, p.stat().st_mtime_ns, p.stat().st_size) for p in model_files]])
-    sfm_cached = all(v.get("cached") for v in sfm.summary.get("stages", {}).values())
-    run.done("sfm", sfm_fp, time.perf_counter() - t0, sfm_cached,
-             registered=len(views), total=len(scene.image_names))
+    cached = all(v.get("cached") for v in sfm.summary.get("stages", {}).values())
+    run.records.done("sfm", sfm.fingerprint, time.perf_counter() - t0, cached=cached, registered=len(views),
+                     total=len(scene.image_names))
     unregistered = sorted(set(scene.image_names) - {v.name for v in views})
     if unregistered:
-        log(f"warning: {len(unregistered)} image(s) not registered by SfM (no depth, not fused), e.g. {unregistered[0]!r}")
+        run.log(f"warning: {len(unregistered)} image(s) not registered by SfM (no depth, not fused), e.g. "
+                f"{unregistered[0]!r}")
+    return scene, sfm, views, unregistered
 
-    # 3-4. depth (+ alignment)
-    depth_fp, empty = _depth_stage(run, source, views, sfm.image_dir, sfm_fp)
 
-    # 5. fusion
+def _fusion_stage(run: _Run, options: FusionOptions, depth_fp: str, views, progress: bool):
+    """TSDF mesh and / or point cloud from the depth maps.  Returns (fingerprint, (mesh, points) paths or
+    None for those the method does not make, stats)."""
     t0 = time.perf_counter()
-    depth_stats = [(v.name, depth_files(work, v.name).depth.stat().st_mtime_ns, depth_files(work, v.name).depth.stat().st_size)
-                   for v in views]
-    fus_fp = _hash([depth_fp, depth_stats, asdict(opts.fusion)])
-    mesh_path, points_path = work / "mesh.ply", work / "points.ply"
-    want = [p for p, on in ((mesh_path, opts.fusion.method in ("both", "tsdf")),
-                            (points_path, opts.fusion.method in ("both", "points"))) if on]
-    fusion_stats = run.prev_stages.get("fusion", {}).get("stats", {})
-    if run.fresh("fusion", fus_fp, *want):
-        run.done("fusion", fus_fp, time.perf_counter() - t0, True)
-    else:
-        fusion_stats = fuse_work_dir(work, opts.fusion, log, bool(opts.progress))
-        for p in (mesh_path, points_path):
+    work = run.work
+    depth_stats = [(v.name, depth_files(work, v.name).depth.stat().st_mtime_ns,
+                    depth_files(work, v.name).depth.stat().st_size) for v in views]
+    fp = _hash([depth_fp, depth_stats, asdict(options)])
+    mesh_path = work / "mesh.ply" if options.method in ("both", "tsdf") else None
+    points_path = work / "points.ply" if options.method in ("both", "points") else None
+    want = [p for p in (mesh_path, points_path) if p is not None]
+    stats = (run.records.records.get("fusion") or {}).get("stats", {})
+    if run.records.fresh("fusion", fp, want):
+        run.records.done("fusion", fp, time.perf_counter() - t0, cached=True)
+        return fp, (mesh_path, points_path), stats
+    with run.records.running("fusion", want):
+        stats = fuse_work_dir(work, options, run.log, progress)
+        for p in (work / "mesh.ply", work / "points.ply"):
             if p not in want and p.exists():
                 p.unlink()
-        run.done("fusion", fus_fp, time.perf_counter() - t0, False, outputs=want, stats=fusion_stats)
+    run.records.done("fusion", fp, time.perf_counter() - t0, outputs=want, stats=stats)
+    return fp, (mesh_path, points_path), stats
 
-    # 6. evaluation
+
+def _evaluation_stage(run: _Run, options: EvaluationOptions, fus_fp: str, mesh_path: Path | None,
+                      points_path: Path | None):
+    """Metrics against the scene's ground truth, when it has some.  Returns (ground truth, fingerprint,
+    metrics or None)."""
     t0 = time.perf_counter()
-    gt = find_ground_truth(run.scene_dir, opts.evaluation)
-    metrics = None
+    work, scene_dir = run.work, run.scene_dir
+    gt = find_ground_truth(scene_dir, options)
 
     def where(p):  # relative to the scene when inside it: a moved scene folder keeps its cache
         try:
-            return Path(p).resolve().relative_to(run.scene_dir.resolve()).as_posix()
+            return Path(p).resolve().relative_to(scene_dir.resolve()).as_posix()
         except ValueError:
             return str(p)
 
     gt_stats = [(where(p), p.stat().st_mtime_ns) for p in (gt.mesh, gt.cameras) if p is not None]
-    eval_fp = _hash([fus_fp, asdict(opts.evaluation), gt_stats, where(gt.depth_dir) if gt.depth_dir else None])
+    fp = _hash([fus_fp, asdict(options), gt_stats, where(gt.depth_dir) if gt.depth_dir else None])
     metrics_path = work / "metrics.json"
-    if not (opts.evaluation.enabled and gt.any):
-        if metrics_path.exists() and not run.readonly:
-            metrics_path.unlink()
-        run.done("evaluation", eval_fp, time.perf_counter() - t0, False, skipped="no ground truth" if not gt.any else "disabled")
-    elif run.fresh("evaluation", eval_fp, metrics_path):
-        metrics = _read_json(metrics_path)
-        run.done("evaluation", eval_fp, time.perf_counter() - t0, True)
-    else:
-        log("[evaluation] comparing with the scene's ground truth")
-        metrics = evaluate_reconstruction(run.scene_dir, work, opts.evaluation,
-                                          mesh_path if mesh_path in want else None,
-                                          points_path if points_path in want else None, log=log)
+    if not (options.enabled and gt.any):
+        _retire(run, "evaluation")
+        run.records.done("evaluation", fp, time.perf_counter() - t0, skipped="no ground truth" if not gt.any
+                         else "disabled")
+        return gt, fp, None
+    if run.records.fresh("evaluation", fp, [metrics_path]):
+        run.records.done("evaluation", fp, time.perf_counter() - t0, cached=True)
+        return gt, fp, read_json(metrics_path)
+    run.log("[evaluation] comparing with the scene's ground truth")
+    with run.records.running("evaluation", [metrics_path]):
+        metrics = evaluate_reconstruction(scene_dir, work, options, mesh_path, points_path, log=run.log)
         if metrics is not None:
             write_metrics(metrics_path, metrics)
-        run.done("evaluation", eval_fp, time.perf_counter() - t0, False, outputs=[metrics_path])
+    run.records.done("evaluation", fp, time.perf_counter() - t0, outputs=[metrics_path])
+    return gt, fp, metrics
 
-    # 7. report
-    report_path = work / "report.html" if opts.report.enabled else None
+
+def _report_stage(run: _Run, options: ReportOptions, eval_fp: str, source: str, checkpoint, sfm, views, gt,
+                  metrics: dict | None, fusion_stats: dict, gt_depth_scale: float, progress: bool) -> Path | None:
+    """``report.html`` (+ ``report_files/``).  Disabled, the report an earlier run wrote is removed, so no
+    page describes an older mesh.  Returns its path, or None."""
+    if not options.enabled:
+        _retire(run, "report")
+        return None
     t0 = time.perf_counter()
-    if opts.report.enabled:
-        rep_fp = _hash([eval_fp, asdict(opts.report), {k: v.get("fingerprint") for k, v in run.stages.items()}])
-        if run.fresh("report", rep_fp, report_path):
-            run.done("report", rep_fp, time.perf_counter() - t0, True)
-        else:
+    work = run.work
+    report_path = work / "report.html"
+    outputs = [report_path, work / "report_files"]
+    fp = _hash([eval_fp, asdict(options), {k: v.get("fingerprint") for k, v in run.records.current.items()}])
+    if run.records.fresh("report", fp, outputs):
+        run.records.done("report", fp, time.perf_counter() - t0, cached=True)
+        return report_path
+    sim = similarity_to_gt(views, str(sfm.summary.get("mode", "")).startswith("triangulation"), gt) if gt.any else None
+    with run.records.running("report", outputs):
+        write_report(report_path, work_dir=work, scene_dir=run.scene_dir,
+                     title=f"murre reconstruction: {run.scene_dir.name}",
+                     source_note=BASELINE_NOTE if source == "baseline" else f"Depth: Murre ({checkpoint})",
+                     is_baseline=source == "baseline", sfm_summary=sfm.summary, stages=dict(run.records.current),
+                     metrics=metrics, fusion_stats=fusion_stats, views=views, gt=gt if gt.any else None,
+                     gt_scale=sim.scale if sim is not None else None, gt_depth_scale=gt_depth_scale,
+                     options=options, log=run.log, progress=progress)
+    run.records.done("report", fp, time.perf_counter() - t0, outputs=outputs)
+    return report_path
 
-            stage_times = {k: v for k, v in run.stages.items()}
-            sim = similarity_to_gt(views, str(sfm.summary.get("mode", "")).startswith("triangulation"), gt) if gt.any else None
-            write_report(report_path, work_dir=work, scene_dir=run.scene_dir,
-                         title=f"murre reconstruction: {run.scene_dir.name}",
-                         source_note=BASELINE_NOTE if source == "baseline" else
-                         f"Depth: Murre ({opts.model.get('checkpoint')})", is_baseline=source == "baseline",
-                         sfm_summary=sfm.summary, stages=stage_times, metrics=metrics,
-                         fusion_stats=fusion_stats, views=views, gt=gt if gt.any else None,
-                         gt_scale=sim.scale if sim is not None else None,
-                         gt_depth_scale=opts.evaluation.gt_depth_scale, options=opts.report, log=log,
-                         progress=bool(opts.progress))
-            run.done("report", rep_fp, time.perf_counter() - t0, False, outputs=[report_path])
 
-    summary = {"scene": str(run.scene_dir), "work_dir": str(work), "depth_source": source,
-               "registered": len(views), "images": len(scene.image_names), "unregistered": unregistered,
-               "empty_views": empty, "sfm": sfm.summary.get("reconstruction", {}), "sfm_mode": sfm.summary.get("mode"),
-               "fusion": fusion_stats, "total_seconds": time.perf_counter() - t_total}
-    run.save(summary=summary)
-    result = ReconstructionResult(run.scene_dir, work, mesh_path if mesh_path.exists() else None,
-                                  points_path if points_path.exists() else None, report_path, metrics, source,
-                                  dict(run.stages), summary)
-    for line in format_run_summary(result).splitlines():
-        log(line)
-    return result
+def _retire(run: _Run, stage: str) -> None:
+    """A stage that is off in this run: remove the outputs its record says an earlier run wrote (only
+    those: a file the project did not write is never deleted) and drop the record."""
+    files = [p for p in run.records.recorded_outputs(stage) if p.is_file()]
+    if run.readonly or not (files or stage in run.records.records):
+        return
+    for p in files:
+        with contextlib.suppress(OSError):
+            p.unlink()
+    for d in sorted({p.parent for p in files}, key=lambda d: -len(d.parts)):
+        if d != run.work and d.is_dir() and not any(d.iterdir()):
+            with contextlib.suppress(OSError):
+                d.rmdir()
+    if files:
+        run.log(f"[{stage}] off in this run: removed what an earlier run of it wrote "
+                f"({', '.join(sorted(run.records.rel(p) for p in files)[:3])}{', ...' if len(files) > 3 else ''})")
+    run.records.forget(stage)
 
 
 def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, log: Callable[[str], None] = print,
@@ -335,8 +325,7 @@ def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, lo
 
     The views are the SfM model's registered views with a finished depth map, in the SfM frame.  Depth
     maps larger than ``options.max_resolution`` are read downscaled; the fused points are voxel-downsampled
-    to the TSDF voxel unless ``points.keep_all``."""
-
+    to the TSDF voxel unless ``points.keep_all``.  Holds the work folder's lock (:mod:`murre.core.lock`)."""
     work = Path(work_dir)
     fo = options or FusionOptions()
     try:
@@ -345,6 +334,11 @@ def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, lo
         raise
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    with work_lock(work):
+        return _fuse(work, fo, log, progress)
+
+
+def _fuse(work: Path, fo: FusionOptions, log: Callable[[str], None], progress: bool) -> dict:
     fviews = fusion_views(work, log=log, max_resolution=fo.max_resolution)
     big = [v for v in fviews if v.capped_size() is not None]
     if big:
