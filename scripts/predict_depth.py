@@ -23,6 +23,7 @@ its own views, finished views are skipped on a rerun):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -126,16 +127,19 @@ def main(argv: list[str] | None = None) -> int:
     if not names:
         raise SystemExit(f"error: no views to predict in {work_dir}")
 
+    from murre.core.lock import work_lock
     from murre.depth.distributed import GroupError, view_group
 
-    # under a launcher the ranks meet twice (views listed, views written); a rank's error reaches the others
+    # under a launcher the ranks meet twice (views listed, views written); a rank's error reaches the others.
+    # The work folder's lock is the one every writer takes (rank 0 holds it for the group).
     group = view_group(args.barrier_timeout_s, steps=2, timeout_key="--barrier-timeout-s")
-    if group is None:
-        return _predict(args, model, None, work_dir, image_dir, names)
     try:
-        with group.guard():
+        if group is None:
+            with work_lock(work_dir):
+                return _predict(args, model, None, work_dir, image_dir, names)
+        with group.guard(), (work_lock(work_dir) if group.is_main else contextlib.nullcontext()):
             return _predict(args, model, group, work_dir, image_dir, names)
-    except GroupError as e:  # another process failed or was lost
+    except (GroupError, UsageError) as e:  # the folder is in use; another process failed or was lost
         print(f"error: {e}", file=sys.stderr)
         return 2
 

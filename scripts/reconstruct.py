@@ -5,10 +5,13 @@
     python scripts/reconstruct.py SCENE_DIR model.checkpoint=/models/murre fusion=coarse depth.num_processes=2
 
 Hydra config: configs/reconstruct.yaml (groups sfm/, depth/, fusion/, evaluation/, report/, model/); see
-docs/reconstruct.md.  Bad input stops with a one-line "error: ..." naming the file and exit code 2.
+docs/reconstruct.md.  Bad input stops with a one-line "error: ..." naming the file and exit code 2.  Relative
+paths are relative to the folder the command runs in, also with ``hydra.job.chdir=true`` (Hydra's output
+folder then only holds Hydra's own files).
 """
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -42,9 +45,14 @@ def main() -> None:
 
     @hydra.main(config_path=str(REPO / "configs"), config_name="reconstruct", version_base=None)
     def _app(cfg) -> None:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.utils import get_original_cwd
+
         from murre.core.errors import UsageError
         from murre.reconstruct import reconstruct
 
+        if HydraConfig.get().job.chdir:  # paths on the command line are the caller's: relative to where it ran
+            os.chdir(get_original_cwd())
         try:
             reconstruct(None, cfg)
         except UsageError as e:
