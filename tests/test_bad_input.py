@@ -214,7 +214,7 @@ def test_folder_in_use_by_a_live_run(awkward, tmp_path):
     import socket
 
     (work / ".lock").write_text(json.dumps({"pid": os.getppid(), "host": socket.gethostname()}))
-    with pytest.raises(SceneError, match=r"\.lock: another reconstruction"):
+    with pytest.raises(SceneError, match=r"\.lock: another murre run \(pid \d+"):
         reconstruct(scene, load_config(FAST + [f"work_dir={work}"]), log=lambda s: None)
 
 

@@ -172,6 +172,22 @@ def test_cached_stage_whose_output_changed_runs_again(finished, tmp_path, damage
     assert all(s["cached"] for s in again.stages.values())
 
 
+def test_truncated_sparse_points_under_force_depth(finished, tmp_path):
+    """force=[depth] with a truncated WORK/sparse/<view>.npz ended in a BadZipFile traceback: SfM's record of
+    the file finds it, the sparse stage runs again and the depth is computed from the rewritten points."""
+    from murre.depth.sparse import load_view_points
+
+    scene = _copy_scene(finished, tmp_path / "scene")
+    sp = sorted((scene / "murre" / "sparse").glob("*.npz"))[1]
+    good = load_view_points(sp)
+    sp.write_bytes(sp.read_bytes()[: sp.stat().st_size // 2])
+    logs = []
+    out = reconstruct(scene, load_config(FAST + ["force=[depth]", "fusion.method=tsdf"]), log=logs.append)
+    assert any(line.startswith("[sfm] sparse: recomputing: ") and str(sp) in line for line in logs)
+    np.testing.assert_array_equal(load_view_points(sp).z, good.z)
+    assert out.stages["depth"]["computed"] == 6 and not out.stages["sfm"]["cached"]
+
+
 # ------------------------------------------------------------------------------------------ 5. TSDF grid limit
 def test_open3d_block_limit_and_chunk_sizes():
     from murre.fusion.tsdf import TsdfOptions, max_grid_blocks, open3d_block_limit
@@ -560,3 +576,236 @@ def test_train_data_errors(tmp_path):
                         "logger=none", f"paths.log_dir={tmp_path / 'logs'}"], capture_output=True, text=True,
                        timeout=300, env=ENV, cwd=str(tmp_path))
     _one_line_error(r, "data entry 'synthetic'", "experiment=debug")
+
+
+# ------------------------------------------------------------------------------------------ the stage engine
+def test_stage_records_reuse_and_reasons(tmp_path):
+    """murre.core.stages: a stage is reused only with its fingerprint and its outputs as recorded (a folder:
+    the files under it); a rewritten shared file is checked against its last writer's record; the reason of
+    a recompute is one line; chained stages run after one that ran."""
+    from murre.core.stages import StageRecords
+
+    work = tmp_path / "w"
+    (work / "dir").mkdir(parents=True)
+    a, b, shared = work / "a.txt", work / "dir" / "b.txt", work / "db"
+    logs: list[str] = []
+
+    def records(**kw):
+        return StageRecords(work / "state.json", work, log=logs.append, **kw)
+
+    r = records(chained=True, prefix="t")
+    assert not r.fresh("one", "fp1", [a, shared]) and not r.fresh("two", "fp2", [work / "dir", shared])
+    assert logs == []  # a first run says nothing
+    a.write_text("a"), b.write_text("b"), shared.write_text("1")
+    r.done("one", "fp1", 1.0, outputs=[a, shared])
+    shared.write_text("12")  # stage two rewrites the shared file
+    r.done("two", "fp2", 2.0, outputs=[work / "dir", shared])
+    r = records(chained=True, prefix="t")
+    assert r.fresh("one", "fp1", [a, shared]) and r.fresh("two", "fp2", [work / "dir", shared])
+    assert set(r.records["two"]["outputs"]) == {"dir/b.txt", "db"}
+    b.write_text("B")  # same size, other content
+    os.utime(b, ns=(time.time_ns(), time.time_ns() + 10**9))
+    r = records(chained=True, prefix="t")
+    assert r.fresh("one", "fp1", [a, shared]) and not r.fresh("two", "fp2", [work / "dir", shared])
+    assert logs[-1] == f"[t] two: recomputing: {b} is not the file this stage wrote (replaced, truncated or emptied since)"
+    r = records(chained=True, prefix="t", force=["one"])
+    assert not r.fresh("one", "fp1", [a]) and not r.fresh("two", "fp2", [work / "dir"])
+    assert logs[-2:] == ["[t] one: recomputing: forced (force=...)", "[t] two: recomputing: the one stage before it ran"]
+    r = records()
+    assert not r.fresh("one", "other", [a]) and logs[-1] == "[one] recomputing: options or inputs changed"
+    a.unlink()
+    assert not records().fresh("one", "fp1", [a]) and logs[-1] == f"[one] recomputing: {a} is missing"
+    with pytest.raises(Exception, match=r"read-only but the one stage has to run"):
+        records(readonly=True).fresh("one", "fp1", [a])
+    doc = json.loads((work / "state.json").read_text())
+    assert list(doc["stages"]) == ["one", "two"] and doc["stages"]["one"]["finished"]
+
+
+def test_stage_records_adopt_an_earlier_versions_record(tmp_path):
+    """SfM's records before the engine had no outputs: with legacy_outputs they are reused when the outputs
+    exist (as that version checked) and the outputs are recorded from then on."""
+    from murre.core.stages import StageRecords
+
+    out = tmp_path / "model"
+    out.mkdir()
+    (out / "points3D.bin").write_bytes(b"1234")
+    (tmp_path / "state.json").write_text(json.dumps({"stages": {"undistortion": {"fingerprint": "f", "seconds": 1.5}},
+                                                     "images": {}}))
+    r = StageRecords(tmp_path / "state.json", tmp_path, log=print, legacy_outputs=True)
+    assert r.fresh("undistortion", "f", [out])
+    rec = json.loads((tmp_path / "state.json").read_text())["stages"]["undistortion"]
+    assert rec["seconds"] == 1.5 and set(rec["outputs"]) == {"model/points3D.bin"}
+    (out / "points3D.bin").write_bytes(b"12")
+    assert not StageRecords(tmp_path / "state.json", tmp_path, log=print, legacy_outputs=True).fresh(
+        "undistortion", "f", [out])
+
+
+def test_sqlite_record_ignores_the_header_counters(tmp_path):
+    """COLMAP's Database.open runs a write transaction that moves only SQLite's change counters (bytes 27 and
+    95 here): the record of the database still matches; a change of its content does not."""
+    import pycolmap
+
+    from murre.core.atomic import file_record, record_matches
+
+    db = tmp_path / "database.db"
+    cam = pycolmap.Camera(model="PINHOLE", width=64, height=48, params=[100, 100, 32, 24])
+    d = pycolmap.Database.open(str(db))
+    d.write_camera(cam)
+    d.close()
+    rec, before = file_record(db), db.read_bytes()
+    pycolmap.Database.open(str(db)).close()  # what every later SfM stage and a look with COLMAP's GUI do
+    after = db.read_bytes()
+    assert rec["sqlite"] and before != after and len(before) == len(after)
+    assert [i for i in range(len(after)) if before[i] != after[i]] == [27, 95]
+    os.utime(db, ns=(time.time_ns(), time.time_ns() + 10**9))
+    assert record_matches(db, rec)
+    d = pycolmap.Database.open(str(db))
+    d.write_camera(cam)
+    d.close()
+    assert not record_matches(db, rec)
+
+
+# ------------------------------------------------------------------------------------------ the work folder's lock
+_HOLD = ("import sys, time\nfrom murre.core.lock import work_lock\nwith work_lock(sys.argv[1]):\n"
+         "    print('held', flush=True)\n    time.sleep(120)\n")
+
+
+def test_every_writer_takes_the_lock(finished, tmp_path):
+    """fuse.py, predict_depth.py and run_sfm.py force=[sfm] stop with one line naming the lock and its holder
+    while another process holds the work folder, and write nothing."""
+    from murre.depth.model.tiny import save_tiny_release
+
+    scene = _copy_scene(finished, tmp_path / "scene")
+    work = scene / "murre"
+    ckpt = save_tiny_release(tmp_path / "ckpt", default_denoising_steps=1, default_ensemble_size=1)
+    before = {p: p.stat().st_mtime_ns for p in work.rglob("*")}  # (the holder's .lock comes and stays)
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(work)], stdout=subprocess.PIPE, text=True, env=ENV)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        s = REPO / "scripts"
+        runs = [subprocess.Popen([sys.executable, *map(str, argv)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True, env=ENV)  # (side by side: each spends its seconds importing)
+                for argv in ([s / "fuse.py", scene], [s / "run_sfm.py", scene, "force=[sfm]"],
+                             [s / "predict_depth.py", scene, "--checkpoint", ckpt, "--quiet"])]
+        for p in runs:
+            out, err = p.communicate(timeout=300)
+            _one_line_error(subprocess.CompletedProcess(p.args, p.returncode, out, err),
+                            f"{work / '.lock'}: another murre run (pid {holder.pid}")
+    finally:
+        holder.kill()
+        holder.wait()
+    assert {p: p.stat().st_mtime_ns for p in work.rglob("*") if p.name != ".lock"} == before
+    from murre.core.lock import work_lock
+
+    with work_lock(work):  # the holder was killed: the kernel dropped its flock, the file names a dead pid
+        pass
+    assert not (work / ".lock").exists()
+
+
+def test_lock_nests_in_one_process(tmp_path):
+    from murre.core.lock import WorkLock, work_lock
+
+    with work_lock(tmp_path) as outer:
+        with work_lock(tmp_path):
+            assert (tmp_path / ".lock").exists()
+        assert (tmp_path / ".lock").exists()  # the inner release keeps the outer's lock
+        assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
+    assert not (tmp_path / ".lock").exists() and isinstance(outer, WorkLock)
+
+
+# ------------------------------------------------------------------------------------------ disk full during SfM
+def _free_kb(mnt: Path, free_kb: int, size: str = "20m") -> list[str]:
+    """Mount a tmpfs at ``mnt`` and fill it until ``free_kb`` kB are left."""
+    q = shlex.quote(str(mnt))
+    return [f"mount -t tmpfs -o size={size} tmpfs {q}",
+            f"fallocate -l $(( ($(df -k --output=avail {q} | tail -1) - {free_kb}) * 1024 )) {q}/fill"]
+
+
+@needs_mounts
+def test_disk_full_during_sfm(tmp_path):
+    """With 1-2.5 MB free, COLMAP's SQLite used to abort the process (SIGABRT, a native stack dump, the lock
+    left: exit 134) or raise a traceback; the estimate said 0.4-0.8 MB.  Now the estimate covers the database
+    with its write-ahead log (measured: docs/measurements/sfm_disk.md): one line, exit 2, no lock left; and
+    with the space it asks for, SfM runs through.  (~20 s: three processes importing pycolmap, one SfM.)"""
+    import re
+
+    scene = _scene(tmp_path, seed=2, n=6, known=True)
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    q = shlex.quote
+
+    def run(free_kb: int, script: str, *args) -> tuple[subprocess.CompletedProcess, list[str]]:
+        cmd = " ".join(q(str(a)) for a in [sys.executable, REPO / "scripts" / script, scene, f"work_dir={mnt}/w", *args])
+        r = subprocess.run(["unshare", "-m", "sh", "-c", " && ".join(_free_kb(mnt, free_kb)) +
+                            f" && {{ {cmd}; echo \"rc=$?\" >&2; ls -A {q(str(mnt))}/w; }}"],
+                           capture_output=True, text=True, timeout=300, env=ENV)
+        *err, rc = r.stderr.strip().splitlines()
+        return subprocess.CompletedProcess(r.args, int(rc[3:]), r.stdout, "\n".join(err)), r.stdout.split()
+
+    need = None
+    for free in (1500, 2500):  # (a traceback, then a SIGABRT before)
+        r, left = run(free, "reconstruct.py", *FAST)
+        last = _one_line_error(r, f"{mnt}/w", "not enough free space", "SfM")
+        need = float(re.search(r"about ([0-9.]+) MB needed", last).group(1))
+        assert ".lock" not in left, left
+    r, left = run(int(need * 1024) + 100, "run_sfm.py")
+    assert r.returncode == 0 and "Traceback" not in r.stderr and "*** " not in r.stderr, r.stderr[-3000:]
+    assert {"sfm", "sparse"} <= set(left) and ".lock" not in left
+
+
+def test_disk_full_inside_a_stage_is_one_line(finished, tmp_path, monkeypatch):
+    """Simulated (a tmpfs cannot make COLMAP fail between the space check and its writes reliably): SQLite's
+    "database or disk is full" from COLMAP, or an OSError without a file name while the report writes, is one
+    line naming the stage's file; the lock is released."""
+    from murre.core.errors import OutputError
+    from murre.reconstruct import run as run_module
+    from murre.sfm import pipeline
+
+    scene = _copy_scene(finished, tmp_path / "scene")
+    work = scene / "murre"
+
+    def full(*a, **k):
+        raise RuntimeError("[database_sqlite.cc:603] SQLite error: database or disk is full")
+
+    monkeypatch.setattr(pipeline, "extract_features", full)
+    with pytest.raises(OutputError, match=rf"^{work / 'sfm' / 'database.db'}: cannot write \(No space left on device\) "
+                                          r"in the features stage"):
+        reconstruct(scene, load_config(FAST + ["force=[sfm]"]), log=lambda s: None)
+    assert not (work / ".lock").exists()
+
+    def no_name(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(run_module, "write_report", no_name)
+    scene2 = _copy_scene(finished, tmp_path / "scene2")
+    with pytest.raises(OutputError, match=rf"^{scene2 / 'murre' / 'report.html'}: cannot write \(No space left on "
+                                          r"device\) in the report stage"):
+        reconstruct(scene2, load_config(FAST + ["report.enabled=true"]), log=lambda s: None)
+    assert not (scene2 / "murre" / ".lock").exists()
+
+
+# ------------------------------------------------------------------------------------------ leftovers
+def test_disabled_report_is_removed(finished, tmp_path):
+    """A run with report.enabled=false removes the report an earlier run wrote (so no page describes an older
+    mesh), and only that: a file of the user's beside it stays."""
+    scene = _copy_scene(finished, tmp_path / "scene")
+    work = scene / "murre"
+    reconstruct(scene, load_config(FAST + ["report.enabled=true"]), log=lambda s: None)
+    assert (work / "report.html").is_file() and list((work / "report_files").iterdir())
+    (work / "notes.html").write_text("mine")
+    logs = []
+    out = reconstruct(scene, load_config(FAST), log=logs.append)
+    assert not (work / "report.html").exists() and not (work / "report_files").exists()
+    assert (work / "notes.html").read_text() == "mine" and out.report_path is None
+    assert any(line.startswith("[report] off in this run: removed what an earlier run of it wrote (report.html")
+               for line in logs)
+    assert "report" not in json.loads((work / "run.json").read_text())["stages"]
+
+
+def test_hydra_chdir_keeps_relative_paths(finished, tmp_path):
+    """hydra.job.chdir=true used to resolve a relative scene path in Hydra's output folder ("scene folder does
+    not exist")."""
+    _copy_scene(finished, tmp_path / "scene")
+    r = _cli("scene", "hydra.job.chdir=true", "hydra.run.dir=hydra_out", *FAST, cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "(cached)" in r.stdout.split("time:")[-1] and (tmp_path / "hydra_out").is_dir()

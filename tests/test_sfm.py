@@ -217,3 +217,88 @@ def test_changed_image_invalidates_features(tmp_path):
     assert not again.summary["stages"]["features"].get("cached")
     third = run_sfm(syn.root, opts, log=lambda s: None)
     assert all(v.get("cached") for v in third.summary["stages"].values())
+
+
+def _flags(res) -> dict:
+    return {k: bool(v.get("cached")) for k, v in res.summary["stages"].items()}
+
+
+def test_edited_sfm_outputs_are_recomputed(tmp_path):
+    """An edited WORK/sparse/<view>.npz was trusted ("cached", and depth used the edited points), and a
+    truncated sfm/model/points3D.bin stopped the run (exit 2): both are recorded like every stage output and
+    recomputed; load_sfm (predict_depth.py, fuse.py) refuses a changed result in one line."""
+    from murre.scene import read_model
+    from murre.sfm import load_sfm
+
+    syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=4, kind="object", num_views=4, arc_deg=90,
+                                                              write_known_cameras=True))
+    opts = SfmOptions(affine_shape=False)
+    res = run_sfm(syn.root, opts, log=lambda s: None)
+    work = res.work_dir
+    sp = sparse_path(work, syn.views[0].name)
+    good = load_view_points(sp)
+    d = dict(np.load(sp))
+    d["z"] = d["z"] * 3
+    np.savez(sp, **d)
+    logs = []
+    again = run_sfm(syn.root, opts, log=logs.append)
+    assert _flags(again) == {"features": True, "matching": True, "reconstruction": True, "undistortion": True,
+                             "sparse": False}
+    assert any(line.startswith("[sfm] sparse: recomputing: ") and str(sp) in line and "not the file this stage wrote"
+               in line for line in logs), logs
+    np.testing.assert_array_equal(load_view_points(sp).z, good.z)
+    assert again.fingerprint != res.fingerprint  # what the depth stage keys on: its views are recomputed
+
+    sp.write_bytes(sp.read_bytes()[:200])
+    with pytest.raises(SfmError, match=rf"{sp} is not the file this stage wrote"):
+        load_sfm(work)
+    with pytest.raises(SceneError, match=rf"^{sp}: cannot read the view's sparse points"):
+        load_view_points(sp)
+    pts = work / "sfm" / "model" / "points3D.bin"
+    n_points = read_model(pts.parent).num_points3D()
+    pts.write_bytes(pts.read_bytes()[: pts.stat().st_size // 2])
+    third = run_sfm(syn.root, opts, log=logs.append)
+    assert _flags(third) == {"features": True, "matching": True, "reconstruction": True, "undistortion": False,
+                             "sparse": False}
+    assert read_model(pts.parent).num_points3D() == n_points
+    np.testing.assert_array_equal(load_view_points(sp).z, good.z)
+    assert all(_flags(run_sfm(syn.root, opts, log=lambda s: None)).values())
+
+
+def test_records_of_an_earlier_version_are_kept(tmp_path):
+    """A state.json written before the stage engine (records without outputs) is reused as it is, with the
+    same SfM fingerprint (so finished depth stays valid), and its outputs are recorded from then on."""
+    import json
+
+    from murre.sfm import load_sfm
+
+    syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=4, kind="object", num_views=3, arc_deg=60,
+                                                              write_known_cameras=True))
+    opts = SfmOptions(affine_shape=False)
+    res = run_sfm(syn.root, opts, log=lambda s: None)
+    state = res.work_dir / "sfm" / "state.json"
+    doc = json.loads(state.read_text())
+    doc["stages"] = {k: {f: v[f] for f in ("fingerprint", "seconds", "stats") if f in v}
+                     for k, v in doc["stages"].items()}  # the format of the previous version
+    state.write_text(json.dumps(doc))
+    again = run_sfm(syn.root, opts, log=lambda s: None)
+    assert all(_flags(again).values()) and again.fingerprint == res.fingerprint == load_sfm(res.work_dir).fingerprint
+    assert all("outputs" in v for v in json.loads(state.read_text())["stages"].values())
+
+
+def test_space_estimate_bounds_the_database(synthetic_known):
+    """The free-space check's estimate of the features stage covers the database COLMAP wrote on a synthetic
+    scene (textured everywhere: SIFT's densest case) at its measured peak with the write-ahead log, 3.2x the
+    final file (docs/measurements/sfm_disk.md)."""
+    import json
+
+    from murre.sfm.features import resolve_sift_settings
+    from murre.sfm.pipeline import sfm_space_needs
+
+    syn, res = synthetic_known
+    images = json.loads((res.work_dir / "sfm" / "state.json").read_text())["images"]
+    opts = SfmOptions()
+    num_features, _, _ = resolve_sift_settings(opts.max_num_features, opts.affine_shape, opts.max_ratio, len(images),
+                                               True)
+    need = sfm_space_needs(images, opts, "exhaustive", False, num_features)
+    assert need["features"] >= 3.2 * (res.work_dir / "sfm" / "database.db").stat().st_size
