@@ -672,7 +672,8 @@ _HOLD = ("import sys, time\nfrom murre.core.lock import work_lock\nwith work_loc
 
 def test_every_writer_takes_the_lock(finished, tmp_path):
     """fuse.py, predict_depth.py and run_sfm.py force=[sfm] stop with one line naming the lock and its holder
-    while another process holds the work folder, and write nothing."""
+    while another process holds the work folder, and write nothing.  (Over 20 s on a loaded machine: four
+    processes importing torch and pycolmap, side by side.)"""
     from murre.depth.model.tiny import save_tiny_release
 
     scene = _copy_scene(finished, tmp_path / "scene")
