@@ -62,6 +62,16 @@ def _sfm(work):
     return pycolmap.Reconstruction(str(work / "sfm" / "model"))
 
 
+def _read_ns_depth(path):
+    """A depth file as nerfstudio's data_utils.get_depth_image_from_path reads it, before its scale factor:
+    np.load for .npy, else cv2.imread(IMREAD_ANYDEPTH)."""
+    import cv2
+
+    if path.suffix == ".npy":
+        return np.load(path).astype(np.float32)
+    return cv2.imread(str(path), cv2.IMREAD_ANYDEPTH).astype(np.float32)
+
+
 def _valid_pixels(depth, n=200, seed=0):
     rows, cols = np.nonzero(depth > 0)
     sel = np.random.default_rng(seed).choice(len(rows), min(n, len(rows)), replace=False)
@@ -73,14 +83,14 @@ def test_nerfstudio_conventions_from_outside(work, tmp_path):
     import open3d as o3d
 
     out = tmp_path / "ns"
-    p = _cli(work, "--format", "nerfstudio", "--out", out, "--num-points", 5000)
+    p = _cli(work, "format=nerfstudio", f"out={out}", "num_points=5000")
     assert p.returncode == 0, p.stderr
     meta = json.loads((out / "transforms.json").read_text())
     rec = _sfm(work)
     by_name = {im.name: im for im in rec.images.values()}
     assert len(meta["frames"]) == len(by_name)
     assert all(k in meta for k in ("fl_x", "fl_y", "cx", "cy", "w", "h"))  # one camera: shared intrinsics
-    scale = meta["depth_unit_scale_factor"]
+    scale = 1e-3  # nerfstudio's default NerfstudioDataParserConfig.depth_unit_scale_factor (millimetres)
     checked = 0
     for fr in meta["frames"]:
         name = Path(fr["file_path"]).relative_to("images").as_posix()
@@ -91,9 +101,10 @@ def test_nerfstudio_conventions_from_outside(work, tmp_path):
         c2w = np.array(fr["transform_matrix"])
         assert c2w.shape == (4, 4) and np.allclose(c2w[3], [0, 0, 0, 1])
         assert np.linalg.det(c2w[:3, :3]) == pytest.approx(1.0, abs=1e-9)  # a rotation, not a reflection
-        depth = np.load(out / fr["depth_file_path"])
-        assert depth.dtype == np.float32 and depth.shape == (cam.height, cam.width)
-        np.testing.assert_array_equal(depth, np.load(work / "depth" / f"{name}.npy"))
+        raw = _read_ns_depth(out / fr["depth_file_path"])
+        assert raw.shape == (cam.height, cam.width)
+        depth = raw * scale  # what nerfstudio's get_depth_image_from_path gives with its default factor
+        np.testing.assert_allclose(depth, np.load(work / "depth" / f"{name}.npy"), atol=0.5e-3 + 1e-6)
         rows, cols = _valid_pixels(depth)
         # expected: pycolmap unprojects each pixel centre (COLMAP: centre of pixel (c, r) at (c + .5, r + .5))
         xy = np.stack([cols + 0.5, rows + 0.5], 1).astype(np.float64)
@@ -103,8 +114,8 @@ def test_nerfstudio_conventions_from_outside(work, tmp_path):
         # nerfstudio: ray through the pixel centre, OpenGL camera (+y up, looking down -z), z-depth
         d_gl = np.stack([(cols + 0.5 - meta["cx"]) / meta["fl_x"], -(rows + 0.5 - meta["cy"]) / meta["fl_y"],
                          -np.ones(len(rows))], 1)
-        X_ns = (d_gl * (depth[rows, cols, None] * scale)) @ c2w[:3, :3].T + c2w[:3, 3]
-        np.testing.assert_allclose(X_ns, X_expected, atol=1e-4 * np.abs(X_expected).max())
+        X_ns = (d_gl * depth[rows, cols, None]) @ c2w[:3, :3].T + c2w[:3, 3]
+        np.testing.assert_allclose(X_ns, X_expected, atol=1e-3 * np.abs(X_expected).max())  # millimetre PNGs
         checked += len(rows)
     assert checked > 500
     assert meta["applied_transform"] == np.eye(4)[:3].tolist()
@@ -125,7 +136,7 @@ def test_nerfstudio_conventions_from_outside(work, tmp_path):
     u = meta["fl_x"] * Xc[front, 0] / z[front] + meta["cx"]
     v = -meta["fl_y"] * Xc[front, 1] / z[front] + meta["cy"]
     ok = (u >= 0) & (u < meta["w"]) & (v >= 0) & (v < meta["h"])
-    dm = np.load(out / fr["depth_file_path"])[v[ok].astype(int), u[ok].astype(int)]
+    dm = (_read_ns_depth(out / fr["depth_file_path"]) * scale)[v[ok].astype(int), u[ok].astype(int)]
     agree = (dm > 0) & (np.abs(dm - z[front][ok]) < 0.02 * z[front][ok])
     assert agree.sum() > 0.3 * ok.sum() > 0
 
@@ -152,7 +163,7 @@ def test_nerfstudio_per_frame_intrinsics_when_cameras_differ(work, tmp_path):
     (w / "sfm" / "model").mkdir()
     rec2.write_binary(str(w / "sfm" / "model"))
     out = tmp_path / "ns"
-    p = _cli(w, "--format", "nerfstudio", "--out", out, "--num-points", 100)
+    p = _cli(w, "format=nerfstudio", f"out={out}", "num_points=100")
     assert p.returncode == 0, p.stderr
     meta = json.loads((out / "transforms.json").read_text())
     assert "fl_x" not in meta and "w" not in meta
@@ -169,7 +180,7 @@ def test_colmap_model_read_back_by_pycolmap(work, tmp_path):
     import pycolmap
 
     out = tmp_path / "colmap"
-    p = _cli(work, "--format", "colmap", "--out", out, "--num-points", 4000)
+    p = _cli(work, "format=colmap", f"out={out}", "num_points=4000")
     assert p.returncode == 0, p.stderr
     model = out / "sparse" / "0"
     rec = pycolmap.Reconstruction(str(model))  # the layout gsplat's Parser(data_dir) reads: sparse/0 + images/
@@ -184,7 +195,7 @@ def test_colmap_model_read_back_by_pycolmap(work, tmp_path):
         np.testing.assert_allclose(rec.cameras[im.camera_id].calibration_matrix(),
                                    src.cameras[s.camera_id].calibration_matrix(), atol=1e-9)
         assert rec.cameras[im.camera_id].model.name == "PINHOLE"
-        d = np.load(out / "depths" / f"{Path(im.name).with_suffix('').as_posix()}.npy")
+        d = np.load(out / "zdepth" / f"{Path(im.name).with_suffix('').as_posix()}.npy")
         np.testing.assert_array_equal(d, np.load(work / "depth" / f"{im.name}.npy"))
     # tracks: every observation projects onto its 2D point and agrees with that view's depth map
     obs = 0
@@ -197,8 +208,8 @@ def test_colmap_model_read_back_by_pycolmap(work, tmp_path):
             np.testing.assert_allclose(uv, np.asarray(im.points2D[el.point2D_idx].xy), atol=1e-6)
             obs += 1
     assert obs > 4000  # most points are seen by more than one view
-    sc = json.loads((out / "depths" / "depth_scale.json").read_text())
-    f = sorted((out / "depths").glob("*.npy"))[0]
+    sc = json.loads((out / "zdepth" / "depth_scale.json").read_text())
+    f = sorted((out / "zdepth").glob("*.npy"))[0]
     png = __import__("cv2").imread(str(f.with_suffix(".png")), -1)
     npy = np.load(f)
     assert png.dtype == np.uint16
@@ -213,7 +224,7 @@ def test_depth_export_and_metric_frame(work, tmp_path):
 
     w = _copy(work, tmp_path / "w")
     out = tmp_path / "d"
-    p = _cli(w, "--format", "depth", "--out", out)
+    p = _cli(w, "format=depth", f"out={out}")
     assert p.returncode == 0, p.stderr
     # known poses: the GT alignment is the identity, so metres (x 1 m per GT unit) == SfM units
     for f in sorted((out / "sfm").glob("*.npy")):
@@ -231,13 +242,13 @@ def test_depth_export_and_metric_frame(work, tmp_path):
     m = json.loads((w / "metrics.json").read_text())
     m["alignment"] = {"scale": s, "R": R.tolist(), "t": t.tolist(), "source": "test"}
     (w / "metrics.json").write_text(json.dumps(m))
-    p = _cli(w, "--format", "depth", "--out", out, "--gt-unit-m", 0.001)
+    p = _cli(w, "format=depth", f"out={out}", "gt_unit_m=0.001")
     assert p.returncode == 0, p.stderr
     f = sorted((out / "sfm").glob("*.npy"))[0]
     np.testing.assert_allclose(np.load(out / "metres" / f.name), np.load(f) * s * 0.001, rtol=1e-6)
     # COLMAP in the metric frame: camera centres move with the similarity, pixels of the points stay put
-    p = _cli(w, "--format", "colmap", "--out", tmp_path / "cm", "--frame", "metric", "--gt-unit-m", 0.001,
-             "--num-points", 500, "--images", "none")
+    p = _cli(w, "format=colmap", f"out={tmp_path / 'cm'}", "frame=metric", "gt_unit_m=0.001", "num_points=500",
+             "images=none")
     assert p.returncode == 0, p.stderr
     rec, src = pycolmap.Reconstruction(str(tmp_path / "cm" / "sparse" / "0")), _sfm(w)
     sb = {im.name: im for im in src.images.values()}
@@ -255,12 +266,13 @@ def test_depth_export_and_metric_frame(work, tmp_path):
 
 def test_errors_are_one_line_and_exports_atomic(work, tmp_path, monkeypatch):
     import murre.export as ex
+    import murre.export.writing
 
     w = _copy(work, tmp_path / "w")
     (w / "metrics.json").unlink()
-    p = _cli_process(w, "--format", "nerfstudio", "--frame", "metric")
+    p = _cli_process(w, "format=nerfstudio", "frame=metric")
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "metrics.json" in p.stderr, p.stderr
-    p = _cli(tmp_path / "nowhere", "--format", "depth")
+    p = _cli(tmp_path / "nowhere", "format=depth")
     assert p.returncode == 2 and "does not exist" in p.stderr
     out = tmp_path / "d"
     ex.export(w, "depth", out, log=lambda s: None)
@@ -270,8 +282,302 @@ def test_errors_are_one_line_and_exports_atomic(work, tmp_path, monkeypatch):
     def boom(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(ex, "_write_png16", boom)
+    monkeypatch.setattr(murre.export.writing, "write_png16", boom)
     with pytest.raises(KeyboardInterrupt):
         ex.export(w, "depth", out, ex.ExportOptions(metric_scale=2.0), log=lambda s: None)
     assert sorted(q.name for q in (out / "sfm").iterdir()) == before and not (out / "metres").exists()
     assert not [q for q in tmp_path.iterdir() if q.name.startswith((".tmp_", ".old_"))]
+
+
+# ------------------------------------------------------------------------------------------ the tools' defaults
+def _nerfstudio():
+    """nerfstudio's dataparser and depth dataset, or a skip naming the install (it installs without its heavy
+    dependencies: ``pip install --no-deps nerfstudio==1.1.5 jaxtyping viser msgspec websockets zstandard``,
+    which scripts/setup_env.sh does)."""
+    try:
+        from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+        from nerfstudio.data.datasets.depth_dataset import DepthDataset
+    except ImportError as e:
+        pytest.skip(f"nerfstudio's dataparser is not importable ({e}); scripts/setup_env.sh installs it with --no-deps")
+    return NerfstudioDataParserConfig, DepthDataset
+
+
+def _ns_depth_errors(out, work):
+    """Relative differences between a *default* nerfstudio parse of the export (its dataparser, then its
+    DepthDataset with the default depth_unit_scale_factor) and murre's depth map x nerfstudio's pose scale,
+    at the pixels of every view's SfM points."""
+    Config, DepthDataset = _nerfstudio()
+    outputs = Config(data=out).setup().get_dataparser_outputs("train")
+    assert outputs.metadata["depth_unit_scale_factor"] == 1e-3  # nerfstudio's default, not ours
+    ds = DepthDataset(outputs)
+    by_name = {im.name: im for im in _sfm(work).images.values()}
+    errs = []
+    for i, f in enumerate(outputs.image_filenames):
+        ns = ds.get_metadata({"image_idx": i})["depth_image"][..., 0].numpy()
+        name = Path(f).relative_to(out / "images").as_posix()
+        uv = np.array([p.xy for p in by_name[name].points2D if p.has_point3D()])
+        c, r = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        ours = np.load(work / "depth" / f"{name}.npy")[r, c] * outputs.dataparser_scale
+        ok = ours > 0
+        errs.append(np.abs(ns[r, c][ok] - ours[ok]) / ours[ok])
+    return np.concatenate(errs), len(outputs.image_filenames)
+
+
+def test_nerfstudio_default_parse_gives_murre_depth_and_survives_a_copy(work, tmp_path):
+    out = tmp_path / "ns"
+    p = _cli(work, "format=nerfstudio", f"out={out}", "num_points=2000")
+    assert p.returncode == 0, p.stderr
+    err, n = _ns_depth_errors(out, work)
+    assert n == 6 and len(err) > 300 and err.max() < 0.01, (err.max(), len(err))
+    # copied alone to another place (what a cluster job gets): images are files, not links into the work folder
+    moved = tmp_path / "elsewhere" / "scene_export"
+    shutil.copytree(out, moved, symlinks=True)
+    shutil.rmtree(out)
+    assert not any(p.is_symlink() for p in moved.rglob("*"))
+    err2, _ = _ns_depth_errors(moved, work)
+    np.testing.assert_array_equal(err2, err)
+
+
+def test_image_modes(work, tmp_path):
+    import os
+
+    w = _copy(work, tmp_path / "a" / "w")
+    for mode in ("relative", "link"):
+        out = w / "export" / mode
+        p = _cli(w, "format=colmap", f"out={out}", f"images={mode}", "num_points=200", "gs_depth=false")
+        assert p.returncode == 0, p.stderr
+        links = sorted((out / "images").iterdir())
+        assert links and all(q.is_symlink() and q.is_file() for q in links)
+        assert all(os.path.isabs(os.readlink(q)) == (mode == "link") for q in links)
+    # relative links keep working when the whole scene folder moves; absolute ones still point at the old place
+    moved = tmp_path / "b"
+    shutil.move(tmp_path / "a", moved)
+    w2 = moved / w.relative_to(tmp_path / "a")
+    assert all(q.is_file() for q in (w2 / "export" / "relative" / "images").iterdir())
+    assert not any(q.is_file() for q in (w2 / "export" / "link" / "images").iterdir())
+
+
+def test_export_is_readable_by_other_users(work, tmp_path):
+    import os
+    import stat
+    import tempfile
+
+    old = os.umask(0o022)
+    try:
+        share = Path(tempfile.mkdtemp(prefix="murre_share_", dir=tempfile.gettempdir()))  # 0700: opened below
+        try:
+            os.chmod(share, 0o755)
+            out = share / "ns"
+            p = _cli(work, "format=nerfstudio", f"out={out}", "num_points=200")
+            assert p.returncode == 0, p.stderr
+            for q in [out, *out.rglob("*")]:
+                m = stat.S_IMODE(q.stat().st_mode)
+                assert m & 0o055 == 0o055 if q.is_dir() else m & 0o044 == 0o044, (q, oct(m))
+            assert stat.S_IMODE(out.stat().st_mode) == 0o755  # the umask's mode, not mkdtemp's 0700
+            if os.geteuid() == 0 and shutil.which("su"):
+                r = subprocess.run(["su", "nobody", "-s", "/bin/sh", "-c",
+                                    f"cd '{out}' && find . -type f -exec cat {{}} + | wc -c"],
+                                   capture_output=True, text=True, timeout=60)
+                size = sum(q.stat().st_size for q in out.rglob("*") if q.is_file())
+                assert r.returncode == 0 and int(r.stdout.strip()) == size, r.stderr
+        finally:
+            shutil.rmtree(share, ignore_errors=True)
+        # a private umask stays private
+        os.umask(0o077)
+        out = tmp_path / "private"
+        assert _cli(work, "format=depth", f"out={out}").returncode == 0
+        assert stat.S_IMODE(out.stat().st_mode) == 0o700
+    finally:
+        os.umask(old)
+
+
+def _3dgs_inverse_depth(out):
+    """The original 3DGS's depth inputs for ``train.py -s OUT -d depths``, re-implemented from its source
+    (graphdeco-inria/gaussian-splatting): scene/dataset_readers.py readColmapSceneInfo reads
+    sparse/0/depth_params.json (exits when it is missing) and gives every entry the median of the scales > 0;
+    readColmapCameras keys each image by its name without the extension (name[:-n_remove]) and reads
+    <depths>/<that>.png; utils/camera_utils.py loadCam divides the PNG by 2**16; scene/cameras.py Camera marks
+    the map unreliable (mask 0) when its scale is outside [0.2, 5] x the median and otherwise uses
+    invdepth * scale + offset.  Returns {image name: (inverse depth map, reliable)}."""
+    import cv2
+    import pycolmap
+
+    params = json.loads((out / "sparse" / "0" / "depth_params.json").read_text())
+    scales = np.array([params[k]["scale"] for k in params])
+    med = np.median(scales[scales > 0]) if (scales > 0).sum() else 0
+    res = {}
+    for im in pycolmap.Reconstruction(str(out / "sparse" / "0")).images.values():
+        key = im.name[:-(len(im.name.split(".")[-1]) + 1)]
+        inv = cv2.imread(str(out / "depths" / f"{key}.png"), -1).astype(np.float32) / float(2 ** 16)
+        p = params[key]
+        reliable = not (p["scale"] < 0.2 * med or p["scale"] > 5 * med)
+        if p["scale"] > 0:
+            inv = inv * p["scale"] + p["offset"]
+        res[im.name] = (inv, reliable)
+    return res
+
+
+def test_3dgs_depth_option_loads_in_3dgs_convention(work, tmp_path):
+    out = tmp_path / "gs"
+    p = _cli(work, "format=colmap", f"out={out}", "num_points=3000")
+    assert p.returncode == 0, p.stderr
+    got = _3dgs_inverse_depth(out)
+    assert len(got) == 6
+    rel = []
+    for name, (inv, reliable) in got.items():
+        assert reliable
+        d = np.load(work / "depth" / f"{name}.npy")
+        ok = d > 0
+        rel.append(np.abs(inv[ok] * d[ok] - 1.0))  # |inverse depth x depth - 1|: the relative error
+    rel = np.concatenate(rel)
+    assert np.median(rel) < 0.01 and np.percentile(rel, 95) < 0.03, (np.median(rel), np.percentile(rel, 95))
+    # gs_depth=false: no 3DGS folder, and 3DGS's loader would stop (no depth_params.json) only if asked for depth
+    out2 = tmp_path / "nogs"
+    assert _cli(work, "format=colmap", f"out={out2}", "num_points=300", "gs_depth=false").returncode == 0
+    assert not (out2 / "depths").exists() and not (out2 / "sparse" / "0" / "depth_params.json").exists()
+    assert (out2 / "zdepth").is_dir()
+
+
+def test_depth_export_carries_cameras(work, tmp_path):
+    """cameras.json alone back-projects the maps onto the points pycolmap unprojects from the SfM model."""
+    out = tmp_path / "d"
+    assert _cli(work, "format=depth", f"out={out}").returncode == 0
+    cams = json.loads((out / "sfm" / "cameras.json").read_text())
+    assert "undistorted" in cams["image_size"]
+    rec = _sfm(work)
+    by = {im.name: im for im in rec.images.values()}
+    for v in cams["views"]:
+        d = np.load(out / "sfm" / f"{v['file']}.npy")
+        assert d.shape == (v["height"], v["width"])
+        rows, cols = _valid_pixels(d, 50)
+        K, T = np.array(v["K"]), np.array(v["cam_from_world"])
+        pix = np.stack([cols + 0.5, rows + 0.5, np.ones(len(rows))], 1)
+        Xc = (pix @ np.linalg.inv(K).T) * d[rows, cols, None]
+        X = (Xc - T[:, 3]) @ T[:, :3]  # R^T (x - t)
+        im = by[v["name"]]
+        n = np.asarray(rec.cameras[im.camera_id].cam_from_img(pix[:, :2]))
+        X_ref = np.asarray(im.cam_from_world().inverse() * (np.concatenate([n, np.ones((len(n), 1))], 1) * d[rows, cols, None]))
+        np.testing.assert_allclose(X, X_ref, atol=1e-6)
+    man = json.loads((out / "murre_export.json").read_text())
+    assert man["image_size"] == ["224x168"] and "undistorted" in man["image_size_note"]
+
+
+# ------------------------------------------------------------------------------------------ issue 25: never delete
+def test_out_never_replaces_what_the_export_did_not_write(work, tmp_path):
+    w = _copy(work, tmp_path / "w")
+    scene = w.parent
+    precious = tmp_path / "dir" / "precious" / "thesis.tex"
+    precious.parent.mkdir(parents=True)
+    precious.write_text("years of work")
+    before = sorted(p.relative_to(scene).as_posix() for p in scene.rglob("*"))
+    for out, words in ((tmp_path / "dir", "murre_export.json"), (scene, "input folder"), (w, "input folder"),
+                       (scene / "images", "input folder"), (scene / "images" / "x", "image folder"),
+                       (w / "depth" / "x", "depth/"), (tmp_path, "input folder")):
+        p = _cli_process(w, "format=nerfstudio", f"out={out}", "num_points=100")
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and words in p.stderr, (out, p.stderr)
+    assert precious.read_text() == "years of work"
+    assert sorted(p.relative_to(scene).as_posix() for p in scene.rglob("*")) == before
+    # an empty folder, then the export's own earlier export, are replaced
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert _cli(w, "format=depth", f"out={empty}").returncode == 0
+    assert _cli(w, "format=depth", f"out={empty}").returncode == 0
+    assert (empty / "sfm").is_dir()
+    # ... but not once someone put a file of theirs into it
+    (empty / "sfm" / "notes.txt").write_text("mine")
+    p = _cli(w, "format=depth", f"out={empty}")
+    assert p.returncode == 2 and "notes.txt" in p.stderr
+    assert (empty / "sfm" / "notes.txt").read_text() == "mine"
+    assert not [q for q in tmp_path.iterdir() if q.name.startswith((".tmp_", ".old_"))]
+
+
+def test_infinite_units_are_refused(work, tmp_path):
+    for arg in ("gt_unit_m=inf", "metric_scale=inf", "metric_scale=nan", "gt_unit_m=-1"):
+        p = _cli_process(work, "format=depth", f"out={tmp_path / 'd'}", arg)
+        assert p.returncode == 2 and p.stderr.count("\n") == 1, (arg, p.stderr)
+        assert arg.split("=")[0] in p.stderr and "finite" in p.stderr
+        assert not (tmp_path / "d").exists()
+
+
+def test_damaged_inputs_are_refused(work, tmp_path):
+    w = _copy(work, tmp_path / "w")
+    # a truncated mesh.ply is not silently replaced by points.ply
+    mesh = w / "mesh.ply"
+    data = mesh.read_bytes()
+    mesh.write_bytes(data[: len(data) // 2])
+    p = _cli(w, "format=nerfstudio", f"out={tmp_path / 'ns'}", "num_points=100")
+    assert p.returncode == 2 and "mesh.ply" in p.stderr and "truncated" in p.stderr, p.stderr
+    # the same bytes under a valid header of another size: not the file fusion wrote (run.json's record)
+    mesh.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    p = _cli(w, "format=nerfstudio", f"out={tmp_path / 'ns'}", "num_points=100")
+    assert p.returncode == 2 and "not the file the fusion stage wrote" in p.stderr, p.stderr
+    assert _cli(w, "format=nerfstudio", f"out={tmp_path / 'ns'}", "num_points=100", "points=sfm").returncode == 0
+    # a depth map edited x10 is refused, naming it
+    f = sorted((w / "depth").glob("*.png.npy"))[0]
+    np.save(f, np.load(f) * 10)
+    p = _cli(w, "format=depth", f"out={tmp_path / 'd'}")
+    assert p.returncode == 2 and f.name in p.stderr and "not the depth map the depth stage wrote" in p.stderr
+    assert not (tmp_path / "d").exists()
+
+
+def test_bad_numbers_are_refused(work, tmp_path):
+    for arg, words in (("num_points=1000000000000", "memory"), ("track_tolerance=-1", "track_tolerance"),
+                       ("track_tolerance=2", "track_tolerance"), ("num_points=0", "num_points"),
+                       ("num_points=1e6", "integer"), ("images=symlink", "images"), ("colour=red", "unknown option")):
+        p = _cli(work, "format=colmap", f"out={tmp_path / 'c'}", arg)
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and words in p.stderr, (arg, p.stderr)
+
+
+def test_unwritable_output_is_one_line_and_leaves_nothing(work, tmp_path, monkeypatch):
+    import errno
+    import os
+    import tempfile
+
+    import murre.export.writing as wr
+
+    w = _copy(work, tmp_path / "w")
+    real = tempfile.mkdtemp
+
+    def ro(*a, **k):  # a read-only work folder (root ignores mode bits, so the file system's answer is faked)
+        raise OSError(errno.EROFS, "Read-only file system", k.get("dir"))
+
+    monkeypatch.setattr(wr.tempfile, "mkdtemp", ro)
+    p = _cli(w, "format=depth")
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "Read-only file system" in p.stderr, p.stderr
+    assert str(w / "export" / "depth") in p.stderr
+    monkeypatch.setattr(wr.tempfile, "mkdtemp", real)
+    # the disk fills half-way: one line, no .tmp_ left, the earlier export kept
+    assert _cli(w, "format=depth").returncode == 0
+    listing = lambda: sorted(q.relative_to(w).as_posix() for q in (w / "export").rglob("*"))  # noqa: E731
+    before = listing()
+    save = np.save
+
+    def full(path, arr, *a, **k):
+        if "metres" in str(path):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return save(path, arr, *a, **k)
+
+    monkeypatch.setattr(wr.np, "save", full)
+    p = _cli(w, "format=depth", "metric_scale=2")
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "No space left on device" in p.stderr, p.stderr
+    assert listing() == before  # the earlier export as it was, no .tmp_ / .old_ folder left
+    if os.geteuid() != 0:  # the real thing where mode bits bind
+        monkeypatch.setattr(wr.np, "save", save)
+        os.chmod(w / "export", 0o555)
+        try:
+            p = _cli(w, "format=colmap", "num_points=100")
+            assert p.returncode == 2 and p.stderr.count("\n") == 1
+        finally:
+            os.chmod(w / "export", 0o755)
+
+
+def test_command_line_convention(work, tmp_path):
+    out = tmp_path / "c"
+    p = _cli_process(work, "--format", "depth", "--out", out)  # murre 0.1's flags: still work, with a notice
+    assert p.returncode == 0 and "deprecated" in p.stderr and "format=..." in p.stderr, p.stderr
+    p = _cli_process(work, "format=depth", f"out={out}")
+    assert p.returncode == 0 and "deprecated" not in p.stderr, p.stderr
+    p = _cli_process(work)
+    assert p.returncode == 2 and "format=" in p.stderr
+    p = _cli_process("-h")
+    assert p.returncode == 0 and "key=value" in p.stdout

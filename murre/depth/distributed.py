@@ -39,7 +39,7 @@ from typing import Any, Callable, Iterator, Sequence
 from murre.core.errors import UsageError
 from murre.core.signals import interrupt_message
 
-__all__ = ["GroupError", "ViewGroup", "launched", "view_group", "spawn_group", "LAUNCH_ENV", "DEFAULT_TIMEOUT_S"]
+__all__ = ["GroupError", "ViewGroup", "launched", "single_process_note", "view_group", "spawn_group", "LAUNCH_ENV", "DEFAULT_TIMEOUT_S"]
 
 LAUNCH_ENV = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
 DEFAULT_TIMEOUT_S = 6 * 3600.0  # the other ranks wait at the first exchange while rank 0 runs SfM
@@ -69,6 +69,32 @@ def launched() -> bool:
         return int(os.environ.get("WORLD_SIZE", "1")) > 1
     except ValueError:
         return False
+
+
+def _env_int(name: str) -> int | None:
+    try:
+        return int(os.environ[name])
+    except (KeyError, ValueError):
+        return None
+
+
+def single_process_note() -> str | None:
+    """One line when the environment says a distributed launch was intended but this run is one process, else
+    None.  ``accelerate launch --num_processes N`` without ``--multi_gpu`` on a machine without GPUs falls back
+    to its simple launcher: one process with ``MASTER_ADDR`` / ``MASTER_PORT`` set and no ``WORLD_SIZE``;
+    Slurm's ``SLURM_NTASKS`` > 1 without a launcher is the same story."""
+    if launched():
+        return None
+    world = _env_int("WORLD_SIZE")
+    ntasks = _env_int("SLURM_NTASKS")
+    if world is None and "MASTER_ADDR" in os.environ and "MASTER_PORT" in os.environ:
+        why = "MASTER_ADDR/MASTER_PORT are set (a launcher's variables) but WORLD_SIZE is not"
+    elif world is None and ntasks is not None and ntasks > 1:
+        why = f"SLURM_NTASKS={ntasks} but WORLD_SIZE is not set"
+    else:
+        return None
+    return (f"note: one process runs every view: {why}; for several processes use accelerate launch --multi_gpu "
+            f"(also on CPUs) or torchrun --nproc-per-node N, or depth.num_processes=N without a launcher")
 
 
 @dataclass
@@ -223,6 +249,9 @@ def view_group(timeout_s: float = DEFAULT_TIMEOUT_S, steps: int | None = None,
     """The launched process group (None without a launcher).  ``timeout_s`` bounds every exchange (the other
     ranks wait at the first one while rank 0 runs SfM); ``steps``: the run's number of exchange points."""
     if not launched():
+        note = single_process_note()
+        if note is not None:
+            print(note, file=sys.stderr, flush=True)
         return None
     import torch
     from accelerate import PartialState
