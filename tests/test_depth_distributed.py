@@ -311,3 +311,34 @@ def test_the_group_is_destroyed_after_the_last_meeting_point(tmp_path):
     for p, (out, err) in zip(procs, outs):
         assert p.returncode == 0, out + err[-2000:]
         assert "initialized after the last point: False payloads: [0, 1]" in out, out + err[-2000:]
+
+
+def test_an_intended_launch_that_runs_one_process_says_so(tmp_path, monkeypatch, capsys):
+    """``accelerate launch --num_processes 2`` without ``--multi_gpu`` on a machine without GPUs runs one
+    process (accelerate's simple launcher): the run says so in one line.  One real launch (~10 s)."""
+    from murre.depth.distributed import single_process_note, view_group
+
+    for k in ("WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT", "SLURM_NTASKS"):
+        monkeypatch.delenv(k, raising=False)
+    assert single_process_note() is None  # a plain run: nothing to say
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
+    monkeypatch.setenv("MASTER_PORT", "29500")
+    assert "one process" in single_process_note()
+    assert view_group() is None and capsys.readouterr().err.count("note: one process") == 1
+    monkeypatch.setenv("WORLD_SIZE", "1")  # torchrun --nproc-per-node 1: one process was asked for
+    assert single_process_note() is None
+    monkeypatch.delenv("WORLD_SIZE")
+    monkeypatch.delenv("MASTER_ADDR")
+    monkeypatch.setenv("SLURM_NTASKS", "4")
+    assert "SLURM_NTASKS=4" in single_process_note()
+    script = tmp_path / "probe.py"
+    script.write_text("from murre.depth.distributed import view_group\nprint('group', view_group())\n")
+    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+           "CUDA_VISIBLE_DEVICES": "", "OMP_NUM_THREADS": "1"}
+    env.pop("SLURM_NTASKS", None)
+    r = subprocess.run([sys.executable, "-m", "accelerate.commands.launch", "--num_processes", "2", "--num_machines",
+                        "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", _port(),
+                        str(script)], capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.count("group None") == 1  # one process, no group
+    assert [ln for ln in r.stderr.splitlines() if ln.startswith("note: one process")], r.stderr[-2000:]

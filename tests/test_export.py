@@ -463,6 +463,19 @@ def test_depth_export_carries_cameras(work, tmp_path):
 
 
 # ------------------------------------------------------------------------------------------ issue 25: never delete
+def _api(work, fmt, out=None, **options):
+    """``murre.export.export`` -> (True, "") or (False, the one-line message of its UsageError)."""
+    from murre.core.errors import UsageError
+    from murre.export import ExportOptions, export
+
+    try:
+        export(work, fmt, out, ExportOptions(**options), log=lambda s: None)
+    except UsageError as e:
+        assert "\n" not in str(e)
+        return False, str(e)
+    return True, ""
+
+
 def test_out_never_replaces_what_the_export_did_not_write(work, tmp_path):
     w = _copy(work, tmp_path / "w")
     scene = w.parent
@@ -473,30 +486,34 @@ def test_out_never_replaces_what_the_export_did_not_write(work, tmp_path):
     for out, words in ((tmp_path / "dir", "murre_export.json"), (scene, "input folder"), (w, "input folder"),
                        (scene / "images", "input folder"), (scene / "images" / "x", "image folder"),
                        (w / "depth" / "x", "depth/"), (tmp_path, "input folder")):
-        p = _cli_process(w, "format=nerfstudio", f"out={out}", "num_points=100")
-        assert p.returncode == 2 and p.stderr.count("\n") == 1 and words in p.stderr, (out, p.stderr)
+        ok, msg = _api(w, "nerfstudio", out, num_points=100)
+        assert not ok and words in msg, (out, msg)
     assert precious.read_text() == "years of work"
     assert sorted(p.relative_to(scene).as_posix() for p in scene.rglob("*")) == before
+    p = _cli_process(w, "format=nerfstudio", f"out={tmp_path / 'dir'}")  # the command line: one line, exit 2
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "murre_export.json" in p.stderr, p.stderr
     # an empty folder, then the export's own earlier export, are replaced
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert _cli(w, "format=depth", f"out={empty}").returncode == 0
-    assert _cli(w, "format=depth", f"out={empty}").returncode == 0
+    assert _api(w, "depth", empty) == (True, "")
+    assert _api(w, "depth", empty) == (True, "")
     assert (empty / "sfm").is_dir()
     # ... but not once someone put a file of theirs into it
     (empty / "sfm" / "notes.txt").write_text("mine")
-    p = _cli(w, "format=depth", f"out={empty}")
-    assert p.returncode == 2 and "notes.txt" in p.stderr
+    ok, msg = _api(w, "depth", empty)
+    assert not ok and "notes.txt" in msg
     assert (empty / "sfm" / "notes.txt").read_text() == "mine"
     assert not [q for q in tmp_path.iterdir() if q.name.startswith((".tmp_", ".old_"))]
 
 
 def test_infinite_units_are_refused(work, tmp_path):
-    for arg in ("gt_unit_m=inf", "metric_scale=inf", "metric_scale=nan", "gt_unit_m=-1"):
-        p = _cli_process(work, "format=depth", f"out={tmp_path / 'd'}", arg)
-        assert p.returncode == 2 and p.stderr.count("\n") == 1, (arg, p.stderr)
-        assert arg.split("=")[0] in p.stderr and "finite" in p.stderr
+    for key, value in (("gt_unit_m", float("inf")), ("metric_scale", float("inf")), ("metric_scale", float("nan")),
+                       ("gt_unit_m", -1.0)):
+        ok, msg = _api(work, "depth", tmp_path / "d", **{key: value})
+        assert not ok and key in msg and "finite" in msg, (key, value, msg)
         assert not (tmp_path / "d").exists()
+    p = _cli_process(work, "format=depth", f"out={tmp_path / 'd'}", "metric_scale=inf")
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "metric_scale" in p.stderr, p.stderr
 
 
 def test_damaged_inputs_are_refused(work, tmp_path):
@@ -505,25 +522,28 @@ def test_damaged_inputs_are_refused(work, tmp_path):
     mesh = w / "mesh.ply"
     data = mesh.read_bytes()
     mesh.write_bytes(data[: len(data) // 2])
-    p = _cli(w, "format=nerfstudio", f"out={tmp_path / 'ns'}", "num_points=100")
-    assert p.returncode == 2 and "mesh.ply" in p.stderr and "truncated" in p.stderr, p.stderr
-    # the same bytes under a valid header of another size: not the file fusion wrote (run.json's record)
+    ok, msg = _api(w, "nerfstudio", tmp_path / "ns", num_points=100)
+    assert not ok and "mesh.ply" in msg and "truncated" in msg, msg
+    # the same size, one byte changed: not the file fusion wrote (run.json's record)
     mesh.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
-    p = _cli(w, "format=nerfstudio", f"out={tmp_path / 'ns'}", "num_points=100")
-    assert p.returncode == 2 and "not the file the fusion stage wrote" in p.stderr, p.stderr
-    assert _cli(w, "format=nerfstudio", f"out={tmp_path / 'ns'}", "num_points=100", "points=sfm").returncode == 0
+    ok, msg = _api(w, "nerfstudio", tmp_path / "ns", num_points=100)
+    assert not ok and "not the file the fusion stage wrote" in msg, msg
+    assert _api(w, "nerfstudio", tmp_path / "ns", num_points=100, points="sfm") == (True, "")
     # a depth map edited x10 is refused, naming it
     f = sorted((w / "depth").glob("*.png.npy"))[0]
     np.save(f, np.load(f) * 10)
-    p = _cli(w, "format=depth", f"out={tmp_path / 'd'}")
-    assert p.returncode == 2 and f.name in p.stderr and "not the depth map the depth stage wrote" in p.stderr
+    ok, msg = _api(w, "depth", tmp_path / "d")
+    assert not ok and f.name in msg and "not the depth map the depth stage wrote" in msg, msg
     assert not (tmp_path / "d").exists()
 
 
 def test_bad_numbers_are_refused(work, tmp_path):
-    for arg, words in (("num_points=1000000000000", "memory"), ("track_tolerance=-1", "track_tolerance"),
-                       ("track_tolerance=2", "track_tolerance"), ("num_points=0", "num_points"),
-                       ("num_points=1e6", "integer"), ("images=symlink", "images"), ("colour=red", "unknown option")):
+    for options, words in (({"num_points": 10 ** 12}, "memory"), ({"track_tolerance": -1.0}, "track_tolerance"),
+                           ({"track_tolerance": 2.0}, "track_tolerance"), ({"num_points": 0}, "num_points"),
+                           ({"images": "symlink"}, "images")):
+        ok, msg = _api(work, "colmap", tmp_path / "c", **options)
+        assert not ok and words in msg, (options, msg)
+    for arg, words in (("num_points=1e6", "integer"), ("colour=red", "unknown option")):
         p = _cli(work, "format=colmap", f"out={tmp_path / 'c'}", arg)
         assert p.returncode == 2 and p.stderr.count("\n") == 1 and words in p.stderr, (arg, p.stderr)
 
@@ -533,36 +553,33 @@ def test_unwritable_output_is_one_line_and_leaves_nothing(work, tmp_path, monkey
     import os
     import tempfile
 
-    import murre.export.writing as wr
-
     w = _copy(work, tmp_path / "w")
-    real = tempfile.mkdtemp
+    real, save = tempfile.mkdtemp, np.save
 
     def ro(*a, **k):  # a read-only work folder (root ignores mode bits, so the file system's answer is faked)
         raise OSError(errno.EROFS, "Read-only file system", k.get("dir"))
 
-    monkeypatch.setattr(wr.tempfile, "mkdtemp", ro)
-    p = _cli(w, "format=depth")
-    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "Read-only file system" in p.stderr, p.stderr
-    assert str(w / "export" / "depth") in p.stderr
-    monkeypatch.setattr(wr.tempfile, "mkdtemp", real)
+    monkeypatch.setattr(tempfile, "mkdtemp", ro)
+    ok, msg = _api(w, "depth")
+    assert not ok and "Read-only file system" in msg and str(w / "export" / "depth") in msg, msg
+    monkeypatch.setattr(tempfile, "mkdtemp", real)
+    assert not (w / "export").exists() or not list((w / "export").iterdir())
     # the disk fills half-way: one line, no .tmp_ left, the earlier export kept
-    assert _cli(w, "format=depth").returncode == 0
+    assert _api(w, "depth") == (True, "")
     listing = lambda: sorted(q.relative_to(w).as_posix() for q in (w / "export").rglob("*"))  # noqa: E731
     before = listing()
-    save = np.save
 
     def full(path, arr, *a, **k):
         if "metres" in str(path):
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
         return save(path, arr, *a, **k)
 
-    monkeypatch.setattr(wr.np, "save", full)
-    p = _cli(w, "format=depth", "metric_scale=2")
-    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "No space left on device" in p.stderr, p.stderr
+    monkeypatch.setattr(np, "save", full)
+    ok, msg = _api(w, "depth", metric_scale=2.0)
+    assert not ok and "No space left on device" in msg, msg
     assert listing() == before  # the earlier export as it was, no .tmp_ / .old_ folder left
+    monkeypatch.setattr(np, "save", save)
     if os.geteuid() != 0:  # the real thing where mode bits bind
-        monkeypatch.setattr(wr.np, "save", save)
         os.chmod(w / "export", 0o555)
         try:
             p = _cli(w, "format=colmap", "num_points=100")
