@@ -598,3 +598,24 @@ def test_command_line_convention(work, tmp_path):
     assert p.returncode == 2 and "format=" in p.stderr
     p = _cli_process("-h")
     assert p.returncode == 0 and "key=value" in p.stdout
+
+
+def test_read_only_work_folder_and_out_for_real(work, tmp_path):
+    """The same on a real read-only bind mount (root and mount namespaces, as tests/test_reliability.py)."""
+    from tests.test_reliability import NAMESPACES, _ns_run, _ro_bind
+
+    if not NAMESPACES:
+        pytest.skip("needs root and mount namespaces (unshare -m) for read-only bind mounts")
+    w = _copy(work, tmp_path / "w")
+    shutil.rmtree(w / "export", ignore_errors=True)
+    before = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*"))
+    r = _ns_run(_ro_bind(w.parent), [sys.executable, REPO / "scripts" / "export.py", w, "format=depth"])
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Read-only file system" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and str(w / "export" / "depth") in r.stderr
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    before.append("ro")
+    r = _ns_run(_ro_bind(ro), [sys.executable, REPO / "scripts" / "export.py", w, "format=colmap", f"out={ro / 'c'}",
+                               "num_points=100"])
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Read-only file system" in r.stderr, r.stderr
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == sorted(before)
