@@ -22,6 +22,7 @@ import numpy as np
 
 from murre.core.atomic import OutputError, atomic_dir
 from murre.core.errors import SceneError
+from murre.scene.colmap import check_model_files
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
 
@@ -139,35 +140,6 @@ def find_model_dir(scene_dir: Path | str) -> Path | None:
     return None
 
 
-def _text_model_duplicates(model_dir: Path) -> None:
-    """Duplicate camera / image ids or image names in a text model, named with the file and line (pycolmap
-    stops on them with a bare ``Check failed: inserted``)."""
-    for fname, what in (("cameras.txt", "camera"), ("images.txt", "image")):
-        path = model_dir / fname
-        if not path.is_file():
-            continue
-        ids: dict[str, int] = {}
-        names: dict[str, int] = {}
-        points_line = False
-        for no, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
-            t = line.strip()
-            if points_line:  # COLMAP reads the line after an image line as its POINTS2D, even when empty
-                points_line = False
-                continue
-            if not t or t.startswith("#"):
-                continue
-            points_line = what == "image"
-            tok = t.split()
-            if tok[0] in ids:
-                raise SceneError(f"{path}: line {no}: {what} id {tok[0]} appears twice (first on line {ids[tok[0]]})")
-            ids[tok[0]] = no
-            if what == "image" and len(tok) >= 10:
-                name = " ".join(tok[9:])
-                if name in names:
-                    raise SceneError(f"{path}: line {no}: image {name!r} appears twice (first on line {names[name]})")
-                names[name] = no
-
-
 def validate_known_model(rec, model_dir: Path | str) -> None:
     """Known cameras must make sense before SfM uses them: positive sizes and focal lengths, finite
     parameters and poses, a principal point near the image; each problem names the camera or image."""
@@ -208,7 +180,7 @@ def read_model(model_dir: Path | str):
     model_dir = Path(model_dir)
     if not _is_model_dir(model_dir):
         raise SceneError(f"{model_dir}: no COLMAP model (cameras.bin or cameras.txt) found")
-    _text_model_duplicates(model_dir)
+    check_model_files(model_dir)
     try:
         return pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # pycolmap raises generic errors on corrupt files
