@@ -225,7 +225,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
 
     # 1-2. SfM + sparse depth
     t0 = time.perf_counter()
-    scene = load_scene(run.scene_dir, work)
+    scene = load_scene(run.scene_dir, work, log=log)
     if run.readonly and not (work / "sfm" / "summary.json").is_file():
         run.require_writable("sfm")
     sfm = run_sfm(scene, opts.sfm, work_dir=work, force="sfm" in opts.force, log=log)

@@ -14,9 +14,10 @@ Conventions used throughout murre
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -190,9 +191,18 @@ def read_model(model_dir: Path | str):
         raise SceneError(f"{model_dir}: cannot read COLMAP model ({msg})") from None
 
 
-def list_images(image_dir: Path | str) -> list[str]:
-    """Relative image names (posix, sorted) under ``image_dir``, recursively."""
+class SkippedFilesWarning(UserWarning):
+    """Entries of an image folder that were not used (symlink loops, dangling links); one per kind."""
 
+
+def scan_images(image_dir: Path | str) -> tuple[list[str], dict[str, list[str]]]:
+    """(relative image names, posix and sorted; what was skipped) under ``image_dir``, recursively.
+
+    Symlinked folders are followed, except a link to a folder that holds the link (``ln -s .. images/loop``:
+    the walk would go round, listing the scene again at every turn) and a second path to a folder already
+    walked (its images would come twice under two names).  A symlink whose target does not exist is not
+    an image.  ``skipped`` maps each of those kinds to the entries (relative paths, ``link -> target``).
+    """
     image_dir = Path(image_dir)
     if not image_dir.is_dir():
         raise SceneError(f"{image_dir}: image folder does not exist")
@@ -200,14 +210,61 @@ def list_images(image_dir: Path | str) -> list[str]:
     def unreadable(e: OSError) -> None:  # os.walk would skip an unreadable sub-folder silently
         raise SceneError(f"{e.filename}: cannot read folder ({e.strerror or type(e).__name__})")
 
-    names = []
+    def rel(p: str) -> str:
+        return Path(p).relative_to(image_dir).as_posix()
+
+    def link(p: str) -> str:
+        return f"{rel(p)} -> {os.readlink(p)}"
+
+    names: list[str] = []
+    skipped: dict[str, list[str]] = {}
+    visited = {os.path.realpath(image_dir)}
     for root, dirs, files in os.walk(image_dir, onerror=unreadable, followlinks=True):
-        dirs.sort()
+        here = os.path.realpath(root)
+        keep = []
+        for d in sorted(dirs, key=lambda d: (os.path.islink(os.path.join(root, d)), d)):  # real folders first
+            full = os.path.join(root, d)
+            real = os.path.realpath(full)
+            if os.path.islink(full) and (here == real or here.startswith(real.rstrip(os.sep) + os.sep)):
+                skipped.setdefault("symlink loop", []).append(link(full))
+            elif real in visited:
+                skipped.setdefault("repeated folder", []).append(link(full) if os.path.islink(full) else rel(full))
+            else:
+                visited.add(real)
+                keep.append(d)
+        dirs[:] = keep
         for f in files:
-            p = Path(root) / f
-            if p.suffix.lower() in IMAGE_EXTENSIONS and not f.startswith(".") and p.is_file():
-                names.append(p.relative_to(image_dir).as_posix())
-    return sorted(names)
+            p = os.path.join(root, f)
+            if Path(f).suffix.lower() not in IMAGE_EXTENSIONS or f.startswith("."):
+                continue
+            if os.path.isfile(p):
+                names.append(rel(p))
+            elif os.path.islink(p) and not os.path.exists(p):
+                skipped.setdefault("dangling symlink", []).append(link(p))
+    return sorted(names), {k: sorted(v) for k, v in skipped.items()}
+
+
+_SKIPPED_WHY = {"symlink loop": "a link to a folder that holds it",
+                "repeated folder": "a second path to a folder already listed",
+                "dangling symlink": "its target does not exist"}
+
+
+def skipped_lines(image_dir: Path | str, skipped: dict[str, list[str]]) -> list[str]:
+    """One warning line per kind of skipped entry: the count, why, and the first one."""
+    return [f"warning: {image_dir}: skipped {len(v)} {kind}(s) ({_SKIPPED_WHY[kind]}), e.g. {v[0]}"
+            for kind, v in skipped.items()]
+
+
+def list_images(image_dir: Path | str, log: Callable[[str], None] | None = None) -> list[str]:
+    """Relative image names (posix, sorted) under ``image_dir``, recursively (:func:`scan_images`); what
+    was skipped is said in one line per kind through ``log`` (default: a :class:`SkippedFilesWarning`)."""
+    names, skipped = scan_images(image_dir)
+    for line in skipped_lines(image_dir, skipped):
+        if log is None:
+            warnings.warn(line.removeprefix("warning: "), SkippedFilesWarning, stacklevel=2)
+        else:
+            log(line)
+    return names
 
 
 @dataclass
@@ -266,12 +323,14 @@ class Scene:
         return rec
 
 
-def load_scene(scene_dir: Path | str, work_dir: Path | str | None = None) -> Scene:
-    """Open a scene folder. ``work_dir`` defaults to ``scene_dir/murre``."""
+def load_scene(scene_dir: Path | str, work_dir: Path | str | None = None,
+               log: Callable[[str], None] | None = None) -> Scene:
+    """Open a scene folder. ``work_dir`` defaults to ``scene_dir/murre``; ``log`` gets the line per kind of
+    entry of ``images/`` that was skipped (:func:`list_images`)."""
     root = Path(scene_dir)
     if not root.is_dir():
         raise SceneError(f"{root}: scene folder does not exist")
-    names = list_images(root / "images")
+    names = list_images(root / "images", log)
     if not names:
         raise SceneError(f"{root / 'images'}: no images found (extensions: {', '.join(IMAGE_EXTENSIONS)})")
     model_dir = find_model_dir(root)

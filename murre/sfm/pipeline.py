@@ -231,7 +231,7 @@ def run_sfm(
     options = options or SfmOptions()
     options.validate()
     if not isinstance(scene, Scene):
-        scene = load_scene(scene, work_dir)
+        scene = load_scene(scene, work_dir, log=log)
     elif work_dir is not None:
         scene.work_dir = Path(work_dir)
     work = Path(scene.work_dir)
