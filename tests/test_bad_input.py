@@ -326,3 +326,147 @@ def test_known_model_with_a_duplicated_image_id(tmp_path):
     (model / "images.txt").write_text("\n".join(lines) + "\n")
     with pytest.raises(SceneError, match=rf"images.txt: line {second + 1}: image id 1 appears twice \(first on line {first + 1}\)"):
         load_scene(tmp_path).known_reconstruction()
+
+
+# ------------------------------------------------------------------------------------------ COLMAP model files
+def _known_binary_scene(tmp_path, n=3):
+    """A tiny scene with a known-camera binary model (what write_known_model writes: rigs, frames too)."""
+    model = _known_text_scene(tmp_path, n)
+    shutil.rmtree(model)
+    write_model(_one_camera_model(n), model)
+    return model
+
+
+def _one_camera_model(n):
+    """``n`` views sharing one PINHOLE camera, as in the issue (a four-byte cut takes cy)."""
+    views = [KnownView(f"v{i}.png", 64, 48, np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]]),
+                       np.hstack([np.eye(3), [[0.1 * i], [0], [0]]])) for i in range(n)]
+    return reconstruction_from_views(views)
+
+
+@pytest.mark.parametrize("keep", [-4, 20], ids=["4_bytes_short", "cut_to_20_bytes"])
+def test_truncated_cameras_bin(tmp_path, keep):
+    """Four bytes short, cameras.bin was read with a wrong cy and the run went on (exit 0); cut to 20 bytes,
+    the error blamed "focal length 0".  Its length is checked against COLMAP's layout first."""
+    model = _known_binary_scene(tmp_path)
+    cams = model / "cameras.bin"
+    data = cams.read_bytes()
+    cams.write_bytes(data[:keep] if keep > 0 else data[:len(data) + keep])
+    r = _cli(tmp_path, "progress=false")
+    _one_line_error(r, f"{cams}: ")
+    assert "focal length" not in r.stderr and ("truncated" in r.stderr or "declares 1 camera(s)" in r.stderr), r.stderr
+    assert not (tmp_path / "murre" / "sfm" / "database.db").exists()  # refused before any SfM work
+
+
+def test_colmap_binary_models_are_checked_for_length_and_consistency(tmp_path):
+    import pycolmap
+
+    model = _known_binary_scene(tmp_path)
+    src = tmp_path / "model_ok"
+    shutil.copytree(model, src)
+
+    def damaged(name, how):
+        shutil.rmtree(model)
+        shutil.copytree(src, model)
+        how(model / name)
+        with pytest.raises(SceneError) as e:
+            read_model(model)
+        return str(e.value)
+
+    assert "images.bin: truncated" in damaged("images.bin", lambda p: p.write_bytes(p.read_bytes()[:-1]))
+    assert "images.bin: 2 byte(s) after the last of its 3 image(s)" in damaged(
+        "images.bin", lambda p: p.write_bytes(p.read_bytes() + b"\0\0"))
+    assert "points3D.bin: declares 5 point(s)" in damaged(
+        "points3D.bin", lambda p: p.write_bytes((5).to_bytes(8, "little") + b"\1" * 30))
+    msg = damaged("frames.bin", lambda p: p.unlink())  # pycolmap: a bare "unordered_map::at"
+    assert "images.bin: image 'v0.png' (id 1) is in no frame of frames.bin" in msg, msg
+    msg = damaged("points3D.bin", lambda p: p.unlink())
+    assert "incomplete COLMAP model: points3D.bin missing" in msg, msg
+
+    # a model with points, tracks and distorted cameras (what SfM writes) passes, in both formats
+    rec = pycolmap.Reconstruction(str(src))
+    for iid, img in rec.images.items():
+        rec.image(iid).points2D = pycolmap.Point2DList([pycolmap.Point2D(np.array([5.0 + k, 6.0])) for k in range(4)])
+    for k in range(4):
+        tr = pycolmap.Track()
+        for iid in rec.images:
+            tr.add_element(iid, k)
+        rec.add_point3D(np.array([0.0, 0.0, 1.0 + k]), tr)
+    full = tmp_path / "full"
+    full.mkdir()
+    rec.write_binary(str(full))
+    assert read_model(full).num_points3D() == 4
+    (tmp_path / "full_txt").mkdir()
+    rec.write_text(str(tmp_path / "full_txt"))
+    assert read_model(tmp_path / "full_txt").num_points3D() == 4
+    # a track element pointing past its image's keypoints
+    pts = (full / "points3D.bin").read_bytes()
+    (full / "points3D.bin").write_bytes(pts[:-4] + (9).to_bytes(4, "little"))
+    with pytest.raises(SceneError, match=r"points3D.bin: point \d+ is seen as keypoint 9 of image 'v\d.png', which has 4"):
+        read_model(full)
+
+
+@pytest.mark.parametrize("edit, needle", [
+    ("drop_points2d", "has no POINTS2D line after it"),  # COLMAP silently dropped the last image
+    ("short_camera", "camera model PINHOLE takes 4 parameters, the line has 3"),
+    ("bad_number", "line 5: width '6x4' is not an integer"),
+    ("unknown_camera", "uses camera 7, which cameras.txt does not define"),
+])
+def test_colmap_text_models_are_checked_line_by_line(tmp_path, edit, needle):
+    model = _known_text_scene(tmp_path)
+    if edit == "drop_points2d":
+        images = model / "images.txt"  # the last image's (empty) POINTS2D line cut off
+        images.write_text(images.read_text().rstrip("\n") + "\n")
+    elif edit in ("short_camera", "bad_number"):
+        cams = model / "cameras.txt"
+        lines = cams.read_text().splitlines()
+        i = next(k for k, line in enumerate(lines) if line.startswith("2 "))
+        lines[i] = lines[i].rsplit(" ", 1)[0] if edit == "short_camera" else lines[i].replace("PINHOLE 64", "PINHOLE 6x4")
+        cams.write_text("\n".join(lines) + "\n")
+    else:
+        images = model / "images.txt"
+        lines = images.read_text().splitlines()
+        i = next(k for k, line in enumerate(lines) if line and not line.startswith("#"))
+        tok = lines[i].split()
+        tok[8] = "7"
+        lines[i] = " ".join(tok)
+        images.write_text("\n".join(lines) + "\n")
+    with pytest.raises(SceneError, match=needle):
+        read_model(model)
+
+
+# ------------------------------------------------------------------------------------------ the images folder
+def test_symlink_loop_and_dangling_link_in_images(tmp_path):
+    """``ln -s .. images/loop`` turned 12 images into 492 and the run went on; a dangling link was
+    skipped silently.  Loops are not followed and each kind of skipped entry is named once."""
+    import warnings
+
+    from murre.scene import list_images, load_scene
+    from murre.scene.folder import SkippedFilesWarning
+
+    scene = tmp_path / "scene"
+    generate_scene(scene, SyntheticSceneConfig(seed=1, kind="object", num_views=12, width=32, height=24))
+    names = sorted(p.name for p in (scene / "images").iterdir())
+    (scene / "murre").mkdir()  # what a run leaves beside images/: more PNGs the loop would reach
+    cv2.imwrite(str(scene / "murre" / "x.png"), np.zeros((8, 8, 3), np.uint8))
+    os.symlink("..", scene / "images" / "loop")
+    os.symlink("gone.png", scene / "images" / "dangling.png")
+    ext = tmp_path / "ext"
+    (ext / "deeper").mkdir(parents=True)
+    cv2.imwrite(str(ext / "deeper" / "y.png"), np.zeros((8, 8, 3), np.uint8))
+    os.symlink("../..", ext / "deeper" / "up")  # a loop below a followed link
+    os.symlink(ext, scene / "images" / "more")
+    logs = []
+    s = load_scene(scene, log=logs.append)
+    assert s.image_names == sorted(names + ["more/deeper/y.png"])
+    assert len(logs) == 2, logs
+    loop = next(line for line in logs if "symlink loop(s)" in line)
+    assert loop.startswith(f"warning: {scene / 'images'}: skipped 2 symlink loop(s)") and "loop -> .." in loop, loop
+    dangling = next(line for line in logs if "dangling symlink(s)" in line)
+    assert "skipped 1 dangling symlink(s)" in dangling and "dangling.png -> gone.png" in dangling, dangling
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        assert list_images(scene / "images") == s.image_names
+    assert sorted(str(x.message).split(": skipped ")[1].split(" (")[0] for x in w
+                  if issubclass(x.category, SkippedFilesWarning)) == ["1 dangling symlink(s)", "2 symlink loop(s)"]
+
