@@ -11,7 +11,18 @@ import sys
 import time
 from pathlib import Path
 
-from murre.scene.synthetic import SCENE_KINDS, SyntheticSceneConfig, generate_scene
+from murre.scene.synthetic import SCENE_KINDS, SyntheticSceneConfig, check_scene_fits, generate_scene
+
+
+def count(text: str) -> int:
+    """A whole number, also written as a float (``1e6``)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not v.is_integer():
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number")
+    return int(v)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -19,9 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out_dir", type=Path)
     ap.add_argument("--seed", type=int, default=defaults.seed)
-    ap.add_argument("--views", type=int, default=defaults.num_views)
-    ap.add_argument("--width", type=int, default=defaults.width)
-    ap.add_argument("--height", type=int, default=defaults.height)
+    ap.add_argument("--views", type=count, default=defaults.num_views)
+    ap.add_argument("--width", type=count, default=defaults.width)
+    ap.add_argument("--height", type=count, default=defaults.height)
     ap.add_argument("--kind", choices=SCENE_KINDS, default=defaults.kind)
     ap.add_argument("--objects", type=int, default=defaults.num_objects)
     ap.add_argument("--known-cameras", action="store_true",
@@ -32,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
                                write_known_cameras=args.known_cameras)
     t0 = time.perf_counter()
     try:
+        cfg.validate()
+        check_scene_fits(cfg, args.out_dir, f"--views {args.views} --width {args.width} --height {args.height}")
         scene = generate_scene(args.out_dir, cfg)
     except (ValueError, FileExistsError, RuntimeError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -470,3 +470,38 @@ def test_symlink_loop_and_dangling_link_in_images(tmp_path):
     assert sorted(str(x.message).split(": skipped ")[1].split(" (")[0] for x in w
                   if issubclass(x.category, SkippedFilesWarning)) == ["1 dangling symlink(s)", "2 symlink loop(s)"]
 
+
+# ------------------------------------------------------------------------------------------ scripts
+def _script(name, *args, timeout=300):
+    return subprocess.run([sys.executable, str(REPO / "scripts" / name), *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--views", "1e9"], "--views 1000000000 --width 320 --height 240: the scene needs about "),
+    (["--width", "200000", "--height", "100000"], "--views 12 --width 200000 --height 100000: the scene needs about "),
+])
+def test_synthetic_scene_too_large_is_refused(tmp_path, args, needle):
+    """--views 1e9 used to run into the kernel's OOM killer."""
+    r = _script("make_synthetic_scene.py", tmp_path / "out", *args)
+    _one_line_error(r, needle)
+    assert "TB of memory to render" in r.stderr and "available" in r.stderr, r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_synthetic_scene_that_does_not_fit_on_disk(tmp_path, monkeypatch):
+    from murre.core.errors import ConfigError
+    from murre.scene import synthetic
+
+    cfg = SyntheticSceneConfig(num_views=5, width=64, height=48)
+    fp = synthetic.scene_footprint(cfg)
+    assert fp.disk >= 5 * 64 * 48 * (3 + 4)  # raw RGB and float32 depth per view at most
+    monkeypatch.setattr(synthetic, "_free_disk", lambda p: fp.disk - 1)
+    with pytest.raises(ConfigError, match=r"num_views=5, width=64, height=48: the scene needs about .* of disk"):
+        generate_scene(tmp_path / "out", cfg)
+    monkeypatch.setattr(synthetic, "_free_disk", lambda p: fp.disk)
+    monkeypatch.setattr(synthetic, "_available_memory", lambda: fp.memory - 1)
+    with pytest.raises(ConfigError, match="of memory to render"):
+        generate_scene(tmp_path / "out", cfg)
+    assert not (tmp_path / "out").exists()
+

@@ -43,6 +43,7 @@ from typing import Sequence
 
 import numpy as np
 
+from murre.core.errors import ConfigError
 from murre.scene import KnownView, invert_pose, reconstruction_from_views, write_model
 
 SCENE_KINDS = ("room", "object")
@@ -656,6 +657,92 @@ def _write_mesh(path: Path, world: _World, mat: _Materials, cfg: SyntheticSceneC
         raise OSError(f"{path}: cannot write mesh")
 
 
+# What a scene costs, measured on this generator (peak RSS at 320x240 .. 1280x960, 1 .. 8 views, supersample 2): about
+# 300 MB of meshes, Embree and libraries, up to ~500 bytes per pixel of working arrays in each rendering
+# thread, and the rendered views held until they are written (RGB 3 + depth 4 bytes per pixel).  On disk
+# a view is at most its raw RGB and its float32 depth (a PNG compresses the RGB).
+_BASE_BYTES = 300 << 20
+_RENDER_BYTES_PER_PIXEL = 500
+_VIEW_BYTES_PER_PIXEL = 7
+_RENDER_THREADS = 4
+
+
+@dataclass(frozen=True)
+class SceneFootprint:
+    """Estimated peak memory and disk space (bytes) of :func:`generate_scene` for a config."""
+
+    memory: int
+    disk: int
+
+
+def scene_footprint(cfg: SyntheticSceneConfig) -> SceneFootprint:
+    """The memory and disk :func:`generate_scene` needs for ``cfg`` (estimates from the constants above)."""
+    pixels = int(cfg.width) * int(cfg.height)
+    views = int(cfg.num_views)
+    threads = max(1, min(os.cpu_count() or 1, _RENDER_THREADS, views))
+    memory = _BASE_BYTES + threads * pixels * _RENDER_BYTES_PER_PIXEL + views * pixels * _VIEW_BYTES_PER_PIXEL
+    return SceneFootprint(memory=memory, disk=views * (pixels * _VIEW_BYTES_PER_PIXEL + 4096))
+
+
+def _available_memory() -> int:
+    """Bytes this process can still allocate: the kernel's MemAvailable, lowered to what is left under a
+    cgroup (v2 or v1) memory limit when one is set."""
+    avail = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                avail = int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    if avail is None:
+        try:
+            avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            return 1 << 62  # unknown: do not refuse on a guess
+    for limit_file, usage_file in (("memory.max", "memory.current"), ("memory/memory.limit_in_bytes",
+                                                                        "memory/memory.usage_in_bytes")):
+        try:
+            limit = Path("/sys/fs/cgroup", limit_file).read_text().strip()
+            usage = int(Path("/sys/fs/cgroup", usage_file).read_text().strip())
+        except (OSError, ValueError):
+            continue
+        if limit.isdigit() and int(limit) < 1 << 60:
+            avail = min(avail, max(int(limit) - usage, 0))
+    return avail
+
+
+def _free_disk(path: Path) -> int:
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    try:
+        return shutil.disk_usage(p).free
+    except OSError:
+        return 1 << 62  # unknown: the write itself reports a full disk
+
+
+def _gb(n: int) -> str:
+    for unit, scale in (("TB", 1e12), ("GB", 1e9)):
+        if n >= scale / 10:
+            return f"{n / scale:,.1f} {unit}"
+    return f"{n / 1e6:,.1f} MB"
+
+
+def check_scene_fits(cfg: SyntheticSceneConfig, out_dir: Path | str, what: str | None = None) -> SceneFootprint:
+    """Refuse (:class:`ConfigError`, one line starting with ``what``, default the config's size fields) a
+    scene whose estimated memory or disk (:func:`scene_footprint`) exceeds what is available."""
+    fp = scene_footprint(cfg)
+    what = what or f"num_views={cfg.num_views}, width={cfg.width}, height={cfg.height}"
+    mem, disk = _available_memory(), _free_disk(Path(out_dir))
+    if fp.memory > mem:
+        raise ConfigError(f"{what}: the scene needs about {_gb(fp.memory)} of memory to render, {_gb(mem)} is "
+                          f"available; use fewer or smaller views")
+    if fp.disk > disk:
+        raise ConfigError(f"{what}: the scene needs about {_gb(fp.disk)} of disk in {out_dir}, {_gb(disk)} is "
+                          f"free; use fewer or smaller views")
+    return fp
+
+
 def generate_scene(out_dir: Path | str, config: SyntheticSceneConfig | None = None) -> SyntheticScene:
     """Render a synthetic scene into ``out_dir`` (created; a previous synthetic scene there is replaced).
 
@@ -666,6 +753,7 @@ def generate_scene(out_dir: Path | str, config: SyntheticSceneConfig | None = No
     cfg = config or SyntheticSceneConfig()
     cfg.validate()
     out = Path(out_dir)
+    check_scene_fits(cfg, out)  # before the camera ring and the render buffers are allocated
     rng = np.random.default_rng(np.random.SeedSequence([int(cfg.seed), 0x6D757272]))
     world = _build_world(cfg, rng)
     mat = _make_materials(rng, [i.get("texture_scale", 1.0) for i in world.infos], cfg)
