@@ -27,24 +27,30 @@ import sys
 from pathlib import Path
 
 
+def _usage(message: str) -> SystemExit:
+    """The one-line error of bad input or usage, exit status 2 (``raise SystemExit("...")`` exits 1)."""
+    print(f"error: {message}", file=sys.stderr)
+    return SystemExit(2)
+
+
 def _views_from_sfm(work_dir: Path) -> tuple[Path, list[str]]:
     try:
         from murre.sfm import load_sfm
     except ImportError as e:
-        raise SystemExit(f"error: murre.sfm.load_sfm is not available ({e}); run the SfM stage or pass --image-dir")
+        raise _usage(f"murre.sfm.load_sfm is not available ({e}); run the SfM stage or pass --image-dir")
     from murre.scene import views_from_reconstruction
 
     try:
         res = load_sfm(work_dir)
         return Path(res.image_dir), [v.name for v in views_from_reconstruction(res.reconstruction)]
     except ValueError as e:  # SfmError / SceneError: one-line messages
-        raise SystemExit(f"error: {e}")
+        raise _usage(str(e))
 
 
 def _views_from_sparse(work_dir: Path) -> list[str]:
     root = work_dir / "sparse"
     if not root.is_dir():
-        raise SystemExit(f"error: {root}: no sparse points folder (run the sparse-depth stage first)")
+        raise _usage(f"{root}: no sparse points folder (run the sparse-depth stage first)")
     return sorted(p.relative_to(root).as_posix()[:-len(".npz")] for p in root.rglob("*.npz")
                   if not p.name.startswith("."))
 
@@ -121,10 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.names:
         unknown = sorted(set(args.names) - set(names))
         if unknown:
-            raise SystemExit(f"error: unknown view names: {', '.join(unknown)} (not in {work_dir / 'sparse'})")
+            raise _usage(f"unknown view names: {', '.join(unknown)} (not in {work_dir / 'sparse'})")
         names = [n for n in names if n in set(args.names)]
     if not names:
-        raise SystemExit(f"error: no views to predict in {work_dir}")
+        raise _usage(f"no views to predict in {work_dir}")
 
     from murre.depth.distributed import GroupError, view_group
 
@@ -151,7 +157,7 @@ def _predict(args, model: dict, group, work_dir: Path, image_dir: Path, names: l
     try:  # the model as the depth stage of reconstruct builds it (one code path, one set of knobs)
         pipe, kwargs = pipeline_from_config(model)
     except (CheckpointError, ValueError) as e:
-        raise SystemExit(f"error: {e}")
+        raise _usage(str(e))
     seed, views_per_batch = int(model["seed"]), int(model["views_per_batch"])
     fp = scene_fingerprint(pipe, args.checkpoint, seed=seed, max_resolution=args.max_resolution, **kwargs)
     if group is not None:
@@ -169,7 +175,7 @@ def _predict(args, model: dict, group, work_dir: Path, image_dir: Path, names: l
             group.fail(e)  # the other processes stop at their next meeting point
         return 2
     except (FileNotFoundError, ValueError) as e:
-        raise SystemExit(f"error: {e}")
+        raise _usage(str(e))
     if summary.capped:
         print(f"[depth] {len(summary.capped)} view(s) larger than max_resolution={args.max_resolution} px: depth at "
               f"the capped size (e.g. {summary.capped[0]})")

@@ -412,11 +412,15 @@ def test_predict_depth_script(release, tmp_path, capsys):
     assert all((work / "depth" / f"{n}.npy").is_file() for n in names)
     assert not (work / "depth" / "x.png.uncertainty.npy").exists()  # ensemble of 1: no uncertainty
     assert mod.main(args + ["--names", "y.png", "--overwrite"]) == 0
-    with pytest.raises(SystemExit, match="unknown view names"):
-        mod.main(args + ["--names", "zzz.png"])
-    with pytest.raises(SystemExit, match="no finished SfM run"):  # without --image-dir: the SfM stage's images
-        mod.main([str(tmp_path / "scene"), "--checkpoint", str(release), "--quiet"])
     capsys.readouterr()
+    # bad usage: one line on stderr and exit code 2, as the docs say (``SystemExit("error: ...")`` exited 1)
+    for argv, needle in ((args + ["--names", "zzz.png"], "unknown view names: zzz.png"),
+                         ([str(tmp_path / "scene"), "--checkpoint", str(release), "--quiet"],  # no --image-dir, no SfM
+                          "no finished SfM run here")):
+        with pytest.raises(SystemExit) as e:
+            mod.main(argv)
+        err = capsys.readouterr().err.strip()
+        assert e.value.code == 2 and err.startswith("error: ") and needle in err and len(err.splitlines()) == 1, err
     # the checkpoint is checked before anything else: one line on stderr, exit code 2 (issue 17)
     assert mod.main([str(tmp_path / "scene"), "--checkpoint", str(tmp_path), "--image-dir", str(images), "--quiet"]) == 2
     assert "no model_index.json" in capsys.readouterr().err
