@@ -560,3 +560,38 @@ def test_train_data_errors(tmp_path):
                         "logger=none", f"paths.log_dir={tmp_path / 'logs'}"], capture_output=True, text=True,
                        timeout=300, env=ENV, cwd=str(tmp_path))
     _one_line_error(r, "data entry 'synthetic'", "experiment=debug")
+
+
+# ------------------------------------------------------------------------------------------ 12. ground truth
+def test_gt_depth_of_another_shape_is_named(finished, tmp_path):
+    """A GT depth map of another shape was resized onto and scored as if it were the view's (a transposed
+    map gave AbsRel 0.25 beside 0.11, exit 0).  Now one line names the file and both shapes; every stage
+    but the evaluation stays cached (an edited GT file is evaluated again)."""
+    scene = _copy_scene(finished, tmp_path / "scene")
+    gt = scene / "depth" / "view_001.npy"
+    d = np.load(gt)
+    np.save(gt, np.ascontiguousarray(d.T))
+    r = _cli(scene, *FAST)
+    h, w = d.shape
+    _one_line_error(r, f"{gt}: ground-truth depth is {w}x{h} (HxW), the depth of view 'view_001.png' is {h}x{w}")
+    assert "[evaluation] comparing" in r.stdout and "(cached)" in r.stdout
+
+
+def test_corrupt_gt_depth_and_mesh_files(finished, tmp_path):
+    from murre.core.errors import SceneError
+    from murre.evaluation.scene import EvaluationOptions, evaluate_reconstruction
+
+    scene = _copy_scene(finished, tmp_path / "scene")
+    opt = EvaluationOptions(num_samples=2000)
+    gt = scene / "depth" / "view_002.npy"
+    png = gt.with_suffix(".png")  # a 16-bit PNG GT (x gt_depth_scale), cut short
+    cv2.imwrite(str(png), (np.load(gt) * 1000).astype(np.uint16))
+    gt.unlink()
+    png.write_bytes(png.read_bytes()[: png.stat().st_size // 2])
+    with pytest.raises(SceneError, match=f"{png}: cannot decode ground-truth depth .*truncated or corrupt"):
+        evaluate_reconstruction(scene, scene / "murre", opt, log=lambda s: None)
+    png.unlink()
+    mesh = scene / "gt_mesh.ply"
+    mesh.write_bytes(mesh.read_bytes()[:-100])
+    with pytest.raises(SceneError, match=f"{mesh}: ground-truth mesh: truncated"):
+        evaluate_reconstruction(scene, scene / "murre", opt, mesh_path=scene / "murre" / "mesh.ply", log=lambda s: None)

@@ -108,10 +108,19 @@ class DTUGroundTruth:
     points: np.ndarray  # (N, 3) GT STL points, mm
 
 
-def load_dtu_gt(gt_root: Path | str, scan: int) -> DTUGroundTruth:
-    """Official DTU evaluation files for one scan (see the module docstring for the layout)."""
+def _loadmat(path: Path) -> dict:
+    """A MATLAB file read with scipy; a truncated or corrupt one is an error naming it."""
     import scipy.io
 
+    try:
+        return scipy.io.loadmat(str(path))
+    except (ValueError, OSError, EOFError, TypeError, KeyError, IndexError) as e:  # scipy's errors on bad data
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise EvaluationError(f"{path}: cannot read DTU ground truth ({msg}): truncated or corrupt") from None
+
+
+def load_dtu_gt(gt_root: Path | str, scan: int) -> DTUGroundTruth:
+    """Official DTU evaluation files for one scan (see the module docstring for the layout)."""
     gt_root = Path(gt_root)
     obs = gt_root / "ObsMask" / f"ObsMask{scan}_10.mat"
     plane = gt_root / "ObsMask" / f"Plane{scan}.mat"
@@ -119,16 +128,16 @@ def load_dtu_gt(gt_root: Path | str, scan: int) -> DTUGroundTruth:
     for p in (obs, plane, stl):
         if not p.is_file():
             raise EvaluationError(f"{p}: DTU ground-truth file does not exist")
-    m = scipy.io.loadmat(str(obs))
+    m = _loadmat(obs)
     for k in ("ObsMask", "BB", "Res"):
         if k not in m:
             raise EvaluationError(f"{obs}: key {k!r} missing")
-    P = scipy.io.loadmat(str(plane))
+    P = _loadmat(plane)
     if "P" not in P:
         raise EvaluationError(f"{plane}: key 'P' missing")
     return DTUGroundTruth(obs_mask=np.asarray(m["ObsMask"]).astype(bool), bb=np.asarray(m["BB"], np.float64).reshape(2, 3),
                           res=float(np.asarray(m["Res"]).ravel()[0]), plane=np.asarray(P["P"], np.float64).ravel()[:4],
-                          points=load_geometry(stl).vertices)
+                          points=load_geometry(stl, what="DTU ground-truth points").vertices)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -299,7 +308,7 @@ def evaluate_dtu_scene(pred_path: Path | str, scan_dir: Path | str, gt_root: Pat
     if mesh_space not in ("normalized", "world"):
         raise ValueError(f"mesh_space must be 'normalized' or 'world', got {mesh_space!r}")
     scan_dir = Path(scan_dir)
-    geom = load_geometry(pred_path)
+    geom = load_geometry(pred_path, what="reconstruction")
     do_cull, departure = resolve_cull(cull, geom.is_mesh)
     n_in = len(geom.vertices)
     if do_cull and geom.is_mesh:

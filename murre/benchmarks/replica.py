@@ -184,14 +184,14 @@ def evaluate_replica_scene(pred_path: Path | str, scan_dir: Path | str, gt_path:
     """Cull, crop and score one scene.  ``mesh_space``: ``world`` (metres) or ``normalized`` (MonoSDF's
     frame; mapped with ``scale_mat_0`` of ``cameras.npz``)."""
     scan_dir = Path(scan_dir)
-    rec = load_geometry(pred_path)
+    rec = load_geometry(pred_path, what="reconstruction")
     if mesh_space == "normalized":
         rec = rec.transformed(read_npz_cameras(scan_dir / "cameras.npz").scale_mat)
     elif mesh_space != "world":
         raise ValueError(f"mesh_space must be 'normalized' or 'world', got {mesh_space!r}")
     if cull:
         rec = cull_frustum(rec, read_traj(scan_dir / traj_file), tuple(camera))
-    gt = load_geometry(gt_path)
+    gt = load_geometry(gt_path, what="ground-truth mesh")
     m = replica_metrics(rec, gt, n_samples=n_samples, threshold=threshold, obb_enlarge=obb_enlarge,
                         obb_method=obb_method, seed=seed, normals=normals)
     m["geometry"] = "mesh" if rec.is_mesh else "points"

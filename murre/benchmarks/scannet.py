@@ -286,9 +286,11 @@ def load_monosdf_frames(scan_dir: Path | str, stride: int = 10, width: int = 129
 def _read_scale_offset(scene_dir: Path, scale, offset) -> tuple[float, np.ndarray]:
     sf, of = scene_dir / "scale.txt", scene_dir / "offset.txt"
     if sf.is_file() and of.is_file():
-        s = float(sf.read_text().split()[0])
-        o = np.array([float(t) for t in of.read_text().replace(",", " ").split()[:3]])
-        return s, o
+        s = read_matrix(sf, (1, 1), "scale")[0, 0]
+        o = read_matrix(of, (1, 3), "offset")[0]
+        if not s > 0:
+            raise EvaluationError(f"{sf}: scale must be positive, got {s:g}")
+        return float(s), o
     if scale is None or offset is None:
         raise EvaluationError(f"{scene_dir}: no scale.txt/offset.txt and no scale/offset in the config")
     return float(scale), np.asarray(offset, np.float64)
@@ -321,7 +323,7 @@ def evaluate_scannet_scene(pred_path: Path | str, scene_dir: Path | str, gt_path
         raise ValueError(f"mesh_space must be 'normalized' or 'world', got {mesh_space!r}")
     P = PRESETS[preset]
     scene_dir = Path(scene_dir)
-    geom = load_geometry(pred_path, merge_vertices=True)
+    geom = load_geometry(pred_path, merge_vertices=True, what="reconstruction")
     if flip_faces and geom.is_mesh:
         geom = Geometry(geom.vertices, geom.faces[:, [0, 2, 1]].copy())
     vox = P["voxel"] if voxel is None else float(voxel)
@@ -364,7 +366,7 @@ def evaluate_scannet_scene(pred_path: Path | str, scene_dir: Path | str, gt_path
             info["warnings"].append("the re-fused mesh is empty (nothing was rendered at the test views)")
     if save_refused is not None:
         save_geometry(save_refused, geom)
-    gt = load_geometry(gt_path, merge_vertices=preset == "monosdf")
+    gt = load_geometry(gt_path, merge_vertices=preset == "monosdf", what="ground-truth mesh")
     m = scannet_prf(geom.vertices, gt.vertices, threshold=threshold, down_sample=down_sample)
     m.update(info)
     return m

@@ -55,7 +55,13 @@ def read_intrinsics_notr(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise EvaluationError(f"{path}: intrinsics file does not exist")
-    vals = [float(t) for t in path.read_text().replace(",", " ").split()]
+    try:
+        vals = [float(t) for t in path.read_text().replace(",", " ").split()]
+    except ValueError as e:
+        raise EvaluationError(f"{path}: {str(e).split(': ', 1)[-1]} is not a number (fu fv cu cv [k1 k2 p1 p2 k3] "
+                              f"expected)") from None
+    if not np.isfinite(vals).all():
+        raise EvaluationError(f"{path}: intrinsics are not finite (NaN or inf)")
     if len(vals) < 4:
         raise EvaluationError(f"{path}: expected fu fv cu cv [k1 k2 p1 p2 k3], got {len(vals)} numbers")
     fu, fv, cu, cv = vals[:4]
@@ -171,6 +177,22 @@ def find_prediction(pred_dir: Path | str, name: str) -> Path | None:
     return None
 
 
+def _read_prediction(path: Path) -> np.ndarray:
+    """A predicted depth map (``.npy``, (H, W) or (1, H, W) / (H, W, 1)) as float64; an unreadable file or
+    another shape is an error naming the file."""
+    try:
+        pred = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise EvaluationError(f"{path}: cannot read depth prediction ({msg}): truncated or corrupt") from None
+    if pred.ndim == 3 and 1 in (pred.shape[0], pred.shape[-1]):
+        pred = pred.squeeze(0 if pred.shape[0] == 1 else -1)
+    if pred.ndim != 2 or not np.issubdtype(pred.dtype, np.number):
+        raise EvaluationError(f"{path}: depth prediction must be a 2-D numeric array, got shape {pred.shape} "
+                              f"dtype {pred.dtype}")
+    return pred.astype(np.float64)
+
+
 def _image_size(path: Path) -> tuple[int, int]:
     from PIL import Image
 
@@ -204,9 +226,7 @@ def evaluate_waymo_scene(scene_dir: Path | str, pred_dir: Path | str, cameras: S
             intr[f.camera] = read_intrinsics_notr(scene_dir / "intrinsics" / f"{f.camera}.txt")[0]
             extr[f.camera] = read_matrix(scene_dir / "extrinsics" / f"{f.camera}.txt", (4, 4), "extrinsics") @ OPENCV_TO_WAYMO
             sizes[f.camera] = _image_size(f.image)
-        pred = np.load(pred_path, allow_pickle=False).astype(np.float64)
-        if pred.ndim == 3:
-            pred = pred.squeeze()
+        pred = _read_prediction(pred_path)
         h, w = pred.shape
         K = scale_intrinsics(intr[f.camera], sizes[f.camera], (w, h))
         if f.timestep not in lidar_cache:

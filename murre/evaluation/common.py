@@ -8,17 +8,19 @@ from __future__ import annotations
 
 import os
 import re
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from murre.fusion.ply import ply_problem
 from murre.scene import SceneError
 from murre.scene.importers import decompose_projection, read_matrix_text
 
 __all__ = ["Geometry", "load_geometry", "merge_duplicate_vertices", "save_geometry", "load_points", "apply_transform",
            "similarity_from", "read_npz_cameras", "NpzCameras", "filter_faces", "read_matrix", "read_traj",
-           "repo_data_dir", "EvaluationError"]
+           "repo_data_dir", "EvaluationError", "geometry_problem", "check_geometry_file"]
 
 
 class EvaluationError(RuntimeError):
@@ -53,17 +55,104 @@ def merge_duplicate_vertices(geom: Geometry) -> Geometry:
     return Geometry(np.asarray(m.vertices, np.float64).copy(), np.asarray(m.faces, np.int64).copy())
 
 
-def load_geometry(path: Path | str, merge_vertices: bool = False) -> Geometry:
-    """A mesh (PLY/OBJ/STL/OFF with faces) or a point cloud (PLY/PCD/XYZ...), read with Open3D.
+def _obj_problem(path: Path) -> str | None:
+    """Wavefront OBJ: every ``v`` line holds 3+ numbers, every ``f`` line 3+ vertex references, each to a
+    vertex of the file (1-based, or negative: relative to the vertices so far).  A file cut inside a line
+    leaves that line short (or, cut inside its last number, without its line end); a face referring past
+    the last vertex is one whose vertices were cut off."""
+    nv = 0
+    with open(path, "rb") as f:
+        f.seek(max(0, path.stat().st_size - 64))
+        tail = f.read()
+    if tail.strip() and not tail.rstrip(b" \t").endswith((b"\n", b"\r")):
+        return "truncated: its last line has no end of line (every writer ends the file with one)"
+    with open(path, "r", errors="replace") as f:
+        for no, line in enumerate(f, 1):
+            tok = line.split()
+            if not tok:
+                continue
+            if tok[0] == "v":
+                try:
+                    if len(tok) < 4:
+                        raise ValueError
+                    [float(t) for t in tok[1:4]]
+                except ValueError:
+                    return f"line {no}: a vertex needs 3 numbers, got {' '.join(tok[1:]) or 'none'}: truncated or corrupt"
+                nv += 1
+            elif tok[0] == "f":
+                try:
+                    idx = [int(t.split("/")[0]) for t in tok[1:]]
+                except ValueError:
+                    return f"line {no}: a face needs vertex numbers, got {' '.join(tok[1:])}: corrupt"
+                if len(idx) < 3:
+                    return f"line {no}: a face needs 3 vertices, got {len(idx)}: truncated or corrupt"
+                bad = [i for i in idx if not (1 <= i <= nv or -nv <= i <= -1)]
+                if bad:
+                    return (f"line {no}: face refers to vertex {bad[0]}, the file has {nv} vertices up to there: "
+                            f"truncated or corrupt")
+    return None
+
+
+def _stl_problem(path: Path) -> str | None:
+    """STL: a binary file is 84 + 50 x (its triangle count) bytes; an ASCII one ends with ``endsolid``."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(84)
+        is_ascii = head.lstrip().startswith(b"solid") and b"facet" in head + f.read(1024)
+        if is_ascii:
+            f.seek(max(0, size - 1024))
+            tail = f.read().rstrip()
+            ok = tail.splitlines()[-1].strip().startswith(b"endsolid") if tail else False
+            return None if ok else "ASCII STL without its closing endsolid line: truncated"
+    if size < 84:
+        return f"truncated: {size} bytes, a binary STL has at least 84"
+    n = int(np.frombuffer(head, "<u4", 1, 80)[0])
+    if size != 84 + 50 * n:
+        return (f"{'truncated: ' if size < 84 + 50 * n else ''}its header declares {n} triangles "
+                f"({84 + 50 * n} bytes), the file has {size}")
+    return None
+
+
+def geometry_problem(path: Path | str) -> str | None:
+    """What is wrong with a mesh / point-cloud file's data (PLY against its header, OBJ face references,
+    STL length), or None; other formats are left to their reader."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".ply":
+        return ply_problem(path)
+    if suffix == ".obj":
+        return _obj_problem(path)
+    if suffix == ".stl":
+        return _stl_problem(path)
+    return None
+
+
+def check_geometry_file(path: Path | str, what: str = "geometry file", error: type[Exception] | None = None) -> Path:
+    """``path`` when it exists and its data is whole (:func:`geometry_problem`); else ``error`` (default
+    :class:`EvaluationError`) with one line naming the file."""
+    error = error or EvaluationError
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: {what} does not exist")
+    try:
+        problem = geometry_problem(path)
+    except OSError as e:
+        raise error(f"{path}: cannot read {what} ({e.strerror or type(e).__name__})") from None
+    if problem:
+        raise error(f"{path}: {what}: {problem}")
+    return path
+
+
+def load_geometry(path: Path | str, merge_vertices: bool = False, what: str = "reconstruction/ground-truth file") -> Geometry:
+    """A mesh (PLY/OBJ/STL/OFF with faces) or a point cloud (PLY/PCD/XYZ...), read with Open3D, after
+    :func:`check_geometry_file` (a truncated file is an error naming it, never a smaller surface).
 
     ``merge_vertices``: apply :func:`merge_duplicate_vertices` to a mesh (what a reference script that
     loads the file with ``trimesh.load`` sees); off, the vertices are the file's, as Open3D reads them.
     """
     import open3d as o3d
 
-    path = Path(path)
-    if not path.is_file():
-        raise EvaluationError(f"{path}: reconstruction/ground-truth file does not exist")
+    path = check_geometry_file(path, what)
     level = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # "mesh appears to be a point cloud"
     try:
@@ -150,18 +239,31 @@ def read_matrix(path: Path | str, shape: tuple[int, int], what: str = "matrix") 
 
 
 def read_traj(path: Path | str) -> np.ndarray:
-    """NICE-SLAM ``traj.txt``: one row-major 4x4 camera-to-world matrix (16 numbers) per line -> (N, 4, 4)."""
+    """NICE-SLAM ``traj.txt``: one row-major 4x4 camera-to-world matrix (16 numbers) per line -> (N, 4, 4).
+
+    Every line must hold 16 finite numbers (a NaN pose would silently drop out of the frustum culling) and
+    the file at least one pose; each problem names the file and the line."""
     path = Path(path)
     if not path.is_file():
         raise EvaluationError(f"{path}: trajectory file does not exist")
-    rows = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
-    try:
-        M = np.array([[float(t) for t in r] for r in rows], np.float64)
-    except ValueError:
-        raise EvaluationError(f"{path}: cannot parse the trajectory (16 numbers per line expected)") from None
-    if M.ndim != 2 or M.shape[1] != 16:
-        raise EvaluationError(f"{path}: expected 16 numbers per line, got shape {M.shape}")
-    return M.reshape(-1, 4, 4)
+    poses = []
+    for no, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        tok = line.split()
+        if not tok:
+            continue
+        if len(tok) != 16:
+            raise EvaluationError(f"{path}: line {no}: {len(tok)} numbers, a pose takes 16 (a row-major 4x4 "
+                                  f"camera-to-world): truncated or corrupt")
+        try:
+            T = np.array([float(t) for t in tok], np.float64)
+        except ValueError as e:
+            raise EvaluationError(f"{path}: line {no}: {str(e).split(': ', 1)[-1]} is not a number") from None
+        if not np.isfinite(T).all():
+            raise EvaluationError(f"{path}: line {no}: pose {len(poses)} is not finite (NaN or inf)")
+        poses.append(T.reshape(4, 4))
+    if not poses:
+        raise EvaluationError(f"{path}: trajectory holds no pose")
+    return np.stack(poses)
 
 
 @dataclass
@@ -196,8 +298,12 @@ def read_npz_cameras(path: Path | str) -> NpzCameras:
     path = Path(path)
     if not path.is_file():
         raise EvaluationError(f"{path}: camera file does not exist")
-    with np.load(path, allow_pickle=False) as z:
-        data = {k: np.asarray(z[k], np.float64) for k in z.files}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: np.asarray(z[k], np.float64) for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise EvaluationError(f"{path}: cannot read camera file ({msg}): truncated or corrupt") from None
     idx = sorted(int(m.group(1)) for k in data if (m := re.match(r"^world_mat_(\d+)$", k)))
     if not idx or idx != list(range(len(idx))):
         raise EvaluationError(f"{path}: world_mat_<i> must be numbered 0..N-1")
@@ -210,6 +316,12 @@ def read_npz_cameras(path: Path | str) -> NpzCameras:
 
     world = [full(data[f"world_mat_{i}"]) for i in idx]
     scale = [full(data.get(f"scale_mat_{i}", data.get("scale_mat_0", np.eye(4)))) for i in idx]
+    for kind, mats in (("world_mat", world), ("scale_mat", scale)):
+        for i, M in enumerate(mats):
+            if M.shape != (4, 4):
+                raise EvaluationError(f"{path}: {kind}_{i} has shape {M.shape}, expected 3x4 or 4x4")
+            if not np.isfinite(M).all():
+                raise EvaluationError(f"{path}: {kind}_{i} is not finite (NaN or inf)")
     return NpzCameras(world, scale)
 
 

@@ -29,13 +29,14 @@ import numpy as np
 from murre.core.atomic import atomic_json
 from murre.core.geometry import umeyama
 from murre.depth.predict import depth_files, is_finished
+from murre.evaluation.common import check_geometry_file
 from murre.evaluation.metrics import depth_metrics, sample_mesh_points
 from murre.fusion.views import read_depth_file
 from murre.scene import SceneError, project_points, read_model, views_from_reconstruction
 from murre.sfm import load_sfm
 
 __all__ = ["EvaluationOptions", "GroundTruth", "find_ground_truth", "similarity_to_gt", "evaluate_reconstruction",
-           "load_gt_depth", "Similarity"]
+           "load_gt_depth", "gt_depth_file", "read_gt_depth_png", "check_gt_depth_shape", "Similarity"]
 
 
 @dataclass
@@ -128,23 +129,53 @@ def find_ground_truth(scene_dir: Path | str, opt: EvaluationOptions) -> GroundTr
     return GroundTruth(mesh, depth, cams)
 
 
-def load_gt_depth(gt: GroundTruth, name: str, scale: float) -> np.ndarray | None:
-    """The GT depth of view ``name`` (float32, 0 = invalid) or None."""
+def gt_depth_file(gt: GroundTruth, name: str) -> Path | None:
+    """The GT depth file of view ``name`` (``<name>.npy``, ``<stem>.npy``, ``<name>.png``, ``<stem>.png``) or None."""
     if gt.depth_dir is None:
         return None
     stem = Path(name).with_suffix("").as_posix()
-    for cand in (f"{name}.npy", f"{stem}.npy", f"{name}.png", f"{stem}.png"):
-        p = gt.depth_dir / cand
-        if p.is_file():
-            if p.suffix == ".npy":
-                return read_depth_file(p, what="ground-truth depth")
-            import cv2
+    return next((p for cand in (f"{name}.npy", f"{stem}.npy", f"{name}.png", f"{stem}.png")
+                 if (p := gt.depth_dir / cand).is_file()), None)
 
-            d = cv2.imread(str(p), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
-            if d is None or d.ndim != 2:
-                raise SceneError(f"{p}: cannot read ground-truth depth (expected a 1-channel 16-bit PNG)")
-            return (d.astype(np.float32) * scale).astype(np.float32)
-    return None
+
+def read_gt_depth_png(path: Path, scale: float) -> np.ndarray:
+    """A 1-channel (16-bit) PNG depth map x ``scale`` as float32.  Decoded with Pillow, which reports a
+    truncated file (OpenCV's libpng prints a line naming no file); anything else is an error naming it."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            im.load()
+            mode = im.mode
+            d = np.asarray(im)
+    except (OSError, ValueError, SyntaxError) as e:  # Pillow: truncated / not an image / bad chunks
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise SceneError(f"{path}: cannot decode ground-truth depth ({msg}): truncated or corrupt") from None
+    if d.ndim != 2 or not np.issubdtype(d.dtype, np.number):
+        raise SceneError(f"{path}: ground-truth depth must be a 1-channel (16-bit) PNG, got mode {mode} "
+                         f"{'x'.join(map(str, d.shape))}")
+    return (d.astype(np.float32) * scale).astype(np.float32)
+
+
+def load_gt_depth(gt: GroundTruth, name: str, scale: float) -> np.ndarray | None:
+    """The GT depth of view ``name`` (float32, 0 = invalid) or None."""
+    p = gt_depth_file(gt, name)
+    if p is None:
+        return None
+    if p.suffix == ".npy":
+        return read_depth_file(p, what="ground-truth depth")
+    return read_gt_depth_png(p, scale)
+
+
+def check_gt_depth_shape(path: Path, gt_shape: tuple, pred_shape: tuple, name: str, tolerance: float = 0.05) -> None:
+    """A GT depth map is the view's when its aspect ratio is the prediction's (within ``tolerance``,
+    relative): the prediction is resized onto the GT grid, which would turn a transposed or foreign map
+    into numbers about another image."""
+    gh, gw = gt_shape[:2]
+    ph, pw = pred_shape[:2]
+    if min(gh, gw, ph, pw) <= 0 or abs((gw / gh) / (pw / ph) - 1) > tolerance:
+        raise SceneError(f"{path}: ground-truth depth is {gh}x{gw} (HxW), the depth of view {name!r} is "
+                         f"{ph}x{pw}: not the same image (aspect ratios differ by more than {100 * tolerance:g} %)")
 
 
 def similarity_to_gt(rec_views, known_poses: bool, gt: GroundTruth) -> Similarity | None:
@@ -272,6 +303,7 @@ def evaluate_reconstruction(scene_dir: Path | str, work_dir: Path | str, opt: Ev
         if g is None or not is_finished(work_dir, v.name):
             continue
         pred = read_depth_file(depth_files(work_dir, v.name).depth)
+        check_gt_depth_shape(gt_depth_file(gt, v.name), g.shape, pred.shape, v.name)
         if sim is not None:
             p = depth_pair(pred, g, sim.scale)
         else:
@@ -288,7 +320,7 @@ def evaluate_reconstruction(scene_dir: Path | str, work_dir: Path | str, opt: Ev
 
     # geometry
     if gt.mesh is not None and sim is not None:
-        gm = o3d.io.read_triangle_mesh(str(gt.mesh))
+        gm = o3d.io.read_triangle_mesh(str(check_geometry_file(gt.mesh, "ground-truth mesh", SceneError)))
         GV, GF = np.asarray(gm.vertices), np.asarray(gm.triangles)
         if len(GF) == 0:
             raise SceneError(f"{gt.mesh}: ground-truth mesh has no triangles")
@@ -310,7 +342,7 @@ def evaluate_reconstruction(scene_dir: Path | str, work_dir: Path | str, opt: Ev
             return P[((P >= lo - margin) & (P <= hi + margin)).all(1)]
 
         if mesh_path is not None and Path(mesh_path).is_file():
-            m = o3d.io.read_triangle_mesh(str(mesh_path))
+            m = o3d.io.read_triangle_mesh(str(check_geometry_file(mesh_path, "reconstructed mesh", SceneError)))
             V, F = sim.apply(np.asarray(m.vertices)), np.asarray(m.triangles)
             if len(F):
                 # crop the triangles (by centroid) then sample: samples follow the kept surface's area
@@ -321,7 +353,7 @@ def evaluate_reconstruction(scene_dir: Path | str, work_dir: Path | str, opt: Ev
             out["mesh"] = geometry_metrics(P, G, thresholds, cap)
             out["mesh_area_gt_units"] = _mesh_area(V, F)
         if points_path is not None and Path(points_path).is_file():
-            pc = o3d.io.read_point_cloud(str(points_path))
+            pc = o3d.io.read_point_cloud(str(check_geometry_file(points_path, "reconstructed points", SceneError)))
             P = crop(sim.apply(np.asarray(pc.points)))
             if len(P) > opt.num_samples:
                 P = P[np.random.default_rng(opt.seed).choice(len(P), opt.num_samples, replace=False)]

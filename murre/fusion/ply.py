@@ -1,18 +1,24 @@
 """Binary PLY writing, atomic (temporary sibling + ``os.replace``) and, for point clouds, streaming:
 :class:`PointStreamWriter` appends points chunk by chunk to a temporary body file and writes the header
-(which needs the count) at the end, so a point cloud never has to be held in memory."""
+(which needs the count) at the end, so a point cloud never has to be held in memory.
+
+:func:`ply_problem` checks a PLY file's data against its header before a reader trusts it: Open3D reads a
+binary PLY cut to half without an error (the missing vertices and faces are simply not there), so a
+truncated ground-truth mesh would be scored as a smaller one."""
 from __future__ import annotations
 
 import os
 import shutil
 import tempfile
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from murre.core.atomic import OutputError, atomic_open, ensure_dir, os_error_message
 
-__all__ = ["write_mesh_ply", "write_points_ply", "PointStreamWriter", "read_mesh_ply", "read_points_ply"]
+__all__ = ["write_mesh_ply", "write_points_ply", "PointStreamWriter", "read_mesh_ply", "read_points_ply", "PlyElement",
+           "read_ply_header", "ply_problem"]
 
 _VERTEX_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
 
@@ -162,3 +168,191 @@ def read_points_ply(path: Path | str):
 
     pc = o3d.io.read_point_cloud(str(path))
     return np.asarray(pc.points), (np.asarray(pc.colors) if pc.has_colors() else None)
+
+
+# ----------------------------------------------------------------------------------------------------
+# checking a PLY file against its header
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+_MAX_HEADER = 1 << 16
+
+
+@dataclass
+class PlyElement:
+    """One ``element`` of a PLY header: its name, row count and properties, each ``(name, type)`` or
+    ``(name, (count type, item type))`` for a list (types as numpy codes, e.g. ``"f4"``)."""
+
+    name: str
+    count: int
+    properties: list = field(default_factory=list)
+
+    @property
+    def has_lists(self) -> bool:
+        return any(isinstance(t, tuple) for _, t in self.properties)
+
+
+class _PlyHeaderError(ValueError):
+    pass
+
+
+def read_ply_header(path: Path | str) -> tuple[str, list[PlyElement], int]:
+    """(format: ``ascii`` / ``binary_little_endian`` / ``binary_big_endian``, elements, header length in bytes).
+
+    Raises ``ValueError`` saying what is wrong with the header (not a PLY file, no ``end_header``, an
+    unknown type, a count that is not a number)."""
+    with open(path, "rb") as f:
+        head = f.read(_MAX_HEADER)
+    if not head.startswith(b"ply"):
+        raise _PlyHeaderError("not a PLY file (it does not start with 'ply')")
+    end = head.find(b"end_header")
+    if end < 0:
+        raise _PlyHeaderError(f"no end_header in its first {len(head)} bytes: truncated or not a PLY file")
+    stop = head.find(b"\n", end)
+    if stop < 0:
+        raise _PlyHeaderError("the file ends at end_header (no data)")
+    fmt, elements = None, []
+    for line in head[:end].decode("ascii", "replace").splitlines()[1:]:
+        tok = line.split()
+        if not tok or tok[0] in ("comment", "obj_info"):
+            continue
+        if tok[0] == "format":
+            if len(tok) < 2 or tok[1] not in ("ascii", "binary_little_endian", "binary_big_endian"):
+                raise _PlyHeaderError(f"unknown format line {line.strip()!r}")
+            fmt = tok[1]
+        elif tok[0] == "element":
+            if len(tok) != 3 or not tok[2].isdigit():
+                raise _PlyHeaderError(f"bad element line {line.strip()!r}")
+            elements.append(PlyElement(tok[1], int(tok[2])))
+        elif tok[0] == "property":
+            if not elements:
+                raise _PlyHeaderError(f"property before any element: {line.strip()!r}")
+            if len(tok) == 5 and tok[1] == "list" and tok[2] in _PLY_TYPES and tok[3] in _PLY_TYPES:
+                elements[-1].properties.append((tok[4], (_PLY_TYPES[tok[2]], _PLY_TYPES[tok[3]])))
+            elif len(tok) == 3 and tok[1] in _PLY_TYPES:
+                elements[-1].properties.append((tok[2], _PLY_TYPES[tok[1]]))
+            else:
+                raise _PlyHeaderError(f"bad property line {line.strip()!r}")
+        else:
+            raise _PlyHeaderError(f"unknown header line {line.strip()!r}")
+    if fmt is None:
+        raise _PlyHeaderError("no format line")
+    return fmt, elements, stop + 1
+
+
+def _declared(elements: list[PlyElement]) -> str:
+    return " and ".join(f"{e.count} {'vertices' if e.name == 'vertex' else e.name + 's'}" for e in elements)
+
+
+def _binary_rows_end(buf: memoryview, pos: int, e: PlyElement, order: str) -> int:
+    """Where the rows of element ``e`` starting at byte ``pos`` end (``len(buf) + 1`` when they run past)."""
+    size = len(buf)
+    if not e.has_lists:
+        return pos + e.count * sum(np.dtype(order + t).itemsize for _, t in e.properties)
+    if e.count == 0:
+        return pos
+    # lists: every row the same length as the first (triangles), checked on the count fields; else row by row
+    first, rowsize = pos, 0
+    fields = []  # (offset in the row, count dtype) of each list
+    for _, t in e.properties:
+        if isinstance(t, tuple):
+            ct, it = np.dtype(order + t[0]), np.dtype(order + t[1])
+            if first + rowsize + ct.itemsize > size:
+                return size + 1
+            n = int(np.frombuffer(buf, ct, 1, first + rowsize)[0])
+            fields.append((rowsize, ct, n))
+            rowsize += ct.itemsize + max(n, 0) * it.itemsize
+        else:
+            rowsize += np.dtype(order + t).itemsize
+    end = pos + e.count * rowsize
+    if end <= size and all(n >= 0 for _, _, n in fields):
+        uniform = True
+        for off, ct, n in fields:
+            counts = np.ndarray((e.count,), ct, buf, pos + off, (rowsize,))
+            if not (counts == n).all():
+                uniform = False
+                break
+        if uniform:
+            return end
+    for _ in range(e.count):  # mixed list lengths (polygons): walk the rows
+        for _, t in e.properties:
+            if isinstance(t, tuple):
+                ct, it = np.dtype(order + t[0]), np.dtype(order + t[1])
+                if pos + ct.itemsize > size:
+                    return size + 1
+                n = int(np.frombuffer(buf, ct, 1, pos)[0])
+                if n < 0:
+                    return size + 1
+                pos += ct.itemsize + n * it.itemsize
+            else:
+                pos += np.dtype(order + t).itemsize
+            if pos > size:
+                return size + 1
+    return pos
+
+
+def ply_problem(path: Path | str) -> str | None:
+    """What is wrong with a PLY file's data given its header, or None when they agree.
+
+    Binary: the data must be exactly as long as the header's element counts and property types make it
+    (list lengths read from the file).  ASCII: one line per declared row, each with the number of values its
+    properties take, and a line end after the last (a file cut inside its last number would parse).  The
+    answer names the counts and sizes: ``"truncated: its header declares 6286 vertices
+    and 11800 faces (304470 bytes), the file has 152235"``.
+    """
+    path = Path(path)
+    try:
+        fmt, elements, header = read_ply_header(path)
+    except _PlyHeaderError as e:
+        return str(e)
+    size = path.stat().st_size
+    if fmt == "ascii":
+        return _ascii_ply_problem(path, elements, header)
+    order = "<" if fmt == "binary_little_endian" else ">"
+    with open(path, "rb") as f:
+        buf = memoryview(f.read())
+    pos = header
+    for e in elements:
+        nxt = _binary_rows_end(buf, pos, e, order)
+        if nxt > size:
+            return (f"truncated: its header declares {_declared(elements)}, the data ends inside the {e.name} rows "
+                    f"(the file has {size} bytes)")
+        pos = nxt
+    if pos != size:
+        return (f"its header declares {_declared(elements)} ({pos} bytes), the file has {size} bytes: "
+                f"{size - pos} byte(s) more than the header accounts for")
+    return None
+
+
+def _ascii_ply_problem(path: Path, elements: list[PlyElement], header: int) -> str | None:
+    with open(path, "rb") as f:
+        f.seek(header)
+        data = f.read()
+    total = sum(e.count for e in elements)
+    if total and not data.rstrip(b" \t").endswith((b"\n", b"\r")):  # a cut inside the last number still parses
+        return "truncated: its last line has no end of line (every writer ends the data with one)"
+    lines = [ln for ln in data.decode("ascii", "replace").splitlines() if ln.strip()]
+    if len(lines) < total:
+        return f"truncated: its header declares {_declared(elements)} ({total} lines), the file has {len(lines)}"
+    if len(lines) > total:
+        return f"its header declares {_declared(elements)} ({total} lines), the file has {len(lines)}"
+    k = 0
+    for e in elements:
+        fixed = sum(1 for _, t in e.properties if not isinstance(t, tuple))
+        lists = [i for i, (_, t) in enumerate(e.properties) if isinstance(t, tuple)]
+        for r in range(e.count):
+            tok = lines[k].split()
+            k += 1
+            want = fixed
+            if len(lists) == 1 and len(e.properties) == lists[0] + 1:  # the usual face row: ... n i1 .. in
+                if len(tok) <= fixed or not tok[fixed].isdigit():
+                    return (f"{e.name} {r} (data line {k}) has {len(tok)} values, expected {fixed} and a list: "
+                            f"truncated or corrupt")
+                want = fixed + 1 + int(tok[fixed])
+            elif lists:
+                continue  # several lists or a list before other values: the reader checks those rows
+            if len(tok) != want:
+                return (f"{e.name} {r} (data line {k}) has {len(tok)} values, its properties take {want}: "
+                        f"truncated or corrupt")
+    return None

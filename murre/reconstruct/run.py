@@ -275,8 +275,12 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         except ValueError:
             return str(p)
 
-    gt_stats = [(where(p), p.stat().st_mtime_ns) for p in (gt.mesh, gt.cameras) if p is not None]
-    eval_fp = _hash([fus_fp, asdict(opts.evaluation), gt_stats, where(gt.depth_dir) if gt.depth_dir else None])
+    def stats(p: Path) -> list:  # a GT file, or every file of a GT folder: an edited one is evaluated again
+        files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
+        return [(where(q), q.stat().st_size, q.stat().st_mtime_ns) for q in files]
+
+    gt_stats = [stats(p) for p in (gt.mesh, gt.cameras, gt.depth_dir) if p is not None]
+    eval_fp = _hash([fus_fp, asdict(opts.evaluation), gt_stats])
     metrics_path = work / "metrics.json"
     if not (opts.evaluation.enabled and gt.any):
         if metrics_path.exists() and not run.readonly:
