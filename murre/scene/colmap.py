@@ -115,10 +115,10 @@ def _check_references(d: Path, fmt: str, m: _Model) -> None:
         if cid not in m.cameras:
             raise SceneError(f"{d / f'images.{fmt}'}: image {name!r} (id {iid}) uses camera {cid}, which "
                              f"cameras.{fmt} does not define")
+    rigs = f"rigs.{fmt}" if (d / f"rigs.{fmt}").is_file() else f"rigs.{fmt} (missing)"
     for fid, rid in m.frame_rigs.items():
         if rid not in m.rigs:
-            raise SceneError(f"{d / f'frames.{fmt}'}: frame {fid} belongs to rig {rid}, which "
-                             f"{'rigs.' + fmt + ' does not define' if (d / f'rigs.{fmt}').is_file() else 'is missing: no rigs.' + fmt}")
+            raise SceneError(f"{d / f'frames.{fmt}'}: frame {fid} belongs to rig {rid}, which {rigs} does not define")
     if m.has_rigs_or_frames:
         for iid, (name, _, _) in m.images.items():
             if iid not in m.framed_images:
@@ -145,7 +145,7 @@ def _check_references(d: Path, fmt: str, m: _Model) -> None:
             iid = int(m.track_images[k])
             raise SceneError(f"{d / f'points3D.{fmt}'}: point {m.track_owner[k]} is seen as keypoint "
                              f"{m.track_points2d[k]} of image {m.images[iid][0]!r}, which has "
-                             f"{m.images[iid][2]} ({len(over)} track element(s) like it)")
+                             f"{m.images[iid][2]} keypoint(s) ({len(over)} track element(s) like it)")
 
 
 # ------------------------------------------------------------------------------------------------ binary
