@@ -94,7 +94,6 @@ def main():
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("no figures were printed"):
-        main()
+    run_main(main, "no figures were printed")

@@ -28,7 +28,6 @@ import argparse
 import copy
 import gc
 import os
-import sys
 import time
 from contextlib import nullcontext
 from pathlib import Path
@@ -230,7 +229,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("rerun the benchmark"):
-        sys.exit(main())
+    run_main(main, "rerun the benchmark")

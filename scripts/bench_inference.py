@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import copy
 import os
-import sys
 import threading
 import time
 import warnings
@@ -397,7 +396,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("rerun the benchmark"):
-        sys.exit(main())
+    run_main(main, "rerun the benchmark")

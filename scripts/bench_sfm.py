@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -207,7 +206,6 @@ def _parse(v: str):
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("rerun the benchmark"):
-        sys.exit(main())
+    run_main(main, "rerun the benchmark")

@@ -198,8 +198,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
-    with signals.cli("rerun the benchmark"):
-        sys.exit(main())
+    run_main(main, "rerun the benchmark")

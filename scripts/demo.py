@@ -9,7 +9,6 @@ Without a checkpoint (``--checkpoint`` or $MURRE_CHECKPOINT) the depth is the KN
 """
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -31,7 +30,6 @@ def main(argv=None) -> int:
     ap.add_argument("overrides", nargs="*", help="extra reconstruct overrides (key=value)")
     a = ap.parse_args(argv)
 
-    from murre.core.errors import UsageError
     from murre.core.geometry import umeyama
     from murre.depth.sparse import load_view_points, sparse_path
     from murre.reconstruct import load_config, reconstruct
@@ -48,11 +46,7 @@ def main(argv=None) -> int:
     overrides = [f"work_dir={a.out / 'work'}", f"evaluation.thresholds=[{','.join(map(str, a.thresholds))}]",
                  f"model.checkpoint={a.checkpoint}" if a.checkpoint else "model.checkpoint=null", *a.overrides]
     print(f"[demo] reconstructing from the images alone: scripts/reconstruct.py {scene_dir} {' '.join(overrides)}")
-    try:
-        res = reconstruct(scene_dir, load_config(overrides))
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    res = reconstruct(scene_dir, load_config(overrides))  # UsageError: one line and exit 2 (run_main)
 
     # ground-truth comparison: cameras (after a similarity), per-view sparse and dense depth, the mesh
     sfm = load_sfm(res.work_dir)
@@ -99,7 +93,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("rerun to resume"):
-        sys.exit(main())
+    run_main(main, "rerun to resume")

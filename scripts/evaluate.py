@@ -48,7 +48,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("finished scenes are kept; rerun to resume"):
-        main()
+    run_main(main, "finished scenes are kept; rerun to resume")

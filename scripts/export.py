@@ -50,7 +50,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("the export is built in a temporary folder and renamed into place; rerun to export"):
-        sys.exit(main())
+    run_main(main, "the export is built in a temporary folder and renamed into place; rerun to export")

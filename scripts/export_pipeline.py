@@ -39,7 +39,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("nothing was written; rerun to export"):
-        sys.exit(main())
+    run_main(main, "nothing was written; rerun to export")

@@ -16,35 +16,26 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from murre.core.cli import run_main
+from murre.core.errors import SceneError
+from murre.reconstruct import fuse_work_dir, options_from_argv
+
+USAGE = "python scripts/fuse.py SCENE_DIR [work_dir=W] [fusion.method=tsdf] ..."
 
 
 def parse(argv: list[str]):
     """``(scene, work_dir, FusionOptions, progress)`` from ``SCENE_DIR [key=value ...]``: reconstruct's
     config composed with the overrides (the one schema; raises ConfigError / SceneError, one line)."""
-    from murre.reconstruct import options_from_argv
-
-    scene_dir, opts = options_from_argv(argv, "python scripts/fuse.py SCENE_DIR [work_dir=W] [fusion.method=tsdf] ...")
+    scene_dir, opts = options_from_argv(argv, USAGE)
     work = Path(opts.work_dir) if opts.work_dir else scene_dir / "murre"
     return scene_dir, work, opts.fusion, bool(opts.progress)
 
 
-def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help"):
-        print(__doc__)
-        return 0
-    from murre.core.errors import SceneError, UsageError
-    from murre.reconstruct import fuse_work_dir
-
-    try:
-        scene_dir, work, fusion, progress = parse(argv)
-        if not scene_dir.is_dir():
-            raise SceneError(f"{scene_dir}: scene folder does not exist")
-        stats = fuse_work_dir(work, fusion, progress=progress)
-    except (UsageError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+def main(argv: list[str] | None = None) -> int:
+    scene_dir, work, fusion, progress = parse(sys.argv[1:] if argv is None else argv)
+    if not scene_dir.is_dir():
+        raise SceneError(f"{scene_dir}: scene folder does not exist")
+    stats = fuse_work_dir(work, fusion, progress=progress)
     for kind, name in (("tsdf", "mesh.ply"), ("points", "points.ply")):
         if kind in stats:
             print(f"wrote {work / name}")
@@ -52,7 +43,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
-
-    with signals.cli("the outputs are written atomically; rerun to fuse again"):
-        sys.exit(main())
+    run_main(main, "the outputs are written atomically; rerun to fuse again", doc=__doc__, catch=(ValueError,))

@@ -7,9 +7,8 @@ Example:
 from __future__ import annotations
 
 import argparse
-import sys
 
-from murre.core.errors import UsageError
+from murre.core.cli import run_main
 from murre.scene.importers import import_scene
 
 
@@ -45,18 +44,11 @@ def main(argv: list[str] | None = None) -> int:
         kwargs["source_size"] = tuple(args.source_size)
     if args.keep_world:
         kwargs["normalize"] = False
-    try:
-        summary = import_scene(args.format, args.input, args.scene, image_dir=args.images,
-                               images_mode=args.images_mode, text=args.text, **kwargs)
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    summary = import_scene(args.format, args.input, args.scene, image_dir=args.images,  # UsageError: run_main's one line
+                           images_mode=args.images_mode, text=args.text, **kwargs)
     print(summary.line())
     return 0
 
 
 if __name__ == "__main__":
-    from murre.core import signals
-
-    with signals.cli("rerun to import again"):
-        sys.exit(main())
+    run_main(main, "rerun to import again")

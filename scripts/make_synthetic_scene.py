@@ -45,7 +45,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("rerun to generate again"):
-        sys.exit(main())
+    run_main(main, "rerun to generate again")

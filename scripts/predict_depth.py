@@ -187,7 +187,6 @@ def _predict(args, model: dict, group, work_dir: Path, image_dir: Path, names: l
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("finished views are kept; rerun to resume"):
-        sys.exit(main())
+    run_main(main, "finished views are kept; rerun to resume")

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -56,7 +55,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("prepared scenes are kept; rerun to resume"):
-        sys.exit(main())
+    run_main(main, "prepared scenes are kept; rerun to resume")

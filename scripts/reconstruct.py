@@ -12,12 +12,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import hydra
+
+from murre.core.cli import quote_override, run_main, usage_errors
+from murre.reconstruct import reconstruct, register_configs
+
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _quote(value: str) -> str:
-    """A Hydra override value that keeps any path verbatim (spaces, commas, quotes, '=')."""
-    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
 
 
 def _rewrite_argv(argv: list[str]) -> list[str]:
@@ -25,7 +25,7 @@ def _rewrite_argv(argv: list[str]) -> list[str]:
     out, seen = [], False
     for a in argv:
         if not seen and not a.startswith("-") and ("=" not in a or Path(a).exists()):
-            out.append(f"scene={_quote(a)}")
+            out.append(f"scene={quote_override(a)}")
             seen = True
         else:
             out.append(a)
@@ -33,28 +33,16 @@ def _rewrite_argv(argv: list[str]) -> list[str]:
 
 
 def main() -> None:
-    import hydra
-
-    from murre.core import signals
-    from murre.reconstruct import register_configs
-
     register_configs()  # the config groups' schemas (their defaults) live in the dataclasses
 
     @hydra.main(config_path=str(REPO / "configs"), config_name="reconstruct", version_base=None)
     def _app(cfg) -> None:
-        from murre.core.errors import UsageError
-        from murre.reconstruct import reconstruct
-
-        try:
+        with usage_errors():  # one line naming the file or key, exit 2
             reconstruct(None, cfg)
-        except UsageError as e:
-            print(f"error: {e}", file=sys.stderr)
-            sys.exit(2)
 
     sys.argv = [sys.argv[0]] + _rewrite_argv(sys.argv[1:])
-    with signals.cli():  # SIGTERM/SIGHUP/Ctrl-C: the lock is released, exit 128 + signal with one line
-        _app()
+    _app()
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)  # SIGTERM/SIGHUP/Ctrl-C: the lock is released, exit 128 + signal with one line

@@ -11,31 +11,19 @@ and ``force`` (``[sfm]`` or ``[all]``: recompute every SfM stage) are used.  ``s
 ``loftr`` with ``sfm.loftr.weights=DIR``) matches neighbouring views densely instead of SIFT; both need the
 scene's known cameras (SCENE_DIR/sparse/0).  Bad input stops with a one-line error and exit code 2."""
 import sys
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from murre.core.cli import run_main
+from murre.reconstruct import options_from_argv
+from murre.sfm import run_sfm
+
+USAGE = "python scripts/run_sfm.py SCENE_DIR [sfm.matcher=dense] ..."
 
 
-def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help"):
-        print(__doc__)
-        return 0
-    from murre.core.errors import UsageError
-    from murre.reconstruct import options_from_argv
-    from murre.sfm import run_sfm
-
-    try:
-        scene_dir, opts = options_from_argv(argv, "python scripts/run_sfm.py SCENE_DIR [sfm.matcher=dense] ...")
-        run_sfm(scene_dir, opts.sfm, work_dir=opts.work_dir, force="sfm" in opts.force)
-    except (UsageError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+def main(argv: list[str] | None = None) -> int:
+    scene_dir, opts = options_from_argv(sys.argv[1:] if argv is None else argv, USAGE)
+    run_sfm(scene_dir, opts.sfm, work_dir=opts.work_dir, force="sfm" in opts.force)
     return 0
 
 
 if __name__ == "__main__":
-    from murre.core import signals
-
-    with signals.cli("finished SfM stages are kept; rerun to resume"):
-        sys.exit(main())
+    run_main(main, "finished SfM stages are kept; rerun to resume", doc=__doc__, catch=(ValueError,))

@@ -50,7 +50,6 @@ def main(cfg) -> None:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("the last checkpoint is kept; resume with ckpt_path=.../last.ckpt"):
-        main()
+    run_main(main, "the last checkpoint is kept; resume with ckpt_path=.../last.ckpt")

@@ -327,15 +327,27 @@ def test_sigterm_during_a_long_native_call(tmp_path):
 
 
 def test_every_entry_point_installs_the_handlers():
-    """Each script runs its main inside murre.core.signals.cli() (which installs the handlers after pycolmap)."""
+    """Each script's ``__main__`` block hands its main to murre.core.cli.run_main, which runs it inside
+    murre.core.signals.cli() (the handlers installed after pycolmap's; checked by the next test)."""
     missing = []
     for path in sorted((REPO / "scripts").glob("*.py")):
         tree = ast.parse(path.read_text())
-        calls = [c for c in ast.walk(tree) if isinstance(c, ast.Call)
-                 and ast.unparse(c.func) in ("signals.cli", "murre.core.signals.cli")]
-        if not calls or not any(isinstance(n, ast.If) and "__main__" in ast.unparse(n.test) for n in tree.body):
+        blocks = [n for n in tree.body if isinstance(n, ast.If) and "__main__" in ast.unparse(n.test)]
+        calls = [c for b in blocks for c in ast.walk(b) if isinstance(c, ast.Call)
+                 and ast.unparse(c.func) in ("run_main", "cli.run_main", "murre.core.cli.run_main")]
+        if not calls:
             missing.append(path.name)
     assert not missing, missing
+
+
+def test_run_main_installs_the_handlers_and_ends_a_usage_error_in_one_line():
+    code = ("from murre.core import signals\nfrom murre.core.cli import run_main\n"
+            "from murre.core.errors import ConfigError\n"
+            "def main():\n    assert signals.installed(), 'no handlers'\n"
+            "    raise ConfigError('x.y must be > 0, got -1')\n"
+            "run_main(main)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=ENV)
+    assert (r.returncode, r.stderr) == (2, "error: x.y must be > 0, got -1\n"), (r.returncode, r.stderr[-2000:])
 
 
 def test_signal_handlers_win_over_glog(tmp_path):
