@@ -128,8 +128,8 @@ def test_predict_depth_script_across_processes(single, tmp_path):
 
     ckpt = save_tiny_release(tmp_path / "tiny", default_denoising_steps=1, default_ensemble_size=2)
     # one view per batch: a view's numbers then do not depend on which views share its UNet batch
-    args = ["--checkpoint", ckpt, "--processing-resolution", "32", "--dtype", "fp32", "--device", "cpu", "--quiet",
-            "--views-per-batch", "1"]
+    args = [f"model.checkpoint={ckpt}", "model.processing_resolution=32", "model.dtype=fp32", "model.device=cpu",
+            "progress=false", "model.views_per_batch=1"]
     one = _copy_scene(single, tmp_path / "one")
     two = _copy_scene(single, tmp_path / "two")
     for s in (one, two):
@@ -149,7 +149,7 @@ def test_predict_depth_script_across_processes(single, tmp_path):
     _same_depth_files(one / "murre" / "depth", two / "murre" / "depth")
     # another source (here the seed) makes every view unfinished for the ranks too (issue 17's source
     # fingerprint): the ranks split the views by it, instead of skipping depth from the first run
-    p = _launch(REPO / "scripts" / "predict_depth.py", two, *args, "--seed", "1")
+    p = _launch(REPO / "scripts" / "predict_depth.py", two, *args, "model.seed=1")
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     assert "[rank 0/2] predicted 3 view(s)" in p.stdout and "[rank 1/2] predicted 3 view(s)" in p.stdout
     assert "6 of 6 view(s) finished across 2 processes" in p.stdout

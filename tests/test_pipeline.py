@@ -398,28 +398,74 @@ def test_predict_scene_runs_the_baseline(tmp_path):
         assert st["source"] == "baseline" and st["knn_k"] == 3 and st["max_resolution"] == 8 and st["fingerprint"] == "fp"
 
 
-def test_predict_depth_script(release, tmp_path, capsys):
+def _predict_depth_script():
     import importlib.util
     from pathlib import Path
     spec = importlib.util.spec_from_file_location(
         "predict_depth", Path(__file__).resolve().parents[1] / "scripts" / "predict_depth.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    work, images, names = _scene(tmp_path, names=("x.png", "y.png"))
-    args = [str(tmp_path / "scene"), "--checkpoint", str(release), "--image-dir", str(images), "--num-inference-steps", "1",
-            "--ensemble-size", "1", "--processing-resolution", "0", "--dtype", "fp32", "--device", "cpu", "--quiet"]
-    assert mod.main(args) == 0
+    return mod
+
+
+def test_predict_depth_script(release, tmp_path, capsys):
+    from murre.core.cli import run
+
+    mod = _predict_depth_script()
+    work, images, names = _scene(tmp_path)
+    scene = str(tmp_path / "scene")
+    args = [scene, f"model.checkpoint={release}", "--image-dir", str(images), "model.num_inference_steps=1",
+            "model.ensemble_size=1", "model.processing_resolution=0", "model.dtype=fp32", "model.device=cpu",
+            "progress=false"]
+    assert run(mod.main, args) == 0
     assert all((work / "depth" / f"{n}.npy").is_file() for n in names)
-    assert not (work / "depth" / "x.png.uncertainty.npy").exists()  # ensemble of 1: no uncertainty
-    assert mod.main(args + ["--names", "y.png", "--overwrite"]) == 0
-    with pytest.raises(SystemExit, match="unknown view names"):
-        mod.main(args + ["--names", "zzz.png"])
-    with pytest.raises(SystemExit, match="no finished SfM run"):  # without --image-dir: the SfM stage's images
-        mod.main([str(tmp_path / "scene"), "--checkpoint", str(release), "--quiet"])
-    capsys.readouterr()
-    # the checkpoint is checked before anything else: one line on stderr, exit code 2 (issue 17)
-    assert mod.main([str(tmp_path / "scene"), "--checkpoint", str(tmp_path), "--image-dir", str(images), "--quiet"]) == 2
-    assert "no model_index.json" in capsys.readouterr().err
+    assert not (work / "depth" / "a.png.uncertainty.npy").exists()  # ensemble of 1: no uncertainty
+    assert "predicted 3 view(s), skipped 0" in capsys.readouterr().out
+    assert run(mod.main, args + ["--names", "c.png", "a.png", "force=[depth]"]) == 0  # key=value after --names too
+    assert "predicted 2 view(s), skipped 0" in capsys.readouterr().out
+    # bad input: one line on stderr and exit code 2 (no SfM run exited 1, issue 25), nothing predicted
+    for extra, needle in (([f"model.checkpoint={release}", "--image-dir", str(images), "--names", "zzz.png"],
+                           "unknown view names: zzz.png"),
+                          ([f"model.checkpoint={release}"], "no finished SfM run"),  # no --image-dir: SfM's images
+                          (["--image-dir", str(images), "model.checkpoint=null"], "model.checkpoint is not set"),
+                          ([f"model.checkpoint={release}", "model.ensemble_size=0"], "model.ensemble_size must be"),
+                          # the checkpoint is checked before anything else (issue 17)
+                          ([f"model.checkpoint={tmp_path}", "--image-dir", str(images)], "no model_index.json")):
+        assert run(mod.main, [scene, *extra, "progress=false"]) == 2, extra
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ") and needle in err[0], err
+
+
+def test_predict_depth_script_deprecated_flags(release, tmp_path, capsys):
+    """The flags of the previous release still work for one release: each prints the key=value to use,
+    and they mean what those keys mean (the same fingerprint: the rerun with keys skips every view)."""
+    from murre.core.cli import run
+
+    mod = _predict_depth_script()
+    work, images, names = _scene(tmp_path)
+    scene = str(tmp_path / "scene")
+    old = [scene, "--checkpoint", str(release), "--image-dir", str(images), "--num-inference-steps", "1",
+           "--ensemble-size", "2", "--processing-resolution", "0", "--dtype", "fp32", "--device", "cpu", "--quiet",
+           "--max-resolution", "16", "--work-dir", str(work)]
+    assert run(mod.main, old) == 0
+    out = capsys.readouterr()
+    assert "predicted 3 view(s), skipped 0" in out.out
+    warnings = out.err.strip().splitlines()
+    assert f"warning: --checkpoint is deprecated and will be removed in murre 0.2; use model.checkpoint='{release}'" \
+        in warnings
+    for want in ("use model.num_inference_steps=1", "use model.ensemble_size=2", "use model.dtype='fp32'",
+                 "use progress=false", "use depth.max_resolution=16"):
+        assert sum(want in w for w in warnings) == 1, (want, warnings)
+    new = [scene, f"model.checkpoint={release}", "--image-dir", str(images), "model.num_inference_steps=1",
+           "model.ensemble_size=2", "model.processing_resolution=0", "model.dtype=fp32", "model.device=cpu",
+           "progress=false", "depth.max_resolution=16", f"work_dir={work}"]
+    assert run(mod.main, new) == 0
+    out = capsys.readouterr()
+    assert "predicted 0 view(s), skipped 3" in out.out and "deprecated" not in out.err
+    assert run(mod.main, old + ["--overwrite"]) == 0
+    assert "predicted 3 view(s), skipped 0" in capsys.readouterr().out
+    assert run(mod.main, [scene, "--checkpoint", str(release), "--image-dir", str(images), "--barrier-timeout-s", "0"]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "error: depth.barrier_timeout_s must be > 0, got 0.0"
 
 
 def test_model_config_yaml(release):

@@ -255,26 +255,28 @@ def test_predict_depth_source_and_nonfinite_weights(done, tmp_path, capsys):
     work = _copy_work(done, tmp_path / "w")
     a = save_tiny_release(tmp_path / "a", default_denoising_steps=1, default_ensemble_size=1)
     b = save_tiny_release(tmp_path / "b", seed=1, default_denoising_steps=1, default_ensemble_size=1)
-    pd = _load_script("predict_depth")
-    base = [str(scene), "--work-dir", str(work), "--image-dir", str(scene / "images"), "--processing-resolution",
-            "32", "--dtype", "fp32", "--quiet"]
+    from murre.core.cli import run
 
-    def run(*args):
-        rc = pd.main(base + list(args))
+    pd = _load_script("predict_depth")
+    base = [str(scene), f"work_dir={work}", "--image-dir", str(scene / "images"), "model.processing_resolution=32",
+            "model.dtype=fp32", "progress=false"]
+
+    def go(*args):
+        rc = run(pd.main, base + list(args))
         return rc, capsys.readouterr()
 
-    rc, out = run("--checkpoint", str(a))
+    rc, out = go(f"model.checkpoint={a}")
     assert rc == 0 and "predicted 6 view(s), skipped 0" in out.out
-    rc, out = run("--checkpoint", str(a))
+    rc, out = go(f"model.checkpoint={a}")
     assert "predicted 0 view(s), skipped 6" in out.out
-    rc, out = run("--checkpoint", str(a), "--ensemble-size", "2", "--num-inference-steps", "2")
+    rc, out = go(f"model.checkpoint={a}", "model.ensemble_size=2", "model.num_inference_steps=2")
     assert "predicted 6 view(s), skipped 0" in out.out  # other settings: recomputed
-    rc, out = run("--checkpoint", str(b), "--ensemble-size", "2", "--num-inference-steps", "2")
+    rc, out = go(f"model.checkpoint={b}", "model.ensemble_size=2", "model.num_inference_steps=2")
     assert "predicted 6 view(s), skipped 0" in out.out  # another checkpoint: recomputed
     good = {p.name: p.read_bytes() for p in (work / "depth").iterdir()}
     _nan_weights(b)
-    for extra in ((), ("--overwrite",)):
-        rc, out = run("--checkpoint", str(b), "--ensemble-size", "2", "--num-inference-steps", "2", *extra)
+    for extra in ((), ("force=[depth]",)):
+        rc, out = go(f"model.checkpoint={b}", "model.ensemble_size=2", "model.num_inference_steps=2", *extra)
         last = out.err.strip().splitlines()[-1]  # (after the loaders' progress bars)
         assert rc == 2 and last.startswith(f"error: {b}: the model predicted non-finite values"), out.err
         assert "Traceback" not in out.err
