@@ -65,3 +65,15 @@ def test_is_override(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "scene=1").mkdir()
     assert not cli.is_override("scene=1")  # an existing folder with '=' in its name is a path
+
+
+def test_options_from_argv_keeps_a_scene_path_verbatim(tmp_path):
+    """scripts/run_sfm.py, fuse.py, predict_depth.py: the scene folder reaches the config as typed (a backslash
+    was doubled: 'a\\b' became 'a\\\\b', another folder)."""
+    from murre.reconstruct import options_from_argv
+
+    for name in ("a\\b", "it's here", "x,y", "end\\"):
+        scene = tmp_path / name
+        scene.mkdir()
+        got, opts = options_from_argv([str(scene), "progress=false"], "usage")
+        assert got == scene and opts.scene == str(scene) and opts.progress is False

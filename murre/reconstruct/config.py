@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from murre.core.cli import quote_override
 from murre.core.errors import ConfigError
 from murre.core.schema import build_options, to_plain
 from murre.depth.baseline import BaselineOptions
@@ -149,9 +150,8 @@ def options_from_argv(argv: Sequence[str], usage: str) -> tuple[Path, RunOptions
     if len(scene) != 1 or scene[0].startswith("-"):
         raise ConfigError(f"expected one scene folder and key=value overrides, got {' '.join(argv) or 'nothing'} "
                           f"({usage})")
-    quoted = "'" + scene[0].replace("\\", "\\\\").replace("'", "\\'") + "'"
     try:
-        cfg = load_config([a for a in argv if a not in scene] + [f"scene={quoted}"])
+        cfg = load_config([a for a in argv if a not in scene] + [f"scene={quote_override(scene[0])}"])
     except Exception as e:  # Hydra's override / composition errors
         raise ConfigError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
     return Path(scene[0]), options_from_config(cfg)
