@@ -10,25 +10,16 @@ from pathlib import Path
 import pytorch_lightning as pl
 import torch
 
+from murre.core.memory import peak_rss_bytes
+
 __all__ = ["ThroughputMonitor", "ReplicaConsistencyCheck", "parameter_checksum", "peak_memory_bytes"]
-
-
-def _rss_bytes() -> int:
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):  # peak resident set size
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return 0
 
 
 def peak_memory_bytes(device: torch.device) -> int:
     """CUDA: peak allocated since the last reset; CPU: the process's peak RSS."""
     if device.type == "cuda":
         return int(torch.cuda.max_memory_allocated(device))
-    return _rss_bytes()
+    return peak_rss_bytes()
 
 
 class ThroughputMonitor(pl.Callback):

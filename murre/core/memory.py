@@ -1,0 +1,34 @@
+"""The one memory reader: this process's peak and current resident set size and the memory still available,
+for the training monitor, the estimates that refuse what cannot fit, and the benchmarks' peak-memory columns.
+
+Peak RSS is the kernel's high-water mark (``resource.getrusage``: ``ru_maxrss``, kilobytes on Linux, bytes on
+macOS), of this process or of its waited-for children; the current RSS and the available memory come from
+psutil (``MemAvailable`` on Linux: what can be allocated without swapping).
+"""
+from __future__ import annotations
+
+import resource
+import sys
+
+import psutil
+
+__all__ = ["peak_rss_bytes", "rss_bytes", "available_bytes"]
+
+_MAXRSS_UNIT = 1 if sys.platform == "darwin" else 1024  # ru_maxrss: bytes on macOS, kilobytes elsewhere
+
+
+def peak_rss_bytes(children: bool = False) -> int:
+    """The peak resident set size of this process (``children``: the largest of its terminated, waited-for
+    children's, e.g. after ``subprocess.run``)."""
+    who = resource.RUSAGE_CHILDREN if children else resource.RUSAGE_SELF
+    return int(resource.getrusage(who).ru_maxrss) * _MAXRSS_UNIT
+
+
+def rss_bytes() -> int:
+    """The resident set size of this process now."""
+    return int(psutil.Process().memory_info().rss)
+
+
+def available_bytes() -> int:
+    """Memory available to new allocations without swapping (Linux: ``MemAvailable``)."""
+    return int(psutil.virtual_memory().available)
