@@ -21,214 +21,48 @@ median (fastest in brackets) and, for compiled variants, the compile time of the
     ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 python scripts/bench_cpu_options.py
 
 (the second line restricts every kernel library to AVX2 to measure an AVX2-only CPU's code path).
+The logic: murre/depth/bench_cpu.py.
 """
 from __future__ import annotations
 
 import argparse
-import copy
-import gc
-import os
-import time
-from contextlib import nullcontext
-from pathlib import Path
 
-import numpy as np
-import torch
-
-REPO = Path(__file__).resolve().parents[1]
-
-OPTIONS = ("eager", "cl", "compile", "freeze", "jit", "math", "bf16")
-
-
-def parse_variant(v: str) -> dict:
-    parts = set(v.split("+"))
-    unknown = parts - set(OPTIONS)
-    if unknown:
-        raise ValueError(f"variant {v!r}: unknown options {sorted(unknown)} (use {', '.join(OPTIONS)})")
-    if "freeze" in parts and "compile" not in parts:
-        raise ValueError(f"variant {v!r}: freeze needs compile")
-    if "jit" in parts and "compile" in parts:
-        raise ValueError(f"variant {v!r}: jit and compile exclude each other")
-    return {o: o in parts for o in OPTIONS}
-
-
-def sdpa_context(math: bool):
-    if not math:
-        return nullcontext()
-    from torch.nn.attention import SDPBackend, sdpa_kernel
-
-    return sdpa_kernel([SDPBackend.MATH])
-
-
-class _Traced(torch.nn.Module):
-    """A phase function as a module (for ``torch.jit.trace``; the model is a submodule, so freezing folds it)."""
-
-    def __init__(self, module: torch.nn.Module, fn_of_module):
-        super().__init__()
-        self.model = module
-        self._fn = fn_of_module(module)
-
-    def forward(self, *xs):
-        return self._fn(*xs)
-
-
-class Variant:
-    """One runtime option set applied to one module (copied when its dtype/layout differs)."""
-
-    def __init__(self, name: str, module: torch.nn.Module, fn_of_module, cache: dict):
-        self.name = name
-        self.opts = parse_variant(name)
-        dtype = torch.bfloat16 if self.opts["bf16"] else torch.float32
-        fmt = torch.channels_last if self.opts["cl"] else torch.contiguous_format
-        key = (dtype, fmt)
-        if key not in cache:  # one copy per (dtype, layout), shared by eager and compiled variants
-            m = copy.deepcopy(module) if cache else module
-            torch.nn.Module.to(m, dtype=dtype)
-            torch.nn.Module.to(m, memory_format=fmt)
-            cache[key] = m
-        self.module = cache[key]
-        self.dtype, self.fmt = dtype, fmt
-        fn = fn_of_module(self.module)
-        if self.opts["compile"]:
-            fn = torch.compile(fn, options={"freezing": True} if self.opts["freeze"] else None)
-        self.fn = fn
-        self.fn_of_module = fn_of_module
-        self.traced: dict = {}
-        self.compile_s: float | None = None
-
-    def __call__(self, *xs):
-        xs = [x.to(self.dtype).contiguous(memory_format=self.fmt) if x.dim() == 4 else x.to(self.dtype) for x in xs]
-        with sdpa_context(self.opts["math"]):
-            if not self.opts["jit"]:
-                return self.fn(*xs)
-            key = tuple(tuple(x.shape) for x in xs)
-            before = torch.jit.onednn_fusion_enabled()
-            torch.jit.enable_onednn_fusion(True)  # a process-wide switch: on for this call only
-            try:
-                if key not in self.traced:  # TorchScript trace + freeze, oneDNN graph fusion on
-                    with torch.no_grad():
-                        self.traced[key] = torch.jit.freeze(torch.jit.trace(
-                            _Traced(self.module, self.fn_of_module).eval(), tuple(xs), check_trace=False))
-                        for _ in range(2):  # the profiling executor optimises after two runs
-                            self.traced[key](*xs)
-                return self.traced[key](*xs)
-            finally:
-                torch.jit.enable_onednn_fusion(before)
-
-
-def time_variants(variants: list[Variant], inputs: tuple, repeats: int, log) -> dict[str, list[float]]:
-    times: dict[str, list[float]] = {v.name: [] for v in variants}
-    for v in variants:  # first call: compiles (compiled variants), warms oneDNN's caches
-        t0 = time.perf_counter()
-        v(*inputs)
-        first = time.perf_counter() - t0
-        if v.opts["compile"] or v.opts["jit"]:
-            t0 = time.perf_counter()
-            v(*inputs)
-            v.compile_s = first - (time.perf_counter() - t0)
-        log(f"    {v.name}: first call {first:.1f} s")
-    for r in range(repeats):
-        for v in variants:
-            t0 = time.perf_counter()
-            v(*inputs)
-            times[v.name].append(time.perf_counter() - t0)
-        log(f"    repeat {r + 1}: " + ", ".join(f"{k} {t[-1]:.2f}" for k, t in times.items()))
-    return times
-
-
-def cpu_line() -> str:
-    from murre.depth.model.runtime import detect_cpu
-
-    return detect_cpu().describe()
+from murre.core.cli import run_main
+from murre.depth.bench_cpu import DEFAULT_VARIANTS, PHASES, PhaseProfile, parse_variant, profile, table
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    ap.add_argument("--height", type=int, default=256)
-    ap.add_argument("--width", type=int, default=320)
-    ap.add_argument("--ensemble", type=int, default=3)
-    ap.add_argument("--variants", nargs="+", default=["eager", "cl", "compile", "compile+cl", "compile+cl+freeze"])
-    ap.add_argument("--phases", nargs="+", default=["encode", "unet", "decode"], choices=["encode", "unet", "decode"])
-    ap.add_argument("--batches", nargs="+", default=["1", "E"], choices=["1", "E"],
+    d = PhaseProfile()
+    ap.add_argument("--height", type=int, default=d.height)
+    ap.add_argument("--width", type=int, default=d.width)
+    ap.add_argument("--ensemble", type=int, default=d.ensemble)
+    ap.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS))
+    ap.add_argument("--phases", nargs="+", default=list(PHASES), choices=PHASES)
+    ap.add_argument("--batches", nargs="+", default=list(d.batches), choices=["1", "E"],
                     help="which call shapes to time: one member (1) and/or the whole ensemble (E)")
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--repeats", type=int, default=d.repeats)
+    ap.add_argument("--threads", type=int, default=d.threads)
     ap.add_argument("--tiny", action="store_true", help="tiny random models (smoke test of the script)")
     ap.add_argument("--text-tokens", type=int, default=None, help="empty-prompt tokens (default: 2, the unpadded empty prompt; 8 tiny)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=d.seed)
     args = ap.parse_args(argv)
     for v in args.variants:
         try:
             parse_variant(v)
         except ValueError as e:
             ap.error(str(e))
-
-    from diffusers import AutoencoderKL, UNet2DConditionModel
-
-    from murre.depth.model.configs import SD2_TEXT_TOKENS, sd2_unet_config, sd_vae_config
-    from murre.depth.model.tiny import TINY_MAX_TOKENS, tiny_unet_config, tiny_vae_config
-
-    torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(True)
-    torch._dynamo.config.automatic_dynamic_shapes = False  # one static graph per input shape
-    torch.manual_seed(args.seed)
+    p = PhaseProfile(height=args.height, width=args.width, ensemble=args.ensemble, variants=args.variants,
+                     phases=args.phases, batches=args.batches, repeats=args.repeats, threads=args.threads,
+                     tiny=args.tiny, text_tokens=args.text_tokens, seed=args.seed)
     log = lambda s: print(s, flush=True)  # noqa: E731
-    log(f"CPU: {cpu_line()}; {args.threads} threads")
-    ucfg, vcfg = (tiny_unet_config(), tiny_vae_config()) if args.tiny else (sd2_unet_config(), sd_vae_config())
-    tokens = args.text_tokens or (TINY_MAX_TOKENS if args.tiny else SD2_TEXT_TOKENS)
-    f = 2 ** (len(vcfg["block_out_channels"]) - 1)
-    mult = f * 2 ** (len(ucfg["block_out_channels"]) - 1)
-    H, W = (-(-args.height // mult) * mult, -(-args.width // mult) * mult)
-    h, w, E, L = H // f, W // f, args.ensemble, vcfg["latent_channels"]
-    g = torch.Generator().manual_seed(args.seed)
-    rows = []
-    for phase in args.phases:
-        log(f"{phase}:")
-        if phase == "unet":
-            base = UNet2DConditionModel(**ucfg).eval()
-            emb = torch.randn((1, tokens, ucfg["cross_attention_dim"]), generator=g)
-            fn_of = lambda m: (lambda x, e: m(x, 500, encoder_hidden_states=e, return_dict=False)[0])  # noqa: E731
-            shapes = [(E, (torch.randn((E, ucfg["in_channels"], h, w), generator=g), emb.expand(E, -1, -1))),
-                      (1, (torch.randn((1, ucfg["in_channels"], h, w), generator=g), emb))]
-        else:
-            base = AutoencoderKL(**vcfg).eval()
-            if phase == "encode":
-                fn_of = lambda m: (lambda x: m.encode(x).latent_dist.mean)  # noqa: E731
-                shapes = [(1, (torch.rand((1, 3, H, W), generator=g) * 2 - 1,))]
-            else:
-                fn_of = lambda m: (lambda z: m.decode(z).sample)  # noqa: E731
-                shapes = [(1, (torch.randn((1, L, h, w), generator=g),)),
-                          (E, (torch.randn((E, L, h, w), generator=g),))]
-        with torch.inference_mode():
-            cache: dict = {}
-            variants = [Variant(v, base, fn_of, cache) for v in args.variants]
-            for batch, inputs in shapes:
-                if ("1" if batch == 1 else "E") not in args.batches and not (batch == 1 and E == 1):
-                    continue
-                log(f"  batch {batch}, input {tuple(inputs[0].shape)}")
-                times = time_variants(variants, inputs, args.repeats, log)
-                for v in variants:
-                    t = np.asarray(times[v.name])
-                    rows.append((phase, batch, v.name, float(np.median(t)), float(t.min()), v.compile_s))
-                    v.compile_s = None
-        del variants, cache, base
-        gc.collect()
-        torch._dynamo.reset()
-
+    rows, shapes = profile(p, log)
     log("")
-    log(f"CPU: {cpu_line()}; {args.threads} threads; view {args.height}x{args.width} (padded {H}x{W}), "
-        f"latent {h}x{w}, ensemble {E}; median of {args.repeats} interleaved repeats (fastest)")
-    log("| phase | batch | variant | s / call | s / member | vs eager | compile s |")
-    log("|---|---|---|---|---|---|---|")
-    for phase, batch, name, med, best, comp in rows:
-        eager = next((r[3] for r in rows if r[:2] == (phase, batch) and r[2] == args.variants[0]), med)
-        log(f"| {phase} | {batch} | {name} | {med:.2f} ({best:.2f}) | {med / batch:.2f} | {eager / med:.2f}x "
-            f"| {'' if comp is None else f'{comp:.0f}'} |")
+    for line in table(p, rows, shapes):
+        log(line)
     return 0
 
 
 if __name__ == "__main__":
-    from murre.core.cli import run_main
-
     run_main(main, "rerun the benchmark")
