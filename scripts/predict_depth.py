@@ -72,7 +72,7 @@ def parse(argv: list[str]) -> tuple[Path, object, argparse.Namespace]:
     stderr).  Raises ConfigError (one line) for a bad key or value."""
     overrides = [a for a in argv if is_override(a)]
     ap = argparse.ArgumentParser(prog="predict_depth.py", usage=f"{USAGE} [--image-dir DIR] [--names NAME ...]",
-                                 description=__doc__.splitlines()[0])
+                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scene_dir", type=Path, help="scene folder")
     ap.add_argument("--image-dir", type=Path, help="images folder instead of the SfM stage's")
     ap.add_argument("--names", nargs="+", help="only these views")
