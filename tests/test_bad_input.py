@@ -500,7 +500,7 @@ def test_synthetic_scene_that_does_not_fit_on_disk(tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match=r"num_views=5, width=64, height=48: the scene needs about .* of disk"):
         generate_scene(tmp_path / "out", cfg)
     monkeypatch.setattr(synthetic, "_free_disk", lambda p: fp.disk)
-    monkeypatch.setattr(synthetic, "_available_memory", lambda: fp.memory - 1)
+    monkeypatch.setattr(synthetic, "available_bytes", lambda: fp.memory - 1)
     with pytest.raises(ConfigError, match="of memory to render"):
         generate_scene(tmp_path / "out", cfg)
     assert not (tmp_path / "out").exists()

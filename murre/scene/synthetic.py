@@ -44,6 +44,7 @@ from typing import Sequence
 import numpy as np
 
 from murre.core.errors import ConfigError
+from murre.core.memory import available_bytes
 from murre.scene import KnownView, invert_pose, reconstruction_from_views, write_model
 
 SCENE_KINDS = ("room", "object")
@@ -684,33 +685,6 @@ def scene_footprint(cfg: SyntheticSceneConfig) -> SceneFootprint:
     return SceneFootprint(memory=memory, disk=views * (pixels * _VIEW_BYTES_PER_PIXEL + 4096))
 
 
-def _available_memory() -> int:
-    """Bytes this process can still allocate: the kernel's MemAvailable, lowered to what is left under a
-    cgroup (v2 or v1) memory limit when one is set."""
-    avail = None
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                avail = int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    if avail is None:
-        try:
-            avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-        except (ValueError, OSError, AttributeError):
-            return 1 << 62  # unknown: do not refuse on a guess
-    for limit_file, usage_file in (("memory.max", "memory.current"), ("memory/memory.limit_in_bytes",
-                                                                        "memory/memory.usage_in_bytes")):
-        try:
-            limit = Path("/sys/fs/cgroup", limit_file).read_text().strip()
-            usage = int(Path("/sys/fs/cgroup", usage_file).read_text().strip())
-        except (OSError, ValueError):
-            continue
-        if limit.isdigit() and int(limit) < 1 << 60:
-            avail = min(avail, max(int(limit) - usage, 0))
-    return avail
-
-
 def _free_disk(path: Path) -> int:
     p = path.absolute()
     while not p.exists() and p != p.parent:
@@ -733,7 +707,7 @@ def check_scene_fits(cfg: SyntheticSceneConfig, out_dir: Path | str, what: str |
     scene whose estimated memory or disk (:func:`scene_footprint`) exceeds what is available."""
     fp = scene_footprint(cfg)
     what = what or f"num_views={cfg.num_views}, width={cfg.width}, height={cfg.height}"
-    mem, disk = _available_memory(), _free_disk(Path(out_dir))
+    mem, disk = available_bytes(), _free_disk(Path(out_dir))
     if fp.memory > mem:
         raise ConfigError(f"{what}: the scene needs about {_gb(fp.memory)} of memory to render, {_gb(mem)} is "
                           f"available; use fewer or smaller views")
