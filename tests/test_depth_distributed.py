@@ -128,8 +128,8 @@ def test_predict_depth_script_across_processes(single, tmp_path):
 
     ckpt = save_tiny_release(tmp_path / "tiny", default_denoising_steps=1, default_ensemble_size=2)
     # one view per batch: a view's numbers then do not depend on which views share its UNet batch
-    args = ["--checkpoint", ckpt, "--processing-resolution", "32", "--dtype", "fp32", "--device", "cpu", "--quiet",
-            "--views-per-batch", "1"]
+    args = [f"model.checkpoint={ckpt}", "model.processing_resolution=32", "model.dtype=fp32", "model.device=cpu",
+            "progress=false", "model.views_per_batch=1"]
     one = _copy_scene(single, tmp_path / "one")
     two = _copy_scene(single, tmp_path / "two")
     for s in (one, two):
@@ -149,7 +149,7 @@ def test_predict_depth_script_across_processes(single, tmp_path):
     _same_depth_files(one / "murre" / "depth", two / "murre" / "depth")
     # another source (here the seed) makes every view unfinished for the ranks too (issue 17's source
     # fingerprint): the ranks split the views by it, instead of skipping depth from the first run
-    p = _launch(REPO / "scripts" / "predict_depth.py", two, *args, "--seed", "1")
+    p = _launch(REPO / "scripts" / "predict_depth.py", two, *args, "model.seed=1")
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     assert "[rank 0/2] predicted 3 view(s)" in p.stdout and "[rank 1/2] predicted 3 view(s)" in p.stdout
     assert "6 of 6 view(s) finished across 2 processes" in p.stdout
@@ -311,3 +311,34 @@ def test_the_group_is_destroyed_after_the_last_meeting_point(tmp_path):
     for p, (out, err) in zip(procs, outs):
         assert p.returncode == 0, out + err[-2000:]
         assert "initialized after the last point: False payloads: [0, 1]" in out, out + err[-2000:]
+
+
+def test_an_intended_launch_that_runs_one_process_says_so(tmp_path, monkeypatch, capsys):
+    """``accelerate launch --num_processes 2`` without ``--multi_gpu`` on a machine without GPUs runs one
+    process (accelerate's simple launcher): the run says so in one line.  One real launch (~10 s)."""
+    from murre.depth.distributed import single_process_note, view_group
+
+    for k in ("WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT", "SLURM_NTASKS"):
+        monkeypatch.delenv(k, raising=False)
+    assert single_process_note() is None  # a plain run: nothing to say
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
+    monkeypatch.setenv("MASTER_PORT", "29500")
+    assert "one process" in single_process_note()
+    assert view_group() is None and capsys.readouterr().err.count("note: one process") == 1
+    monkeypatch.setenv("WORLD_SIZE", "1")  # torchrun --nproc-per-node 1: one process was asked for
+    assert single_process_note() is None
+    monkeypatch.delenv("WORLD_SIZE")
+    monkeypatch.delenv("MASTER_ADDR")
+    monkeypatch.setenv("SLURM_NTASKS", "4")
+    assert "SLURM_NTASKS=4" in single_process_note()
+    script = tmp_path / "probe.py"
+    script.write_text("from murre.depth.distributed import view_group\nprint('group', view_group())\n")
+    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+           "CUDA_VISIBLE_DEVICES": "", "OMP_NUM_THREADS": "1"}
+    env.pop("SLURM_NTASKS", None)
+    r = subprocess.run([sys.executable, "-m", "accelerate.commands.launch", "--num_processes", "2", "--num_machines",
+                        "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", _port(),
+                        str(script)], capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.count("group None") == 1  # one process, no group
+    assert [ln for ln in r.stderr.splitlines() if ln.startswith("note: one process")], r.stderr[-2000:]

@@ -343,15 +343,27 @@ def test_sigterm_during_a_long_native_call(tmp_path):
 
 
 def test_every_entry_point_installs_the_handlers():
-    """Each script runs its main inside murre.core.signals.cli() (which installs the handlers after pycolmap)."""
+    """Each script's ``__main__`` block hands its main to murre.core.cli.run_main, which runs it inside
+    murre.core.signals.cli() (the handlers installed after pycolmap's; checked by the next test)."""
     missing = []
     for path in sorted((REPO / "scripts").glob("*.py")):
         tree = ast.parse(path.read_text())
-        calls = [c for c in ast.walk(tree) if isinstance(c, ast.Call)
-                 and ast.unparse(c.func) in ("signals.cli", "murre.core.signals.cli")]
-        if not calls or not any(isinstance(n, ast.If) and "__main__" in ast.unparse(n.test) for n in tree.body):
+        blocks = [n for n in tree.body if isinstance(n, ast.If) and "__main__" in ast.unparse(n.test)]
+        calls = [c for b in blocks for c in ast.walk(b) if isinstance(c, ast.Call)
+                 and ast.unparse(c.func) in ("run_main", "cli.run_main", "murre.core.cli.run_main")]
+        if not calls:
             missing.append(path.name)
     assert not missing, missing
+
+
+def test_run_main_installs_the_handlers_and_ends_a_usage_error_in_one_line():
+    code = ("from murre.core import signals\nfrom murre.core.cli import run_main\n"
+            "from murre.core.errors import ConfigError\n"
+            "def main():\n    assert signals.installed(), 'no handlers'\n"
+            "    raise ConfigError('x.y must be > 0, got -1')\n"
+            "run_main(main)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=ENV)
+    assert (r.returncode, r.stderr) == (2, "error: x.y must be > 0, got -1\n"), (r.returncode, r.stderr[-2000:])
 
 
 def test_signal_handlers_win_over_glog(tmp_path):
@@ -687,7 +699,7 @@ def test_every_writer_takes_the_lock(finished, tmp_path):
         runs = [subprocess.Popen([sys.executable, *map(str, argv)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                  text=True, env=ENV)  # (side by side: each spends its seconds importing)
                 for argv in ([s / "fuse.py", scene], [s / "run_sfm.py", scene, "force=[sfm]"],
-                             [s / "predict_depth.py", scene, "--checkpoint", ckpt, "--quiet"])]
+                             [s / "predict_depth.py", scene, f"model.checkpoint={ckpt}", "progress=false"])]
         for p in runs:
             out, err = p.communicate(timeout=300)
             _one_line_error(subprocess.CompletedProcess(p.args, p.returncode, out, err),
@@ -810,3 +822,38 @@ def test_hydra_chdir_keeps_relative_paths(finished, tmp_path):
     r = _cli("scene", "hydra.job.chdir=true", "hydra.run.dir=hydra_out", *FAST, cwd=str(tmp_path))
     assert r.returncode == 0, r.stderr[-3000:]
     assert "(cached)" in r.stdout.split("time:")[-1] and (tmp_path / "hydra_out").is_dir()
+
+
+# ------------------------------------------------------------------------------------------ 12. ground truth
+def test_gt_depth_of_another_shape_is_named(finished, tmp_path):
+    """A GT depth map of another shape was resized onto and scored as if it were the view's (a transposed
+    map gave AbsRel 0.25 beside 0.11, exit 0).  Now one line names the file and both shapes; every stage
+    but the evaluation stays cached (an edited GT file is evaluated again)."""
+    scene = _copy_scene(finished, tmp_path / "scene")
+    gt = scene / "depth" / "view_001.npy"
+    d = np.load(gt)
+    np.save(gt, np.ascontiguousarray(d.T))
+    r = _cli(scene, *FAST)
+    h, w = d.shape
+    _one_line_error(r, f"{gt}: ground-truth depth is {w}x{h} (HxW), the depth of view 'view_001.png' is {h}x{w}")
+    assert "[evaluation] comparing" in r.stdout and "(cached)" in r.stdout
+
+
+def test_corrupt_gt_depth_and_mesh_files(finished, tmp_path):
+    from murre.core.errors import SceneError
+    from murre.evaluation.scene import EvaluationOptions, evaluate_reconstruction
+
+    scene = _copy_scene(finished, tmp_path / "scene")
+    opt = EvaluationOptions(num_samples=2000)
+    gt = scene / "depth" / "view_002.npy"
+    png = gt.with_suffix(".png")  # a 16-bit PNG GT (x gt_depth_scale), cut short
+    cv2.imwrite(str(png), (np.load(gt) * 1000).astype(np.uint16))
+    gt.unlink()
+    png.write_bytes(png.read_bytes()[: png.stat().st_size // 2])
+    with pytest.raises(SceneError, match=f"{png}: cannot decode ground-truth depth .*truncated or corrupt"):
+        evaluate_reconstruction(scene, scene / "murre", opt, log=lambda s: None)
+    png.unlink()
+    mesh = scene / "gt_mesh.ply"
+    mesh.write_bytes(mesh.read_bytes()[:-100])
+    with pytest.raises(SceneError, match=f"{mesh}: ground-truth mesh: truncated"):
+        evaluate_reconstruction(scene, scene / "murre", opt, mesh_path=scene / "murre" / "mesh.ply", log=lambda s: None)

@@ -199,7 +199,7 @@ def _sfm_stage(run: _Run, options: SfmOptions):
     ``WORK/sfm/state.json``); this run's record of it.  Returns (scene, SfmResult, registered views, the names
     of the images SfM did not register)."""
     t0 = time.perf_counter()
-    scene = load_scene(run.scene_dir, run.work)
+    scene = load_scene(run.scene_dir, run.work, log=run.log)
     sfm = run_sfm(scene, options, work_dir=run.work, force="sfm" in run.records.force, log=run.log)
     views = views_from_reconstruction(sfm.reconstruction)
     if not views:
@@ -252,8 +252,12 @@ def _evaluation_stage(run: _Run, options: EvaluationOptions, fus_fp: str, mesh_p
         except ValueError:
             return str(p)
 
-    gt_stats = [(where(p), p.stat().st_mtime_ns) for p in (gt.mesh, gt.cameras) if p is not None]
-    fp = _hash([fus_fp, asdict(options), gt_stats, where(gt.depth_dir) if gt.depth_dir else None])
+    def stats(p: Path) -> list:  # a GT file, or every file of a GT folder: an edited one is evaluated again
+        files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
+        return [(where(q), q.stat().st_size, q.stat().st_mtime_ns) for q in files]
+
+    gt_stats = [stats(p) for p in (gt.mesh, gt.cameras, gt.depth_dir) if p is not None]
+    fp = _hash([fus_fp, asdict(options), gt_stats])
     metrics_path = work / "metrics.json"
     if not (options.enabled and gt.any):
         _retire(run, "evaluation")
