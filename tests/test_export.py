@@ -162,6 +162,7 @@ def test_nerfstudio_per_frame_intrinsics_when_cameras_differ(work, tmp_path):
     shutil.rmtree(w / "sfm" / "model")
     (w / "sfm" / "model").mkdir()
     rec2.write_binary(str(w / "sfm" / "model"))
+    (w / "sfm" / "state.json").unlink()  # a model made by hand, not SfM's (load_sfm refuses an edited SfM result)
     out = tmp_path / "ns"
     p = _cli(w, "format=nerfstudio", f"out={out}", "num_points=100")
     assert p.returncode == 0, p.stderr
