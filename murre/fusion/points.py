@@ -13,12 +13,34 @@ Neighbours: the views sharing most SfM points with ``i`` (``neighbors`` mapping,
 Streaming: only the reference view and a small LRU cache of neighbour depth maps are in memory, and the
 points go straight to disk (:class:`murre.fusion.ply.PointStreamWriter`).
 
-Voxel downsampling (``voxel_size``; the reconstruction passes the TSDF voxel unless ``keep_all``): the
-points are merged per voxel (mean position and colour) as they stream in, so the cloud has the mesh's
-resolution instead of one point per consistent pixel (a 6 MP view gives millions).
+At the output's resolution (the default when there is an output voxel, ``voxel_size``; the reconstruction
+passes the TSDF voxel): the cloud has one point per voxel (the mean position and colour of the consistent
+pixels in it), so checking every pixel of a 6 MP view is mostly work thrown away (30.7 M pixels checked
+for 98,643 points on 11 views of 3072x2048).  Per reference view:
+
+1. *Tiles at the voxel's footprint.*  A pixel at depth ``d`` sees a voxel ``voxel f / d`` pixels wide.  The
+   depth map is cut into a quadtree of square tiles, each as large as possible (a power of two) but no
+   wider than ``voxel f / (d samples_per_voxel)`` for every pixel in it, and without pixels lacking depth
+   (those tiles are split down to single pixels).  A tile's corner pixel is checked and stands for the
+   tile's pixels (its weight in the voxel mean): about ``samples_per_voxel^2`` checks per voxel and view.
+2. *Refinement where it is undecided.*  Consistency flickers pixel by pixel where a neighbour agrees
+   just about (the round trip quantises to the neighbour's pixels), and many voxels of the full-resolution
+   cloud hold only a few consistent pixels.  So every pixel of a tile is checked (weight 1 each) when its
+   corner is *nearly* consistent: at least ``min_consistent`` neighbours agree within the looser bounds
+   ``max_reprojection_px + refine_margin`` px and ``max_relative_depth x (1 + refine_margin)``.
+
+The check is the full-resolution one (the neighbours' depth maps are read at full size), in float32 with
+the two projections folded into one 3x3 map per neighbour; pixels are processed in chunks, neighbour by
+neighbour.  Measured on 11 views of 3072x2048 (KNN baseline depth, docs/measurements/fusion.md): about a
+third of the pixels are checked, the cloud is within 0.05 voxel (Chamfer) and 3 % (count) of the
+full-resolution one.
+
+``keep_all`` (and no voxel at all): every pixel (every ``stride``-th) is checked and every consistent pixel
+is a point, streamed to disk as it comes: the behaviour before the output-resolution check, byte for byte.
 """
 from __future__ import annotations
 
+import os
 import time
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
@@ -31,7 +53,7 @@ from murre.fusion.views import FusionView
 from murre.scene import SceneError
 
 __all__ = ["PointFusionOptions", "FusedPoints", "fuse_points", "neighbors_from_point_ids", "neighbors_by_distance",
-           "consistency_counts", "VoxelMerge"]
+           "consistency_counts", "check_pixels", "VoxelMerge", "voxel_tiles"]
 
 
 @dataclass
@@ -45,8 +67,12 @@ class PointFusionOptions:
     stride: int = 1  # every stride-th pixel (both axes) of a reference view
     average: bool = True
     cache_size: int = 16  # neighbour depth maps held at once
-    keep_all: bool = False  # false: one point per voxel (mean), at voxel_size
+    keep_all: bool = False  # true: check every pixel, one point per consistent pixel (no voxel merge)
     voxel_size: float | None = None  # scene units; None: the TSDF voxel
+    samples_per_voxel: float = 1.0  # output-resolution check: tile corners per voxel width (module docstring)
+    refine_margin: float = 1.0  # ... every pixel of a tile whose corner agrees within these looser bounds
+    chunk: int = 1 << 16  # output-resolution check: pixels per chunk (bounds the temporaries)
+    threads: int = 0  # ... chunks checked in parallel by this many threads (0: every CPU this process may use)
 
     def validate(self) -> None:
         if self.num_neighbors < 1:
@@ -57,7 +83,18 @@ class PointFusionOptions:
             raise ValueError(f"points stride must be >= 1, got {self.stride}")
         if self.cache_size < 1:
             raise ValueError(f"points cache_size must be >= 1, got {self.cache_size}")
-        for name in ("max_reprojection_px", "max_relative_depth", "depth_max_factor"):
+        if not isinstance(self.keep_all, bool):
+            raise ValueError(f"points keep_all must be true or false, got {self.keep_all!r}")
+        if self.keep_all and self.voxel_size is not None:
+            raise ValueError(f"points voxel_size={self.voxel_size!r} has no effect with keep_all=true (every consistent "
+                             f"pixel is a point); set one of them")
+        if self.chunk < 1:
+            raise ValueError(f"points chunk must be >= 1, got {self.chunk}")
+        if self.threads < 0:
+            raise ValueError(f"points threads must be >= 0 (0: every CPU), got {self.threads}")
+        if not (self.refine_margin >= 0 and np.isfinite(self.refine_margin)):
+            raise ValueError(f"points refine_margin must be a number >= 0, got {self.refine_margin!r}")
+        for name in ("max_reprojection_px", "max_relative_depth", "depth_max_factor", "samples_per_voxel"):
             v = getattr(self, name)
             if not (v > 0 and np.isfinite(v)):
                 raise ValueError(f"points {name} must be a positive number, got {v!r}")
@@ -165,9 +202,29 @@ def consistency_counts(ref: FusionView, ref_depth: np.ndarray, rows: np.ndarray,
     return X, count, acc
 
 
+def _sum_per_key(keys: np.ndarray, vals: np.ndarray, cnt: np.ndarray):
+    """(unique keys sorted, per-key sums of vals (M, 6), per-key sums of cnt) of (N, 3) int64 keys."""
+    lo = keys.min(0)
+    span = keys.max(0) - lo
+    if (span < (1 << 21)).all():  # one int64 per voxel: a much faster unique than rows
+        k = keys - lo
+        packed = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+        up, inv = np.unique(packed, return_inverse=True)
+        m = (1 << 21) - 1
+        uk = np.stack([up >> 42, (up >> 21) & m, up & m], 1) + lo
+    else:
+        uk, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    sums = np.stack([np.bincount(inv, weights=vals[:, j], minlength=len(uk)) for j in range(vals.shape[1])], 1)
+    return uk, sums, np.bincount(inv, weights=cnt, minlength=len(uk))
+
+
 class VoxelMerge:
     """Running per-voxel means of streamed points and colours (``add`` in any order; ``result`` sorted by
-    voxel, so the output does not depend on how the points were batched)."""
+    voxel, so the output does not depend on how the points were batched, up to float rounding).  Each
+    batch is summed per voxel as it arrives (a view's points fall in far fewer voxels), and the batches'
+    sums are merged once they hold ``max(buffer, voxels so far)`` entries: memory and merge work follow
+    the voxels, not the points or the views."""
 
     def __init__(self, voxel_size: float, buffer: int = 1 << 21):
         if not voxel_size > 0:
@@ -177,43 +234,37 @@ class VoxelMerge:
         self.sums = np.zeros((0, 6), np.float64)
         self.count = np.zeros(0, np.float64)
         self.added = 0
-        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
+        self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (keys, weighted sums, weights)
         self._n_pending = 0
         self._buffer = int(buffer)
 
-    def add(self, points: np.ndarray, colors: np.ndarray) -> None:
+    def add(self, points: np.ndarray, colors: np.ndarray, weights: np.ndarray | None = None) -> None:
+        """``weights`` (N,): what each point counts for in its voxel's mean (None: 1 each)."""
         P = np.asarray(points, np.float64).reshape(-1, 3)
         if len(P) == 0:
             return
-        self._pending.append((P, np.asarray(colors, np.float64).reshape(-1, 3)))
-        self._n_pending += len(P)
+        C = np.asarray(colors, np.float64).reshape(-1, 3)
+        W = np.ones(len(P)) if weights is None else np.asarray(weights, np.float64).reshape(-1)
+        if len(W) != len(P) or len(C) != len(P):
+            raise ValueError(f"VoxelMerge: {len(P)} points, {len(C)} colours, {len(W)} weights")
         self.added += len(P)
+        vals = np.concatenate([P, C], 1)
+        if weights is not None:
+            vals *= W[:, None]
+        entry = _sum_per_key(np.floor(P / self.voxel).astype(np.int64), vals, W)
+        self._pending.append(entry)
+        self._n_pending += len(entry[0])
         if self._n_pending >= max(self._buffer, len(self.keys)):
             self._merge()
 
     def _merge(self) -> None:
         if not self._pending:
             return
-        P = np.concatenate([p for p, _ in self._pending])
-        C = np.concatenate([c for _, c in self._pending])
+        keys = np.concatenate([self.keys] + [k for k, _, _ in self._pending])
+        vals = np.concatenate([self.sums] + [v for _, v, _ in self._pending])
+        cnt = np.concatenate([self.count] + [c for _, _, c in self._pending])
         self._pending, self._n_pending = [], 0
-        keys = np.concatenate([self.keys, np.floor(P / self.voxel).astype(np.int64)])
-        vals = np.concatenate([self.sums, np.concatenate([P, C], 1)])
-        cnt = np.concatenate([self.count, np.ones(len(P))])
-        lo = keys.min(0)
-        span = keys.max(0) - lo
-        if (span < (1 << 21)).all():  # one int64 per voxel: a much faster unique than rows
-            k = keys - lo
-            packed = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
-            up, inv = np.unique(packed, return_inverse=True)
-            m = (1 << 21) - 1
-            uk = np.stack([up >> 42, (up >> 21) & m, up & m], 1) + lo
-        else:
-            uk, inv = np.unique(keys, axis=0, return_inverse=True)
-        inv = inv.reshape(-1)
-        self.keys = uk
-        self.sums = np.stack([np.bincount(inv, weights=vals[:, j], minlength=len(uk)) for j in range(6)], 1)
-        self.count = np.bincount(inv, weights=cnt, minlength=len(uk))
+        self.keys, self.sums, self.count = _sum_per_key(keys, vals, cnt)
 
     def result(self) -> tuple[np.ndarray, np.ndarray]:
         """(points (M, 3), colours (M, 3)): one per occupied voxel, the mean of its points."""
@@ -222,14 +273,180 @@ class VoxelMerge:
         return mean[:, :3], mean[:, 3:]
 
 
+def voxel_tiles(depth: np.ndarray, valid: np.ndarray, K: np.ndarray, voxel: float, samples_per_voxel: float,
+                max_size: int = 1024) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The quadtree tiles of one depth map at the voxel's footprint (module docstring, step 1):
+    ``(rows, cols, sizes)`` of their corner pixels, finest tiles first, each in row-major order.
+
+    A tile of side ``s`` (a power of two, at most ``max_size``) is a leaf when every pixel in it has depth
+    and allows ``s <= voxel f / (d samples_per_voxel)``, and its parent does not; a pixel without depth is
+    in no tile.  The tiles partition the pixels with depth."""
+    h, w = depth.shape
+    if not valid.any():
+        z = np.zeros(0, np.int64)
+        return z, z, z
+    f = 0.5 * (float(K[0, 0]) + float(K[1, 1]))
+    allow = np.zeros(depth.shape, np.float32)  # the widest tile each pixel allows (0: no depth)
+    allow[valid] = voxel * f / (samples_per_voxel * depth[valid])
+    top = 0
+    widest = float(allow.max())
+    while (2 << top) <= min(max_size, max(h, w)) and (2 << top) <= widest:
+        top += 1
+    S = 1 << top
+    H, W = -(-h // S) * S, -(-w // S) * S
+    amin = np.zeros((H, W), np.float32)
+    amin[:h, :w] = allow
+    ok = [valid if (H, W) == (h, w) else np.pad(valid, ((0, H - h), (0, W - w)))]
+    for k in range(1, top + 1):  # min over each 2x2 block: the narrowest pixel decides
+        amin = np.minimum(np.minimum(amin[0::2, 0::2], amin[1::2, 0::2]), np.minimum(amin[0::2, 1::2], amin[1::2, 1::2]))
+        ok.append(amin >= (1 << k))
+    rows, cols, sizes = [], [], []
+    for k in range(top + 1):
+        leaf = ok[k]
+        if k < top:  # a child of a leaf is not a leaf
+            leaf = leaf & ~np.repeat(np.repeat(ok[k + 1], 2, 0), 2, 1)
+        r, c = np.nonzero(leaf)
+        rows.append(r << k)
+        cols.append(c << k)
+        sizes.append(np.full(len(r), 1 << k, np.int64))
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(sizes)
+
+
+def _tile_pixels(rows: np.ndarray, cols: np.ndarray, sizes: np.ndarray):
+    """(rows, cols) of every pixel of the tiles but their corners (row-major within each tile)."""
+    out_r, out_c = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    for s in np.unique(sizes):
+        if s == 1:
+            continue
+        sel = np.flatnonzero(sizes == s)
+        dr, dc = np.divmod(np.arange(1, s * s), s)
+        out_r.append((rows[sel][:, None] + dr[None]).ravel())
+        out_c.append((cols[sel][:, None] + dc[None]).ravel())
+    return np.concatenate(out_r), np.concatenate(out_c)
+
+
+def check_pixels(ref: FusionView, ref_depth: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                 neighbours: Sequence[tuple[FusionView, np.ndarray]], options: PointFusionOptions, depth_max: float,
+                 bounds: bool = False):
+    """The consistency check of :func:`consistency_counts` in float32, chunked: ``(P (N, 3) world points,
+    count (N,), loose (N,))``.  ``P`` is the fused point (the mean of the pixel's point and the agreeing
+    neighbours' points with ``options.average``); with ``bounds``, ``loose`` counts the neighbours that
+    agree within the refinement's looser bounds (module docstring; else None)."""
+    f4 = np.float32
+    h, w = ref_depth.shape
+    Ki, Ti = ref.K_at(w, h), ref.cam_from_world
+    n = len(rows)
+    P = np.empty((n, 3), np.float64)
+    count = np.zeros(n, np.int32)
+    loose = np.zeros(n, np.int32) if bounds else None
+    err_max, rel_max = options.max_reprojection_px, options.max_relative_depth
+    err_loose, rel_loose = err_max + options.refine_margin, rel_max * (1.0 + options.refine_margin)
+    maps = []  # per neighbour: camera i -> pixels of j (H, e), pixels of j -> camera i (G, g)
+    Ri, ti = Ti[:, :3], Ti[:, 3]
+    Kii = np.linalg.inv(Ki)
+    for view, Dj in neighbours:
+        hj, wj = Dj.shape
+        Kj, Tj = view.K_at(wj, hj), view.cam_from_world
+        A = Tj[:, :3] @ Ri.T
+        b = Tj[:, 3] - A @ ti
+        G = A.T @ np.linalg.inv(Kj)
+        maps.append((Dj, wj, hj, (Kj @ A @ Kii).astype(f4), (Kj @ b).astype(f4), G.astype(f4), (-A.T @ b).astype(f4)))
+    fx, fy, cx, cy = (f4(Ki[0, 0]), f4(Ki[1, 1]), f4(Ki[0, 2]), f4(Ki[1, 2]))
+
+    def run(s: int) -> None:  # one chunk; chunks write disjoint slices (threads: numpy releases the GIL)
+        r, c = rows[s:s + options.chunk], cols[s:s + options.chunk]
+        d = ref_depth[r, c].astype(f4)
+        pc, pr = c.astype(f4) + f4(0.5), r.astype(f4) + f4(0.5)
+        hom = np.stack([pc * d, pr * d, d], 1)  # homogeneous pixel x depth of the reference view
+        cnt = np.zeros(len(r), np.int32)
+        lo = np.zeros(len(r), np.int32) if bounds else None
+        acc = hom @ Kii.T.astype(f4)  # the pixel's point in camera i
+        for Dj, wj, hj, H, e, G, g in maps:
+            uvw = hom @ H.T + e
+            z = uvw[:, 2]
+            zs = np.where(z > 0, z, f4(1))
+            u, v = uvw[:, 0] / zs, uvw[:, 1] / zs
+            idx = np.flatnonzero((z > 0) & (u >= 0) & (u < wj) & (v >= 0) & (v < hj))
+            cj, rj = u[idx].astype(np.int64), v[idx].astype(np.int64)  # floor (u, v >= 0)
+            dj = Dj[rj, cj]
+            good = (dj > 0) & (dj <= depth_max)
+            idx, cj, rj, dj = idx[good], cj[good], rj[good], dj[good]
+            if len(idx) == 0:
+                continue
+            hj_ = np.stack([(cj.astype(f4) + f4(0.5)) * dj, (rj.astype(f4) + f4(0.5)) * dj, dj], 1)
+            Xj = hj_ @ G.T + g  # the neighbour's point in camera i
+            zi = Xj[:, 2]
+            zsi = np.where(zi > 0, zi, f4(1))
+            err2 = (Xj[:, 0] / zsi * fx + cx - pc[idx]) ** 2 + (Xj[:, 1] / zsi * fy + cy - pr[idx]) ** 2
+            rel = np.abs(zi - d[idx]) / d[idx]
+            front = zi > 0
+            agree = front & (err2 <= f4(err_max * err_max)) & (rel <= f4(rel_max))
+            a = idx[agree]
+            cnt[a] += 1
+            acc[a] += Xj[agree]
+            if bounds:
+                lo[idx[front & (err2 <= f4(err_loose * err_loose)) & (rel <= f4(rel_loose))]] += 1
+        X = (acc / (cnt + 1)[:, None]) if options.average else hom @ Kii.T.astype(f4)
+        P[s:s + len(r)] = (X.astype(np.float64) - ti) @ Ri  # R^T (X - t)
+        count[s:s + len(r)] = cnt
+        if bounds:
+            loose[s:s + len(r)] = lo
+
+    starts = range(0, n, options.chunk)
+    threads = min(_threads(options.threads), len(starts))
+    if threads <= 1:
+        for s in starts:
+            run(s)
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(run, starts))
+    return P, count, loose
+
+
+def _threads(n: int) -> int:
+    """``n`` threads, or (0) the CPUs this process may use."""
+    if n > 0:
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _view_at_voxel(ref: FusionView, D: np.ndarray, valid: np.ndarray, neighbours, opt: PointFusionOptions,
+                   depth_max: float, voxel: float):
+    """The output-resolution check of one reference view: (rows, cols, P, weights, checked) of its
+    consistent pixels, weights in pixels of the depth map (module docstring)."""
+    st, m = opt.stride, opt.min_consistent
+    Ds, Vs = (D, valid) if st == 1 else (D[::st, ::st], valid[::st, ::st])
+    h, w = D.shape
+    K = ref.K_at(w, h)
+    tr, tc, size = voxel_tiles(Ds, Vs, K * np.array([[1 / st], [1 / st], [1]]), voxel, opt.samples_per_voxel)
+    P, count, loose = check_pixels(ref, D, tr * st, tc * st, neighbours, opt, depth_max, bounds=True)
+    keep = count >= m
+    undecided = (size > 1) & (loose >= m)  # every pixel of the tile checked
+    weight = (size * st) ** 2.0
+    weight[undecided] = st * st
+    ur, uc = _tile_pixels(tr[undecided], tc[undecided], size[undecided])
+    P2, count2, _ = check_pixels(ref, D, ur * st, uc * st, neighbours, opt, depth_max)
+    k2 = count2 >= m
+    return (np.concatenate([tr[keep], ur[k2]]) * st, np.concatenate([tc[keep], uc[k2]]) * st,
+            np.concatenate([P[keep], P2[k2]]),
+            np.concatenate([weight[keep], np.full(int(k2.sum()), float(st * st))]), len(tr) + len(ur))
+
+
 def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: PointFusionOptions | None = None,
                 neighbors: Mapping[str, Sequence[str]] | None = None, scene_diagonal: float | None = None,
                 log: Callable[[str], None] = print, progress: bool = True,
                 voxel_size: float | None = None) -> FusedPoints:
     """Fuse the views into a coloured point cloud written to ``out_path`` (binary PLY, atomically).
 
-    ``voxel_size``: merge the points per voxel of that size (see the module docstring); None: every
-    consistent pixel is a point."""
+    The output voxel is ``options.voxel_size``, else ``voxel_size`` (the reconstruction passes the TSDF's):
+    with one, the check runs at the output's resolution and the points are merged per voxel (see the module
+    docstring); with ``options.keep_all`` or without a voxel, every pixel is checked and every consistent
+    pixel is a point."""
     from tqdm.auto import tqdm
 
     from murre.fusion.ply import PointStreamWriter
@@ -238,6 +455,8 @@ def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: Poin
     opt.validate()
     if not views:
         raise SceneError("point fusion: no views to fuse")
+    if voxel_size is not None and not (voxel_size > 0 and np.isfinite(voxel_size)):
+        raise ValueError(f"point fusion voxel_size must be a positive number or None, got {voxel_size!r}")
     t0 = time.perf_counter()
     if opt.depth_max is not None:
         depth_max = float(opt.depth_max)
@@ -245,6 +464,7 @@ def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: Poin
         depth_max = opt.depth_max_factor * float(scene_diagonal)
     else:
         depth_max = np.inf
+    voxel = None if opt.keep_all else (opt.voxel_size if opt.voxel_size is not None else voxel_size)
     by_name = {v.name: v for v in views}
     nb = neighbors_by_distance(views, opt.num_neighbors) if neighbors is None else neighbors
     cache: OrderedDict[str, np.ndarray] = OrderedDict()
@@ -259,22 +479,37 @@ def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: Poin
             cache.popitem(last=False)
         return d
 
-    total_px = kept = 0
-    merge = VoxelMerge(voxel_size) if voxel_size else None
+    total_px = checked = kept = 0
+    merge = VoxelMerge(voxel) if voxel is not None else None
     with PointStreamWriter(out_path, colors=True) as writer:
         for ref in tqdm(views, desc="point fusion", unit="view", disable=not progress, leave=False):
             D = ref.load_depth(log)
             h, w = D.shape
             mask = (D > 0) & (D <= depth_max)
+            names = [n for n in nb.get(ref.name, []) if n in by_name and n != ref.name][:opt.num_neighbors]
+            if merge is not None:  # at the output's resolution
+                total_px += int(np.count_nonzero(mask[::opt.stride, ::opt.stride]))
+                if not mask.any():
+                    continue
+                neigh = [(by_name[n], depth_of(n)) for n in names]
+                rows, cols, P, weights, n_checked = _view_at_voxel(ref, D, mask, neigh, opt, depth_max, voxel)
+                checked += n_checked
+                if len(rows) == 0:
+                    continue
+                color = ref.load_color(w, h)
+                C = color[rows, cols] if color is not None else np.full((len(rows), 3), 0.5)
+                merge.add(P, C, weights)
+                kept += len(rows)
+                continue
             if opt.stride > 1:
                 sub = np.zeros_like(mask)
                 sub[::opt.stride, ::opt.stride] = True
                 mask &= sub
             rows, cols = np.nonzero(mask)
             total_px += len(rows)
+            checked += len(rows)
             if len(rows) == 0:
                 continue
-            names = [n for n in nb.get(ref.name, []) if n in by_name and n != ref.name][:opt.num_neighbors]
             neigh = [(by_name[n], depth_of(n)) for n in names]
             X, count, acc = consistency_counts(ref, D, rows, cols, neigh, opt, depth_max)
             keep = count >= opt.min_consistent
@@ -283,22 +518,23 @@ def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: Poin
             P = acc[keep] / (count[keep] + 1)[:, None] if opt.average else X[keep]
             color = ref.load_color(w, h)
             C = color[rows[keep], cols[keep]] if color is not None else np.full((int(keep.sum()), 3), 0.5)
-            if merge is not None:
-                merge.add(P, C)
-            else:
-                writer.add(P, C)
+            writer.add(P, C)
             kept += int(keep.sum())
         written = kept
         if merge is not None:
             P, C = merge.result()
             writer.add(P, C)
             written = len(P)
-    stats = {"method": "points", "views": len(views), "pixels": int(total_px), "consistent": int(kept),
-             "points": int(written), "voxel_size": voxel_size, "kept_fraction": kept / max(total_px, 1),
-             "depth_max": depth_max, "seconds": time.perf_counter() - t0, "options": asdict(opt)}
-    log(f"[fusion] points: {kept} of {total_px} pixels consistent in >= {opt.min_consistent} views "
-        f"({100 * stats['kept_fraction']:.1f} %) in {stats['seconds']:.1f} s")
-    if merge is not None:
-        log(f"[fusion] points voxel-downsampled to {voxel_size:.4g} (the TSDF voxel unless points.voxel_size is "
-            f"set): {kept} -> {written} points (points.keep_all=true keeps every consistent pixel)")
+    stats = {"method": "points", "views": len(views), "pixels": int(total_px), "checked": int(checked),
+             "consistent": int(kept), "points": int(written), "voxel_size": voxel,
+             "kept_fraction": kept / max(checked, 1), "depth_max": depth_max,
+             "seconds": time.perf_counter() - t0, "options": asdict(opt)}
+    if merge is None:
+        log(f"[fusion] points: {kept} of {total_px} pixels consistent in >= {opt.min_consistent} views "
+            f"({100 * stats['kept_fraction']:.1f} %) in {stats['seconds']:.1f} s")
+    else:
+        log(f"[fusion] points at the output voxel {voxel:.4g} (the TSDF voxel unless points.voxel_size is set): "
+            f"{checked} of {total_px} pixels checked, {kept} consistent in >= {opt.min_consistent} views "
+            f"({100 * stats['kept_fraction']:.1f} %) -> {written} points in "
+            f"{stats['seconds']:.1f} s (points.keep_all=true checks every pixel and keeps every consistent one)")
     return FusedPoints(Path(out_path), written, stats)

@@ -332,12 +332,12 @@ def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, lo
     """Fuse the depth maps of a work folder into ``mesh.ply`` / ``points.ply`` there; returns the stats.
 
     The views are the SfM model's registered views with a finished depth map, in the SfM frame.  Depth
-    maps larger than ``options.max_resolution`` are read downscaled; the fused points are voxel-downsampled
-    to the TSDF voxel unless ``points.keep_all``."""
-    from murre.fusion.points import fuse_points, neighbors_by_distance, neighbors_from_point_ids
+    maps larger than ``options.max_resolution`` are read downscaled; the points are fused at the TSDF
+    voxel (``points.voxel_size`` if set: one point per voxel, checked at that resolution) unless
+    ``points.keep_all`` (every pixel checked, every consistent pixel a point)."""
+    from murre.fusion.points import fuse_points
     from murre.fusion.tsdf import fuse_tsdf, resolve_geometry
     from murre.fusion.views import fusion_views, scene_bounds, sfm_points
-    from murre.sparse import load_view_points, sparse_path
 
     work = Path(work_dir)
     fo = options or FusionOptions()
@@ -361,16 +361,7 @@ def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, lo
         mesh.write(work / "mesh.ply")
         stats["tsdf"] = mesh.stats
     if fo.method in ("both", "points"):
-        k = fo.points.num_neighbors
-        nb = neighbors_by_distance(fviews, k)
-        if fo.neighbors == "shared_points":
-            ids = {}
-            for v in fviews:
-                p = sparse_path(work, v.name)
-                vp = load_view_points(p) if p.is_file() else None
-                ids[v.name] = vp.point3D_id if vp is not None and vp.point3D_id is not None else np.zeros(0, np.int64)
-            shared = neighbors_from_point_ids(ids, k)
-            nb = {n: (shared.get(n) or nb[n]) for n in nb}
+        nb = point_neighbors(work, fviews, fo)
         voxel = None
         if not fo.points.keep_all:
             voxel = fo.points.voxel_size or resolve_geometry(fviews, bounds, fo.tsdf).voxel_size
@@ -378,6 +369,25 @@ def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, lo
                           log=log, progress=progress, voxel_size=voxel)
         stats["points"] = res.stats
     return stats
+
+
+def point_neighbors(work_dir: Path | str, fviews, options: FusionOptions) -> dict[str, list[str]]:
+    """Point fusion's neighbours of each view: ``options.neighbors`` (shared SfM points, where a view has
+    none the nearest cameras) among ``fviews`` of the work folder."""
+    from murre.fusion.points import neighbors_by_distance, neighbors_from_point_ids
+    from murre.sparse import load_view_points, sparse_path
+
+    k = options.points.num_neighbors
+    nb = neighbors_by_distance(fviews, k)
+    if options.neighbors == "shared_points":
+        ids = {}
+        for v in fviews:
+            p = sparse_path(work_dir, v.name)
+            vp = load_view_points(p) if p.is_file() else None
+            ids[v.name] = vp.point3D_id if vp is not None and vp.point3D_id is not None else np.zeros(0, np.int64)
+        shared = neighbors_from_point_ids(ids, k)
+        nb = {n: (shared.get(n) or nb[n]) for n in nb}
+    return nb
 
 
 def format_run_summary(r: ReconstructionResult) -> str:
