@@ -41,7 +41,8 @@ def _run_script(name: str, *args: str, timeout: int = 600) -> str:
 
 def test_release_conditioning_drops_points_at_or_below_d_min():
     """The reference's conditioning is the release's: the whole map clipped and normalised, n <= 0 empty."""
-    bench = _script("bench_inference")
+    from murre.depth import bench
+
     sparse = np.zeros((8, 10), np.float32)
     pts = {(1, 1): 5.0, (1, 8): 6.0, (6, 2): 7.0, (6, 7): 8.0, (3, 5): 0.5}  # (3, 5): far below 0.8 x P2
     for (r, c), z in pts.items():
@@ -70,6 +71,16 @@ def test_bench_inference_reference_matches_ours_on_tiny_models():
     assert "| ours | lcm | 1 | 1 | 1 |" in out and out.count("round 1: ours ") == 2  # per-round progress
     rows = [line.split("|") for line in out.splitlines() if line.startswith(("| ours |", "| reference |"))]
     assert len(rows) == 4 and all(float(r[14]) >= 0 and float(r[15]) >= 0 for r in rows)  # FLOPs counted
+    # each phase's rate beside the measured fp32 peak, printed with the CPU model and its SIMD level
+    assert "measured fp32 peak" in out and ("AVX" in out or "SIMD" in out or "no AVX2" in out)
+    table = [line for line in out.splitlines() if line.startswith("| method |")]
+    assert table and table[0].split("|")[18:22] == [" encode GFLOP/s ", " denoise GFLOP/s ", " decode GFLOP/s ",
+                                                    " % of fp32 peak "]
+    for r in rows:
+        for cell in r[18:21]:  # "12.3 (8 %)"
+            g, share = cell.split()[0], cell.split("(")[1].split()[0]
+            assert float(g) > 0 and float(share) >= 0
+        assert float(r[21]) >= 0
     # equal up to float32 rounding and KNN distance ties (broken differently by the two densifications)
     lines = [line for line in out.splitlines() if "|ours - reference|" in line]
     dmax = [float(line.split("max ")[1].split(",")[0]) for line in lines]
@@ -107,3 +118,20 @@ def test_bench_gpu_script_says_when_there_is_no_gpu():
     r = subprocess.run(["bash", str(REPO / "scripts" / "bench_gpu.sh")], cwd=REPO, env=env, capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and "no CUDA GPU" in r.stderr and "--tiny" in r.stderr
+
+
+def test_bench_fusion_and_conditioning_print_work_and_rates():
+    """bench_fusion's room mode (each fusion in a fresh process) and bench_conditioning at toy sizes: the
+    tables carry each stage's work and rate beside its time, and the machine line."""
+    out = _run_script("bench_fusion", "--views", "6", "--width", "48", "--height", "36", "--voxel", "0.15",
+                      "--methods", "tsdf", "points", "points_full")
+    assert "CPU: " in out and "load " in out
+    rows = {line.split("|")[2].strip(): line.split("|") for line in out.splitlines() if line.startswith("| 6 |")}
+    assert set(rows) == {"tsdf", "points", "points_full"}
+    assert "voxels" in rows["tsdf"][8] and "px/s" in rows["tsdf"][9]
+    for m in ("points", "points_full"):
+        assert "px checked" in rows[m][8] and "px/s" in rows[m][9] and rows[m][10].strip().endswith("points")
+    out = _run_script("bench_conditioning", "--height", "24", "--width", "32", "--points", "30", "--repeats", "2")
+    assert "CPU: " in out and "total px/s" in out
+    lines = [line for line in out.splitlines() if line.strip().endswith("x") and "uniform" in line]
+    assert len(lines) == 1 and "px/s" not in lines[0]  # the rate cell is a number with an SI prefix

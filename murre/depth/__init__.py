@@ -1,0 +1,1 @@
+"""Depth stage: per-view depth; its benchmarks in bench.py."""
