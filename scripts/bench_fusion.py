@@ -42,6 +42,8 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", type=Path, help="render into this folder (kept) instead of a temporary one")
     ap.add_argument("--work-dir", type=Path, help="benchmark the fusions of this reconstruction work folder")
     ap.add_argument("--repeats", type=int, default=1, help="--work-dir: interleaved rounds (median reported)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="--work-dir: point fusion threads (default: the stage's, every CPU); the TSDF's: OMP_NUM_THREADS")
     ap.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--method", default="tsdf", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -52,7 +54,7 @@ def main(argv=None) -> int:
     if a.work_dir:
         with tempfile.TemporaryDirectory(prefix="bench_fusion_") as tmp:
             rows, cmp = bench.work_dir_benchmark(a.work_dir, Path(tmp), a.methods or ["tsdf", "points", "points_full"],
-                                                 a.repeats)
+                                                 a.repeats, a.threads)
         print()
         print_table(rows, bench.WORK_DIR_COLUMNS, f"{machine_line()}; median of {a.repeats} interleaved round(s)")
         if cmp:

@@ -17,6 +17,7 @@ pixels against up to ``num_neighbors`` neighbours each (``checked`` pixels x nei
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -206,15 +207,19 @@ def _merged_full_cloud(path: Path, voxel: float) -> np.ndarray:
 
 
 def work_dir_benchmark(work_dir: Path, out_dir: Path, methods=("tsdf", "points", "points_full"), repeats: int = 1,
-                       say: Callable[[str], None] = print) -> tuple[list[dict], dict]:
+                       threads: int | None = None, say: Callable[[str], None] = print) -> tuple[list[dict], dict]:
     """The fusions of a work folder, interleaved ``repeats`` times (median time); returns the rows and the
-    comparison of the output-resolution cloud with the full-resolution one (when both ran)."""
+    comparison of the output-resolution cloud with the full-resolution one (when both ran).  ``threads``:
+    the point fusion's (``points.threads``; the TSDF's are Open3D's, ``OMP_NUM_THREADS``)."""
     from murre.fusion import read_points_ply
 
     views, bounds, nb, voxel, fo = work_dir_inputs(work_dir)
+    if threads is not None:
+        fo.points.threads = int(threads)
     pixels_in = depth_pixels(views)
     w, h = views[0].capped_size() or views[0].depth_size
-    say(f"{work_dir}: {len(views)} views, depth {w}x{h}, {si(pixels_in)}px with depth, voxel {voxel:.4g}")
+    say(f"{work_dir}: {len(views)} views, depth {w}x{h}, {si(pixels_in)}px with depth, voxel {voxel:.4g}; "
+        f"point fusion threads {fo.points.threads or 'all'}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
     runs: dict[str, list[dict]] = {m: [] for m in methods}
     for r in range(max(1, repeats)):
         for m in methods:
