@@ -10,8 +10,9 @@ and the agreeing neighbours' points (``average``), coloured from the reference i
 
 Neighbours: the views sharing most SfM points with ``i`` (``neighbors`` mapping, see
 :func:`neighbors_from_point_ids`), else the nearest camera centres among views looking the same way.
-Streaming: only the reference view and a small LRU cache of neighbour depth maps are in memory, and the
-points go straight to disk (:class:`murre.fusion.ply.PointStreamWriter`).
+Streaming: only the reference view and a small LRU cache of neighbour depth maps are in memory; the
+points are summed per voxel as they come (:class:`VoxelMerge`) or, with ``keep_all``, go straight to disk
+(:class:`murre.fusion.ply.PointStreamWriter`).
 
 At the output's resolution (the default when there is an output voxel, ``voxel_size``; the reconstruction
 passes the TSDF voxel): the cloud has one point per voxel (the mean position and colour of the consistent
@@ -31,9 +32,9 @@ for 98,643 points on 11 views of 3072x2048).  Per reference view:
 
 The check is the full-resolution one (the neighbours' depth maps are read at full size), in float32 with
 the two projections folded into one 3x3 map per neighbour; pixels are processed in chunks, neighbour by
-neighbour.  Measured on 11 views of 3072x2048 (KNN baseline depth, docs/measurements/fusion.md): about a
-third of the pixels are checked, the cloud is within 0.05 voxel (Chamfer) and 3 % (count) of the
-full-resolution one.
+neighbour.  Measured on 11 views of 3072x2048 (KNN baseline depth, docs/measurements/fusion.md): 30 % of
+the pixels checked, a Chamfer distance of 0.039 voxel to the full-resolution cloud and 3.0 % fewer points.
+Depth that agrees almost everywhere gains less: most tiles are then refined.
 
 ``keep_all`` (and no voxel at all): every pixel (every ``stride``-th) is checked and every consistent pixel
 is a point, streamed to disk as it comes: the behaviour before the output-resolution check, byte for byte.
