@@ -207,3 +207,17 @@ def test_voxel_tiles_partition_the_pixels_with_depth_at_the_footprint():
         cover[r:r + s, c:c + s] += 1
     assert (cover == valid).all()  # every pixel with depth in exactly one tile, none without
     assert sizes.max() >= 4
+
+
+@pytest.mark.parametrize("size", [(160, 120), (107, 80)])
+def test_colors_at_are_load_color_at_those_pixels(ring, size):
+    """The output-resolution path reads only the colours it keeps (8-bit resize): the full float image's
+    values at those pixels up to rounding."""
+    view = ring[0][3]
+    w, h = size
+    rng = np.random.default_rng(1)
+    rows, cols = rng.integers(0, h, 500), rng.integers(0, w, 500)
+    got = view.colors_at(rows, cols, w, h)
+    want = view.load_color(w, h)[rows, cols]
+    assert got.dtype == np.float32 and got.shape == want.shape
+    assert np.abs(got - want).max() <= 1.01 / 255

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import os
-import statistics
 import subprocess
 import sys
 import time
@@ -230,12 +229,14 @@ def work_dir_benchmark(work_dir: Path, out_dir: Path, methods=("tsdf", "points",
     labels = {"tsdf": "tsdf", "points": "points (output resolution)", "points_full": "points keep_all (every pixel)"}
     rows = []
     for m in methods:
-        med = sorted(runs[m], key=lambda x: x["seconds"])[(len(runs[m]) - 1) // 2]
+        med = sorted(runs[m], key=lambda x: x["seconds"])[(len(runs[m]) - 1) // 2]  # the (lower) median run
         rows.append(_row(labels[m], med, pixels_in))
-    if "tsdf" in runs:
-        t = statistics.median(x["seconds"] for x in runs["tsdf"])
+    if "tsdf" in runs:  # per round (the runs of one round saw the same load), then the median
         for row, m in zip(rows, methods):
-            row["s / tsdf"] = statistics.median(x["seconds"] for x in runs[m]) / t
+            per_round = sorted(a["seconds"] / b["seconds"] for a, b in zip(runs[m], runs["tsdf"]))
+            row["s / tsdf"] = per_round[(len(per_round) - 1) // 2]
+            row["s / tsdf per round"] = " ".join(f"{x:.2f}" for x in (a["seconds"] / b["seconds"]
+                                                                        for a, b in zip(runs[m], runs["tsdf"])))
     comparison = {}
     if "points" in runs and "points_full" in runs:
         fast = read_points_ply(runs["points"][-1]["path"])[0]
@@ -247,4 +248,4 @@ def work_dir_benchmark(work_dir: Path, out_dir: Path, methods=("tsdf", "points",
     return rows, comparison
 
 
-WORK_DIR_COLUMNS = ["fusion", "s", "s / tsdf", "input px", "input px/s", "work", "work/s", "checks/s", "output"]
+WORK_DIR_COLUMNS = ["fusion", "s", "s / tsdf", "s / tsdf per round", "input px", "input px/s", "work", "work/s", "checks/s", "output"]

@@ -497,9 +497,8 @@ def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: Poin
                 checked += n_checked
                 if len(rows) == 0:
                     continue
-                color = ref.load_color(w, h)
-                C = color[rows, cols] if color is not None else np.full((len(rows), 3), 0.5)
-                merge.add(P, C, weights)
+                C = ref.colors_at(rows, cols, w, h)
+                merge.add(P, C if C is not None else np.full((len(rows), 3), 0.5), weights)
                 kept += len(rows)
                 continue
             if opt.stride > 1:

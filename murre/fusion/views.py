@@ -117,6 +117,14 @@ class FusionView:
                              f"is {shape[1]}x{shape[0]}")
         return u
 
+    def colors_at(self, rows: np.ndarray, cols: np.ndarray, width: int, height: int) -> np.ndarray | None:
+        """RGB float32 in [0, 1] of the pixels (rows, cols) of the image at (width, height), or None when there
+        is no image.  8-bit colour images are resized as 8 bits (``INTER_AREA``) and only the pixels asked for
+        are converted: :meth:`load_color` up to rounding, at a fraction of its cost on large images."""
+        if self.image_path is None:
+            return None
+        return _colors_at(self, rows, cols, width, height)
+
     def load_color(self, width: int, height: int) -> np.ndarray | None:
         """RGB float32 in [0, 1] at (width, height), or None when there is no image."""
         if self.image_path is None:
@@ -132,6 +140,18 @@ class FusionView:
         if rgb.shape[:2] != (height, width):
             rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
         return rgb
+
+
+def _colors_at(view: "FusionView", rows: np.ndarray, cols: np.ndarray, width: int, height: int) -> np.ndarray | None:
+    import cv2
+
+    img = cv2.imread(str(view.image_path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+    if img is None or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        color = view.load_color(width, height)  # other formats: read_rgb's rules (and its errors)
+        return None if color is None else color[rows, cols]
+    if img.shape[:2] != (height, width):
+        img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+    return img[rows, cols, ::-1].astype(np.float32) / np.float32(255.0)
 
 
 def fusion_views(work_dir: Path | str, names: Sequence[str] | None = None, log: Callable[[str], None] = print,
