@@ -44,7 +44,6 @@ def write_merged_tables(sweep_dir: Path | str, plots: bool = True) -> dict[str, 
     job (an ablation sweep: one job per variant) are left to :class:`AblationTable`.  Same result with any
     Hydra launcher (basic, submitit_local, submitit_slurm): it reads the jobs' ``results.json`` files."""
 
-
     groups: dict[tuple, list[dict]] = {}
     for r in collect_sweep(sweep_dir):
         if "merged_jobs" in r:  # an earlier merge written into the sweep folder

@@ -162,7 +162,6 @@ def check_images(image_dir: Path, names: list[str], known: dict | None = None) -
     """
     import cv2
 
-
     sizes = {}
     for n in names:
         p = image_dir / n
@@ -501,7 +500,6 @@ def _clear_matches(db: Path) -> None:
 
 def _undistort(model_dir: Path, image_dir: Path, out_dir: Path) -> None:
     import pycolmap
-
 
     tmp = Path(tempfile.mkdtemp(prefix=".tmp_und_", dir=out_dir.parent))
     apply_default_mode(tmp, directory=True)  # mkdtemp makes it 0700

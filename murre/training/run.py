@@ -46,7 +46,6 @@ def build(cfg) -> dict[str, Any]:
     import torch
     from hydra.utils import instantiate
 
-
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.threads))
     # the frozen VAE is in eval mode on purpose
