@@ -44,7 +44,6 @@ def prep_fingerprint(sfm_options: dict | None = None) -> str:
     scene again instead of reusing the old triangulation.  A change of SfM's behaviour behind the same options
     must bump ``PREP_VERSION``."""
 
-
     return _fingerprint({"v": PREP_VERSION, "sfm": dataclasses.asdict(SfmOptions(**dict(sfm_options or {})))})
 
 

@@ -319,7 +319,6 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
     """
     from tqdm.auto import tqdm
 
-
     if views_per_batch < 1:
         raise ValueError(f"views_per_batch must be >= 1, got {views_per_batch}")
     reads_images = bool(getattr(pipe, "reads_images", True))

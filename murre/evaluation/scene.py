@@ -280,7 +280,6 @@ def evaluate_reconstruction(scene_dir: Path | str, work_dir: Path | str, opt: Ev
     """Metrics of the reconstruction in ``work_dir`` against the scene's ground truth (None: no GT)."""
     import open3d as o3d
 
-
     opt = opt or EvaluationOptions()
     gt = find_ground_truth(scene_dir, opt)
     if not opt.enabled or not gt.any:

@@ -328,8 +328,10 @@ def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, lo
     """Fuse the depth maps of a work folder into ``mesh.ply`` / ``points.ply`` there; returns the stats.
 
     The views are the SfM model's registered views with a finished depth map, in the SfM frame.  Depth
-    maps larger than ``options.max_resolution`` are read downscaled; the fused points are voxel-downsampled
-    to the TSDF voxel unless ``points.keep_all``.  Holds the work folder's lock (:mod:`murre.core.lock`)."""
+    maps larger than ``options.max_resolution`` are read downscaled; the points are fused at the TSDF
+    voxel (``points.voxel_size`` if set: one point per voxel, checked at that resolution) unless
+    ``points.keep_all`` (every pixel checked, every consistent pixel a point).  Holds the work folder's lock
+    (:mod:`murre.core.lock`)."""
     work = Path(work_dir)
     fo = options or FusionOptions()
     try:
@@ -357,16 +359,7 @@ def _fuse(work: Path, fo: FusionOptions, log: Callable[[str], None], progress: b
         mesh.write(work / "mesh.ply")
         stats["tsdf"] = mesh.stats
     if fo.method in ("both", "points"):
-        k = fo.points.num_neighbors
-        nb = neighbors_by_distance(fviews, k)
-        if fo.neighbors == "shared_points":
-            ids = {}
-            for v in fviews:
-                p = sparse_path(work, v.name)
-                vp = load_view_points(p) if p.is_file() else None
-                ids[v.name] = vp.point3D_id if vp is not None and vp.point3D_id is not None else np.zeros(0, np.int64)
-            shared = neighbors_from_point_ids(ids, k)
-            nb = {n: (shared.get(n) or nb[n]) for n in nb}
+        nb = point_neighbors(work, fviews, fo)
         voxel = None
         if not fo.points.keep_all:
             voxel = fo.points.voxel_size or resolve_geometry(fviews, bounds, fo.tsdf).voxel_size
@@ -374,6 +367,22 @@ def _fuse(work: Path, fo: FusionOptions, log: Callable[[str], None], progress: b
                           log=log, progress=progress, voxel_size=voxel)
         stats["points"] = res.stats
     return stats
+
+
+def point_neighbors(work_dir: Path | str, fviews, options: FusionOptions) -> dict[str, list[str]]:
+    """Point fusion's neighbours of each view: ``options.neighbors`` (shared SfM points, where a view has
+    none the nearest cameras) among ``fviews`` of the work folder."""
+    k = options.points.num_neighbors
+    nb = neighbors_by_distance(fviews, k)
+    if options.neighbors == "shared_points":
+        ids = {}
+        for v in fviews:
+            p = sparse_path(work_dir, v.name)
+            vp = load_view_points(p) if p.is_file() else None
+            ids[v.name] = vp.point3D_id if vp is not None and vp.point3D_id is not None else np.zeros(0, np.int64)
+        shared = neighbors_from_point_ids(ids, k)
+        nb = {n: (shared.get(n) or nb[n]) for n in nb}
+    return nb
 
 
 def format_run_summary(r: ReconstructionResult) -> str:

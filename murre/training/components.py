@@ -64,7 +64,6 @@ def from_murre(path, allow_bin_weights: bool = False) -> Components:
 def random_sd2(seed: int = 0, prediction_type: str = "epsilon") -> Components:
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
-
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         unet = UNet2DConditionModel(**sd2_unet_config())
@@ -90,7 +89,6 @@ def tiny(seed: int = 0, unet: dict | None = None, vae: dict | None = None, vae_p
     ``tiny_vae_config`` + ``vae`` overrides, or loaded from ``vae_path``); a random (1, ``text_tokens``,
     dim) stand-in for the empty-prompt embedding (2 tokens, like the real unpadded one)."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
-
 
     if vae_path is not None:
 
