@@ -683,7 +683,7 @@ _HOLD = ("import sys, time\nfrom murre.core.lock import work_lock\nwith work_loc
 
 
 def test_every_writer_takes_the_lock(finished, tmp_path):
-    """fuse.py, predict_depth.py and run_sfm.py force=[sfm] stop with one line naming the lock and its holder
+    """fuse.py, predict_depth.py, run_sfm.py force=[sfm] and export.py stop with one line naming the lock and its holder
     while another process holds the work folder, and write nothing.  (Over 20 s on a loaded machine: four
     processes importing torch and pycolmap, side by side.)"""
     from murre.depth.model.tiny import save_tiny_release
@@ -699,7 +699,8 @@ def test_every_writer_takes_the_lock(finished, tmp_path):
         runs = [subprocess.Popen([sys.executable, *map(str, argv)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                  text=True, env=ENV)  # (side by side: each spends its seconds importing)
                 for argv in ([s / "fuse.py", scene], [s / "run_sfm.py", scene, "force=[sfm]"],
-                             [s / "predict_depth.py", scene, f"model.checkpoint={ckpt}", "progress=false"])]
+                             [s / "predict_depth.py", scene, f"model.checkpoint={ckpt}", "progress=false"],
+                             [s / "export.py", work, "format=depth"])]
         for p in runs:
             out, err = p.communicate(timeout=300)
             _one_line_error(subprocess.CompletedProcess(p.args, p.returncode, out, err),

@@ -2,6 +2,7 @@
 write one format."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -9,7 +10,8 @@ from typing import Callable
 
 import numpy as np
 
-from murre.core.atomic import OutputError, os_error_message
+from murre.core.atomic import OutputError, is_writable_dir, os_error_message
+from murre.core.lock import work_lock
 from murre.export.colmap import write_colmap
 from murre.export.depth import write_depth
 from murre.export.frames import resolve_frame
@@ -72,6 +74,13 @@ def export(work_dir: Path | str, fmt: str, out_dir: Path | str | None = None, op
     o.validate()
     out = Path(out_dir) if out_dir is not None else work / "export" / fmt
     check_out_dir(out, work, *input_folders(work))
+    # the work folder's lock, so no run writes the inputs while they are read (a read-only work folder, e.g.
+    # an archived one, cannot be written by anyone: it is read without the lock)
+    with work_lock(work) if is_writable_dir(work) else contextlib.nullcontext():
+        return _export(work, fmt, out, o, log)
+
+
+def _export(work: Path, fmt: str, out: Path, o: ExportOptions, log: Callable[[str], None]) -> Path:
     try:
         if fmt == "depth":
             return write_depth(work, out, o, log=log)

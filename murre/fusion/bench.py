@@ -27,6 +27,7 @@ import numpy as np
 from murre.core.bench import rate, si
 from murre.core.memory import peak_rss_bytes, rss_bytes
 from murre.fusion import FusionView, PointFusionOptions, TsdfOptions, fuse_points, fuse_tsdf, scene_bounds
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 __all__ = ["prepare_room", "room_views", "fuse_once", "rss_worker", "rss_benchmark", "chamfer"]
 
@@ -36,7 +37,6 @@ def prepare_room(folder: Path, n: int, width: int, height: int, seed: int = 11) 
     returns the seconds it took."""
     import open3d as o3d
 
-    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene  # lazy: psutil
 
     t0 = time.perf_counter()
     syn = generate_scene(folder / "scene", SyntheticSceneConfig(seed=seed, kind="room", num_views=n, width=width,
