@@ -17,6 +17,7 @@ The convention for arguments (README, "Command lines"): a script whose options h
 from __future__ import annotations
 
 import contextlib
+import os
 import re
 import sys
 from pathlib import Path
@@ -25,7 +26,8 @@ from typing import Callable, Iterator, NoReturn, Sequence
 from murre.core import signals
 from murre.core.errors import UsageError
 
-__all__ = ["run_main", "run", "usage_errors", "error_line", "quote_override", "is_override", "deprecated"]
+__all__ = ["run_main", "run", "usage_errors", "error_line", "quote_override", "is_override", "deprecated",
+           "skip_teardown"]
 
 DEFAULT_HINT = "finished stages and views are kept; rerun to resume"
 _OVERRIDE = re.compile(r"^(\+{0,2}|~)[A-Za-z_][\w.\-]*(@[\w.:/]+)?=|^~[A-Za-z_][\w.\-]*$")  # key=v, +key=v, ~key
@@ -35,6 +37,19 @@ def error_line(e: BaseException) -> str:
     """``error: <the first line of e>`` (the type's name when the message is empty)."""
     lines = str(e).strip().splitlines()
     return f"error: {lines[0] if lines else type(e).__name__}"
+
+
+_TEARDOWN = {"skip": False}
+
+
+def skip_teardown() -> None:
+    """Ask :func:`run_main` to end this process with ``os._exit`` (streams flushed, the same exit status) instead
+    of Python's finalisation.  Called by a launched rank once its process group is closed: a gloo worker thread
+    may still release the last collective's tensors while the interpreter finalises, and that thread then
+    aborts the process (SIGABRT, ``~AsyncAllgatherWork`` in ``ProcessGroupGloo::runLoop``) although every
+    output was written.  Nothing is left to tear down by then: outputs are written atomically, the lock's
+    file descriptor closes with the process."""
+    _TEARDOWN["skip"] = True
 
 
 def _wants_help(argv: Sequence[str]) -> bool:
@@ -62,6 +77,11 @@ def run_main(main: Callable[..., int | None], resume_hint: str = DEFAULT_HINT, *
     :func:`run` on the command line, ``sys.exit`` with its status."""
     with signals.cli(resume_hint):
         code = run(main, doc=doc, catch=catch)
+    if _TEARDOWN["skip"]:
+        for f in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                f.flush()
+        os._exit(code)
     sys.exit(code)
 
 

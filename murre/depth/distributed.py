@@ -36,6 +36,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
+from murre.core.cli import skip_teardown
 from murre.core.errors import UsageError
 from murre.core.signals import interrupt_message
 
@@ -170,8 +171,10 @@ class ViewGroup:
         """Destroy the process group now, while the interpreter is alive.  Left to interpreter exit, gloo's
         group (and the work objects its last collective left) is torn down after Python's finalisation has
         begun, and a rank that leaves first then aborts (``terminate called without an active exception``,
-        SIGABRT instead of exit status 0: 2 in 30 runs of two ranks that meet twice and exit).  Idempotent;
-        never raises."""
+        SIGABRT instead of exit status 0: 2 in 30 runs of two ranks that meet twice and exit).  Destroying the
+        group here was not enough (CI, 2026-12-20: one abort of rank 1 in gloo's worker thread after
+        ``destroy_process_group``), so the rank's script also ends without finalisation
+        (:func:`murre.core.cli.skip_teardown`).  Idempotent; never raises."""
         import torch.distributed as dist
 
         if self.closed and not dist.is_initialized():
@@ -182,6 +185,7 @@ class ViewGroup:
                 dist.destroy_process_group()  # every group, the gloo status group included
         except Exception:  # noqa: BLE001 - already torn down: nothing left to close
             pass
+        skip_teardown()  # and the rank's script ends without Python's finalisation (see skip_teardown)
 
     def broadcast(self, what: str, payload: Any = None) -> Any:
         """:meth:`exchange` returning rank 0's payload (rank 0 hands it to every rank)."""
