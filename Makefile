@@ -1,15 +1,25 @@
-# The two commands of the README: `make demo` and `make test`. Both create/refresh .venv first.
+# The commands of the README: `make demo`, `make test` (and its inner loop `make test-fast`). All create/refresh
+# .venv first.
 PY := .venv/bin/python
 PYTEST_ARGS ?=
+# pytest-xdist: one worker per core (at most 4); tests sharing a module's fixture stay on one worker
+# (tests/conftest.py). JOBS=0 runs in one process (pdb, -x); e.g. make test PYTEST_ARGS=--durations=25
+JOBS ?= auto
+XDIST := -n $(JOBS) --maxprocesses 4 --dist loadgroup
+FAST := -m "not realdata and not multiprocess"
 
-.PHONY: env test demo bench clean
+.PHONY: env test test-fast demo bench clean
 
 env:
 	@bash scripts/setup_env.sh
 
 test: env
 	$(PY) -m ruff check .
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q $(XDIST) $(PYTEST_ARGS)
+
+test-fast: env
+	$(PY) -m ruff check .
+	$(PY) -m pytest -q $(XDIST) $(FAST) $(PYTEST_ARGS)
 
 demo: env
 	$(PY) scripts/demo.py
