@@ -1,7 +1,8 @@
 """Real captures (../shared/data; skipped when absent): the baseline reconstruction against reference meshes.
 
 The scenes' SfM results are kept in pytest's cache folder (.pytest_cache/d/...) between runs, so a rerun
-only recomputes depth, fusion and evaluation.  Run with ``-s`` to see the figures.
+only recomputes depth, fusion and evaluation; fountain's is the session's ``fountain_sfm`` (the one SfM of
+that capture, shared with tests/test_sfm_realdata.py).  Run with ``-s`` to see the figures.
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import shared_dataset
+from tests.helpers.shared import copy_sfm_work
 
 pytestmark = pytest.mark.realdata
 
@@ -36,16 +38,18 @@ def _print_table(title: str, metrics: dict) -> None:
               f"{m['fscore']:>6.3f}")
 
 
-def test_fountain_baseline_mesh_fscore(request):
+def test_fountain_baseline_mesh_fscore(fountain_sfm, tmp_path):
+    """Takes > 20 s: depth, a 1 cm TSDF and the evaluation of 33 real views (the SfM is the session's)."""
     from murre.reconstruct import load_config, reconstruct
 
-    src = shared_dataset("fountain_small")
-    scene = _scene(request, "fountain", "log", src / "key.log")
+    src, scene, _ = fountain_sfm
+    work = copy_sfm_work(scene / "murre", tmp_path / "work")  # the shared scene stays as it is
     res = reconstruct(scene, load_config([
         "progress=false", "fusion.method=tsdf", "fusion.tsdf.voxel_size=0.01", "report.enabled=false",
-        f"evaluation.gt_mesh={src / 'mesh.ply'}", "evaluation.thresholds=[0.02,0.05]",
-        "force=[depth,fusion,evaluation]"]), log=lambda s: None)
+        f"evaluation.gt_mesh={src / 'mesh.ply'}", "evaluation.thresholds=[0.02,0.05]", f"work_dir={work}"]),
+        log=lambda s: None)
     assert res.is_baseline and res.summary["registered"] == 33
+    assert res.stages["sfm"]["cached"]  # the session's SfM, not a second one
     m = res.metrics["mesh"]
     _print_table("fountain_small, known poses, KNN baseline depth, TSDF 1 cm, cropped to mesh.ply's box", m)
     assert m["0.02"]["fscore"] >= 0.70
@@ -83,6 +87,8 @@ def _sensor_reference(scene: Path, src: Path, out: Path, voxel: float) -> Path:
 
 
 def test_redkitchen_baseline_vs_sensor_reference(request):
+    """Takes > 20 s on a fresh clone: SfM of 50 real frames, a TSDF of the sensor depth as the reference and the
+    reconstruction at 2 cm (the scene and the reference are kept in pytest's cache for the next session)."""
     from murre.reconstruct import load_config, reconstruct
 
     src = shared_dataset("redkitchen")

@@ -60,7 +60,8 @@ def test_fountain_triangulation_from_known_poses(fountain):
     assert ar <= 0.08
 
 
-def test_fountain_second_run_is_cached(fountain):
+def test_fountain_second_run_is_cached(fountain, tmp_path):
+    """Takes > 20 s: matching and triangulating the 33 real views again (sequential matcher) is the point."""
     src, scene, res = fountain
     again = run_sfm(scene, SfmOptions(), log=lambda s: None)
     assert all(st.get("cached") for st in again.summary["stages"].values())
@@ -68,7 +69,7 @@ def test_fountain_second_run_is_cached(fountain):
     # a changed option re-runs matching and what follows, not the features (in a copy: the
     # session-wide fountain scene must stay as it is)
     import shutil
-    copy = res.work_dir.parent.parent / "fountain_copy"
+    copy = tmp_path / "fountain_copy"
     shutil.copytree(scene, copy, symlinks=True)
     seq = run_sfm(copy, SfmOptions(matcher="sequential"), log=lambda s: None)
     st = seq.summary["stages"]
@@ -77,6 +78,7 @@ def test_fountain_second_run_is_cached(fountain):
 
 
 def test_middlebury_temple_from_images_alone(tmp_path):
+    """Incremental mapping of 16 real views from the images alone (no known poses: nothing to share)."""
     src = shared_dataset("middlebury_temple_sparse")
     gt_scene = tmp_path / "gt"
     import_scene("middlebury", src / "templeSR_par.txt", gt_scene)
@@ -146,6 +148,7 @@ def _run(scene, work, **kw):
 
 
 def test_fountain_dense_matcher(fountain, tmp_path):
+    """Takes > 20 s: the dense matcher (rectified SGBM per pair) on the 33 real views is what is measured."""
     src, scene, sift = fountain
     res, _ = _run(scene, tmp_path / "dense", matcher="dense")
     names = sorted(p.name for p in (src / "image").iterdir())
