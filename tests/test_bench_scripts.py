@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import subprocess
 import sys
@@ -10,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
+from tests.helpers.scripts import run_scripts
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -22,21 +25,6 @@ def _script(name: str):
         sys.modules[key] = mod  # dataclasses look their module up
         spec.loader.exec_module(mod)
     return sys.modules[key]
-
-
-def _run_script(name: str, *args: str, timeout: int = 600) -> str:
-    """Run ``scripts/<name>.py`` in a child process and return its stdout.
-
-    Not in-process: the scripts' main() sets process-wide state (thread count, flushed denormals, dynamo's
-    shape policy, oneDNN graph fusion, TorchScript-frozen graphs, signal handlers), and the full suite ended
-    early after these tests when they ran in the pytest process (once a segfault, once exit 0 without a
-    summary)."""
-    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-           "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, str(REPO / "scripts" / f"{name}.py"), *args], cwd=REPO, env=env,
-                       capture_output=True, text=True, timeout=timeout)
-    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
-    return r.stdout
 
 
 def test_release_conditioning_drops_points_at_or_below_d_min():
@@ -61,11 +49,25 @@ def test_release_conditioning_drops_points_at_or_below_d_min():
     assert dense[3, 5] == pytest.approx(want, rel=1e-5) and dist[3, 5] > 0
 
 
-def test_bench_inference_reference_matches_ours_on_tiny_models():
-    """The acceptance benchmark end to end (tiny models): the release-style reference (batch 1, re-encoding
-    per member, per-pixel KD-tree conditioning) computes what the pipeline computes, on the same noise."""
-    out = _run_script("bench_inference", "--tiny", "--height", "24", "--width", "32", "--configs", "2x3", "1x1:lcm",
-                      "--repeats", "1", "--threads", "1", "--min-speedup", "0", "--dtype", "fp32")
+def test_bench_inference_cpu_options_and_train_scripts(tmp_path):
+    """Three bench scripts' command lines in one child process (one start-up, not three; bench_inference first,
+    since its numbers are compared):
+
+    * bench_inference, the acceptance benchmark end to end (tiny models): the release-style reference (batch 1,
+      re-encoding per member, per-pixel KD-tree conditioning) computes what the pipeline computes, on the same
+      noise;
+    * bench_cpu_options runs every variant kind;
+    * bench_train's smoke run (tiny model, every option at once) writes its JSON."""
+    out_json = tmp_path / "bench.json"
+    out, cpu, train = run_scripts([
+        ("bench_inference", ["--tiny", "--height", "24", "--width", "32", "--configs", "2x3", "1x1:lcm", "--repeats", "1",
+                             "--threads", "1", "--min-speedup", "0", "--dtype", "fp32"]),
+        ("bench_cpu_options", ["--tiny", "--height", "16", "--width", "16", "--ensemble", "2", "--repeats", "1",
+                               "--threads", "1", "--variants", "eager", "cl", "math+cl", "cl+jit", "bf16"]),
+        ("bench_train", ["--model", "tiny", "--configs", "bf16+cl+gc+ema", "--height", "32", "--width", "32",
+                         "--steps", "1", "--threads", "1", "--json", out_json]),
+    ], tmp_path)
+    # bench_inference
     assert "CPU: " in out and "code path:" in out and "| reference | ddim | 2 | 3 | 1 |" in out
     assert "| ours | lcm | 1 | 1 | 1 |" in out and out.count("round 1: ours ") == 2  # per-round progress
     rows = [line.split("|") for line in out.splitlines() if line.startswith(("| ours |", "| reference |"))]
@@ -75,15 +77,15 @@ def test_bench_inference_reference_matches_ours_on_tiny_models():
     dmax = [float(line.split("max ")[1].split(",")[0]) for line in lines]
     dmean = [float(line.split("mean ")[1]) for line in lines]
     assert len(lines) == 2 and max(dmax) < 1e-2 and max(dmean) < 1e-3, lines
-
-
-def test_bench_cpu_options_runs_every_variant_kind():
-    out = _run_script("bench_cpu_options", "--tiny", "--height", "16", "--width", "16", "--ensemble", "2",
-                      "--repeats", "1", "--threads", "1", "--variants", "eager", "cl", "math+cl", "cl+jit", "bf16")
+    # bench_cpu_options
     for phase in ("encode", "unet", "decode"):
-        assert f"| {phase} | 1 | eager |" in out and f"| {phase} | 1 | math+cl |" in out
-        assert f"| {phase} | 1 | cl+jit |" in out
-    assert "| decode | 2 | bf16 |" in out
+        assert f"| {phase} | 1 | eager |" in cpu and f"| {phase} | 1 | math+cl |" in cpu
+        assert f"| {phase} | 1 | cl+jit |" in cpu
+    assert "| decode | 2 | bf16 |" in cpu
+    # bench_train
+    res = json.loads(out_json.read_text())
+    assert res[0]["samples_per_s"] > 0 and res[0]["peak_mem_gb"] > 0
+    assert "samples/s" in train
 
 
 def test_bench_gpu_script_cpu_parts():

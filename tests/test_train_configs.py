@@ -1,6 +1,4 @@
 """Every training config composes and instantiates; experiment=paper encodes the paper's recipe."""
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -114,14 +112,3 @@ def test_train_model_configs_instantiate(tmp_path):
     assert callable(get_method(cfg.model._target_))
 
 
-def test_bench_train_smoke(tmp_path):
-    out = tmp_path / "bench.json"
-    r = subprocess.run([sys.executable, str(REPO / "scripts" / "bench_train.py"), "--model", "tiny", "--configs", "bf16+cl+gc+ema",
-                        "--height", "32", "--width", "32", "--steps", "1", "--threads", "1", "--json", str(out)],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
-    import json
-
-    res = json.loads(out.read_text())
-    assert res[0]["samples_per_s"] > 0 and res[0]["peak_mem_gb"] > 0
-    assert "samples/s" in r.stdout
