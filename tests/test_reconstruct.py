@@ -161,6 +161,7 @@ def test_interrupted_depth_stage_resumes(done, tmp_path, monkeypatch):
     assert any("interrupted run" in line for line in logs)
 
 
+@pytest.mark.multiprocess  # depth.num_processes=2 spawns the workers
 def test_sharded_depth_matches_single_process(done, tmp_path):
     scene, res, _ = done
     work = _copy_work(done, tmp_path / "w")

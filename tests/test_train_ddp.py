@@ -12,6 +12,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_two_process_ddp_keeps_replicas_identical(debug_data, tmp_path):
+    """Takes > 20 s: the real entry point under DDP (gloo) is two processes that each import torch, Lightning
+    and diffusers and meet at every step; one launch checks every step's replicas."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
     env.pop("LOCAL_RANK", None)
     cmd = [sys.executable, str(REPO / "scripts" / "train.py"), "experiment=debug", "trainer=ddp_cpu", "callbacks=ddp_check",

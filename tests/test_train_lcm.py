@@ -98,7 +98,8 @@ def test_tiny_lcm_student_one_step_moves_towards_the_teachers_many_step_output(d
     teacher's own 1 step is, both to its 10-step single member (what consistency distillation imitates) and to
     its default output (10 steps x 5 members, what the teacher-output term distils); on the training pool the
     1-step output fits the teacher's default output several times better than the teacher's 1 step.  At
-    initialisation student and teacher are the same function, so the margins are what the 20 steps learnt."""
+    initialisation student and teacher are the same function, so the margins are what the 20 steps learnt.
+    Takes > 20 s: 20 distillation steps, then the teacher's 10-step x 5-member outputs on every view."""
     out = tmp_path / "run"
     cfg = compose(["experiment=tiny_lcm", f"paths.data_dir={debug_data}", f"paths.output_dir={out}",
                    f"paths.log_dir={out / 'logs'}", *_QUIET, *_SMALL_DATA, f"teacher.checkpoint={debug_teacher}",
@@ -165,10 +166,11 @@ def test_teacher_output_pool_is_the_teachers_pipeline_output(debug_data, debug_t
         assert decode_depth(m.vae, pool["target"][j:j + 1]).shape[-2:] == (32, 32)
 
 
+@pytest.mark.multiprocess  # ensure_teacher starts scripts/train.py
 def test_the_teacher_is_trained_once_then_reused(debug_data, tmp_path):
     """Without teacher.checkpoint the teacher is trained by scripts/train.py (a subprocess, fixed steps) and cached
     under a fingerprint of its config and samples: the second call finds it and retrains nothing; another
-    override is another teacher."""
+    override is another teacher.  Takes > 20 s: the teacher's training is a real scripts/train.py process."""
     from hydra.utils import instantiate
 
     from murre.training.teacher import ensure_teacher

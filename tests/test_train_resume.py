@@ -24,9 +24,15 @@ def _state(parts):
             parts["trainer"].lr_scheduler_configs[0].scheduler.last_epoch, parts["trainer"].global_step)
 
 
+@pytest.fixture(scope="module")
+def straight(debug_data, tmp_path_factory):
+    """The 4-step run both splits resume towards (one run for the module: it does not depend on the split)."""
+    return _state(run(_cfg(debug_data, tmp_path_factory.mktemp("straight"), "trainer.max_steps=4")))
+
+
 @pytest.mark.parametrize("split", [2, 3])  # mid-epoch, and exactly at the end of epoch 0
-def test_resume_equals_straight_run(debug_data, tmp_path, split):
-    straight = _state(run(_cfg(debug_data, tmp_path / "straight", "trainer.max_steps=4")))
+def test_resume_equals_straight_run(debug_data, straight, tmp_path, split):
+    """Two training runs (to the split, and resumed from its checkpoint) against the module's straight run."""
     run(_cfg(debug_data, tmp_path / "half", f"trainer.max_steps={split}"))
     ckpt = tmp_path / "half" / "checkpoints" / f"step{split:08d}.ckpt"
     state = torch.load(ckpt, map_location="cpu", weights_only=True)  # plain tensors and types only
