@@ -14,14 +14,16 @@ Conventions used throughout murre
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
 from murre.core.atomic import OutputError, atomic_dir
 from murre.core.errors import SceneError
+from murre.scene.colmap import check_model_files
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
 
@@ -139,35 +141,6 @@ def find_model_dir(scene_dir: Path | str) -> Path | None:
     return None
 
 
-def _text_model_duplicates(model_dir: Path) -> None:
-    """Duplicate camera / image ids or image names in a text model, named with the file and line (pycolmap
-    stops on them with a bare ``Check failed: inserted``)."""
-    for fname, what in (("cameras.txt", "camera"), ("images.txt", "image")):
-        path = model_dir / fname
-        if not path.is_file():
-            continue
-        ids: dict[str, int] = {}
-        names: dict[str, int] = {}
-        points_line = False
-        for no, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
-            t = line.strip()
-            if points_line:  # COLMAP reads the line after an image line as its POINTS2D, even when empty
-                points_line = False
-                continue
-            if not t or t.startswith("#"):
-                continue
-            points_line = what == "image"
-            tok = t.split()
-            if tok[0] in ids:
-                raise SceneError(f"{path}: line {no}: {what} id {tok[0]} appears twice (first on line {ids[tok[0]]})")
-            ids[tok[0]] = no
-            if what == "image" and len(tok) >= 10:
-                name = " ".join(tok[9:])
-                if name in names:
-                    raise SceneError(f"{path}: line {no}: image {name!r} appears twice (first on line {names[name]})")
-                names[name] = no
-
-
 def validate_known_model(rec, model_dir: Path | str) -> None:
     """Known cameras must make sense before SfM uses them: positive sizes and focal lengths, finite
     parameters and poses, a principal point near the image; each problem names the camera or image."""
@@ -208,7 +181,7 @@ def read_model(model_dir: Path | str):
     model_dir = Path(model_dir)
     if not _is_model_dir(model_dir):
         raise SceneError(f"{model_dir}: no COLMAP model (cameras.bin or cameras.txt) found")
-    _text_model_duplicates(model_dir)
+    check_model_files(model_dir)
     try:
         return pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # pycolmap raises generic errors on corrupt files
@@ -218,9 +191,18 @@ def read_model(model_dir: Path | str):
         raise SceneError(f"{model_dir}: cannot read COLMAP model ({msg})") from None
 
 
-def list_images(image_dir: Path | str) -> list[str]:
-    """Relative image names (posix, sorted) under ``image_dir``, recursively."""
+class SkippedFilesWarning(UserWarning):
+    """Entries of an image folder that were not used (symlink loops, dangling links); one per kind."""
 
+
+def scan_images(image_dir: Path | str) -> tuple[list[str], dict[str, list[str]]]:
+    """(relative image names, posix and sorted; what was skipped) under ``image_dir``, recursively.
+
+    Symlinked folders are followed, except a link to a folder that holds the link (``ln -s .. images/loop``:
+    the walk would go round, listing the scene again at every turn) and a second path to a folder already
+    walked (its images would come twice under two names).  A symlink whose target does not exist is not
+    an image.  ``skipped`` maps each of those kinds to the entries (relative paths, ``link -> target``).
+    """
     image_dir = Path(image_dir)
     if not image_dir.is_dir():
         raise SceneError(f"{image_dir}: image folder does not exist")
@@ -228,14 +210,61 @@ def list_images(image_dir: Path | str) -> list[str]:
     def unreadable(e: OSError) -> None:  # os.walk would skip an unreadable sub-folder silently
         raise SceneError(f"{e.filename}: cannot read folder ({e.strerror or type(e).__name__})")
 
-    names = []
+    def rel(p: str) -> str:
+        return Path(p).relative_to(image_dir).as_posix()
+
+    def link(p: str) -> str:
+        return f"{rel(p)} -> {os.readlink(p)}"
+
+    names: list[str] = []
+    skipped: dict[str, list[str]] = {}
+    visited = {os.path.realpath(image_dir)}
     for root, dirs, files in os.walk(image_dir, onerror=unreadable, followlinks=True):
-        dirs.sort()
+        here = os.path.realpath(root)
+        keep = []
+        for d in sorted(dirs, key=lambda d: (os.path.islink(os.path.join(root, d)), d)):  # real folders first
+            full = os.path.join(root, d)
+            real = os.path.realpath(full)
+            if os.path.islink(full) and (here == real or here.startswith(real.rstrip(os.sep) + os.sep)):
+                skipped.setdefault("symlink loop", []).append(link(full))
+            elif real in visited:
+                skipped.setdefault("repeated folder", []).append(link(full) if os.path.islink(full) else rel(full))
+            else:
+                visited.add(real)
+                keep.append(d)
+        dirs[:] = keep
         for f in files:
-            p = Path(root) / f
-            if p.suffix.lower() in IMAGE_EXTENSIONS and not f.startswith(".") and p.is_file():
-                names.append(p.relative_to(image_dir).as_posix())
-    return sorted(names)
+            p = os.path.join(root, f)
+            if Path(f).suffix.lower() not in IMAGE_EXTENSIONS or f.startswith("."):
+                continue
+            if os.path.isfile(p):
+                names.append(rel(p))
+            elif os.path.islink(p) and not os.path.exists(p):
+                skipped.setdefault("dangling symlink", []).append(link(p))
+    return sorted(names), {k: sorted(v) for k, v in skipped.items()}
+
+
+_SKIPPED_WHY = {"symlink loop": "a link to a folder that holds it",
+                "repeated folder": "a second path to a folder already listed",
+                "dangling symlink": "its target does not exist"}
+
+
+def skipped_lines(image_dir: Path | str, skipped: dict[str, list[str]]) -> list[str]:
+    """One warning line per kind of skipped entry: the count, why, and the first one."""
+    return [f"warning: {image_dir}: skipped {len(v)} {kind}(s) ({_SKIPPED_WHY[kind]}), e.g. {v[0]}"
+            for kind, v in skipped.items()]
+
+
+def list_images(image_dir: Path | str, log: Callable[[str], None] | None = None) -> list[str]:
+    """Relative image names (posix, sorted) under ``image_dir``, recursively (:func:`scan_images`); what
+    was skipped is said in one line per kind through ``log`` (default: a :class:`SkippedFilesWarning`)."""
+    names, skipped = scan_images(image_dir)
+    for line in skipped_lines(image_dir, skipped):
+        if log is None:
+            warnings.warn(line.removeprefix("warning: "), SkippedFilesWarning, stacklevel=2)
+        else:
+            log(line)
+    return names
 
 
 @dataclass
@@ -294,12 +323,14 @@ class Scene:
         return rec
 
 
-def load_scene(scene_dir: Path | str, work_dir: Path | str | None = None) -> Scene:
-    """Open a scene folder. ``work_dir`` defaults to ``scene_dir/murre``."""
+def load_scene(scene_dir: Path | str, work_dir: Path | str | None = None,
+               log: Callable[[str], None] | None = None) -> Scene:
+    """Open a scene folder. ``work_dir`` defaults to ``scene_dir/murre``; ``log`` gets the line per kind of
+    entry of ``images/`` that was skipped (:func:`list_images`)."""
     root = Path(scene_dir)
     if not root.is_dir():
         raise SceneError(f"{root}: scene folder does not exist")
-    names = list_images(root / "images")
+    names = list_images(root / "images", log)
     if not names:
         raise SceneError(f"{root / 'images'}: no images found (extensions: {', '.join(IMAGE_EXTENSIONS)})")
     model_dir = find_model_dir(root)
