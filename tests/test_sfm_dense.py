@@ -331,18 +331,24 @@ class LoFTR(torch.nn.Module):
 
 
 @pytest.fixture
-def fake_kornia(tmp_path, monkeypatch):
+def fake_kornia(tmp_path):
+    """A stand-in ``kornia.feature`` first on the path; afterwards no ``kornia`` module is left behind (its own
+    monkeypatch, torn down after the test's: a test that set ``sys.modules["kornia"]`` through ``monkeypatch``
+    got the stand-in restored, and a later test importing kornia ran on it)."""
     pkg = tmp_path / "fake_kornia" / "kornia"
     (pkg / "feature").mkdir(parents=True)
     (pkg / "__init__.py").write_text("")
     (pkg / "feature" / "__init__.py").write_text(textwrap.dedent(FAKE_KORNIA))
-    for name in [m for m in sys.modules if m == "kornia" or m.startswith("kornia.")]:
-        monkeypatch.delitem(sys.modules, name)
-    monkeypatch.syspath_prepend(str(pkg.parent))
-    import kornia.feature as kf
+    with pytest.MonkeyPatch.context() as mp:
+        for name in [m for m in sys.modules if m == "kornia" or m.startswith("kornia.")]:
+            mp.delitem(sys.modules, name)
+        mp.syspath_prepend(str(pkg.parent))
+        import kornia.feature as kf
 
-    assert kf.__file__.startswith(str(pkg))
-    return kf
+        assert kf.__file__.startswith(str(pkg))
+        yield kf
+        for name in [m for m in sys.modules if m == "kornia" or m.startswith("kornia.")]:
+            del sys.modules[name]  # the stand-in; the context then puts back a real kornia it removed
 
 
 def _loftr_weights(folder: Path, good: bool = True) -> Path:
