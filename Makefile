@@ -6,7 +6,7 @@ PYTEST_ARGS ?=
 # (tests/conftest.py). JOBS=0 runs in one process (pdb, -x); e.g. make test PYTEST_ARGS=--durations=25
 JOBS ?= auto
 XDIST := -n $(JOBS) --maxprocesses 4 --dist loadgroup
-FAST := -m "not realdata and not multiprocess"
+FAST := -m "not realdata and not multiprocess and not slow"
 
 .PHONY: env test test-fast demo bench clean
 

@@ -1,6 +1,6 @@
 """The suite's shared fixtures, markers and pytest-xdist grouping.
 
-Markers (``make test-fast`` deselects both; ``make test`` runs everything):
+Markers (``make test-fast`` deselects these and ``slow``; ``make test`` runs everything):
 
 * ``realdata`` -- uses ../shared/data (skipped when absent).  Set per module (``pytestmark``) or per test, and
   added here to every test that uses one of the real-capture fixtures below.

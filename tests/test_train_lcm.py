@@ -91,6 +91,7 @@ def debug_teacher(debug_data, tmp_path_factory):
     return out / "checkpoints" / "last.ckpt"
 
 
+@pytest.mark.slow  # the suite's longest in-process test: not in make test-fast
 def test_tiny_lcm_student_one_step_moves_towards_the_teachers_many_step_output(debug_data, debug_teacher, tmp_path):
     """The learning proof's direction, shortened (experiment=tiny_lcm as shipped -- consistency distillation plus
     the teacher-output term -- on the debug scenes at 32x32, 20 distillation steps, fixed seed): on the held-out
