@@ -124,6 +124,10 @@ def _predict_main():
 
 
 def test_predict_depth_script_across_processes(single, tmp_path):
+    """scripts/predict_depth.py under ``accelerate launch`` (one launch: two processes that each import torch and
+    diffusers): the ranks split the views and write files byte-identical to one process.  The scene holds
+    every view's depth from another source (seed 0) first: a source fingerprint that differs (issue 17) makes
+    every view unfinished for the ranks too, so they split all six instead of skipping depth."""
     from murre.depth.model.tiny import save_tiny_release
 
     ckpt = save_tiny_release(tmp_path / "tiny", default_denoising_steps=1, default_ensemble_size=2)
@@ -139,20 +143,15 @@ def test_predict_depth_script_across_processes(single, tmp_path):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the launched processes (OMP_NUM_THREADS=1): CPU kernels' sums depend on it
     try:
-        assert _predict_main()([str(one), *map(str, args)]) == 0  # one process, no launcher
+        assert _predict_main()([str(one), *map(str, args), "model.seed=1"]) == 0  # one process, no launcher
+        assert _predict_main()([str(two), *map(str, args)]) == 0  # every view finished, from seed 0
     finally:
         torch.set_num_threads(threads)
-    p = _launch(REPO / "scripts" / "predict_depth.py", two, *args)
-    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
-    assert "[rank 0/2] predicted 3 view(s)" in p.stdout and "[rank 1/2] predicted 3 view(s)" in p.stdout
-    assert "6 of 6 view(s) finished across 2 processes" in p.stdout
-    _same_depth_files(one / "murre" / "depth", two / "murre" / "depth")
-    # another source (here the seed) makes every view unfinished for the ranks too (issue 17's source
-    # fingerprint): the ranks split the views by it, instead of skipping depth from the first run
     p = _launch(REPO / "scripts" / "predict_depth.py", two, *args, "model.seed=1")
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     assert "[rank 0/2] predicted 3 view(s)" in p.stdout and "[rank 1/2] predicted 3 view(s)" in p.stdout
     assert "6 of 6 view(s) finished across 2 processes" in p.stdout
+    _same_depth_files(one / "murre" / "depth", two / "murre" / "depth")
 
 
 # ------------------------------------------------------------------------------------------ failures
