@@ -24,8 +24,9 @@ import sys
 import tempfile
 from pathlib import Path
 
+from murre.core.bench import machine_line
 from murre.core.cli import run_main
-from murre.reconstruct.bench import bench_depth, bench_fusion, cpu_line, scaling_table
+from murre.reconstruct.bench import bench_depth, bench_fusion, scaling_table
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -60,7 +61,7 @@ def main(argv=None) -> int:
         except RuntimeError as e:
             print(f"error: {e}", file=sys.stderr)
             return 1
-    print(f"\nCPU: {cpu_line()}; OMP_NUM_THREADS=1 per depth process; tiny Murre checkpoint (1 step, ensemble 2, "
+    print(f"\n{machine_line()}; OMP_NUM_THREADS=1 per depth process; tiny Murre checkpoint (1 step, ensemble 2, "
           f"processing resolution 64, fp32); fusion views {a.fusion_size}, TSDF voxel {a.fusion_voxel:g}; medians of "
           f"{a.repeats} (depth) / {a.fusion_repeats} (fusion) run(s); load average (1/5/15 min) "
           f"{'/'.join(f'{x:.1f}' for x in load0)} at the start, {'/'.join(f'{x:.1f}' for x in os.getloadavg())} at the end\n")

@@ -16,13 +16,13 @@ Each line is the median of ``--repeats`` runs.  The logic: murre/reconstruct/ben
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import sys
 from pathlib import Path
 
+from murre.core.bench import machine_line
 from murre.core.cli import run_main
-from murre.reconstruct.bench import RECONSTRUCT_CASES, SCENE_MODES, bench_reconstruct, cpu_model, reconstruct_table, temporary_root
+from murre.reconstruct.bench import RECONSTRUCT_CASES, SCENE_MODES, bench_reconstruct, reconstruct_table, temporary_root
 
 
 def main(argv=None) -> int:
@@ -33,7 +33,7 @@ def main(argv=None) -> int:
                     help="caps: which scenes (default both)")
     ap.add_argument("--keep", type=Path, help="build the scenes here (kept) instead of a temporary folder")
     a = ap.parse_args(argv)
-    print(f"{cpu_model()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}; median of {a.repeats} run(s)")
+    print(f"{machine_line()}; median of {a.repeats} run(s)")
     root = temporary_root("bench_reconstruct_", a.keep)
     try:
         results = bench_reconstruct(a.case, root, a.repeats, a.scenes, log=lambda s: print(s, flush=True))

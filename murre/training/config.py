@@ -61,7 +61,6 @@ def register_resolvers() -> None:
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
 
-
     ConfigStore.instance().store(group="conditioning", name="default", node=asdict(ConditioningConfig()))
 
     if not OmegaConf.has_resolver("murre_root"):
