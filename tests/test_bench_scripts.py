@@ -122,19 +122,21 @@ def test_bench_gpu_script_says_when_there_is_no_gpu():
     assert r.returncode == 2 and "no CUDA GPU" in r.stderr and "--tiny" in r.stderr
 
 
-def test_bench_fusion_and_conditioning_print_work_and_rates():
+def test_bench_fusion_and_conditioning_print_work_and_rates(tmp_path):
     """bench_fusion's room mode and bench_conditioning at toy sizes: the tables carry each stage's work and
     rate beside its time, and the machine line.  Longer than most tests (39 s on the 2-core machine at load
     8): the room mode runs each fusion in a fresh process (its peak RSS), and each imports torch and Open3D."""
-    out = _run_script("bench_fusion", "--views", "6", "--width", "48", "--height", "36", "--voxel", "0.15",
-                      "--methods", "tsdf", "points")
+    out, cond = run_scripts([  # one child process for both scripts (one start-up)
+        ("bench_fusion", ["--views", "6", "--width", "48", "--height", "36", "--voxel", "0.15", "--methods", "tsdf",
+                          "points"]),
+        ("bench_conditioning", ["--height", "24", "--width", "32", "--points", "30", "--repeats", "2"]),
+    ], tmp_path)
     assert "CPU: " in out and "load " in out
     rows = {line.split("|")[2].strip(): line.split("|") for line in out.splitlines() if line.startswith("| 6 |")}
     assert set(rows) == {"tsdf", "points"}
     assert "voxels" in rows["tsdf"][8] and "px/s" in rows["tsdf"][9]
     assert "px checked" in rows["points"][8] and "px/s" in rows["points"][9]
     assert rows["points"][10].strip().endswith("points")
-    out = _run_script("bench_conditioning", "--height", "24", "--width", "32", "--points", "30", "--repeats", "2")
-    assert "CPU: " in out and "total px/s" in out
-    lines = [line for line in out.splitlines() if line.strip().endswith("x") and "uniform" in line]
+    assert "CPU: " in cond and "total px/s" in cond
+    lines = [line for line in cond.splitlines() if line.strip().endswith("x") and "uniform" in line]
     assert len(lines) == 1 and "px/s" not in lines[0]  # the rate cell is a number with an SI prefix
