@@ -12,7 +12,7 @@ from typing import Any, Mapping, Union
 
 from murre.core.errors import ConfigError
 
-__all__ = ["build_options", "to_plain"]
+__all__ = ["build_options", "to_plain", "verbatim", "hydra_quote", "verbatim_overrides", "schema_node"]
 
 _TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list",
                dict: "a mapping", type(None): "null"}
@@ -31,7 +31,12 @@ def _coerce(value, tp, key: str):
     origin = typing.get_origin(tp)
     if tp is Any:
         return value
-    if origin in (Union, types.UnionType):
+    if isinstance(tp, type) and is_dataclass(tp):
+        if isinstance(value, Mapping):
+            return build_options(tp, value, key)
+        if is_dataclass(value) and isinstance(value, tp):
+            return value
+    elif origin in (Union, types.UnionType):
         args = typing.get_args(tp)
         if value is None and type(None) in args:
             return None
@@ -66,8 +71,8 @@ def _coerce(value, tp, key: str):
 
 
 def build_options(cls, data: Mapping | None, where: str):
-    """Instantiate dataclass ``cls`` from a mapping, recursively; unknown keys and values of the wrong
-    type raise ConfigError naming the key."""
+    """Instantiate dataclass ``cls`` from a mapping, recursively (a field typed ``Options | None`` takes a
+    mapping too); unknown keys and values of the wrong type raise ConfigError naming the key."""
     if data is not None and not isinstance(data, Mapping):
         raise ConfigError(f"{where or 'the config'} must be a mapping of options, got {data!r}")
     data = dict(data or {})
@@ -82,7 +87,7 @@ def build_options(cls, data: Mapping | None, where: str):
     for k, v in data.items():
         cur = getattr(defaults, k)
         key = f"{where}.{k}" if where else k
-        if is_dataclass(cur):
+        if is_dataclass(cur) and not (v is None and type(None) in typing.get_args(hints.get(k))):
             kwargs[k] = build_options(type(cur), v, key)
         else:
             kwargs[k] = _coerce(v, hints.get(k, Any), key)
@@ -102,3 +107,107 @@ def to_plain(cfg) -> dict:
     if is_dataclass(cfg):
         return asdict(cfg)
     return json.loads(json.dumps(dict(cfg), default=str))
+
+
+def schema_node(cls) -> dict:
+    """A dataclass's defaults as a plain mapping (what the ConfigStore holds for a group's ``default``)."""
+    return asdict(cls())
+
+
+# ------------------------------------------------------------------------------------------ paths are data
+def verbatim(value: str) -> str:
+    """A Hydra override value that composes to exactly ``value``: OmegaConf's interpolation escaped
+    (``${`` -> ``\\${``), then quoted for Hydra's override parser (:func:`hydra_quote`), so a path such as
+    ``sc${oc.env:X,}`` is a folder name, not an interpolation."""
+    s = str(value)
+    out = []
+    i = 0
+    while i < len(s):  # OmegaConf: n backslashes before "${" are literal when written 2n + 1 times
+        if s[i] == "\\" or s.startswith("${", i):
+            j = i
+            while j < len(s) and s[j] == "\\":
+                j += 1
+            n = j - i
+            if s.startswith("${", j):
+                out.append("\\" * (2 * n + 1) + "${")
+                i = j + 2
+            else:
+                out.append("\\" * n)
+                i = j
+        else:
+            out.append(s[i])
+            i += 1
+    return hydra_quote("".join(out))
+
+
+def hydra_quote(value: str) -> str:
+    """``value`` as a single-quoted Hydra override value (Hydra's own escapes only: quotes, and backslashes
+    before a quote or at the end; interpolations in it stay interpolations)."""
+    s = str(value)
+    out = []
+    i = 0
+    while i < len(s):
+        if s[i] == "\\":
+            j = i
+            while j < len(s) and s[j] == "\\":
+                j += 1
+            n = j - i
+            out.append("\\" * (2 * n if j == len(s) or s[j] == "'" else n))
+            i = j
+        elif s[i] == "'":
+            out.append("\\'")
+            i += 1
+        else:
+            out.append(s[i])
+            i += 1
+    return "'" + "".join(out) + "'"
+
+
+def _is_path_key(key: str, path_keys) -> bool:
+    return any(key == k or (k.endswith(".") and key.startswith(k)) for k in path_keys)
+
+
+def verbatim_overrides(overrides, path_keys) -> list[str]:
+    """Command-line overrides with the values of path keys made verbatim (:func:`verbatim`): a path from the
+    command line is data, never an interpolation.  ``path_keys``: dotted keys (``"work_dir"``,
+    ``"model.checkpoint"``), or prefixes ending in ``.`` (``"paths."``: every key under it).  A value the
+    user quoted for Hydra (``'a b'``, ``"a b"``) is unquoted first; other overrides pass unchanged."""
+    out = []
+    for o in overrides:
+        o = str(o)
+        if o.startswith("-") or "=" not in o:
+            out.append(o)
+            continue
+        key, value = o.split("=", 1)
+        if not _is_path_key(key.lstrip("+~"), path_keys) or key.startswith("~"):
+            out.append(o)
+            continue
+        if len(value) >= 2 and value[0] == value[-1] and value[0] in "'\"":
+            value = _unquote(value)
+        out.append(f"{key}={verbatim(value)}")
+    return out
+
+
+def _unquote(value: str) -> str:
+    """The content of a Hydra quoted value (``\\'`` -> ``'``, backslashes before a quote halved)."""
+    q, body = value[0], value[1:-1]
+    out, i = [], 0
+    while i < len(body):
+        if body[i] == "\\":
+            j = i
+            while j < len(body) and body[j] == "\\":
+                j += 1
+            n = j - i
+            if j < len(body) and body[j] == q:
+                out.append("\\" * (n // 2) + (q if n % 2 else ""))
+                i = j + (1 if n % 2 else 0)
+            elif j == len(body):
+                out.append("\\" * (n // 2))
+                i = j
+            else:
+                out.append("\\" * n)
+                i = j
+        else:
+            out.append(body[i])
+            i += 1
+    return "".join(out)
