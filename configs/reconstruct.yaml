@@ -4,7 +4,9 @@
 # options are their dataclasses, murre.reconstruct.GROUP_SCHEMAS); this file holds only what differs.
 #   work_dir (null: <scene>/murre), force (stages to recompute: sfm, depth, fusion, evaluation, report, or
 #   [all]), progress, deterministic (true: byte-identical reruns; one SfM thread, deterministic torch),
-#   conditioning.{knn_k, use_distance, keep_near_outliers} (null: the checkpoint's / baseline's own).
+#   conditioning.{knn_k, use_distance, max_depth, keep_near_outliers} (murre.depth.conditioning.ConditioningConfig;
+#   null: the checkpoint's own, the release's for the baseline).  Paths given on the command line (scene,
+#   work_dir, model.checkpoint, evaluation.gt_*) are taken verbatim, never interpolated.
 defaults:
   - reconstruct_schema
   - _self_
@@ -17,7 +19,7 @@ defaults:
   - override hydra/job_logging: none
   - override hydra/hydra_logging: none
 
-scene: ???            # the scene folder (images/ [+ sparse/0]); the positional argument of the script
+# scene: the scene folder (images/ [+ sparse/0]); the positional argument of the script (RunOptions.scene)
 
 hydra:
   run:

@@ -89,7 +89,7 @@ def child(args) -> dict:
     comps = random_sd2(0) if args.model == "sd2" else tiny(0)
     module = MurreTrainingModule(comps, gradient_checkpointing=opt["gc"], channels_last=opt["cl"],
                                  frozen_dtype="bf16" if opt["bf16"] else None,
-                                 ema={"enabled": opt["ema"], "decay": 0.999}, optimizer={"lr": 3e-5})
+                                 ema={"enabled": opt["ema"], "decay": 0.999})  # Adam at its default lr
     module.to(device)
     module.train()
     optim = module.configure_optimizers()["optimizer"]

@@ -16,6 +16,11 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
+from murre.benchmarks.config import PATH_KEYS, register_configs
+from murre.core.schema import verbatim_overrides
+
+register_configs()  # the schema nodes (evaluate_schema, benchmark/<name>) before Hydra composes evaluate.yaml
+
 
 @hydra.main(version_base="1.3", config_path="../configs", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
@@ -50,5 +55,6 @@ def main(cfg: DictConfig) -> None:
 if __name__ == "__main__":
     from murre.core import signals
 
+    sys.argv = [sys.argv[0]] + verbatim_overrides(sys.argv[1:], PATH_KEYS)  # paths are data, never interpolated
     with signals.cli("finished scenes are kept; rerun to resume"):
         main()

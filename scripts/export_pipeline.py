@@ -19,16 +19,17 @@ def main(argv=None) -> int:
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("out_dir", type=Path)
     ap.add_argument("--weights", choices=("auto", "ema", "raw"), default="auto")
-    ap.add_argument("--steps", type=int, default=None, help="default_denoising_steps")
-    ap.add_argument("--ensemble", type=int, default=None, help="default_ensemble_size")
+    ap.add_argument("--steps", type=int, default=None, help="the stored num_inference_steps")
+    ap.add_argument("--ensemble", type=int, default=None, help="the stored ensemble_size")
     ap.add_argument("--processing-resolution", type=int, default=None)
     ap.add_argument("--alignment", choices=("ransac", "least_squares", "none"), default=None)
     args = ap.parse_args(argv)
+    from murre.depth.options import CHECKPOINT_KEYS
     from murre.training.export import export_pipeline
 
-    over = {k: v for k, v in {"default_denoising_steps": args.steps, "default_ensemble_size": args.ensemble,
-                              "default_processing_resolution": args.processing_resolution,
-                              "default_alignment": args.alignment}.items() if v is not None}
+    given = {"num_inference_steps": args.steps, "ensemble_size": args.ensemble,
+             "processing_resolution": args.processing_resolution, "alignment": args.alignment}
+    over = {CHECKPOINT_KEYS[k]: v for k, v in given.items() if v is not None}  # the checkpoint's names
     try:
         out = export_pipeline(args.checkpoint, args.out_dir, weights=args.weights, **over)
     except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:

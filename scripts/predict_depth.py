@@ -72,9 +72,11 @@ def _value(s: str):
 def model_defaults() -> dict:
     """The model group of reconstruct's config (configs/model/murre.yaml): the keys and defaults of the
     model flags, so this script and the depth stage of scripts/reconstruct.py share one schema."""
+    from dataclasses import asdict
+
     from murre.reconstruct import load_config, options_from_config
 
-    return dict(options_from_config(load_config(["scene=/"])).model)
+    return asdict(options_from_config(load_config(["scene=/"])).model)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-resolution", type=int, default=DepthOptions().max_resolution,
                     help="depth.max_resolution: longer side of the depth maps; larger images are downscaled first "
                          "(0: full size)")
+    ap.add_argument("--max-depth", type=float, default=None,
+                    help="conditioning.max_depth: clip the sparse depth here before normalisation (SfM units)")
     ap.add_argument("--overwrite", action="store_true", help="recompute finished views")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     ap.add_argument("--barrier-timeout-s", type=float, default=DepthOptions().barrier_timeout_s,
@@ -153,7 +157,8 @@ def _predict(args, model: dict, group, work_dir: Path, image_dir: Path, names: l
     except (CheckpointError, ValueError) as e:
         raise SystemExit(f"error: {e}")
     seed, views_per_batch = int(model["seed"]), int(model["views_per_batch"])
-    fp = scene_fingerprint(pipe, args.checkpoint, seed=seed, max_resolution=args.max_resolution, **kwargs)
+    clip = {} if args.max_depth is None else {"max_depth": args.max_depth}
+    fp = scene_fingerprint(pipe, args.checkpoint, seed=seed, max_resolution=args.max_resolution, **kwargs, **clip)
     if group is not None:
         # every rank lists the views unfinished for this source before any rank writes one, then takes its share
         todo = [n for n in names if args.overwrite or not is_finished(work_dir, n, fp)]
@@ -162,7 +167,8 @@ def _predict(args, model: dict, group, work_dir: Path, image_dir: Path, names: l
     try:
         summary = predict_scene(pipe, work_dir, image_dir, names, views_per_batch=views_per_batch,
                                 overwrite=args.overwrite, seed=seed, progress=not args.quiet,
-                                checkpoint=args.checkpoint, max_resolution=args.max_resolution, log=print, **kwargs)
+                                checkpoint=args.checkpoint, max_resolution=args.max_resolution, log=print,
+                                conditioning=clip, **kwargs)
     except UsageError as e:  # non-finite predictions, unwritable outputs, truncated images
         print(f"error: {e}", file=sys.stderr)
         if group is not None:

@@ -15,21 +15,20 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _quote(value: str) -> str:
-    """A Hydra override value that keeps any path verbatim (spaces, commas, quotes, '=')."""
-    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
-
-
 def _rewrite_argv(argv: list[str]) -> list[str]:
-    """The first argument that is neither an option nor key=value is the scene folder."""
+    """The first argument that is neither an option nor key=value is the scene folder; paths (the scene,
+    work_dir=, model.checkpoint=, ...) are kept verbatim, never interpolated (murre.reconstruct.PATH_KEYS)."""
+    from murre.core.schema import hydra_quote
+    from murre.reconstruct import command_line_overrides
+
     out, seen = [], False
     for a in argv:
         if not seen and not a.startswith("-") and ("=" not in a or Path(a).exists()):
-            out.append(f"scene={_quote(a)}")
+            out.append(f"scene={hydra_quote(a)}")
             seen = True
         else:
             out.append(a)
-    return out
+    return command_line_overrides(out)
 
 
 def main() -> None:

@@ -4,7 +4,9 @@
 Configs live in ``configs/`` (``train.yaml`` + groups); see ``docs/training.md``.  Multi-GPU:
 ``trainer=ddp trainer.devices=8``; SLURM: run under ``srun`` with ``trainer.num_nodes=N``.
 Resume: ``ckpt_path=outputs/.../checkpoints/last.ckpt``.  Exit status 1 with a one-line message when
-the loss becomes NaN/inf (a checkpoint of the last good state is saved first).
+the loss becomes NaN/inf (a checkpoint of the last good state is saved first); exit status 2 with a one-line
+message naming the key or file for a bad option, checkpoint or data folder.  Paths given here (ckpt_path=,
+paths.*=, ...) are taken verbatim, never interpolated.
 """
 from __future__ import annotations
 
@@ -14,7 +16,8 @@ from pathlib import Path
 
 import hydra
 
-from murre.training.config import register_resolvers
+from murre.core.schema import verbatim_overrides
+from murre.training.config import PATH_KEYS, register_resolvers
 
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("MURRE_ROOT", str(REPO))
@@ -22,12 +25,16 @@ register_resolvers()
 
 
 def _data_error(e: BaseException):
-    """The :class:`murre.datasets.base.DataError` behind ``e`` (Hydra wraps what a constructor raises)."""
+    """The one-line error behind ``e`` (a :class:`murre.core.errors.UsageError`: a bad option, checkpoint or
+    scene; or a :class:`murre.datasets.base.DataError`), which Hydra or OmegaConf may have wrapped."""
+    from murre.core.errors import UsageError
     from murre.datasets.base import DataError
 
-    while e is not None:
-        if isinstance(e, DataError):
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, (UsageError, DataError)):
             return e
+        seen.add(id(e))
         e = e.__cause__ or e.__context__
     return None
 
@@ -52,5 +59,6 @@ def main(cfg) -> None:
 if __name__ == "__main__":
     from murre.core import signals
 
+    sys.argv = [sys.argv[0]] + verbatim_overrides(sys.argv[1:], PATH_KEYS)
     with signals.cli("the last checkpoint is kept; resume with ckpt_path=.../last.ckpt"):
         main()

@@ -7,13 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from murre.benchmarks.config import BENCHMARK_SCHEMAS
 from murre.benchmarks.harness import BENCHMARKS, dotted, open_choices, recon_overrides, scene_specs, to_plain
 from murre.benchmarks.paper import paper_ablations, paper_table, waymo_static32
 from murre.reconstruct import load_config, options_from_config
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
-BENCH = sorted(p.stem for p in (CONFIGS / "benchmark").glob("*.yaml"))
+BENCH = sorted(BENCHMARK_SCHEMAS)  # each benchmark's protocol is its dataclass (benchmark/<name> in the ConfigStore)
 ABL = sorted(p.stem for p in (CONFIGS / "ablation").glob("*.yaml"))
 
 
@@ -38,6 +39,7 @@ EXPECTED = {"dtu": ("chamfer", 15), "replica": ("fscore", 3), "scannet": ("fscor
 
 def test_all_benchmarks_have_a_config():
     assert BENCH == sorted(BENCHMARKS) == sorted(EXPECTED)
+    assert not (CONFIGS / "benchmark").exists(), "configs/benchmark/ restates the benchmarks' dataclasses"
 
 
 @pytest.mark.parametrize("name", BENCH)

@@ -423,17 +423,19 @@ def test_predict_depth_script(release, tmp_path, capsys):
 
 
 def test_model_config_yaml(release):
-    from pathlib import Path
 
     from omegaconf import OmegaConf
 
     from murre.depth.predict import pipeline_from_config
-    cfg = OmegaConf.load(Path(__file__).resolve().parents[1] / "configs" / "model" / "murre.yaml")
-    cfg.checkpoint, cfg.dtype, cfg.ensemble_size = str(release), "fp32", 2
+    from murre.reconstruct import load_config
+
+    cfg = load_config(["scene=/x", f"model.checkpoint={release}", "model.dtype=fp32", "model.ensemble_size=2"]).model
     p, kwargs = pipeline_from_config(OmegaConf.to_container(cfg, resolve=True))
     assert isinstance(p, MurrePipeline) and kwargs == {"ensemble_size": 2, "match_input_resolution": True}
     with pytest.raises(ValueError, match=r"unknown config key\(s\) model\.foo"):  # the typed schema's message
         pipeline_from_config({"checkpoint": str(release), "foo": 1})
+    with pytest.raises(ValueError, match=r"model\.num_inference_steps must be at most 1000"):  # the scheduler's limit
+        pipeline_from_config({"checkpoint": str(release), "num_inference_steps": 100000})
 
 
 # scripts/bench_inference.py (ours against the release-style reference, tiny models) is tested in a child

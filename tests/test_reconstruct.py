@@ -29,7 +29,7 @@ def _quiet(*_):
 def test_model_group_and_bad_keys():
     cfg = load_config(["scene=/x", "model.checkpoint=/some/where"])
     run = options_from_config(cfg)
-    assert run.model["checkpoint"] == "/some/where"
+    assert run.model.checkpoint == "/some/where"
     from murre.reconstruct import ConfigError
 
     with pytest.raises(ConfigError, match="fusion.tsdf.voxel_sise"):
@@ -150,12 +150,12 @@ def test_interrupted_depth_stage_resumes(done, tmp_path, monkeypatch):
 
     monkeypatch.setattr(predict, "write_depth_outputs", dying)
     with pytest.raises(KeyboardInterrupt):
-        reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.knn_k=2"]), log=_quiet)
+        reconstruct(scene, load_config(FAST + [f"work_dir={work}", "conditioning.knn_k=2"]), log=_quiet)
     assert not (work / ".lock").exists()
     (work / "depth" / ".tmp_leftover.npy").write_bytes(b"half")  # as if killed mid-write
     monkeypatch.setattr(predict, "write_depth_outputs", real)
     logs = []
-    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.knn_k=2"]), log=logs.append)
+    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "conditioning.knn_k=2"]), log=logs.append)
     assert out.stages["depth"]["computed"] == 6 - 2
     assert not (work / "depth" / ".tmp_leftover.npy").exists()
     assert any("interrupted run" in line for line in logs)
@@ -448,5 +448,5 @@ def test_baseline_depth_unit():
     assert np.array_equal(knn_spread(d, valid), out.uncertainty)
     few = baseline_depth(vp.subset(np.arange(40) < 5), 64, 48, BaselineOptions(min_points=10))
     assert not few.depth.any() and "min_points" in few.note
-    sparse_only = baseline_depth(vp, 64, 48, BaselineOptions(knn_k=0))
+    sparse_only = baseline_depth(vp, 64, 48, BaselineOptions(), {"knn_k": 0})
     assert np.array_equal(sparse_only.depth > 0, valid) and sparse_only.uncertainty is None

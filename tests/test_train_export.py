@@ -31,7 +31,7 @@ def _predict(pipe, batch):
 
 def test_export_round_trip(debug_data, tmp_path, capsys):
     parts = run(compose(debug_overrides(debug_data, tmp_path, "trainer.max_steps=2", "module.ema.enabled=true",
-                                        "module.ema.decay=0.5", "module.ema.warmup=false", "module.pipeline_defaults.default_ensemble_size=2")))
+                                        "module.ema.decay=0.5", "module.ema.warmup=false", "module.inference.ensemble_size=2")))
     module, dm = parts["module"], parts["datamodule"]
     ckpt = tmp_path / "checkpoints" / "last.ckpt"
     assert ckpt.is_file()

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from murre.depth.pipeline import MurrePipeline
 from murre.training.lcm import MurreLCMModule, predicted_x0_eps
@@ -28,17 +29,15 @@ def test_x0_eps_parametrisations_agree(ptype):
 def test_lcm_distillation_and_export(debug_data, tmp_path):
     from murre.training.export import export_pipeline
 
-    # experiment=debug with the settings of experiment=lcm (one experiment per run) and a tiny teacher
-    lcm = compose(["experiment=lcm", f"paths.output_dir={tmp_path}"])
-    cfg = compose(debug_overrides(debug_data, tmp_path, f"module_class={lcm.module_class}",
-                                  f"+module.lcm={dict(lcm.module.lcm)}".replace("'", ""),
-                                  "module.pipeline_defaults.default_denoising_steps=1",
-                                  "module.validation.num_inference_steps=1", "trainer.max_steps=3",
+    # experiment=debug with the LCM module (module=lcm, experiment=lcm's; one experiment per run) and a tiny
+    # teacher: its defaults validate and export the student at 1 step
+    cfg = compose(debug_overrides(debug_data, tmp_path, "module=lcm", "trainer.max_steps=3",
                                   "trainer.val_check_interval=3", "module.optimizer.lr=1e-3"))
+    assert compose(["experiment=lcm", f"paths.output_dir={tmp_path}"]).module._target_ == cfg.module._target_
     parts = run(cfg)
     m = parts["module"]
     assert isinstance(m, MurreLCMModule)
-    teacher0 = MurreLCMModule(instantiate_tiny(), lcm=dict(cfg.module.lcm)).teacher_unet.state_dict()
+    teacher0 = MurreLCMModule(instantiate_tiny(), lcm=OmegaConf.to_container(cfg.module.lcm)).teacher_unet.state_dict()
     for k, v in m.teacher_unet.state_dict().items():  # the teacher never moves
         assert torch.equal(v, teacher0[k]), k
     s, tg = dict(m.unet.named_parameters()), dict(m.target_unet.named_parameters())

@@ -63,8 +63,8 @@ def test_optimizer_is_named_by_its_class():
     assert (g["lr"], g["weight_decay"], g["betas"], g["eps"]) == (1e-4, 0.01, (0.8, 0.9), 1e-8)
     assert sum(p.numel() for p in g["params"]) == sum(p.numel() for p in m.unet.parameters() if p.requires_grad)
     assert type(MurreTrainingModule(tiny(0)).configure_optimizers()["optimizer"]) is torch.optim.Adam  # the default
-    with pytest.raises(ValueError, match="module.optimizer._target_"):
-        MurreTrainingModule(tiny(0), optimizer={"name": "adam"}).configure_optimizers()
+    with pytest.raises(ValueError, match=r"unknown config key\(s\) module.optimizer.name"):  # the schema's
+        MurreTrainingModule(tiny(0), optimizer={"name": "adam"})
     with pytest.raises(ValueError, match="torch.optim.Adamx"):
         MurreTrainingModule(tiny(0), optimizer={"_target_": "torch.optim.Adamx"}).configure_optimizers()
 
@@ -177,3 +177,47 @@ def test_nonfinite_loss_stops_with_message_and_checkpoint(debug_data, tmp_path, 
     assert ckpt.is_file() and ckpt.parent == tmp_path / "checkpoints"
     state = torch.load(ckpt, map_location="cpu", weights_only=True)
     assert state["global_step"] == 1 and "murre" in state
+
+
+@pytest.mark.parametrize("name, warm, total", [("constant", 0, None), ("constant", 4, None), ("linear", 2, 10),
+                                               ("cosine", 3, 11)])
+def test_lr_schedule_is_diffusers_and_differs_from_the_earlier_one_in_the_warmup(name, warm, total):
+    """module.lr_scheduler is diffusers.optimization.get_scheduler's.  Written out independently here: its warm-up
+    ramps as step / warmup (step 0 at LR 0), then linear / cosine decay to 0 at total_steps.  The earlier
+    hand-written schedule ramped as (step + 1) / warmup: the intended difference is that one step of warm-up; from
+    the end of the warm-up to total_steps both are equal."""
+    import math
+
+    from murre.training.config import LrSchedulerOptions
+    from murre.training.module import lr_schedule
+
+    opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=2.0)
+    sched = lr_schedule(opt, LrSchedulerOptions(name=name, warmup_steps=warm, total_steps=total), total)
+    steps = range((total or 8) + 1)
+    got = []
+    for _ in steps:
+        got.append(opt.param_groups[0]["lr"] / 2.0)
+        opt.step()
+        sched.step()
+
+    def diffusers_formula(s):
+        if s < warm:
+            return s / warm
+        if name == "constant":
+            return 1.0
+        r = (s - warm) / (total - warm)
+        return 1.0 - r if name == "linear" else 0.5 * (1.0 + math.cos(math.pi * r))
+
+    def earlier(s):  # murre's LambdaLR before (min_lr_ratio 0, as every config had)
+        f = min(1.0, (s + 1) / warm) if warm > 0 else 1.0
+        if name != "constant" and total > warm:
+            r = min(1.0, max(0.0, (s - warm) / (total - warm)))
+            f *= 0.5 * (1 + math.cos(math.pi * r)) if name == "cosine" else 1.0 - r
+        return f
+
+    np.testing.assert_allclose(got, [diffusers_formula(s) for s in steps], atol=1e-12)
+    for s in steps:
+        want = earlier(s) - (1.0 / warm if s < warm else 0.0)  # one step of warm-up later
+        assert got[s] == pytest.approx(want, abs=1e-12), s
+    with pytest.raises(ValueError, match="total_steps"):
+        lr_schedule(opt, LrSchedulerOptions(name="cosine", warmup_steps=5), None)

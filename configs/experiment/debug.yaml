@@ -1,11 +1,5 @@
 # @package _global_
 # A few steps on CPU with tiny random models and two small synthetic scenes: python scripts/train.py experiment=debug
-defaults:
-  - override /train_model: tiny
-  - override /data: synthetic
-  - override /trainer: cpu
-  - override /callbacks: default
-
 task_name: debug
 
 data:

@@ -11,35 +11,23 @@
 #    1 DDIM step, the teacher at its default steps and members, and the KNN-densified conditioning.
 defaults:
   - override /train_model: murre     # model.path: the teacher folder from the teacher stage
-  - override /data: synthetic
-  - override /trainer: cpu
-  - override /callbacks: default
+  - override /module: lcm            # murre.training.config.LcmModuleOptions
+  - override /teacher: default       # find or train the teacher first (murre.training.config.TeacherOptions)
+  - override /distillation_report: default   # after training, score the student against it
 
 task_name: tiny_lcm
 threads: 1                 # as tiny_synthetic: the 2-core machine is shared
-module_class: murre.training.lcm.MurreLCMModule
 
-teacher:
-  checkpoint: null
-  experiment: tiny_synthetic
+teacher:                   # (experiment: tiny_synthetic, its default)
   overrides: ["trainer.max_steps=350", "trainer.max_time=null", "vae_fit.max_seconds=null", "validate_before_training=false",
               "logger=csv"]
   cache_dir: ${paths.cache_dir}/teacher
 
-distillation_report:
-  student_steps: 1
-  seed: 0
-  batch_size: 8
-  max_views: null
-
 data:                      # the teacher's data (experiment=tiny_synthetic)
   resolution: [48, 64]
-  batch_size: 8
-  val_batch_size: 8
 
 trainer:
   max_steps: 150
-  max_time: null
   val_check_interval: 100000   # no intermediate validation: the report scores the final student
   log_every_n_steps: 20
 
@@ -47,18 +35,10 @@ module:
   prediction_type: v_prediction   # the teacher's (experiment=tiny_synthetic)
   lcm:
     num_ddim_timesteps: 10   # t_i = 99, 199, ..., 999: the teacher's 10-step DDIM grid
-    target_decay: 0.95
-    huber_c: 0.001
     # the student's 1-step output is also pulled towards the teacher's actual output (its defaults: DDIM
     # 10 steps x 5 members, median), precomputed on one augmentation draw of the first 80 training frames
     # (of 160; 80 and 150 steps keep the distillation under 20 minutes on 2 cores: docs/training.md section 11); no GT
-    teacher_output: {weight: 1.0, num_inference_steps: 10, ensemble_size: 5, views: 80, seed: 0, batch_size: 40}
+    teacher_output: {weight: 1.0, views: 80}
   optimizer: {lr: 2.0e-4}
-  lr_scheduler: {name: constant, warmup_steps: 25}
-  ema: {enabled: false}
-  pipeline_defaults: {default_denoising_steps: 1, default_ensemble_size: 1}
-  validation: {num_inference_steps: 1, ensemble_size: 1, num_images: 4}
-
-callbacks:
-  model_checkpoint:
-    every_n_train_steps: 1000
+  lr_scheduler: {warmup_steps: 25}
+  inference: {ensemble_size: 1}   # the exported student: 1 LCM step (module/lcm's), 1 member

@@ -7,9 +7,7 @@
 #    scenes beside the KNN-densified conditioning it was given (all after RANSAC alignment to the SfM depth).
 defaults:
   - override /train_model: tiny_fitted_vae
-  - override /data: synthetic
-  - override /trainer: cpu
-  - override /callbacks: default
+  - override /vae_fit: default       # fit the stand-in VAE first (murre.training.config.VaeFitOptions)
 
 task_name: tiny_synthetic
 threads: 1                 # the 2-core machine is shared: more threads than free cores is slower
@@ -18,12 +16,10 @@ validate_after_training: true
 
 vae_fit:
   cache_dir: ${paths.cache_dir}/vae_fit
-  base: tiny
   architecture: {block_out_channels: [16, 32], norm_num_groups: 8, layers_per_block: 1, latent_channels: 4}
   steps: 600
   batch_size: 12
   lr: 2.0e-3
-  kl_weight: 1.0e-6
   depth_fraction: 0.75     # the codec must carry depth well; images only need informative latents
   loss: l1
   num_samples: 320
@@ -32,8 +28,6 @@ vae_fit:
 
 data:
   resolution: [48, 64]     # rendered at 256x192 (so SfM finds points), trained at 64x48
-  batch_size: 8
-  val_batch_size: 8
 
 trainer:
   max_steps: 100000
@@ -44,10 +38,6 @@ trainer:
 module:
   prediction_type: v_prediction   # selectable; learns faster than epsilon at this size
   optimizer: {lr: 3.0e-4}
-  lr_scheduler: {name: constant, warmup_steps: 100}
+  lr_scheduler: {warmup_steps: 100}
   ema: {enabled: true, decay: 0.999}
-  validation: {num_inference_steps: 10, ensemble_size: 3, num_images: 4}
-
-callbacks:
-  model_checkpoint:
-    every_n_train_steps: 1000
+  validation: {ensemble_size: 3}

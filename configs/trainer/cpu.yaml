@@ -1,4 +1,3 @@
+# One CPU process: trainer/default.yaml as it is (accelerator cpu, 1 device).
 defaults:
   - default
-accelerator: cpu
-devices: 1

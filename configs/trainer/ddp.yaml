@@ -5,7 +5,6 @@ defaults:
   - default
 accelerator: gpu
 devices: 8
-num_nodes: 1
 precision: bf16-mixed
 strategy:
   _target_: murre.training.config.ddp_strategy

@@ -1,7 +1,6 @@
 # DDP on CPU with the gloo backend (tests: 2 processes); a short collective timeout so a hung rank fails fast.
 defaults:
   - default
-accelerator: cpu
 devices: 2
 strategy:
   _target_: murre.training.config.ddp_strategy

@@ -2,7 +2,10 @@
 :mod:`~murre.benchmarks.replica`, :mod:`~murre.benchmarks.scannet`, :mod:`~murre.benchmarks.waymo`) holding
 its protocol (the scoring), its scene specs and its known views, and the generic harness behind
 ``scripts/evaluate.py`` (:mod:`murre.benchmarks.harness`) with the paper's numbers, tables, plots and the
-Hydra sweep callbacks.  They build on :mod:`murre.evaluation` (metrics) and :mod:`murre.reconstruct`."""
+Hydra sweep callbacks, and the configuration's schema (:mod:`murre.benchmarks.config`: one dataclass per
+benchmark, registered in Hydra's ConfigStore when this package is imported).  They build on
+:mod:`murre.evaluation` (metrics) and :mod:`murre.reconstruct`."""
+from murre.benchmarks.config import register_configs
 from murre.benchmarks.dtu import cull_dtu, densify_mesh, dtu_chamfer, evaluate_dtu_scene, radius_downsample
 from murre.benchmarks.harness import evaluate
 from murre.benchmarks.replica import cull_frustum, evaluate_replica_scene, obb_crop, replica_metrics
@@ -14,5 +17,7 @@ __all__ = [
     "cull_frustum", "obb_crop", "replica_metrics", "evaluate_replica_scene",
     "render_depth", "refuse", "voxel_downsample", "scannet_prf", "evaluate_scannet_scene",
     "project_lidar", "rmse_frame", "evaluate_waymo_scene",
-    "evaluate",
+    "evaluate", "register_configs",
 ]
+
+register_configs()  # the schema nodes of configs/evaluate.yaml (murre.benchmarks.config), before any composition

@@ -6,7 +6,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from murre.evaluation.common import EvaluationError
 
@@ -21,14 +23,15 @@ class SceneSpec:
     extra: dict = field(default_factory=dict)
 
 
-def config_get(d: dict, dotted: str, default=None):
-    """``d['a']['b']`` for ``dotted='a.b'``, or ``default`` when a level is missing."""
-    cur: Any = d
-    for part in dotted.split("."):
-        if not isinstance(cur, dict) or part not in cur:
-            return default
-        cur = cur[part]
-    return cur
+def config_get(d, dotted: str, default=None):
+    """``d['a']['b']`` for ``dotted='a.b'`` (``OmegaConf.select``; ``d`` a plain mapping or a DictConfig), or
+    ``default`` when a level is missing."""
+    cfg = d if isinstance(d, DictConfig) else OmegaConf.create(d)
+    try:
+        value = OmegaConf.select(cfg, dotted, default=default)
+    except OmegaConfBaseException:  # a level that is not a mapping
+        return default
+    return OmegaConf.to_container(value) if isinstance(value, (DictConfig, ListConfig)) else value
 
 
 def fill_template(template: str, **kw) -> str:
@@ -41,7 +44,7 @@ def fill_template(template: str, **kw) -> str:
 
 def gt_root(cfg: dict) -> Path:
     """The benchmark's ground-truth folder (``gt_root``, else ``benchmark.default_gt_root``)."""
-    g = cfg.get("gt_root") or config_get(cfg, "benchmark.default_gt_root")
+    g = cfg["gt_root"] or cfg["benchmark"]["default_gt_root"]
     if not g:
         raise EvaluationError("gt_root is not set")
     return Path(fill_template(g, data_root=cfg["data_root"]))
@@ -51,6 +54,6 @@ def geometry_file(cfg: dict, pred: Path) -> Path:
     """The geometry file to score: ``pred`` itself, or ``mesh.ply`` / ``points.ply`` in it."""
     if pred.suffix.lower() in (".ply", ".obj", ".stl", ".off", ".pcd", ".xyz"):
         return pred
-    g = cfg["benchmark"].get("geometry", "mesh")
+    g = cfg["benchmark"]["geometry"]
     name = {"mesh": "mesh.ply", "points": "points.ply"}.get(g, g)
     return pred / name

@@ -346,7 +346,7 @@ def score(cfg: dict, spec: SceneSpec, pred: Path, ctx: dict) -> dict:
     p = cfg["benchmark"]["protocol"]
     return evaluate_dtu_scene(geometry_file(cfg, pred), spec.data_dir, gt_root(cfg), spec.extra["scan"],
                               mesh_space=p["mesh_space"], mask_dilation=p["mask_dilation"], density=p["density"],
-                              patch=p["patch"], max_dist=p["max_dist"], seed=cfg.get("seed", 0), cull=p["cull"])
+                              patch=p["patch"], max_dist=p["max_dist"], seed=cfg["seed"], cull=p["cull"])
 
 
 def views(cfg: dict, spec: SceneSpec):

@@ -1,12 +1,9 @@
 """The benchmark harness behind ``scripts/evaluate.py``: (optionally) reconstruct every scene, score it with
 the benchmark's protocol, and write the paper-format table (CSV, Markdown), ``results.json`` and plots.
 
-Config (``configs/evaluate.yaml`` + ``configs/benchmark/<name>.yaml``; a plain dict works too)::
-
-    benchmark: {name, metric, unit, higher_is_better, scenes, paper_columns, geometry, protocol, prepare,
-                open_choices, gt, recon_overrides}
-    data_root, gt_root, run, scene_root, work_name, pred, scenes, seed, out_dir, plots, missing, recon,
-    ablation (optional: {name, variant, variants})
+Config: ``configs/evaluate.yaml`` with the benchmark's node; the schema, with every default, is
+:mod:`murre.benchmarks.config` (:class:`~murre.benchmarks.config.EvaluateOptions` and one dataclass per
+benchmark); :func:`evaluate` checks the config against it (:func:`~murre.benchmarks.config.evaluate_config`).
 
 ``pred`` is a template (``{scene_root}``, ``{scene}``, ``{work_name}``, ``{data_root}``, ``{benchmark}``,
 ``{label}``, ``{pred_root}``) of a scene's reconstruction folder (``mesh.ply`` / ``points.ply`` / ``depth/``)
@@ -26,10 +23,12 @@ import numpy as np
 
 from murre.benchmarks import dtu, replica, scannet, waymo
 from murre.benchmarks.base import SceneSpec, config_get, fill_template
+from murre.benchmarks.config import evaluate_config
 from murre.benchmarks.paper import PAPER_TABLES, paper_table
 from murre.benchmarks.plots import error_histogram, scene_bar_chart
 from murre.benchmarks.tables import text_report, write_benchmark_tables
 from murre.core.errors import UsageError
+from murre.core.schema import hydra_quote, verbatim
 from murre.evaluation.common import EvaluationError
 from murre.reconstruct import reconstruct
 from murre.scene import write_known_model
@@ -46,14 +45,14 @@ def to_plain(cfg) -> dict:
         from omegaconf import DictConfig, OmegaConf, open_dict
 
         if isinstance(cfg, DictConfig):
-            ab = cfg.get("ablation")
-            if not (isinstance(ab, DictConfig) and ab.get("variants") is not None and ab.get("variant")):
+            sel = OmegaConf.select(cfg, "ablation.variant", default=None)
+            if not (sel and isinstance(OmegaConf.select(cfg, "ablation.variants", default=None), DictConfig)):
                 return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
             from omegaconf.errors import InterpolationToMissingValueError, MissingMandatoryValue
 
-            sel = str(ab.variant)
+            sel = str(sel)
             chosen = {}
-            node = ab.variants.get(sel)
+            node = OmegaConf.select(cfg, f"ablation.variants.{sel}", default=None)
             for k in (node.keys() if node is not None else []):
                 try:  # a knob naming an unset checkpoint stays "???" (an error only if it is used)
                     v = node[k]
@@ -87,10 +86,10 @@ def scene_specs(cfg: dict) -> list[SceneSpec]:
 
 
 def prediction_path(cfg: dict, spec: SceneSpec) -> Path:
-    tpl = cfg.get("pred") or ("{pred_root}/{scene}" if cfg.get("pred_root") else "{scene_root}/{scene}/{work_name}")
-    return Path(fill_template(tpl, scene_root=cfg.get("scene_root", ""), scene=spec.key, work_name=cfg.get("work_name", "murre"),
+    tpl = cfg["pred"] or ("{pred_root}/{scene}" if cfg["pred_root"] else "{scene_root}/{scene}/{work_name}")
+    return Path(fill_template(tpl, scene_root=cfg["scene_root"] or "", scene=spec.key, work_name=cfg["work_name"],
                               data_root=cfg["data_root"], benchmark=cfg["benchmark"]["name"], label=spec.label,
-                              pred_root=cfg.get("pred_root") or ""))
+                              pred_root=cfg["pred_root"] or ""))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -122,7 +121,7 @@ def prepare_scene(cfg: dict, spec: SceneSpec, scene_dir: Path) -> Path:
             raise EvaluationError(f"{spec.data_dir}: no views selected")
         scene_dir.mkdir(parents=True, exist_ok=True)
         _remove_stale_images(scene_dir, {v.name for v in views})
-        populate_scene_images(scene_dir, views, image_dir, mode=cfg["benchmark"]["prepare"].get("link_mode", "link"))
+        populate_scene_images(scene_dir, views, image_dir, mode=cfg["benchmark"]["prepare"]["link_mode"])
         write_known_model(scene_dir, views)
     except UsageError as e:
         raise EvaluationError(str(e)) from None
@@ -148,15 +147,15 @@ def recon_overrides(cfg: dict) -> list[str]:
     """Hydra overrides for the reconstruction command: the benchmark's, the knobs of ``recon.settings`` and of
     the selected ablation variant (both under configs/reconstruct.yaml's own keys, nested: ``model:
     {num_inference_steps: 10}`` is ``model.num_inference_steps=10``) and ``recon.overrides``."""
-    r = cfg.get("recon") or {}
-    knobs = dotted(r.get("settings"))
-    ab = cfg.get("ablation") or {}
+    r = cfg["recon"]
+    knobs = dotted(r["settings"])
+    ab = cfg["ablation"] or {}
     if ab.get("variant"):
         variants = ab.get("variants") or {}
         if ab["variant"] not in variants:
             raise EvaluationError(f"ablation variant {ab['variant']!r} not in {sorted(variants)}")
         knobs.update(dotted(variants[ab["variant"]]))
-    out = list(cfg["benchmark"].get("recon_overrides") or [])
+    out = list(cfg["benchmark"]["recon_overrides"])
     for k, v in knobs.items():
         if v is None:
             continue
@@ -165,29 +164,26 @@ def recon_overrides(cfg: dict) -> list[str]:
                                   f"or the environment variable the config names)")
         vv = str(v).lower() if isinstance(v, bool) else v
         out.append(f"{k}={vv}")
-    out += list(r.get("overrides") or [])
+    out += list(r["overrides"])
     return out
-
-
-def _quote(value: str) -> str:
-    """A Hydra override value that keeps a path verbatim."""
-    return "'" + str(value).replace("\\", "\\\\").replace("'", "\\'") + "'"
 
 
 def reconstruct_scene(cfg: dict, scene_dir: Path, work_dir: Path) -> dict:
     """Run the reconstruction on a prepared scene: ``murre.reconstruct.reconstruct`` (``recon.mode=api``,
     the default) or ``scripts/reconstruct.py`` in a subprocess (``recon.mode=subprocess``).  Returns
     ``{"seconds", "depth_source", "overrides"}``."""
-    r = cfg.get("recon") or {}
-    overrides = [f"{r.get('work_key', 'work_dir')}={_quote(work_dir)}", *recon_overrides(cfg)]
+    r = cfg["recon"]
     t0 = time.perf_counter()
-    if r.get("mode", "api") == "api":
-        log = print if r.get("stream_output", True) else (lambda msg: None)
+    if r["mode"] == "api":  # composed here: the folder is data, never an interpolation
+        overrides = [f"{r['work_key']}={verbatim(str(work_dir))}", *recon_overrides(cfg)]
+        log = print if r["stream_output"] else (lambda msg: None)
         try:
             res = reconstruct(scene_dir, overrides=overrides, log=log)
         except UsageError as e:
             raise EvaluationError(f"reconstruction of {scene_dir} failed: {e}") from None
         return {"seconds": time.perf_counter() - t0, "depth_source": res.depth_source, "overrides": overrides}
+    # the script keeps the paths of its command line verbatim itself (murre.reconstruct.PATH_KEYS)
+    overrides = [f"{r['work_key']}={hydra_quote(str(work_dir))}", *recon_overrides(cfg)]
     _reconstruct_subprocess(cfg, scene_dir, overrides)
     source = None
     run_json = Path(work_dir) / "run.json"
@@ -197,14 +193,14 @@ def reconstruct_scene(cfg: dict, scene_dir: Path, work_dir: Path) -> dict:
 
 
 def _reconstruct_subprocess(cfg: dict, scene_dir: Path, overrides: list[str]) -> None:
-    r = cfg.get("recon") or {}
-    script = Path(r.get("script") or "scripts/reconstruct.py")
+    r = cfg["recon"]
+    script = Path(r["script"])
     if not script.is_absolute():
         script = Path(__file__).resolve().parents[2] / script
     if not script.is_file():
         raise EvaluationError(f"{script}: reconstruction command not found (run=true needs it)")
-    cmd = [sys.executable, str(script), f"{r.get('scene_key', 'scene')}={_quote(scene_dir)}", *overrides]
-    proc = subprocess.run(cmd, capture_output=not r.get("stream_output", True), text=True)
+    cmd = [sys.executable, str(script), f"{r['scene_key']}={hydra_quote(str(scene_dir))}", *overrides]
+    proc = subprocess.run(cmd, capture_output=not r["stream_output"], text=True)
     if proc.returncode != 0:
         tail = (proc.stderr or "")[-2000:] if proc.stderr else ""
         raise EvaluationError(f"reconstruction failed for {scene_dir} (exit {proc.returncode}): {' '.join(cmd)}\n{tail}")
@@ -234,7 +230,7 @@ def config_departures(cfg: dict) -> list[dict]:
     """The settings that differ from the reference evaluation code's: ``benchmark.reference`` maps dotted
     config keys to the reference's values; every key set otherwise is a departure."""
     out = []
-    for k, ref in (cfg["benchmark"].get("reference") or {}).items():
+    for k, ref in cfg["benchmark"]["reference"].items():
         v = config_get(cfg, k)
         if not _same(v, ref):
             out.append({"what": f"`{k}` = {json.dumps(v, default=str)} (reference: {json.dumps(ref, default=str)})",
@@ -254,7 +250,7 @@ def _scene_departures(rows: list[dict], n_scored: int) -> list[dict]:
 def open_choices(cfg: dict) -> dict:
     """``{dotted key: {value, note}}`` for every open protocol choice the benchmark config marks."""
     out = {}
-    for k, note in (cfg["benchmark"].get("open_choices") or {}).items():
+    for k, note in cfg["benchmark"]["open_choices"].items():
         out[k] = {"value": config_get(cfg, k), "note": note}
     return out
 
@@ -307,15 +303,16 @@ def _average(bench: str, rows: list[dict], metric: str, paper, paper_cols: list[
 def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> dict:
     """Run (``cfg.run``) and score every scene of ``cfg.benchmark``; write the outputs to ``out_dir``
     (default ``cfg.out_dir``); return the result dict (also written as ``results.json``)."""
-    cfg = to_plain(cfg)
+    try:
+        cfg = evaluate_config(cfg, to_plain)
+    except UsageError as e:
+        raise EvaluationError(str(e)) from None
     bench = cfg["benchmark"]["name"]
-    if bench not in BENCHMARKS:
-        raise EvaluationError(f"unknown benchmark {bench!r} (have {sorted(BENCHMARKS)})")
-    out_dir = Path(out_dir or cfg.get("out_dir") or ".")
+    out_dir = Path(out_dir or cfg["out_dir"] or ".")
     out_dir.mkdir(parents=True, exist_ok=True)
     metric = cfg["benchmark"]["metric"]
     paper = paper_table(bench)
-    paper_cols = [m for m in cfg["benchmark"].get("paper_columns", []) if m in paper.methods]
+    paper_cols = [m for m in cfg["benchmark"]["paper_columns"] if m in paper.methods]
     specs = scene_specs(cfg)
     ctx: dict = {}
     rows = []
@@ -327,7 +324,7 @@ def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> di
         t0 = time.perf_counter()
         stage = "reconstruction"
         try:
-            if cfg.get("run"):
+            if cfg["run"]:
                 scene_dir = Path(cfg["scene_root"]) / spec.key
                 prepare_scene(cfg, spec, scene_dir)
                 rec = reconstruct_scene(cfg, scene_dir, pred)
@@ -341,7 +338,7 @@ def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> di
             row["metrics"] = m
             row["status"] = "ok"
         except EvaluationError as e:
-            if cfg.get("missing", "error") != "skip":
+            if cfg["missing"] != "skip":
                 raise
             row.update(status="failed" if stage == "reconstruction" else "missing", error=str(e), metrics=None)
         row["scoring_s"] = time.perf_counter() - t0
@@ -352,41 +349,41 @@ def evaluate(cfg, out_dir: Path | str | None = None, verbose: bool = True) -> di
         rows.append(row)
         if verbose:
             v = (row.get("metrics") or {}).get(metric)
-            name = f"{metric} ({cfg['benchmark']['unit']})" if cfg["benchmark"].get("unit") else metric
+            name = f"{metric} ({cfg['benchmark']['unit']})" if cfg["benchmark"]["unit"] else metric
             print(f"[{bench}] {spec.label}: {name} = {v if v is None else round(v, 4)} ({row['status']})", flush=True)
             for w in row.get("warnings") or []:
                 print(f"[{bench}] {spec.label}: warning: {w}", flush=True)
 
     times = [r["timing"]["seconds_per_view"] for r in rows if r.get("timing")]
-    ab = cfg.get("ablation") or {}
+    ab = cfg["ablation"] or {}
     variant = ab.get("variant")
     result = {
-        "benchmark": bench, "metric": metric, "unit": cfg["benchmark"].get("unit", ""),
-        "higher_is_better": bool(cfg["benchmark"].get("higher_is_better")),
+        "benchmark": bench, "metric": metric, "unit": cfg["benchmark"]["unit"],
+        "higher_is_better": bool(cfg["benchmark"]["higher_is_better"]),
         "paper_source": f"murre_paper.tex {PAPER_TABLES[bench][1]} (data/benchmarks/{PAPER_TABLES[bench][0]})",
         "paper_columns": paper_cols,
         "scenes": rows,
         "average": _average(bench, rows, metric, paper, paper_cols, len(specs)),
         "open_choices": open_choices(cfg),
         "departures": config_departures(cfg) + _scene_departures(rows, sum(r["status"] == "ok" for r in rows)),
-        "protocol": cfg["benchmark"].get("protocol", {}),
-        "geometry": cfg["benchmark"].get("geometry"),
-        "run": bool(cfg.get("run")),
-        "recon_overrides": recon_overrides(cfg) if cfg.get("run") else [],
+        "protocol": cfg["benchmark"]["protocol"],
+        "geometry": cfg["benchmark"]["geometry"],
+        "run": bool(cfg["run"]),
+        "recon_overrides": recon_overrides(cfg) if cfg["run"] else [],
         "variant": variant,
         "variant_settings": dotted((ab.get("variants") or {}).get(variant)) if variant else {},
         "timing": {"seconds_per_view": float(np.mean(times))} if times else {},
         "depth_sources": sorted({r["depth_source"] for r in rows if r.get("depth_source")}),
-        "seed": cfg.get("seed", 0),
+        "seed": cfg["seed"],
         "wall_s": time.perf_counter() - t_start,
     }
     (out_dir / "results.json").write_text(json.dumps(result, indent=2, default=_json_default))
     paths = write_benchmark_tables(result, out_dir)
-    if cfg.get("plots", True):
+    if cfg["plots"]:
         paths["bars"] = scene_bar_chart(result, out_dir / f"{bench}_bars.png")
         if ctx.get("errors"):
             paths["hist"] = error_histogram(ctx["errors"], out_dir / f"{bench}_errors.png",
-                                            unit=cfg["benchmark"].get("unit", "m"))
+                                            unit=cfg["benchmark"]["unit"])
     result["outputs"] = {k: str(v) for k, v in paths.items()}
     if verbose:
         print(text_report(result), flush=True)

@@ -219,18 +219,18 @@ def specs(cfg: dict, keys: list) -> list[SceneSpec]:
 def score(cfg: dict, spec: SceneSpec, pred: Path, ctx: dict) -> dict:
     """Score one Replica scene's prediction with the protocol in ``cfg.benchmark.protocol``."""
     p = cfg["benchmark"]["protocol"]
-    gt = fill_template(cfg["benchmark"]["gt"], data_root=cfg["data_root"], gt_root=cfg.get("gt_root") or cfg["data_root"],
+    gt = fill_template(cfg["benchmark"]["gt"], data_root=cfg["data_root"], gt_root=cfg["gt_root"] or cfg["data_root"],
                        gt_name=spec.extra["gt_name"], scene=spec.key)
     return evaluate_replica_scene(geometry_file(cfg, pred), spec.data_dir, gt, mesh_space=p["mesh_space"],
                                   camera=tuple(p["camera"]), cull=p["cull"], n_samples=p["n_samples"],
                                   threshold=p["threshold"], obb_enlarge=p["obb_enlarge"], obb_method=p["obb_method"],
-                                  seed=cfg.get("seed", 0), normals=p.get("normals", False), traj_file=p["traj_file"])
+                                  seed=cfg["seed"], normals=p["normals"], traj_file=p["traj_file"])
 
 
 def views(cfg: dict, spec: SceneSpec):
     """(known views, image folder) of one Replica scene, for ``run=true`` (``benchmark.prepare``)."""
     pp = cfg["benchmark"]["prepare"]
-    stride = int(pp.get("view_stride", 1))
+    stride = int(pp["view_stride"])
     normalized = cfg["benchmark"]["protocol"]["mesh_space"] == "normalized"
     if pp["images"] == "monosdf":
         views = import_monosdf(spec.data_dir / "cameras.npz", image_dir=spec.data_dir, normalize=normalized,

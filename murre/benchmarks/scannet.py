@@ -396,21 +396,21 @@ def score(cfg: dict, spec: SceneSpec, pred: Path, ctx: dict) -> dict:
     """Score one ScanNet scene's prediction with the protocol in ``cfg.benchmark.protocol``."""
     p = cfg["benchmark"]["protocol"]
     gt_tpl = cfg["benchmark"]["gt"][p["preset"]]
-    gt = fill_template(gt_tpl, data_root=cfg["data_root"], gt_root=cfg.get("gt_root") or cfg["data_root"],
+    gt = fill_template(gt_tpl, data_root=cfg["data_root"], gt_root=cfg["gt_root"] or cfg["data_root"],
                        scene_dir=str(spec.data_dir), scene=spec.key)
     return evaluate_scannet_scene(geometry_file(cfg, pred), spec.data_dir, gt, preset=p["preset"],
                                   mesh_space=p["mesh_space"], scale=spec.extra.get("scale"),
-                                  offset=spec.extra.get("offset"), do_refuse=p["refuse"], voxel=p.get("voxel"),
-                                  depth_trunc=p.get("depth_trunc"), cull_backfaces=p["cull_backfaces"],
-                                  flip_faces=p.get("flip_faces", False), znear=p.get("znear", 0.05),
-                                  zfar=p.get("zfar", 100.0), threshold=p["threshold"], down_sample=p["down_sample"],
+                                  offset=spec.extra.get("offset"), do_refuse=p["refuse"], voxel=p["voxel"],
+                                  depth_trunc=p["depth_trunc"], cull_backfaces=p["cull_backfaces"],
+                                  flip_faces=p["flip_faces"], znear=p["znear"],
+                                  zfar=p["zfar"], threshold=p["threshold"], down_sample=p["down_sample"],
                                   frame_stride=p["monosdf_frame_stride"], monosdf_size=tuple(p["monosdf_size"]))
 
 
 def views(cfg: dict, spec: SceneSpec):
     """(known views, image folder) of one ScanNet scene, for ``run=true`` (``benchmark.prepare``)."""
     pp = cfg["benchmark"]["prepare"]
-    stride = int(pp.get("view_stride", 1))
+    stride = int(pp["view_stride"])
     p = cfg["benchmark"]["protocol"]
     if p["preset"] == "monosdf":
         views = import_monosdf(spec.data_dir / "cameras.npz", image_dir=spec.data_dir,

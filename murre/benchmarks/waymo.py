@@ -270,8 +270,8 @@ def score(cfg: dict, spec: SceneSpec, pred: Path, ctx: dict) -> dict:
     start, end = frame_range(cfg, spec)
     m = evaluate_waymo_scene(spec.data_dir, pred, cameras=p["cameras"], lasers=p["lasers"], clip=p["clip"],
                              gt_max_depth=p["gt_max_depth"], pixel=p["pixel"], start=start, end=end,
-                             missing=p["missing_frames"], collect_errors=bool(cfg.get("plots", True)),
-                             seed=cfg.get("seed", 0))
+                             missing=p["missing_frames"], collect_errors=bool(cfg["plots"]),
+                             seed=cfg["seed"])
     if "errors" in m:
         ctx.setdefault("errors", {})[spec.label] = m.pop("errors")
     return m
@@ -282,7 +282,7 @@ def views(cfg: dict, spec: SceneSpec):
     p = cfg["benchmark"]["protocol"]
     pp = cfg["benchmark"]["prepare"]
     start, end = frame_range(cfg, spec)
-    frames = notr_frames(spec.data_dir, p["cameras"], start, end)[:: int(pp.get("view_stride", 1))]
+    frames = notr_frames(spec.data_dir, p["cameras"], start, end)[:: int(pp["view_stride"])]
     base = None
     views = []
     cams = {}
@@ -297,7 +297,7 @@ def views(cfg: dict, spec: SceneSpec):
             base = np.linalg.inv(E)
         c2w = base @ E @ c2e
         Kc = opencv_to_colmap_K(K)
-        if pp.get("camera_model", "PINHOLE") == "OPENCV":
+        if pp["camera_model"] == "OPENCV":
             params = np.array([Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2], dist[0], dist[1], dist[2], dist[3]])
             views.append(KnownView(f.name, w, h, Kc, invert_pose(c2w), camera_model="OPENCV", camera_params=params))
         else:

@@ -22,7 +22,13 @@ from typing import Sequence
 import numpy as np
 
 from murre.depth.align import Alignment
-from murre.depth.conditioning import DEFAULT_KNN_K, EmptyConditioningWarning, Normalization, build_conditioning
+from murre.depth.conditioning import (
+    DEFAULT_KNN_K,
+    ConditioningConfig,
+    EmptyConditioningWarning,
+    Normalization,
+    build_conditioning,
+)
 
 __all__ = ["BaselineOptions", "DepthOutput", "baseline_depth", "knn_spread", "BaselineSource", "UNCERTAINTY_MODES"]
 
@@ -31,17 +37,15 @@ UNCERTAINTY_MODES = ("none", "knn_spread")
 
 @dataclass
 class BaselineOptions:
-    knn_k: int = DEFAULT_KNN_K  # neighbours of the inverse-distance densification (the release's k; 0: sparse depth only)
+    """The baseline's own options; its densification is the conditioning's (``conditioning.*``:
+    :class:`murre.depth.conditioning.ConditioningConfig`, the release's k = 3 by default)."""
+
     max_reprojection_error: float | None = None  # drop SfM points above this error (px)
     min_track_length: int | None = None  # drop SfM points seen in fewer images
     min_points: int = 10  # views with fewer points get no depth
-    max_depth: float | None = None  # clip the sparse depth before normalisation (SfM units)
-    keep_near_outliers: bool = False  # keep points at or below d_min (0.8 x P2); the release drops them
     uncertainty: str = "knn_spread"  # none | knn_spread
 
     def validate(self) -> None:
-        if self.knn_k < 0:
-            raise ValueError(f"baseline knn_k must be >= 0 (0: the sparse depth alone), got {self.knn_k}")
         if self.uncertainty not in UNCERTAINTY_MODES:
             raise ValueError(f"baseline uncertainty must be one of {UNCERTAINTY_MODES}, got {self.uncertainty!r}")
         if self.min_points < 1:
@@ -84,10 +88,14 @@ def knn_spread(depth: np.ndarray, valid: np.ndarray, k: int = DEFAULT_KNN_K) -> 
     return out
 
 
-def baseline_depth(points, width: int, height: int, options: BaselineOptions | None = None) -> DepthOutput:
-    """KNN-densified SfM depth of one view (``points``: :class:`murre.depth.sparse.ViewPoints`) at (width, height)."""
+def baseline_depth(points, width: int, height: int, options: BaselineOptions | None = None,
+                   conditioning: ConditioningConfig | None = None) -> DepthOutput:
+    """KNN-densified SfM depth of one view (``points``: :class:`murre.depth.sparse.ViewPoints`) at (width, height);
+    ``conditioning``: ``knn_k`` (0: the sparse depth alone), ``max_depth``, ``keep_near_outliers`` (None: the
+    release's)."""
 
     opt = options or BaselineOptions()
+    cfg = ConditioningConfig.from_mapping(conditioning).resolved()
     t0 = time.perf_counter()
     vp = points.filter(opt.max_reprojection_error, opt.min_track_length)
     sparse, valid = vp.rasterize(width, height)
@@ -97,15 +105,15 @@ def baseline_depth(points, width: int, height: int, options: BaselineOptions | N
         return DepthOutput(empty, None, Normalization(0.0, 1.0), Alignment(method="none"),
                            {"total": time.perf_counter() - t0},
                            note=f"only {n} SfM point(s) (< min_points={opt.min_points}): no depth")
-    if opt.knn_k == 0:  # the "k = 0" ablation: only the SfM pixels have depth
+    if cfg["knn_k"] == 0:  # the "k = 0" ablation: only the SfM pixels have depth
         return DepthOutput(np.where(valid, sparse, 0.0).astype(np.float32), None, Normalization(0.0, 1.0),
                            Alignment(method="none", num_points=n, num_inliers=n), {"total": time.perf_counter() - t0})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", EmptyConditioningWarning)
-        cond = build_conditioning(sparse, valid, knn_k=opt.knn_k, use_distance=False, max_depth=opt.max_depth,
-                                  keep_near_outliers=opt.keep_near_outliers)
+        cond = build_conditioning(sparse, valid, knn_k=cfg["knn_k"], use_distance=False, max_depth=cfg["max_depth"],
+                                  keep_near_outliers=cfg["keep_near_outliers"])
     depth = cond.normalization.denormalize(cond.dense).astype(np.float32)
-    unc = knn_spread(sparse, cond.valid, opt.knn_k) if opt.uncertainty == "knn_spread" else None  # the points used
+    unc = knn_spread(sparse, cond.valid, cfg["knn_k"]) if opt.uncertainty == "knn_spread" else None  # the points used
     return DepthOutput(depth, unc, cond.normalization, Alignment(method="none", num_points=n, num_inliers=n),
                        {"total": time.perf_counter() - t0})
 
@@ -117,13 +125,16 @@ class BaselineSource:
     source_name = "baseline"
     reads_images = False
 
-    def __init__(self, options: BaselineOptions | None = None):
+    def __init__(self, options: BaselineOptions | None = None, conditioning: ConditioningConfig | None = None):
         self.options = options or BaselineOptions()
+        self.conditioning = ConditioningConfig.from_mapping(conditioning)
 
     def depth_settings(self) -> dict:
-        """What the depth sidecars record as the source's settings (every option)."""
-        return asdict(self.options)
+        """What the depth sidecars record as the source's settings (every option, the densification's too)."""
+        cond = self.conditioning.resolved()
+        return {**asdict(self.options), **{k: cond[k] for k in ("knn_k", "max_depth", "keep_near_outliers")}}
 
     def predict_views(self, images, points: Sequence, sizes: Sequence[tuple[int, int]], **_) -> list[DepthOutput]:
         """Depth of each view (``images`` unused: None) at its (width, height) in ``sizes``."""
-        return [baseline_depth(vp, int(w), int(h), self.options) for vp, (w, h) in zip(points, sizes)]
+        return [baseline_depth(vp, int(w), int(h), self.options, self.conditioning)
+                for vp, (w, h) in zip(points, sizes)]

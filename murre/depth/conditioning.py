@@ -24,12 +24,14 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from murre.depth.knn import knn_fill
+from murre.core.errors import ConfigError
+from murre.core.schema import build_options
+from murre.depth.knn import DEFAULT_KNN_K, knn_fill
 
 __all__ = [
     "Normalization", "Conditioning", "EmptyConditioningWarning", "compute_normalization",
     "normalization_of_values",
-    "DEFAULT_KNN_K", "ConditioningConfig", "distance_map", "build_conditioning",
+    "DEFAULT_KNN_K", "MAX_KNN_K", "ConditioningConfig", "RELEASE", "distance_map", "build_conditioning",
 ]
 
 # Constants of the released checkpoint's conditioning (method.md section 4).
@@ -39,31 +41,62 @@ LOW_SCALE = 0.8
 HIGH_SCALE = 1.2
 MIN_RANGE = 1e-6
 DISTANCE_SCALE = 10.0
-DEFAULT_KNN_K = 3  # KNN densification neighbours (method.md; the release's k): the one default of ``knn_k``
+
+
+#: KNN neighbours beyond this are refused: the densification holds (pixels per chunk x k) distances, and
+#: averaging more than a few hundred points is no longer a densification of the sparse depth
+MAX_KNN_K = 256
 
 
 @dataclass
 class ConditioningConfig:
-    """The conditioning knobs a model is trained with and its exported pipeline applies: the schema (keys and
-    defaults) of configs/train.yaml's ``conditioning`` (registered as ``conditioning/default`` by
-    :func:`murre.training.config.register_resolvers`), so the YAML restates none of them.  Inference takes the
-    checkpoint's values (``MurrePipeline``'s config); reconstruct's ``conditioning.*`` overrides them."""
+    """The conditioning knobs (method.md section 4), one schema for training and inference.
 
-    knn_k: int = DEFAULT_KNN_K
-    use_distance: bool = True
-    max_depth: float | None = None  # metres; points beyond are dropped (None: keep all)
-    keep_near_outliers: bool = False  # False: points at or below d_min are dropped, as the released checkpoint saw
+    ``None`` is "the model's own": at inference (reconstruct's ``conditioning.*``, overrides of the checkpoint)
+    the checkpoint's stored value; for a new model (training, the KNN baseline) the release's, :data:`RELEASE`.
+    configs/train.yaml's ``conditioning`` group starts from :data:`RELEASE` (registered as ``conditioning/default``
+    by :func:`murre.training.config.register_configs`), reconstruct's from ``ConditioningConfig()``; no YAML
+    restates either.  A trained model's exported pipeline stores ``knn_k``, ``use_distance`` and
+    ``keep_near_outliers``; ``max_depth`` is applied per call."""
+
+    knn_k: int | None = None  # KNN densification neighbours; 0: no densification (the paper's k = 0 ablation)
+    use_distance: bool | None = None  # the distance-map channel (False: zeros)
+    max_depth: float | None = None  # clip the sparse depth here before normalisation (SfM units); None: no clip
+    keep_near_outliers: bool | None = None  # False: points at or below d_min are dropped, as the release saw
 
     @classmethod
     def from_mapping(cls, values) -> "ConditioningConfig":
-        """From a config mapping (None: the defaults); an unknown key is a ``ValueError`` naming it."""
+        """From a config mapping (None: all None); an unknown key or a value out of range is a
+        :class:`~murre.core.errors.ConfigError` naming it."""
+        if isinstance(values, cls):
+            return values
+        opts = build_options(cls, dict(values or {}), "conditioning")
+        opts.validate()
+        return opts
 
-        d = dict(values or {})
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"conditioning: unknown key(s) {unknown} (known: {sorted(known)})")
-        return cls(**d)
+    def validate(self, where: str = "conditioning") -> None:
+        k = self.knn_k
+        if k is not None and not 0 <= k <= MAX_KNN_K:
+            raise ConfigError(f"{where}.knn_k must be an integer in [0, {MAX_KNN_K}] (0: no densification), got {k}")
+        m = self.max_depth
+        if m is not None and not (m > 0 and math.isfinite(m)):
+            raise ConfigError(f"{where}.max_depth must be a positive number or null, got {m!r}")
+
+    def resolved(self, base=None) -> dict:
+        """Every knob with a value: this config's, else ``base``'s (a checkpoint's pipeline config), else the
+        release's (:data:`RELEASE`)."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if v is None and base is not None and base.get(f.name) is not None:
+                v = base.get(f.name)
+            out[f.name] = getattr(RELEASE, f.name) if v is None else v
+        return out
+
+
+#: the released checkpoint's conditioning (method.md section 4: k = 3, the distance map, near outliers dropped;
+#: no depth clip): what a new model is trained with and what the KNN baseline densifies with by default
+RELEASE = ConditioningConfig(knn_k=DEFAULT_KNN_K, use_distance=True, max_depth=None, keep_near_outliers=False)
 
 
 class EmptyConditioningWarning(UserWarning):
@@ -170,12 +203,12 @@ def build_conditioning(
     sparse_depth: np.ndarray,
     valid: np.ndarray | None = None,
     knn_k: int = DEFAULT_KNN_K,
-    use_distance: bool = True,
+    use_distance: bool = RELEASE.use_distance,
     max_depth: float | None = None,
     normalization: Normalization | None = None,
     on_empty: str = "warn",
     precise_distance: bool = False,
-    keep_near_outliers: bool = False,
+    keep_near_outliers: bool = RELEASE.keep_near_outliers,
 ) -> Conditioning:
     """Normalise, densify and compute the distance map of one view's sparse depth.
 

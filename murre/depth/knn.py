@@ -17,7 +17,11 @@ import math
 
 import numpy as np
 
-__all__ = ["knn_densify", "knn_fill", "knn_densify_reference"]
+#: KNN densification neighbours: the released checkpoint's k (method.md section 4), the one default of
+#: ``knn_k`` (murre.depth.conditioning re-exports it)
+DEFAULT_KNN_K = 3
+
+__all__ = ["knn_densify", "knn_fill", "knn_densify_reference", "DEFAULT_KNN_K"]
 
 
 def _points_of(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -25,7 +29,7 @@ def _points_of(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return xs, ys
 
 
-def knn_densify_reference(values: np.ndarray, valid: np.ndarray, k: int = 3) -> np.ndarray:
+def knn_densify_reference(values: np.ndarray, valid: np.ndarray, k: int = DEFAULT_KNN_K) -> np.ndarray:
     """Plain per-pixel KD-tree query over every empty pixel (the release's approach); for tests/benchmarks."""
     from scipy.spatial import cKDTree
 
@@ -59,7 +63,7 @@ def _auto_block(n_points: int, H: int, W: int) -> tuple[int, int]:
 def knn_densify(
     values: np.ndarray,
     valid: np.ndarray,
-    k: int = 3,
+    k: int = DEFAULT_KNN_K,
     block: int | None = None,
     candidates: int | None = None,
     chunk: int = 32768,
@@ -81,7 +85,7 @@ def knn_fill(
     ys: np.ndarray,
     point_values: np.ndarray,
     shape: tuple[int, int],
-    k: int = 3,
+    k: int = DEFAULT_KNN_K,
     block: int | None = None,
     candidates: int | None = None,
     chunk: int = 32768,

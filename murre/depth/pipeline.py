@@ -36,12 +36,13 @@ from diffusers.utils import BaseOutput
 from tqdm.auto import tqdm
 
 from murre.depth.align import ALIGNMENT_METHODS, Alignment, align_depth
-from murre.depth.conditioning import DEFAULT_KNN_K, Conditioning, Normalization, build_conditioning
+from murre.depth.conditioning import DEFAULT_KNN_K, RELEASE, Conditioning, Normalization, build_conditioning
 from murre.depth.model.codec import decode_depth, encode_depth, encode_image, vae_scale_factor
 from murre.depth.model.loading import build_unet_from_sd, load_murre_parts, load_stable_diffusion_parts
 from murre.depth.model.runtime import runtime_plan
 from murre.depth.model.text import encode_empty_prompt, save_empty_embedding
 from murre.depth.model.unet import check_unet, unet_downsampling_factor
+from murre.depth.options import InferenceDefaults
 from murre.depth.sparse import ViewPoints, rasterize
 
 __all__ = ["MurrePipeline", "MurrePipelineOutput", "ensemble_median", "processing_size", "pad_to_multiple",
@@ -211,7 +212,8 @@ class MurrePipeline(DiffusionPipeline):
 
     Build with :meth:`from_pretrained` (a Murre checkpoint folder), :meth:`from_stable_diffusion` (a
     trainable model from Stable Diffusion v2) or the constructor.  Pipeline defaults are stored in the
-    checkpoint's ``model_index.json``.
+    checkpoint's ``model_index.json`` under the release's names (``default_denoising_steps``, ...; the
+    constructor's arguments); :meth:`inference_defaults` gives them under the call arguments' names.
     """
 
     _optional_components = ["text_encoder", "tokenizer"]
@@ -225,13 +227,13 @@ class MurrePipeline(DiffusionPipeline):
         text_encoder=None,
         tokenizer=None,
         empty_text_embedding: torch.Tensor | None = None,
-        default_denoising_steps: int = 10,
-        default_ensemble_size: int = 5,
-        default_processing_resolution: int = 768,
-        default_alignment: str = "ransac",
+        default_denoising_steps: int = InferenceDefaults.num_inference_steps,
+        default_ensemble_size: int = InferenceDefaults.ensemble_size,
+        default_processing_resolution: int = InferenceDefaults.processing_resolution,
+        default_alignment: str = InferenceDefaults.alignment,
         knn_k: int = DEFAULT_KNN_K,
-        use_distance: bool = True,
-        keep_near_outliers: bool = False,
+        use_distance: bool = RELEASE.use_distance,
+        keep_near_outliers: bool = RELEASE.keep_near_outliers,
     ):
         super().__init__()
         self.layout = check_unet(unet, int(vae.config.latent_channels))
@@ -378,14 +380,43 @@ class MurrePipeline(DiffusionPipeline):
         """Input sizes are padded to multiples of this: VAE factor x UNet factor (64 for SD2)."""
         return self.latent_factor * unet_downsampling_factor(self.unet)
 
+    def inference_defaults(self) -> InferenceDefaults:
+        """The stored defaults (steps, members, processing resolution, alignment) under the call arguments'
+        names (:data:`murre.depth.options.CHECKPOINT_KEYS`)."""
+        return InferenceDefaults.from_checkpoint_config(self.config)
+
     def latent_shape(self, height: int, width: int, ensemble_size: int | None = None,
                      processing_resolution: int | None = None) -> tuple[int, int, int, int]:
         """Shape of the ``latents`` argument for an input of (height, width)."""
-        e = self.config.default_ensemble_size if ensemble_size is None else ensemble_size
-        res = self.config.default_processing_resolution if processing_resolution is None else processing_resolution
+        d = self.inference_defaults()
+        e = d.ensemble_size if ensemble_size is None else ensemble_size
+        res = d.processing_resolution if processing_resolution is None else processing_resolution
         h, w = processing_size(height, width, res)
         m, f = self.pad_multiple, self.latent_factor
         return (e, self.layout.latent_channels, math.ceil(h / m) * m // f, math.ceil(w / m) * m // f)
+
+    def memory_estimate(self, sizes: Sequence[tuple[int, int]], ensemble_size: int | None = None,
+                        batch_size: int | None = None, processing_resolution: int | None = None,
+                        **_) -> dict[str, int]:
+        """A lower bound of the bytes :meth:`predict_views` allocates for views of ``sizes`` ((width, height)
+        each) predicted together: ``members`` (every member's decoded depth, noise and final latents, kept
+        for the median) and ``batch`` (one VAE decode call: ``batch_size`` items at full processing
+        resolution through the decoder's widest layer).  Nothing is allocated."""
+        d = self.inference_defaults()
+        E = d.ensemble_size if ensemble_size is None else int(ensemble_size)
+        bs = E if batch_size is None else int(batch_size)
+        dbs = getattr(getattr(self, "runtime_plan", None), "decode_batch_size", None) or bs
+        res = d.processing_resolution if processing_resolution is None else processing_resolution
+        L = self.layout.latent_channels
+        m, f = self.pad_multiple, self.latent_factor
+        members = widest = 0
+        for w, h in sizes:
+            hp, wp = (math.ceil(x / m) * m for x in processing_size(int(h), int(w), res))
+            members += E * (hp * wp + 2 * L * (hp // f) * (wp // f)) * 4
+            widest = max(widest, hp * wp)
+        ch = max(int(c) for c in (getattr(self.vae.config, "block_out_channels", None) or [1]))
+        return {"members": int(members + 3 * E * widest * 4),  # + the median's copies of one view's members
+                "batch": int(min(dbs, E * len(sizes)) * widest * ch * 4 * 2)}
 
     def _runtime(self) -> tuple[torch.device, torch.dtype, bool]:
         p = self.unet.conv_in.weight
@@ -604,10 +635,11 @@ class MurrePipeline(DiffusionPipeline):
         (view, member) per UNet/VAE call; default ``ensemble_size``.  See :meth:`__call__` for the rest.
         """
         conditioning = self._conditioning(knn_k, use_distance, keep_near_outliers)
-        steps = self.config.default_denoising_steps if num_inference_steps is None else num_inference_steps
-        E = self.config.default_ensemble_size if ensemble_size is None else ensemble_size
-        res = self.config.default_processing_resolution if processing_resolution is None else processing_resolution
-        align = self.config.default_alignment if alignment is None else alignment
+        d = self.inference_defaults()
+        steps = d.num_inference_steps if num_inference_steps is None else num_inference_steps
+        E = d.ensemble_size if ensemble_size is None else ensemble_size
+        res = d.processing_resolution if processing_resolution is None else processing_resolution
+        align = d.alignment if alignment is None else alignment
         bs = E if batch_size is None else batch_size
         images, sparse_depths = list(images), list(sparse_depths)
         if len(images) != len(sparse_depths):

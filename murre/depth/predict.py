@@ -30,18 +30,21 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from murre.core.atomic import atomic_write, file_record, record_matches
-from murre.core.errors import SceneError, UsageError
+from murre.core.errors import ConfigError, SceneError, UsageError
 from murre.core.fingerprint import fingerprint as _hash
-from murre.depth.align import ALIGNMENT_METHODS, Alignment
+from murre.core.memory import check_fits
+from murre.core.schema import build_options, to_plain
+from murre.depth.align import Alignment
 from murre.depth.baseline import DepthOutput
 from murre.depth.conditioning import Normalization
+from murre.depth.options import PREDICT_KEYS, ModelOptions
 from murre.depth.sparse import load_view_points, sparse_path
 from murre.scene.images import read_rgb, verify_image
 
 __all__ = ["DepthFiles", "depth_files", "is_finished", "depth_to_png16", "colorize_depth", "write_depth_outputs",
            "load_depth", "view_generator", "predict_scene", "SceneSummary", "pipeline_from_config",
-           "PREDICT_KEYS", "NonFiniteDepthError", "check_finite_outputs", "checkpoint_identity",
-           "source_fingerprint", "validate_model_config", "check_checkpoint", "capped_size", "resize_view",
+           "PREDICT_KEYS", "ModelOptions", "model_options", "NonFiniteDepthError", "check_finite_outputs",
+           "checkpoint_identity", "source_fingerprint", "check_checkpoint", "capped_size", "resize_view",
            "DEFAULT_MAX_RESOLUTION"]
 
 PNG16_MAX = 65535
@@ -317,10 +320,12 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
     cameras') makes an image of another size an error; a source that reads no image needs them.  Views
     with fewer than ``min_points`` SfM points are written without depth (a ``note`` in the sidecar and a
     warning, also in ``summary.notes``), and so are views whose source output carries a ``note``.
-    ``conditioning`` (``knn_k``, ``use_distance``, ``keep_near_outliers``; None entries: the checkpoint's)
-    overrides the model's conditioning as call arguments of ``predict_views`` (the loaded config is left
-    as it is).  ``desc``/``position``/``leave`` are the progress bar's.  ``predict_kwargs`` go to ``predict_views``
-    (num_inference_steps, ensemble_size, processing_resolution, alignment, max_depth, batch_size, ...).
+    ``conditioning`` (``knn_k``, ``use_distance``, ``keep_near_outliers``, ``max_depth``; None entries: the
+    checkpoint's) overrides the model's conditioning as call arguments of ``predict_views`` (the loaded config
+    is left as it is).  Before each batch the memory its ensemble needs is estimated and a batch that cannot
+    fit is refused (ConfigError naming ``model.ensemble_size`` / ``model.batch_size``).
+    ``desc``/``position``/``leave`` are the progress bar's.  ``predict_kwargs`` go to ``predict_views``
+    (num_inference_steps, ensemble_size, processing_resolution, alignment, batch_size, ...).
     Non-finite predictions raise :class:`NonFiniteDepthError` before the batch is written; a missing,
     unreadable or truncated image, or one of the wrong size, raises :class:`SceneError` naming it.
     """
@@ -338,13 +343,13 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
         more = f" (+{len(missing) - 3} more)" if len(missing) > 3 else ""
         raise FileNotFoundError(f"sparse points missing for {len(missing)} view(s): {', '.join(missing[:3])}{more}")
     cap = int(max_resolution or 0)
-    if reads_images:
-        own = _murre_settings(pipe, seed, predict_kwargs)
+    cond = {k: v for k, v in (conditioning or {}).items() if v is not None}
+    if reads_images:  # (max_depth, a call argument, is recorded with the settings)
+        own = _murre_settings(pipe, seed, {**predict_kwargs, **{k: v for k, v in cond.items() if k == "max_depth"}})
         extra = {"checkpoint": None if checkpoint is None else str(checkpoint)}
     else:
         own, extra = dict(pipe.depth_settings()), {}
     name = str(getattr(pipe, "source_name", "murre"))
-    cond = {k: v for k, v in (conditioning or {}).items() if v is not None}
     fp = fingerprint or source_fingerprint(pipe, checkpoint, {**own, "max_resolution": cap}, cond)
     settings = {"source": name, "fingerprint": fp, "max_resolution": cap, **own, **extra}
     source = str(checkpoint) if checkpoint is not None else ("the model" if reads_images else name)
@@ -393,6 +398,7 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
         if not batch:
             continue
         if reads_images:
+            _check_memory(pipe, out_sizes, predict_kwargs)
             outputs = pipe.predict_views(images, points, generator=[view_generator(seed, n) for n in batch],
                                          **{"show_progress_bar": False, **predict_kwargs, **cond})
         else:  # the points alone, at the depth maps' sizes (the source rasterises them there)
@@ -408,6 +414,26 @@ def predict_scene(pipe, work_dir: Path | str, image_dir: Path | str, names: Sequ
     return summary
 
 
+def _check_memory(pipe, sizes: Sequence[tuple[int, int]], predict_kwargs: Mapping) -> None:
+    """Refuse (ConfigError naming the model option) a batch of views whose ensemble cannot fit in memory,
+    before the pipeline allocates it (:meth:`murre.MurrePipeline.memory_estimate`)."""
+    estimate = getattr(pipe, "memory_estimate", None)
+    if estimate is None or not sizes:
+        return
+    need = estimate(sizes, **predict_kwargs)
+    E = predict_kwargs.get("ensemble_size") or pipe.inference_defaults().ensemble_size
+    w, h = max(sizes, key=lambda s: s[0] * s[1])
+    if need["members"] >= need["batch"]:
+        option = f"model.ensemble_size={E}"
+        what = (f"the ensemble of {len(sizes)} view(s) of up to {w}x{h} px (every member kept for the median; "
+                f"model.views_per_batch sets the views)")
+    else:
+        bs = predict_kwargs.get("batch_size")
+        option = f"model.batch_size={bs}" if bs is not None else f"model.batch_size (default: model.ensemble_size={E})"
+        what = f"one decode call of that many (view, member) items at up to {w}x{h} px"
+    check_fits(sum(need.values()), option, what)
+
+
 def resize_view(image: np.ndarray, points, width: int, height: int):
     """(image, ViewPoints) at (width, height): INTER_AREA for the image; the points' continuous pixel
     positions scale exactly (COLMAP's convention, see :mod:`murre.depth.sparse`)."""
@@ -417,63 +443,37 @@ def resize_view(image: np.ndarray, points, width: int, height: int):
     return img, points.scaled(int(width), int(height))
 
 
-PREDICT_KEYS = ("num_inference_steps", "ensemble_size", "processing_resolution", "match_input_resolution",
-                "alignment", "max_depth", "batch_size")
-_RUNTIME_KEYS = ("checkpoint", "device", "dtype", "channels_last", "scheduler", "views_per_batch", "seed")
-
-
 def pipeline_from_config(cfg) -> tuple:
-    """``configs/model/murre.yaml`` (any mapping) -> (pipeline, predict kwargs for predict_scene/predict_views).
+    """The model group (:class:`~murre.depth.options.ModelOptions`, or any mapping with its keys, e.g.
+    ``configs/model/murre.yaml`` composed) -> (pipeline, predict kwargs for predict_scene/predict_views).
 
-    ``None`` values keep the checkpoint's defaults; unknown keys raise ``ValueError``.
+    ``None`` values keep the checkpoint's defaults; unknown keys and bad values raise
+    :class:`~murre.core.errors.ConfigError` naming the key; so do settings the loaded checkpoint cannot run
+    (``num_inference_steps`` above its scheduler's training timesteps).
     """
     from murre.depth.pipeline import MurrePipeline  # lazy: diffusers, torch, tqdm
 
-    cfg = dict(cfg)
-    validate_model_config(cfg)
-    if not cfg.get("checkpoint"):
-        raise ValueError("model config: checkpoint is not set (a local Murre checkpoint folder)")
-    pipe = MurrePipeline.from_pretrained(cfg["checkpoint"], device=cfg.get("device"), dtype=cfg.get("dtype", "auto"),
-                                         channels_last=cfg.get("channels_last"))
-    if cfg.get("scheduler"):
-        pipe.set_scheduler(cfg["scheduler"])
-    kwargs = {k: cfg[k] for k in PREDICT_KEYS if cfg.get(k) is not None}
+    opts = model_options(cfg)
+    if not opts.checkpoint:
+        raise ConfigError("model.checkpoint is not set (a local Murre checkpoint folder)")
+    pipe = MurrePipeline.from_pretrained(opts.checkpoint, device=opts.device, dtype=opts.dtype,
+                                         channels_last=opts.channels_last)
+    if opts.scheduler:
+        pipe.set_scheduler(opts.scheduler)
+    kwargs = opts.predict_kwargs()
+    steps = kwargs.get("num_inference_steps", pipe.inference_defaults().num_inference_steps)
+    most = int(getattr(pipe.scheduler.config, "num_train_timesteps", steps))
+    if steps > most:
+        raise ConfigError(f"model.num_inference_steps must be at most {most} (the checkpoint's scheduler was "
+                          f"trained with {most} timesteps), got {steps}")
     return pipe, kwargs
 
 
-_DTYPES = ("auto", "fp32", "float32", "fp16", "float16", "half", "bf16", "bfloat16")
-
-
-def validate_model_config(cfg: dict, where: str = "model") -> None:
-    """Types and ranges of the model group's keys (``configs/model/murre.yaml``); raises ``ValueError``
-    naming the key.  Called before any stage runs, so a typo does not surface after SfM."""
-
-    def is_int(v):
-        return isinstance(v, int) and not isinstance(v, bool)
-
-    def want(key, ok, what):
-        if key in cfg and not ok(cfg[key]):
-            raise ValueError(f"{where}.{key} must be {what}, got {cfg[key]!r}")
-
-    unknown = sorted(set(cfg) - set(PREDICT_KEYS) - set(_RUNTIME_KEYS))
-    if unknown:
-        raise ValueError(f"unknown config key(s) {', '.join(f'{where}.{k}' for k in unknown)}")
-    opt = lambda f: (lambda v: v is None or f(v))  # noqa: E731
-    want("checkpoint", opt(lambda v: isinstance(v, (str, Path)) and str(v) != ""), "a folder path or null")
-    want("device", opt(lambda v: isinstance(v, str)), "auto, cpu, cuda, cuda:N or mps")
-    want("dtype", opt(lambda v: v in _DTYPES), f"one of {', '.join(_DTYPES)}")
-    want("channels_last", opt(lambda v: isinstance(v, bool)), "true, false or null")
-    want("scheduler", opt(lambda v: v in ("ddim", "lcm")), "ddim, lcm or null")
-    want("views_per_batch", opt(lambda v: is_int(v) and v >= 1), "an integer >= 1")
-    want("seed", opt(lambda v: is_int(v) and v >= 0), "an integer >= 0")
-    want("num_inference_steps", opt(lambda v: is_int(v) and v >= 1), "an integer >= 1 or null")
-    want("ensemble_size", opt(lambda v: is_int(v) and v >= 1), "an integer >= 1 or null")
-    want("processing_resolution", opt(lambda v: is_int(v) and v >= 0), "an integer >= 0 (0: native) or null")
-    want("match_input_resolution", opt(lambda v: isinstance(v, bool)), "true or false")
-    want("alignment", opt(lambda v: v in ALIGNMENT_METHODS), f"one of {', '.join(ALIGNMENT_METHODS)} or null")
-    want("max_depth", opt(lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
-                          and np.isfinite(v)), "a positive number or null")
-    want("batch_size", opt(lambda v: is_int(v) and v >= 1), "an integer >= 1 or null")
+def model_options(cfg, where: str = "model") -> ModelOptions:
+    """:class:`ModelOptions` from a mapping (or itself), types and ranges checked (ConfigError naming the key)."""
+    opts = cfg if isinstance(cfg, ModelOptions) else build_options(ModelOptions, to_plain(cfg), where)
+    opts.validate(where)
+    return opts
 
 
 def _safetensors_complete(path: Path) -> str | None:

@@ -10,15 +10,17 @@ still to compute and records the stage."""
 from __future__ import annotations
 
 import os
+from dataclasses import asdict
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
 from murre.core.atomic import OUTPUT_ERRNOS, OutputError, os_error_message
-from murre.core.errors import CheckpointError, SceneError, UsageError
+from murre.core.errors import CheckpointError, ConfigError, SceneError, UsageError
 from murre.core.schema import build_options
 from murre.depth.baseline import BaselineOptions, BaselineSource
+from murre.depth.conditioning import ConditioningConfig
 from murre.depth.distributed import spawn_group
 from murre.depth.predict import pipeline_from_config, predict_scene
 from murre.depth.sparse import sparse_path
@@ -56,27 +58,25 @@ def run_views(job: dict, names: Sequence[str], device: str | None = None, positi
     if job["source"] == "baseline":  # (numpy: nothing to pin for deterministic=true)
         bopt = build_options(BaselineOptions, job["baseline"], "depth.baseline")
         bopt.min_points = min_points
-        return predict_scene(BaselineSource(bopt), work, image_dir, names, views_per_batch=1,
+        return predict_scene(BaselineSource(bopt, job.get("conditioning")), work, image_dir, names, views_per_batch=1,
                              desc=f"depth (baseline){tag}", **common).notes
 
     # Murre
     if job.get("deterministic"):
-        _deterministic_torch(int((job.get("model") or {}).get("seed") or 0))
-    mcfg = dict(job["model"])
+        _deterministic_torch(int(job["model"]["seed"]))
+    mcfg = dict(job["model"])  # the model group, every key (murre.depth.options.ModelOptions)
     if device is not None:
         mcfg["device"] = device
-    vpb = int(mcfg.get("views_per_batch") or 4)
-    seed = int(mcfg.get("seed") or 0)
+    vpb, seed = int(mcfg["views_per_batch"]), int(mcfg["seed"])
     try:
         pipe, kwargs = pipeline_from_config(mcfg)
+    except ConfigError:  # a setting the checkpoint cannot run (one line naming the key)
+        raise
     except (CheckpointError, ValueError, OSError) as e:
         raise DepthStageError(f"{mcfg.get('checkpoint')}: cannot load the Murre checkpoint "
                               f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
-    cond = job.get("conditioning") or {}  # conditioning.* overrides: call arguments (the loaded config is kept)
-    conditioning = {"knn_k": None if cond.get("knn_k") is None else int(cond["knn_k"]),
-                    "use_distance": None if cond.get("use_distance") is None else bool(cond["use_distance"]),
-                    "keep_near_outliers": None if cond.get("keep_near_outliers") is None
-                    else bool(cond["keep_near_outliers"])}
+    # conditioning.* overrides: call arguments (the loaded config is kept); None: the checkpoint's
+    conditioning = asdict(ConditioningConfig.from_mapping(job.get("conditioning")))
     return predict_scene(pipe, work, image_dir, names, views_per_batch=vpb, seed=seed,
                          checkpoint=str(mcfg.get("checkpoint")), min_points=min_points, conditioning=conditioning,
                          desc=f"depth (murre){tag}", **common, **kwargs).notes
@@ -104,7 +104,7 @@ def run_share(group, job: dict, names: list, log, device: str | None = None) -> 
     mine = group.split(names)
     log(f"[depth] rank {group.rank}/{group.world}: {len(mine)} view(s)")
     dev = device if device is not None else (group.device if job["source"] == "murre" and
-                                             str(job["model"].get("device") or "auto") in ("auto", "cuda") else None)
+                                             str(job["model"]["device"]) in ("auto", "cuda") else None)
     notes = run_views(job, mine, device=dev, position=group.rank, log=log) if mine else []
     group.barrier("all views written")
     return notes
@@ -130,7 +130,7 @@ def follow_depth_job(group, log) -> None:
 def _worker_devices(job: dict, world: int) -> list[str | None]:
     if job["source"] != "murre":
         return [None] * world
-    want = str(job["model"].get("device") or "auto")
+    want = str(job["model"]["device"])
     try:
         import torch
 
@@ -149,7 +149,7 @@ def run_sharded(job: dict, names: list, world: int, log) -> list[str]:
     log(f"[depth] {len(names)} views split across {world} spawned processes"
         + (f" on {', '.join(d for d in devices if d)}" if any(devices) else ""))
     try:
-        results = spawn_group(world, _spawned_share, job, names, devices, timeout_s=job.get("barrier_timeout_s", 6 * 3600.0))
+        results = spawn_group(world, _spawned_share, job, names, devices, timeout_s=job["barrier_timeout_s"])
     except RuntimeError as e:
         raise DepthStageError(str(e)) from None
     notes = [n for r in results for n in r]

@@ -47,6 +47,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from murre.core.errors import ConfigError
 from murre.fusion.ply import write_mesh_ply
 from murre.fusion.views import Bounds, FusionView
 from murre.scene import SceneError
@@ -212,10 +213,20 @@ def resolve_geometry(views: Sequence[FusionView], bounds: Bounds, options: TsdfO
             focal = np.median([0.5 * (v.K[0, 0] + v.K[1, 1]) for v in views])
             voxel = max(voxel, options.min_voxel_footprint * dist / max(focal, 1e-9))
     depth_max = float(options.depth_max) if options.depth_max is not None else options.depth_max_factor * diag
+    blocks = (diag + depth_max) / (voxel * options.block_resolution)  # block coordinates: 21 bits per axis
+    if not blocks < MAX_BLOCKS_PER_AXIS:
+        key = "fusion.tsdf.voxel_size" if options.voxel_size is not None else "fusion.tsdf.voxel_divisions"
+        value = options.voxel_size if options.voxel_size is not None else options.voxel_divisions
+        raise ConfigError(f"{key}={value}: a voxel of {voxel:.3g} scene units is too small for this scene (diagonal "
+                          f"{diag:.3g}, depth cut-off {depth_max:.3g}): {blocks:.3g} blocks per axis, the grid holds "
+                          f"at most {MAX_BLOCKS_PER_AXIS}")
     return TsdfGeometry(voxel_size=voxel, trunc=options.trunc_voxels * voxel, depth_max=depth_max)
 
 
 # ------------------------------------------------------------------------------------------ helpers
+MAX_BLOCKS_PER_AXIS = 1 << 20  # the block keys' range per axis (see _keys): a voxel must fit the scene in it
+
+
 def _keys(blocks: np.ndarray) -> np.ndarray:
     """int64 keys of (N, 3) int block coordinates (21 bits per axis, offset)."""
     b = np.asarray(blocks, np.int64) + (1 << 20)

@@ -41,15 +41,18 @@ The package, one module per job::
     run.py       reconstruct(): the stages in order, run.json, fuse_work_dir, the end-of-run summary
 """
 from murre.core.errors import ConfigError
+from murre.depth.conditioning import ConditioningConfig
+from murre.depth.options import ModelOptions
 from murre.depth.stage import DepthStageError, shard
 from murre.reconstruct.config import (
                                       CONFIG_DIR,
                                       GROUP_SCHEMAS,
+                                      PATH_KEYS,
                                       STAGES,
-                                      ConditioningOptions,
                                       DepthOptions,
                                       FusionOptions,
                                       RunOptions,
+                                      command_line_overrides,
                                       load_config,
                                       options_from_argv,
                                       options_from_config,
@@ -58,6 +61,6 @@ from murre.reconstruct.config import (
 from murre.reconstruct.run import BASELINE_NOTE, ReconstructionResult, format_run_summary, fuse_work_dir, reconstruct
 
 __all__ = ["reconstruct", "load_config", "options_from_config", "options_from_argv", "RunOptions", "DepthOptions",
-           "FusionOptions", "ConditioningOptions", "ReconstructionResult", "ConfigError", "DepthStageError",
+           "FusionOptions", "ConditioningConfig", "ModelOptions", "ReconstructionResult", "ConfigError", "DepthStageError",
            "format_run_summary", "STAGES", "shard", "CONFIG_DIR", "fuse_work_dir", "BASELINE_NOTE", "GROUP_SCHEMAS",
-           "register_configs"]
+           "register_configs", "PATH_KEYS", "command_line_overrides"]

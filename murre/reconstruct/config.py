@@ -7,9 +7,12 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from murre.core.errors import ConfigError
-from murre.core.schema import build_options, to_plain
+from murre.core.memory import check_fits
+from murre.core.schema import build_options, hydra_quote, schema_node, to_plain, verbatim_overrides
 from murre.depth.baseline import BaselineOptions
-from murre.depth.predict import DEFAULT_MAX_RESOLUTION, validate_model_config
+from murre.depth.conditioning import ConditioningConfig
+from murre.depth.options import ModelOptions
+from murre.depth.predict import DEFAULT_MAX_RESOLUTION
 from murre.evaluation.scene import EvaluationOptions
 from murre.fusion.points import PointFusionOptions
 from murre.fusion.tsdf import TsdfOptions
@@ -66,13 +69,6 @@ class FusionOptions:
 
 
 @dataclass
-class ConditioningOptions:
-    knn_k: int | None = None  # overrides the checkpoint's knn_k (murre) and depth.baseline.knn_k
-    use_distance: bool | None = None  # overrides the checkpoint's use_distance (murre)
-    keep_near_outliers: bool | None = None  # overrides the checkpoint's keep_near_outliers and the baseline's
-
-
-@dataclass
 class RunOptions:
     scene: str | None = None
     work_dir: str | None = None
@@ -84,20 +80,31 @@ class RunOptions:
     fusion: FusionOptions = field(default_factory=FusionOptions)
     evaluation: EvaluationOptions = field(default_factory=EvaluationOptions)
     report: ReportOptions = field(default_factory=ReportOptions)
-    conditioning: ConditioningOptions = field(default_factory=ConditioningOptions)
-    model: dict = field(default_factory=dict)  # the model group (configs/model/, murre.depth.predict.validate_model_config)
+    # the depth's conditioning, Murre's and the baseline's: None = the model's own (the checkpoint's; the
+    # baseline's: the release's), murre.depth.conditioning.ConditioningConfig
+    conditioning: ConditioningConfig = field(default_factory=ConditioningConfig)
+    model: ModelOptions = field(default_factory=ModelOptions)  # the model group (configs/model/)
+
+
+#: the keys whose values are paths: from the command line they are data, never interpolated
+#: (:func:`murre.core.schema.verbatim_overrides`)
+PATH_KEYS = ("scene", "work_dir", "model.checkpoint", "evaluation.gt_mesh", "evaluation.gt_depth_dir",
+             "evaluation.gt_cameras")
+
+#: bytes per mesh surface sample of the evaluation (float64 xyz, its KD-tree, nearest distances and indices,
+#: for the GT's and the reconstruction's samples): what ``evaluation.num_samples`` costs
+EVALUATION_BYTES_PER_SAMPLE = 2 * (3 * 8 + 3 * 8 + 2 * 8 + 8)
 
 
 def options_from_config(cfg) -> RunOptions:
-    """Strictly typed options from a composed config (DictConfig, dict or RunOptions)."""
+    """Strictly typed options from a composed config (DictConfig, dict or RunOptions); ranges, choices and
+    what must fit in memory are checked here, before any stage runs (ConfigError naming the key)."""
     if isinstance(cfg, RunOptions):
         opts = cfg
     else:
         d = to_plain(cfg)
         d.pop("hydra", None)
-        model = d.pop("model", None) or {}
         opts = build_options(RunOptions, d, "")
-        opts.model = dict(model)
     force = opts.force
     if isinstance(force, str):
         force = [force]
@@ -109,13 +116,17 @@ def options_from_config(cfg) -> RunOptions:
         raise ConfigError(f"force: unknown stage(s) {', '.join(bad)} (stages: {', '.join(STAGES)}, all)")
     opts.force = force
     try:
-        for part in (opts.sfm, opts.depth, opts.fusion, opts.evaluation, opts.report):
+        for part in (opts.sfm, opts.depth, opts.fusion, opts.evaluation, opts.report, opts.model,
+                     opts.conditioning):
             part.validate()
-        validate_model_config(opts.model)
     except ConfigError:
         raise
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    if opts.evaluation.enabled:
+        check_fits(opts.evaluation.num_samples * EVALUATION_BYTES_PER_SAMPLE,
+                   f"evaluation.num_samples={opts.evaluation.num_samples}",
+                   "sampling the GT and reconstructed surfaces")
     return opts
 
 
@@ -125,7 +136,7 @@ def options_from_config(cfg) -> RunOptions:
 # not its annotations: types are checked by :func:`murre.core.schema.build_options`, which names the key in a one-line message
 # (OmegaConf's own validation would stop ``hydra.main`` with a multi-line error before any murre code runs).
 GROUP_SCHEMAS = {"sfm": SfmOptions, "depth": DepthOptions, "fusion": FusionOptions, "evaluation": EvaluationOptions,
-                 "report": ReportOptions}
+                 "report": ReportOptions, "model": ModelOptions}
 
 
 def register_configs() -> None:
@@ -137,7 +148,7 @@ def register_configs() -> None:
     top = {k: v for k, v in asdict(RunOptions()).items() if k not in GROUP_SCHEMAS}
     cs.store(name="reconstruct_schema", node=top)  # the top level (the first entry of reconstruct.yaml's defaults)
     for group, cls in GROUP_SCHEMAS.items():
-        cs.store(group=group, name="default", node=asdict(cls()))
+        cs.store(group=group, name="default", node=schema_node(cls))
 
 
 def options_from_argv(argv: Sequence[str], usage: str) -> tuple[Path, RunOptions]:
@@ -149,12 +160,18 @@ def options_from_argv(argv: Sequence[str], usage: str) -> tuple[Path, RunOptions
     if len(scene) != 1 or scene[0].startswith("-"):
         raise ConfigError(f"expected one scene folder and key=value overrides, got {' '.join(argv) or 'nothing'} "
                           f"({usage})")
-    quoted = "'" + scene[0].replace("\\", "\\\\").replace("'", "\\'") + "'"
     try:
-        cfg = load_config([a for a in argv if a not in scene] + [f"scene={quoted}"])
+        cfg = load_config(command_line_overrides([a for a in argv if a not in scene]
+                                                 + [f"scene={hydra_quote(scene[0])}"]))
     except Exception as e:  # Hydra's override / composition errors
         raise ConfigError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
     return Path(scene[0]), options_from_config(cfg)
+
+
+def command_line_overrides(argv: Sequence[str]) -> list[str]:
+    """Overrides typed on a command line, with the values of :data:`PATH_KEYS` kept verbatim (a scene folder
+    named ``sc${x}`` is that folder, not an interpolation)."""
+    return verbatim_overrides(argv, PATH_KEYS)
 
 
 def load_config(overrides: Sequence[str] = (), config_dir: Path | str | None = None, config_name: str = "reconstruct"):
@@ -179,7 +196,7 @@ def load_config(overrides: Sequence[str] = (), config_dir: Path | str | None = N
 
 
 def _resolve_source(opts: RunOptions) -> str:
-    ckpt = opts.model.get("checkpoint")
+    ckpt = opts.model.checkpoint
     src = opts.depth.source
     if src == "auto":
         return "murre" if ckpt else "baseline"

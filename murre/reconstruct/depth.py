@@ -11,6 +11,7 @@ import numpy as np
 
 from murre.core.atomic import check_free_space, read_json
 from murre.core.fingerprint import fingerprint as _hash
+from murre.depth.baseline import BaselineSource
 from murre.depth.predict import capped_size, checkpoint_identity, depth_files, is_finished
 from murre.depth.stage import DepthStageError, run_sharded, run_share, run_views
 
@@ -26,17 +27,19 @@ def _depth_stage(run, source: str, views: Sequence, image_dir: Path, sfm_fp: str
     written without depth)."""
     opts, work, log = run.opts, run.work, run.log
     t0 = time.perf_counter()
+    cond = asdict(opts.conditioning)
     if source == "murre":
-        mdl = {k: v for k, v in opts.model.items() if k not in ("views_per_batch", "device", "channels_last")}
-        src_fp = {"model": mdl, "checkpoint": checkpoint_identity(str(opts.model["checkpoint"])),
-                  "conditioning": asdict(opts.conditioning)}
+        # (the fingerprint keeps the layout it had when max_depth was a model key: existing depth stays valid)
+        mdl = {k: v for k, v in asdict(opts.model).items() if k not in ("views_per_batch", "device", "channels_last")}
+        mdl["max_depth"] = cond["max_depth"]
+        src_fp = {"model": mdl, "checkpoint": checkpoint_identity(str(opts.model.checkpoint)),
+                  "conditioning": {k: v for k, v in cond.items() if k != "max_depth"}}
     else:
-        b = asdict(opts.depth.baseline)
-        if opts.conditioning.knn_k is not None:
-            b["knn_k"] = int(opts.conditioning.knn_k)
-        if opts.conditioning.keep_near_outliers is not None:
-            b["keep_near_outliers"] = bool(opts.conditioning.keep_near_outliers)
-        src_fp = {"baseline": b}
+        src_fp = {"baseline": BaselineSource(opts.depth.baseline, opts.conditioning).depth_settings()}
+    if opts.conditioning.knn_k == 0 or (source == "baseline" and src_fp["baseline"]["knn_k"] == 0):
+        log("[depth] conditioning.knn_k=0: KNN densification is off (the paper's k = 0 ablation): the depth "
+            + ("model sees only the SfM pixels" if source == "murre" else "is the SfM points' pixels alone, so "
+               "fusion gets little depth"))
     cap = int(opts.depth.max_resolution)
     capped = [v for v in views if cap and max(v.width, v.height) > cap]
     # the cap changes the depth of the views it shrinks only: their sizes are in the fingerprint
@@ -47,8 +50,8 @@ def _depth_stage(run, source: str, views: Sequence, image_dir: Path, sfm_fp: str
         "work_dir": str(work), "image_dir": str(image_dir), "source": source, "fingerprint": depth_fp,
         "min_points": opts.depth.min_points, "progress": bool(opts.progress),
         "sizes": {v.name: [v.width, v.height] for v in views}, "max_resolution": cap,
-        "baseline": src_fp.get("baseline", asdict(opts.depth.baseline)), "model": dict(opts.model),
-        "conditioning": asdict(opts.conditioning), "deterministic": bool(opts.deterministic),
+        "baseline": asdict(opts.depth.baseline), "model": asdict(opts.model),
+        "conditioning": cond, "deterministic": bool(opts.deterministic),
         "barrier_timeout_s": float(opts.depth.barrier_timeout_s),
     }
     names = [v.name for v in todo]

@@ -215,7 +215,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
         log("WARNING: " + BASELINE_NOTE)
         log(bar)
     else:  # before any stage: a missing or broken checkpoint must not surface after minutes of SfM
-        check_checkpoint(opts.model["checkpoint"])
+        check_checkpoint(opts.model.checkpoint)
     if opts.deterministic:
         if opts.sfm.num_threads != 1:
             log(f"[reconstruct] deterministic=true: sfm.num_threads={opts.sfm.num_threads} -> 1 and deterministic "
@@ -308,7 +308,7 @@ def _reconstruct(run: _Run) -> ReconstructionResult:
             write_report(report_path, work_dir=work, scene_dir=run.scene_dir,
                          title=f"murre reconstruction: {run.scene_dir.name}",
                          source_note=BASELINE_NOTE if source == "baseline" else
-                         f"Depth: Murre ({opts.model.get('checkpoint')})", is_baseline=source == "baseline",
+                         f"Depth: Murre ({opts.model.checkpoint})", is_baseline=source == "baseline",
                          sfm_summary=sfm.summary, stages=stage_times, metrics=metrics,
                          fusion_stats=fusion_stats, views=views, gt=gt if gt.any else None,
                          gt_scale=sim.scale if sim is not None else None,

@@ -43,6 +43,12 @@ STAGES = ("features", "matching", "reconstruction", "undistortion", "sparse")
 VERIFICATIONS = ("auto", "ransac", "known_poses")
 
 
+#: COLMAP's camera models (pycolmap.CameraModelId, tests/test_config_schema.py compares): sfm.camera_model
+CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "SIMPLE_RADIAL_FISHEYE", "RADIAL", "RADIAL_FISHEYE",
+                 "OPENCV", "OPENCV_FISHEYE", "FULL_OPENCV", "FOV", "THIN_PRISM_FISHEYE", "RAD_TAN_THIN_PRISM_FISHEYE",
+                 "SIMPLE_DIVISION", "DIVISION", "SIMPLE_FISHEYE", "FISHEYE", "EUCM", "EQUIRECTANGULAR")
+
+
 @dataclass
 class SfmOptions:
     # auto | exhaustive | sequential | spatial (SIFT) | dense | loftr (detector-free, known cameras only)
@@ -105,6 +111,9 @@ class SfmOptions:
         self.loftr.validate()
         if self.mapper not in MAPPERS:
             raise ValueError(f"sfm.mapper must be one of {MAPPERS}, got {self.mapper!r}")
+        if self.camera_model not in CAMERA_MODELS:
+            raise ValueError(f"sfm.camera_model must be a COLMAP camera model ({', '.join(CAMERA_MODELS)}), got "
+                             f"{self.camera_model!r}")
         if self.camera_mode not in CAMERA_MODES:
             raise ValueError(f"sfm.camera_mode must be one of {CAMERA_MODES}, got {self.camera_mode!r}")
 

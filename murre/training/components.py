@@ -13,7 +13,7 @@ Builders (each a Hydra ``_target_`` in ``configs/train_model/``):
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -33,7 +33,7 @@ class Components:
     empty_text_embedding: torch.Tensor  # (1, tokens, cross_attention_dim) float32
     scheduler_config: dict  # DDIM/DDPM noise-schedule config (betas, timesteps, spacing)
     source: str = ""
-    info: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)  # path (a Murre checkpoint's), inference (its stored defaults)
 
 
 def _random_embedding(tokens: int, dim: int, seed: int) -> torch.Tensor:
@@ -58,7 +58,7 @@ def from_murre(path, allow_bin_weights: bool = False) -> Components:
 
     pipe = MurrePipeline.from_pretrained(path, device="cpu", dtype="fp32", allow_bin_weights=allow_bin_weights)
     return Components(pipe.unet, pipe.vae, pipe.empty_text_embedding, dict(pipe.scheduler.config),
-                      source=f"murre:{path}", info={"path": str(path)})
+                      source=f"murre:{path}", info={"path": str(path), "inference": asdict(pipe.inference_defaults())})
 
 
 def random_sd2(seed: int = 0, prediction_type: str = "epsilon") -> Components:

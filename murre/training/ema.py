@@ -20,12 +20,14 @@ from contextlib import contextmanager
 
 import torch
 
+from murre.training.config import EmaOptions
+
 __all__ = ["EMA"]
 
 
 class EMA:
-    def __init__(self, model: torch.nn.Module, decay: float = 0.9999, start_step: int = 0, update_every: int = 1,
-                 warmup: bool = True):
+    def __init__(self, model: torch.nn.Module, decay: float = EmaOptions.decay, start_step: int = EmaOptions.start_step,
+                 update_every: int = EmaOptions.update_every, warmup: bool = EmaOptions.warmup):
         if not 0.0 <= decay < 1.0:
             raise ValueError(f"ema decay must be in [0, 1), got {decay}")
         self.decay, self.start_step, self.update_every, self.warmup = float(decay), int(start_step), int(update_every), bool(warmup)

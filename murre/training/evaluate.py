@@ -24,12 +24,16 @@ REPORTED = ("abs_rel", "delta1", "rmse")
 
 
 @torch.no_grad()
-def evaluate_batch(pipe, batch: dict, num_inference_steps: int = 10, ensemble_size: int = 1,
-                   alignment: str = "ransac", seed: int = 0, keep_arrays: bool = False,
+def evaluate_batch(pipe, batch: dict, num_inference_steps: int | None = None, ensemble_size: int | None = None,
+                   alignment: str | None = None, seed: int = 0, keep_arrays: bool = False,
                    max_depth: float | None = None, keep_outputs: bool = False) -> list[dict]:
-    """Score every view of a collated batch (see :func:`murre.datasets.base.make_sample`).  ``max_depth``:
-    the training conditioning's (the pipeline clips the sparse depth the same way).  ``keep_outputs``:
-    each result also holds the pipeline's :class:`MurrePipelineOutput` (``"output"``)."""
+    """Score every view of a collated batch (see :func:`murre.datasets.base.make_sample`).
+    ``num_inference_steps`` / ``ensemble_size`` / ``alignment``: None = the pipeline's defaults
+    (:meth:`MurrePipeline.inference_defaults`; the KNN input is aligned the same way).  ``max_depth``: the
+    training conditioning's (the pipeline clips the sparse depth the same way).  ``keep_outputs``: each
+    result also holds the pipeline's :class:`MurrePipelineOutput` (``"output"``)."""
+    if alignment is None:
+        alignment = pipe.inference_defaults().alignment
     images = ((batch["image"].detach().float().cpu() + 1.0) / 2.0).clamp(0.0, 1.0)
     sparse = batch["sparse_depth"][:, 0].detach().float().cpu().numpy()
     gt = batch["gt_depth"][:, 0].detach().float().cpu().numpy()
@@ -71,10 +75,11 @@ def summarize(results: Sequence[dict], keys: Sequence[str] = REPORTED) -> dict[s
 
 
 @torch.no_grad()
-def evaluate_dataset(pipe, dataset, batch_size: int = 4, num_inference_steps: int = 10, ensemble_size: int = 1,
-                     alignment: str = "ransac", seed: int = 0, max_views: int | None = None,
-                     max_depth: float | None = None) -> tuple[dict, list[dict]]:
-    """Evaluate every frame of a :class:`murre.datasets.base.FrameDataset` (no augmentation)."""
+def evaluate_dataset(pipe, dataset, batch_size: int = 4, num_inference_steps: int | None = None,
+                     ensemble_size: int | None = None, alignment: str | None = None, seed: int = 0,
+                     max_views: int | None = None, max_depth: float | None = None) -> tuple[dict, list[dict]]:
+    """Evaluate every frame of a :class:`murre.datasets.base.FrameDataset` (no augmentation); None settings:
+    the pipeline's defaults (:func:`evaluate_batch`)."""
     from torch.utils.data import default_collate
 
     n = len(dataset) if max_views is None else min(len(dataset), int(max_views))

@@ -12,19 +12,25 @@ from pathlib import Path
 
 import torch
 
+from murre.core.errors import CheckpointError
 from murre.depth.model.text import EMPTY_PROMPT_TOKENS, is_unpadded
+from murre.training.config import check_training_checkpoint
 
 __all__ = ["load_training_checkpoint", "pipeline_from_checkpoint", "export_pipeline"]
 
 
 def load_training_checkpoint(path: Path | str) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
-    ckpt = torch.load(str(path), map_location="cpu", weights_only=True)
-    if "murre" not in ckpt or "state_dict" not in ckpt:
-        raise ValueError(f"{path}: not a Murre training checkpoint (no 'murre' metadata); was it written by "
-                         f"scripts/train.py?")
+    """The checkpoint's contents (``torch.load(weights_only=True)``); a missing, empty, truncated or foreign file
+    is a :class:`~murre.core.errors.CheckpointError` naming it."""
+    path = check_training_checkpoint(path, "checkpoint")
+    try:
+        ckpt = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch's reader errors (corrupt entries, unpickling refused)
+        raise CheckpointError(f"{path}: unreadable checkpoint ({str(e).splitlines()[0] if str(e) else type(e).__name__})") \
+            from None
+    if not isinstance(ckpt, dict) or "murre" not in ckpt or "state_dict" not in ckpt:
+        raise CheckpointError(f"{path}: not a Murre training checkpoint (no 'murre' metadata); was it written by "
+                              f"scripts/train.py?")
     return ckpt
 
 

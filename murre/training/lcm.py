@@ -32,16 +32,18 @@ from __future__ import annotations
 import copy
 import logging
 import time
+from dataclasses import asdict
 
 import numpy as np
 import torch
 
+from murre.core.errors import ConfigError
 from murre.depth.model.codec import decode_depth, encode_depth
+from murre.depth.options import InferenceDefaults
 from murre.training.components import Components
+from murre.training.config import LcmModuleOptions
 from murre.training.evaluate import evaluate_batch
 from murre.training.module import MurreTrainingModule, latent_mask
-
-TEACHER_OUTPUT_DEFAULTS = {"weight": 0.0, "num_inference_steps": 10, "ensemble_size": 5, "views": None, "seed": 0, "batch_size": 40}
 
 __all__ = ["MurreLCMModule", "predicted_x0_eps", "student_pipeline", "distillation_report",
            "format_distillation_report"]
@@ -65,33 +67,36 @@ def predicted_x0_eps(output: torch.Tensor, x_t: torch.Tensor, alpha_t: torch.Ten
 
 
 class MurreLCMModule(MurreTrainingModule):
-    """``lcm``: ``num_ddim_timesteps`` (N, default 50), ``target_decay`` (0.95), ``huber_c`` (0.001),
-    ``teacher_output`` (``weight`` 0 = off, ``num_inference_steps`` 10, ``ensemble_size`` 5, ``views`` None = all training
-    frames, ``seed`` 0, ``batch_size`` 40: see the module docstring)."""
+    """``lcm`` (:class:`murre.training.config.LcmOptions`): ``num_ddim_timesteps`` (N), ``target_decay``,
+    ``huber_c``, ``teacher_output`` (``weight`` 0 = off; the teacher's output at the teacher checkpoint's default
+    steps and members unless set: see the module docstring).  The other options are the base module's
+    (:class:`murre.training.config.LcmModuleOptions`; the exported student's default: 1 step)."""
 
-    def __init__(self, components: Components, lcm: dict | None = None, **kwargs):
-        kwargs.setdefault("ema", {"enabled": False})
+    options_class = LcmModuleOptions
+
+    def __init__(self, components: Components, **options):
         teacher_pt = dict(components.scheduler_config).get("prediction_type")
-        want = kwargs.get("prediction_type", "epsilon")
+        want = options.get("prediction_type", LcmModuleOptions.prediction_type)
         if teacher_pt is not None and teacher_pt != want:
-            raise ValueError(f"the teacher was trained with prediction_type={teacher_pt!r}; set "
-                             f"module.prediction_type={teacher_pt} (got {want!r})")
-        super().__init__(components, **kwargs)
+            raise ConfigError(f"module.prediction_type must be the teacher's: it was trained with "
+                              f"prediction_type={teacher_pt!r}; set module.prediction_type={teacher_pt} (got {want!r})")
+        super().__init__(components, **options)
         from diffusers import LCMScheduler
 
-        cfg = {"num_ddim_timesteps": 50, "target_decay": 0.95, "huber_c": 0.001, **(lcm or {})}
-        cfg["teacher_output"] = {**TEACHER_OUTPUT_DEFAULTS, **dict(cfg.get("teacher_output") or {})}
-        self.lcm_cfg = cfg
+        cfg = asdict(self.options.lcm)
+        # the teacher's output: at the teacher checkpoint's own defaults unless set (the release's: 10 x 5)
+        teacher = InferenceDefaults(**self.components_info.get("inference", {}))
         to = cfg["teacher_output"]
-        if float(to["weight"]) < 0 or int(to["num_inference_steps"]) < 1 or int(to["ensemble_size"]) < 1:
-            raise ValueError(f"lcm.teacher_output: weight must be >= 0, num_inference_steps and ensemble_size >= 1, got {to}")
+        to["num_inference_steps"] = to["num_inference_steps"] or teacher.num_inference_steps
+        to["ensemble_size"] = to["ensemble_size"] or teacher.ensemble_size
+        self.lcm_cfg = cfg
         self._pool: dict[str, torch.Tensor] | None = None
         self._last_extra: dict = {}
         self._pool_seconds = 0.0
         T = int(self.noise_scheduler.config.num_train_timesteps)
         N = int(cfg["num_ddim_timesteps"])
         if not 1 <= N <= T:
-            raise ValueError(f"lcm.num_ddim_timesteps must be in [1, {T}], got {N}")
+            raise ConfigError(f"module.lcm.num_ddim_timesteps must be in [1, {T}], got {N}")
         self.skip = T // N
         self.register_buffer("lcm_timesteps", torch.arange(1, N + 1, dtype=torch.long) * self.skip - 1, persistent=False)
         self.lcm_scheduler = LCMScheduler.from_config({**self.scheduler_config, "original_inference_steps": N})
@@ -129,7 +134,7 @@ class MurreLCMModule(MurreTrainingModule):
 
         def run(unet, x, tt):
             inp = torch.cat([cond, x], dim=1)
-            if self.hparams.channels_last:
+            if self.options.channels_last:
                 inp = inp.contiguous(memory_format=torch.channels_last)
             return unet(inp, tt, encoder_hidden_states=emb).sample.float()
 
@@ -166,7 +171,7 @@ class MurreLCMModule(MurreTrainingModule):
         T = self.lcm_timesteps[-1:].to(self.device).expand(B)
         a_T = self.noise_scheduler.alphas_cumprod.to(self.device)[T].view(-1, 1, 1, 1)
         inp = torch.cat([cond, x], dim=1)
-        if self.hparams.channels_last:
+        if self.options.channels_last:
             inp = inp.contiguous(memory_format=torch.channels_last)
         out = self.unet(inp, T, encoder_hidden_states=emb[:B]).sample.float()
         x0, _ = predicted_x0_eps(out, x, a_T, self.noise_scheduler.config.prediction_type)
@@ -340,7 +345,8 @@ def distillation_report(module: MurreLCMModule, datasets, teacher, seed: int = 0
     ``teacher_1``; distillation works when the student is the closer.  ``teacher``: a pipeline (DDIM).
     """
     student = student_pipeline(module)
-    S, E = int(teacher.config.default_denoising_steps), int(teacher.config.default_ensemble_size)
+    d = teacher.inference_defaults()
+    S, E = int(d.num_inference_steps), int(d.ensemble_size)
     runs = {"student": (student, student_steps, 1), "teacher_1": (teacher, 1, 1),
             "teacher_default": (teacher, S, E), "teacher_many_1": (teacher, S, 1)}
     res, seconds = {}, {}

@@ -32,20 +32,21 @@ import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
-from murre.depth.conditioning import ConditioningConfig
+from murre.core.errors import ConfigError
+from murre.core.schema import build_options
 from murre.depth.model.codec import encode_depth, vae_scale_factor
 from murre.depth.model.runtime import DTYPE_NAMES
 from murre.training.components import Components
+from murre.training.config import PREDICTION_TYPES, LrSchedulerOptions, ModuleOptions
 from murre.training.ema import EMA
 from murre.training.evaluate import evaluate_batch, visual_row
 
 __all__ = ["MurreTrainingModule", "NonFiniteLossError", "CHECKPOINT_FORMAT", "latent_mask", "masked_mse",
-           "training_target"]
+           "training_target", "lr_schedule", "PREDICTION_TYPES"]
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = 1
-PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
 
 
 class NonFiniteLossError(RuntimeError):
@@ -82,35 +83,23 @@ def _seed_of(*parts: int) -> int:
 
 
 class MurreTrainingModule(pl.LightningModule):
-    """``components``: see :mod:`murre.training.components`.  Other arguments are plain values (the
-    ``module:`` section of ``configs/train.yaml``)."""
+    """``components``: see :mod:`murre.training.components`.  ``options``: the ``module`` section of
+    ``configs/train.yaml`` (:class:`murre.training.config.ModuleOptions`: every key with its one default
+    there; unknown keys and bad values are a :class:`~murre.core.errors.ConfigError` naming the key)."""
 
-    def __init__(
-        self,
-        components: Components,
-        prediction_type: str = "epsilon",
-        optimizer: dict | None = None,
-        lr_scheduler: dict | None = None,
-        ema: dict | None = None,
-        gradient_checkpointing: bool = False,
-        channels_last: bool = False,
-        frozen_dtype: str | None = None,
-        loss_mask_threshold: float = 0.5,
-        conditioning: dict | None = None,
-        validation: dict | None = None,
-        pipeline_defaults: dict | None = None,
-        seed: int = 0,
-        check_finite: bool = True,
-        nonfinite_checkpoint_dir: str | None = None,
-    ):
+    options_class = ModuleOptions
+
+    def __init__(self, components: Components, **options):
         super().__init__()
         from diffusers import DDIMScheduler, DDPMScheduler
 
         from murre.depth.pipeline import MurrePipeline  # lazy: diffusers, tqdm
 
-        if prediction_type not in PREDICTION_TYPES:
-            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
-        self.save_hyperparameters(ignore=["components"])
+        options.setdefault("_target_", self.options_class._target_)
+        opts = build_options(self.options_class, options, "module")
+        opts.validate()
+        self.options = opts
+        self.save_hyperparameters(asdict(opts))
         self.unet = components.unet
         self.vae = components.vae
         self.vae.requires_grad_(False)
@@ -119,39 +108,32 @@ class MurreTrainingModule(pl.LightningModule):
         self.register_buffer("empty_text_embedding", components.empty_text_embedding.detach().float().clone(),
                              persistent=True)
         self.source = components.source
+        self.components_info = dict(components.info)
         sched_cfg = {k: v for k, v in dict(components.scheduler_config).items() if not k.startswith("_")}
-        sched_cfg["prediction_type"] = prediction_type
+        sched_cfg["prediction_type"] = opts.prediction_type
         self.scheduler_config = sched_cfg
         self.noise_scheduler = DDPMScheduler.from_config(sched_cfg)
-        self.optimizer_cfg = {"_target_": "torch.optim.Adam", "lr": 3e-5, "betas": (0.9, 0.999), "eps": 1e-8,
-                              "weight_decay": 0.0, **(optimizer or {})}
-        self.lr_scheduler_cfg = {"name": "constant", "warmup_steps": 0, **(lr_scheduler or {})}
-        self.ema_cfg = dict(ema or {})
-        self.loss_mask_threshold = float(loss_mask_threshold)
-        # every key with its one default (murre.depth.conditioning.ConditioningConfig)
-        self.conditioning = asdict(ConditioningConfig.from_mapping(conditioning))
-        self.validation_cfg = {"num_inference_steps": 10, "ensemble_size": 1, "alignment": "ransac", "seed": 0,
-                               "num_images": 4, "use_ema": True, **(validation or {})}
-        self.seed = int(seed)
-        self.check_finite = bool(check_finite)
-        self.nonfinite_checkpoint_dir = nonfinite_checkpoint_dir
+        self.loss_mask_threshold = float(opts.loss_mask_threshold)
+        # every knob with a value: the configured ones, the release's for the rest
+        self.conditioning = opts.conditioning.resolved()
+        self.seed = int(opts.seed)
+        self.check_finite = bool(opts.check_finite)
+        self.nonfinite_checkpoint_dir = opts.nonfinite_checkpoint_dir
         self.latent_factor = vae_scale_factor(self.vae)
 
-        if gradient_checkpointing:
+        if opts.gradient_checkpointing:
             self.unet.enable_gradient_checkpointing()
-        if channels_last:
+        if opts.channels_last:
             torch.nn.Module.to(self.unet, memory_format=torch.channels_last)
             torch.nn.Module.to(self.vae, memory_format=torch.channels_last)
-        if frozen_dtype:
-
-            torch.nn.Module.to(self.vae, dtype=DTYPE_NAMES[frozen_dtype])
-        defaults = {"default_denoising_steps": 10, "default_ensemble_size": 5, **(pipeline_defaults or {})}
+        if opts.frozen_dtype:
+            torch.nn.Module.to(self.vae, dtype=DTYPE_NAMES[opts.frozen_dtype])
         self.pipeline = MurrePipeline(
             unet=self.unet, vae=self.vae, scheduler=DDIMScheduler.from_config(sched_cfg),
             empty_text_embedding=self.empty_text_embedding.detach().cpu(),
             knn_k=int(self.conditioning["knn_k"]), use_distance=bool(self.conditioning["use_distance"]),
             keep_near_outliers=bool(self.conditioning["keep_near_outliers"]),
-            **defaults)
+            **opts.inference.checkpoint_config())
         self.ema: EMA | None = None
         self._ema_state_to_load: dict | None = None
         self.resume_data_position: tuple[int, int] | None = None
@@ -166,9 +148,10 @@ class MurreTrainingModule(pl.LightningModule):
         return self
 
     def _ensure_ema(self) -> None:
-        if self.ema is None and self.ema_cfg.get("enabled", False):
-            kw = {k: v for k, v in self.ema_cfg.items() if k in ("decay", "start_step", "update_every", "warmup")}
-            self.ema = EMA(self.unet, **kw)
+        e = self.options.ema
+        if self.ema is None and e.enabled:
+            self.ema = EMA(self.unet, decay=e.decay, start_step=e.start_step, update_every=e.update_every,
+                           warmup=e.warmup)
             if self._ema_state_to_load is not None:
                 self.ema.load_state_dict(self._ema_state_to_load)
                 self._ema_state_to_load = None
@@ -209,7 +192,7 @@ class MurreTrainingModule(pl.LightningModule):
                           device=self.device, dtype=torch.long)
         noisy = self.noise_scheduler.add_noise(gt_lat, noise, t)
         x = torch.cat([cond, noisy], dim=1)
-        if self.hparams.channels_last:
+        if self.options.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         emb = self.empty_text_embedding.expand(B, -1, -1)
         pred = self.unet(x, t, encoder_hidden_states=emb).sample
@@ -258,18 +241,9 @@ class MurreTrainingModule(pl.LightningModule):
     def configure_optimizers(self):
         from hydra.utils import instantiate
 
-        cfg = {k: v for k, v in dict(self.optimizer_cfg).items() if k not in ("_partial_", "_convert_")}
-        if "name" in cfg:
-            raise ValueError(f"module.optimizer.name={cfg['name']!r}: the optimizer is named by its class, "
-                             f"module.optimizer._target_ (e.g. torch.optim.AdamW)")
-        if not cfg.get("_target_"):
-            raise ValueError("module.optimizer._target_ is not set (an optimizer class, e.g. torch.optim.Adam)")
+        cfg = asdict(self.options.optimizer)
         params = [p for p in self.unet.parameters() if p.requires_grad]
-        for k in ("lr", "eps", "weight_decay"):
-            if k in cfg:
-                cfg[k] = float(cfg[k])
-        if "betas" in cfg:
-            cfg["betas"] = tuple(float(b) for b in cfg["betas"])
+        cfg["betas"] = tuple(float(b) for b in cfg["betas"])
         fused = cfg.pop("fused", None)
         if fused is None:
             fused = self.device.type == "cuda"
@@ -279,37 +253,28 @@ class MurreTrainingModule(pl.LightningModule):
             factory = instantiate(cfg, _partial_=True, _convert_="all")
         except Exception as e:  # an unknown class: one line naming the key
             msg = str(e).splitlines()[0].split(", set env var HYDRA_FULL_ERROR")[0] if str(e) else type(e).__name__
-            raise ValueError(f"module.optimizer._target_: {msg}") from None
-        opt = factory(params)
-        sc = dict(self.lr_scheduler_cfg)
-        kind, warm = str(sc.get("name", "constant")), int(sc.get("warmup_steps", 0))
-        total = int(sc.get("total_steps", 0) or 0)
-        min_ratio = float(sc.get("min_lr_ratio", 0.0))
-        if kind not in ("constant", "cosine", "linear"):
-            raise ValueError(f"lr_scheduler must be constant, cosine or linear, got {kind!r}")
-
-        def factor(step: int) -> float:
-            f = min(1.0, (step + 1) / warm) if warm > 0 else 1.0
-            if kind != "constant" and total > warm:
-                r = min(1.0, max(0.0, (step - warm) / (total - warm)))
-                d = 0.5 * (1 + math.cos(math.pi * r)) if kind == "cosine" else 1.0 - r
-                f *= min_ratio + (1 - min_ratio) * d
-            return f
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+            raise ConfigError(f"module.optimizer._target_: {msg}") from None
+        try:
+            opt = factory(params)
+        except TypeError as e:  # an argument this optimizer does not take (betas for SGD, ...)
+            raise ConfigError(f"module.optimizer ({cfg['_target_']}): {e}") from None
+        total = self.options.lr_scheduler.total_steps
+        if total is None and self.options.lr_scheduler.name != "constant":
+            total = _trainer_steps(self)
+        sched = lr_schedule(opt, self.options.lr_scheduler, total)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
 
     # ------------------------------------------------------------------ validation
     def on_validation_epoch_start(self) -> None:
         self._val_results, self._val_images = [], []
         self._ensure_ema()
-        self._ema_swapped = bool(self.ema is not None and self.validation_cfg.get("use_ema", True))
+        self._ema_swapped = bool(self.ema is not None and self.options.validation.use_ema)
         if self._ema_swapped:
             self.ema.store(self.unet)
             self.ema.copy_to(self.unet)
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
-        v = self.validation_cfg
+        v = self.options.validation
         pad = batch.get("val_padding")
         if pad is not None and bool(pad.all()):
             return  # a repeated batch that only keeps the ranks' batch counts equal
@@ -317,12 +282,12 @@ class MurreTrainingModule(pl.LightningModule):
             keep = ~pad
             batch = {k: (val[keep] if isinstance(val, torch.Tensor) else [x for x, f in zip(val, keep.tolist()) if f])
                      for k, val in batch.items()}
-        want_images = self.global_rank == 0 and len(self._val_images) < int(v["num_images"])
-        res = evaluate_batch(self.pipeline, batch, int(v["num_inference_steps"]), int(v["ensemble_size"]),
-                             str(v["alignment"]), int(v["seed"]) + 1000 * batch_idx, keep_arrays=want_images,
-                             max_depth=self.conditioning.get("max_depth"))
+        want_images = self.global_rank == 0 and len(self._val_images) < v.num_images
+        res = evaluate_batch(self.pipeline, batch, v.num_inference_steps, v.ensemble_size, v.alignment,
+                             v.seed + 1000 * batch_idx, keep_arrays=want_images,
+                             max_depth=self.conditioning["max_depth"])
         for r in res:
-            if want_images and len(self._val_images) < int(v["num_images"]):
+            if want_images and len(self._val_images) < v.num_images:
                 self._val_images.append(visual_row(r))
             self._val_results.append({"model": {k: r["model"][k] for k in ("abs_rel", "delta1", "rmse")},
                                       "knn": {k: r["knn"][k] for k in ("abs_rel", "delta1", "rmse")}})
@@ -373,7 +338,7 @@ class MurreTrainingModule(pl.LightningModule):
             "unet_config": dict(self.unet.config),
             "vae_config": dict(self.vae.config),
             "scheduler_config": dict(self.scheduler_config),
-            "prediction_type": self.hparams.prediction_type,
+            "prediction_type": self.options.prediction_type,
             "pipeline_config": {k: v for k, v in dict(self.pipeline.config).items() if not k.startswith("_")
                                 and k not in ("unet", "vae", "scheduler", "text_encoder", "tokenizer")},
             "empty_text_embedding": self.empty_text_embedding.detach().cpu().clone(),
@@ -433,5 +398,31 @@ def describe(module: MurreTrainingModule) -> dict[str, Any]:
     n_train = sum(p.numel() for p in module.unet.parameters() if p.requires_grad)
     n_vae = sum(p.numel() for p in module.vae.parameters())
     return {"unet_trainable_params": n_train, "vae_frozen_params": n_vae, "source": module.source,
-            "prediction_type": module.hparams.prediction_type}
+            "prediction_type": module.options.prediction_type}
+
+
+def lr_schedule(optimizer, options: LrSchedulerOptions, total_steps: int | None = None):
+    """The LR schedule (per optimizer step) of ``module.lr_scheduler``: ``diffusers.optimization.get_scheduler``
+    (``constant`` is its ``constant_with_warmup``); the warm-up ramps as ``step / warmup_steps`` (step 0 at LR 0;
+    murre's earlier hand-written schedule used ``(step + 1) / warmup_steps``), ``linear`` / ``cosine`` decay to 0
+    at ``total_steps``."""
+    from diffusers.optimization import get_scheduler
+
+    options.validate()
+    if options.name == "constant":
+        return get_scheduler("constant_with_warmup", optimizer, num_warmup_steps=options.warmup_steps)
+    if total_steps is None or total_steps <= options.warmup_steps:
+        raise ConfigError(f"module.lr_scheduler.total_steps must be set (or trainer.max_steps) and > warmup_steps "
+                          f"({options.warmup_steps}) for name={options.name}, got {total_steps}")
+    return get_scheduler(options.name, optimizer, num_warmup_steps=options.warmup_steps,
+                         num_training_steps=int(total_steps))
+
+
+def _trainer_steps(module) -> int | None:
+    """The attached trainer's number of optimizer steps (None without a trainer or when unbounded)."""
+    trainer = getattr(module, "_trainer", None)
+    if trainer is None:
+        return None
+    n = trainer.estimated_stepping_batches
+    return int(n) if math.isfinite(n) else None
 

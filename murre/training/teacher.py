@@ -27,7 +27,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.training.config import repo_root
+from murre.core.errors import ConfigError
+from murre.core.schema import build_options
+from murre.training.config import TeacherOptions, repo_root
 
 __all__ = ["ensure_teacher", "teacher_fingerprint", "samples_digest"]
 
@@ -84,17 +86,21 @@ def _export(ckpt: Path, out: Path) -> Path:
     return out
 
 
-def ensure_teacher(spec: dict, datamodule=None, data_dir: str | None = None, repo: str | Path | None = None,
+def ensure_teacher(spec, datamodule=None, data_dir: str | None = None, repo: str | Path | None = None,
                    log: Callable[[str], None] = print) -> Path:
     """The exported teacher folder described by ``spec`` (see the module docstring); trains it if needed.
 
-    ``spec`` keys: ``checkpoint`` (optional), ``experiment``, ``overrides``, ``cache_dir``.
+    ``spec``: :class:`murre.training.config.TeacherOptions` (or a mapping of its keys: ``checkpoint``
+    (optional), ``experiment``, ``overrides``, ``cache_dir``).
     ``datamodule``: the distillation run's (prepared here) for the samples digest; ``data_dir``: the
     teacher run's ``paths.data_dir``.
     """
 
     repo = Path(repo or repo_root())
-    ckpt = spec.get("checkpoint")
+    spec = spec if isinstance(spec, TeacherOptions) else build_options(TeacherOptions, spec, "teacher")
+    if not spec.cache_dir:
+        raise ConfigError("teacher.cache_dir is not set")
+    ckpt = spec.checkpoint
     if ckpt:
         p = Path(ckpt)
         if p.is_dir():
@@ -106,15 +112,15 @@ def ensure_teacher(spec: dict, datamodule=None, data_dir: str | None = None, rep
             raise FileNotFoundError(f"{p}: teacher checkpoint not found")
         st = p.stat()
         key = hashlib.sha256(f"{p.resolve()}:{st.st_size}:{st.st_mtime_ns}".encode()).hexdigest()[:16]
-        out = Path(spec["cache_dir"]) / f"exported-{key}" / "pipeline"
+        out = Path(spec.cache_dir) / f"exported-{key}" / "pipeline"
         if not (out / "model_index.json").is_file():
             out.parent.mkdir(parents=True, exist_ok=True)
             log(f"teacher: exporting {p}")
             _export(p, out)
         return out
 
-    experiment = str(spec.get("experiment", "tiny_synthetic"))
-    overrides = [str(o) for o in (spec.get("overrides") or [])]
+    experiment = str(spec.experiment)
+    overrides = [str(o) for o in spec.overrides]
     if data_dir is None:
         raise ValueError("ensure_teacher needs data_dir (the teacher run's paths.data_dir)")
     digest = ""
@@ -123,7 +129,7 @@ def ensure_teacher(spec: dict, datamodule=None, data_dir: str | None = None, rep
         datamodule.setup("fit")
         digest = samples_digest(datamodule.train_sets, seed=int(getattr(datamodule, "seed", 0)))
     fp = teacher_fingerprint(repo, experiment, overrides, data_dir, digest)
-    root = Path(spec["cache_dir"]) / f"{experiment}-{fp}"
+    root = Path(spec.cache_dir) / f"{experiment}-{fp}"
     out = root / "pipeline"
     info_file = root / "teacher.json"
     if (out / "model_index.json").is_file() and info_file.is_file():

@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from murre.depth.model.codec import decode_depth, encode_depth
+from murre.training.config import VaeFitOptions
 
 __all__ = ["fit_vae", "codec_depth_error"]
 
@@ -54,10 +55,14 @@ def codec_depth_error(vae, depths: torch.Tensor, batch_size: int = 32) -> float:
     return float(np.mean(errs))
 
 
-def fit_vae(datasets: Sequence, out_dir: Path | str, vae_config: dict, steps: int = 1500, batch_size: int = 16,
-            lr: float = 1e-3, kl_weight: float = 1e-6, num_samples: int = 512, seed: int = 0,
-            depth_fraction: float = 0.5, loss: str = "mse", log_every: int = 100, log: Callable[[str], None] = print,
-            max_seconds: float | None = None) -> Path:
+_D = VaeFitOptions  # the defaults: configs/train.yaml's vae_fit schema
+
+
+def fit_vae(datasets: Sequence, out_dir: Path | str, vae_config: dict, steps: int = _D.steps,
+            batch_size: int = _D.batch_size, lr: float = _D.lr, kl_weight: float = _D.kl_weight,
+            num_samples: int = _D.num_samples, seed: int = _D.seed, depth_fraction: float = _D.depth_fraction,
+            loss: str = _D.loss, log_every: int = _D.log_every, log: Callable[[str], None] = print,
+            max_seconds: float | None = _D.max_seconds) -> Path:
     """Train (or reuse) a VAE and return the folder it was saved to (``out_dir/<fingerprint>/vae``).
 
     ``depth_fraction``: share of depth maps in each batch (the rest are images); ``loss``: ``mse`` or ``l1``
