@@ -51,7 +51,7 @@ def test_model_group_and_bad_keys():
     ("fusion.points.max_relative_depth=0", "points max_relative_depth must be a positive number"),
     ("evaluation.num_samples=0", "evaluation.num_samples must be >= 1"),
     ("report.jpeg_quality=101", "report.jpeg_quality must be in [1, 100]"),
-    ("model.num_inference_steps=ten", "model.num_inference_steps must be an integer >= 1 or null, got 'ten'"),
+    ("model.num_inference_steps=ten", "model.num_inference_steps must be an integer or null, got 'ten'"),
     ("model.scheduler=euler", "model.scheduler must be ddim, lcm or null"),
     ("deterministic=yes", "deterministic must be true or false"),
     ("fusion.tsdf=3", "fusion.tsdf must be a mapping"),

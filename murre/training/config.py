@@ -317,11 +317,12 @@ PATH_KEYS = ("ckpt_path", "paths.", "model.path", "model.vae_path", "teacher.che
              "vae_fit.cache_dir", "report_file")
 
 
-def usage_error_in(e: BaseException | None) -> UsageError | None:
-    """The :class:`UsageError` behind ``e`` (OmegaConf and Hydra wrap what a resolver or a constructor raises)."""
+def usage_error_in(e: BaseException | None, kinds: tuple = (UsageError,)) -> BaseException | None:
+    """The one-line error (of ``kinds``) behind ``e``: OmegaConf and Hydra wrap what a resolver or a constructor
+    raises."""
     seen = set()
     while e is not None and id(e) not in seen:
-        if isinstance(e, UsageError):
+        if isinstance(e, kinds):
             return e
         seen.add(id(e))
         e = e.__cause__ or e.__context__

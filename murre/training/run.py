@@ -17,7 +17,8 @@ from typing import Any
 
 __all__ = ["run", "build", "NonFiniteLossError"]
 
-from murre.core.errors import ConfigError
+from murre.core.errors import ConfigError, UsageError
+from murre.datasets.base import DataError
 from murre.training.components import vae_architecture
 from murre.training.config import DistillationReportOptions, train_options, usage_error_in
 from murre.training.lcm import MurreLCMModule, distillation_report
@@ -43,7 +44,7 @@ def _instantiate(node, key: str, **kwargs):
     try:
         return instantiate(node, **kwargs)
     except Exception as e:  # noqa: BLE001 - Hydra wraps what the constructor raised
-        found = usage_error_in(e)
+        found = usage_error_in(e, (UsageError, DataError))
         if found is not None:
             raise found from None
         if isinstance(e, (TypeError, ValueError)) or type(e).__name__ == "InstantiationException":
