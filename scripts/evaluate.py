@@ -6,7 +6,7 @@
     python scripts/evaluate.py ablation=speed benchmark=replica data_root=/data/Replica run=true   # multirun
     python scripts/evaluate.py collect=multirun/eval_replica_speed/DATE   # re-print a sweep's table
 
-See docs/evaluation.md for the data layouts and every option (configs/evaluate.yaml, configs/benchmark/).
+See docs/evaluation.md for the data layouts and every option (configs/evaluate.yaml; the benchmarks' protocols: murre/benchmarks/config.py).
 """
 from __future__ import annotations
 
@@ -53,8 +53,7 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
     sys.argv = [sys.argv[0]] + verbatim_overrides(sys.argv[1:], PATH_KEYS)  # paths are data, never interpolated
-    with signals.cli("finished scenes are kept; rerun to resume"):
-        main()
+    run_main(main, "finished scenes are kept; rerun to resume")

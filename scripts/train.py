@@ -57,8 +57,7 @@ def main(cfg) -> None:
 
 
 if __name__ == "__main__":
-    from murre.core import signals
+    from murre.core.cli import run_main
 
-    sys.argv = [sys.argv[0]] + verbatim_overrides(sys.argv[1:], PATH_KEYS)
-    with signals.cli("the last checkpoint is kept; resume with ckpt_path=.../last.ckpt"):
-        main()
+    sys.argv = [sys.argv[0]] + verbatim_overrides(sys.argv[1:], PATH_KEYS)  # paths are data, never interpolated
+    run_main(main, "the last checkpoint is kept; resume with ckpt_path=.../last.ckpt")

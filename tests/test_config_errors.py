@@ -11,9 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from murre.core.cli import quote_override as hydra_quote
 from murre.core.errors import CheckpointError, ConfigError
 from murre.core.memory import available_bytes, check_fits
-from murre.core.schema import hydra_quote, verbatim, verbatim_overrides
+from murre.core.schema import verbatim, verbatim_overrides
 from murre.reconstruct import command_line_overrides, load_config, options_from_argv, options_from_config
 
 REPO = Path(__file__).resolve().parents[1]

@@ -1,5 +1,5 @@
 """What every benchmark driver shares: a scene of a benchmark (:class:`SceneSpec`), config look-ups and the
-path templates of ``configs/benchmark/*.yaml``.  Each benchmark module (:mod:`murre.benchmarks.dtu`, ...)
+path templates of the benchmarks' configs (:mod:`murre.benchmarks.config`).  Each benchmark module (:mod:`murre.benchmarks.dtu`, ...)
 defines ``specs(cfg, keys)``, ``score(cfg, spec, pred, ctx)`` and ``views(cfg, spec)`` on top of these;
 :mod:`murre.benchmarks.harness` drives them."""
 from __future__ import annotations

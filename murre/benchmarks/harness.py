@@ -27,8 +27,9 @@ from murre.benchmarks.config import evaluate_config
 from murre.benchmarks.paper import PAPER_TABLES, paper_table
 from murre.benchmarks.plots import error_histogram, scene_bar_chart
 from murre.benchmarks.tables import text_report, write_benchmark_tables
+from murre.core.cli import quote_override
 from murre.core.errors import UsageError
-from murre.core.schema import hydra_quote, verbatim
+from murre.core.schema import verbatim
 from murre.evaluation.common import EvaluationError
 from murre.reconstruct import reconstruct
 from murre.scene import write_known_model
@@ -183,7 +184,7 @@ def reconstruct_scene(cfg: dict, scene_dir: Path, work_dir: Path) -> dict:
             raise EvaluationError(f"reconstruction of {scene_dir} failed: {e}") from None
         return {"seconds": time.perf_counter() - t0, "depth_source": res.depth_source, "overrides": overrides}
     # the script keeps the paths of its command line verbatim itself (murre.reconstruct.PATH_KEYS)
-    overrides = [f"{r['work_key']}={hydra_quote(str(work_dir))}", *recon_overrides(cfg)]
+    overrides = [f"{r['work_key']}={quote_override(str(work_dir))}", *recon_overrides(cfg)]
     _reconstruct_subprocess(cfg, scene_dir, overrides)
     source = None
     run_json = Path(work_dir) / "run.json"
@@ -199,7 +200,7 @@ def _reconstruct_subprocess(cfg: dict, scene_dir: Path, overrides: list[str]) ->
         script = Path(__file__).resolve().parents[2] / script
     if not script.is_file():
         raise EvaluationError(f"{script}: reconstruction command not found (run=true needs it)")
-    cmd = [sys.executable, str(script), f"{r['scene_key']}={hydra_quote(str(scene_dir))}", *overrides]
+    cmd = [sys.executable, str(script), f"{r['scene_key']}={quote_override(str(scene_dir))}", *overrides]
     proc = subprocess.run(cmd, capture_output=not r["stream_output"], text=True)
     if proc.returncode != 0:
         tail = (proc.stderr or "")[-2000:] if proc.stderr else ""

@@ -1,66 +1,56 @@
-"""The one memory reader: how much memory this process may still allocate, and a check that refuses, in one
-line naming the option, what cannot fit *before* it is allocated (rather than the kernel's OOM killer ending
-the run minutes later with no message).
+"""The one memory reader: this process's peak and current resident set size and the memory still available,
+for the training monitor, the estimates that refuse what cannot fit, and the benchmarks' peak-memory columns.
 
-    available_bytes()                       -> int: available memory now (psutil when installed, else the OS)
-    check_fits(nbytes, option, what)        -> None, or ConfigError: "<option>: <what> needs about X GB of
-                                               memory, only Y GB available"
+:func:`check_fits` is the refusal: an option whose allocation is estimated before it happens
+(``evaluation.num_samples``, ``model.ensemble_size``, ...) is a one-line
+:class:`~murre.core.errors.ConfigError` naming the option and the estimate when it exceeds
+:func:`available_bytes`, rather than the kernel's OOM killer ending the run minutes later with no message.
 
-Callers estimate ``nbytes`` from the sizes they are about to allocate (a lower bound is fine: what is refused
-then surely does not fit)."""
+Peak RSS is the kernel's high-water mark (``resource.getrusage``: ``ru_maxrss``, kilobytes on Linux, bytes on
+macOS), of this process or of its waited-for children; the current RSS and the available memory come from
+psutil (``MemAvailable`` on Linux: what can be allocated without swapping).
+"""
 from __future__ import annotations
 
-import os
 import resource
+import sys
+from pathlib import Path
+
+import psutil
 
 from murre.core.errors import ConfigError
 
-__all__ = ["available_bytes", "check_fits", "format_bytes"]
+__all__ = ["peak_rss_bytes", "rss_bytes", "available_bytes", "check_fits", "format_bytes"]
+
+_MAXRSS_UNIT = 1 if sys.platform == "darwin" else 1024  # ru_maxrss: bytes on macOS, kilobytes elsewhere
 
 
-def _cgroup_limit() -> int | None:
-    """The memory limit of this process's cgroup (v2, then v1) minus what it uses, when one is set."""
-    for limit_path, usage_path in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
-                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
-                                    "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
-        try:
-            with open(limit_path) as f:
-                raw = f.read().strip()
-            if raw == "max":
-                return None
-            limit = int(raw)
-            with open(usage_path) as f:
-                used = int(f.read().strip())
-        except (OSError, ValueError):
-            continue
-        if limit >= 1 << 60:  # v1's "no limit"
-            return None
-        return max(0, limit - used)
-    return None
+def peak_rss_bytes(children: bool = False) -> int:
+    """The peak resident set size of this process (``children``: the largest of its terminated, waited-for
+    children's, e.g. after ``subprocess.run``)."""
+    who = resource.RUSAGE_CHILDREN if children else resource.RUSAGE_SELF
+    return int(resource.getrusage(who).ru_maxrss) * _MAXRSS_UNIT
 
 
-def _rlimit_bytes() -> int | None:
-    """The address-space limit (``ulimit -v``) when one is set."""
-    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
-    return None if soft in (resource.RLIM_INFINITY, -1) else int(soft)
+def rss_bytes() -> int:
+    """The resident set size of this process now."""
+    return int(psutil.Process().memory_info().rss)
 
 
 def available_bytes() -> int:
-    """Memory available to this process now, in bytes: the system's available memory (psutil's
-    ``virtual_memory().available`` when psutil is installed, else ``os.sysconf``'s available pages), capped by
-    the cgroup's remaining limit and ``ulimit -v`` when those are set."""
-    try:
-        import psutil  # lazy: optional dependency
-
-        avail = int(psutil.virtual_memory().available)
-    except ImportError:
+    """Memory available to new allocations without swapping (Linux: ``MemAvailable``), lowered to what is left
+    under a cgroup (v2 or v1) memory limit when one is set (a container's or a batch job's limit is where the
+    OOM killer acts)."""
+    avail = int(psutil.virtual_memory().available)
+    for limit_file, usage_file in (("memory.max", "memory.current"),
+                                   ("memory/memory.limit_in_bytes", "memory/memory.usage_in_bytes")):
         try:
-            avail = int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
-        except (ValueError, OSError, AttributeError):  # pragma: no cover - not POSIX
-            avail = 1 << 62
-    for cap in (_cgroup_limit(), _rlimit_bytes()):
-        if cap is not None:
-            avail = min(avail, cap)
+            limit = Path("/sys/fs/cgroup", limit_file).read_text().strip()
+            usage = int(Path("/sys/fs/cgroup", usage_file).read_text().strip())
+        except (OSError, ValueError):
+            continue
+        if limit.isdigit() and int(limit) < 1 << 60:
+            avail = min(avail, max(int(limit) - usage, 0))
     return avail
 
 
@@ -72,8 +62,9 @@ def format_bytes(n: float) -> str:
 
 
 def check_fits(nbytes: float, option: str, what: str, available: int | None = None) -> None:
-    """Raise :class:`ConfigError` naming ``option`` when ``nbytes`` (the estimate of ``what``) exceeds the
-    available memory (``available``, default :func:`available_bytes`)."""
+    """Raise :class:`ConfigError` ``"<option>: <what> needs about X GB of memory, only Y GB available"`` when
+    ``nbytes`` (the caller's estimate of ``what``; a lower bound is fine) exceeds the available memory
+    (``available``, default :func:`available_bytes`)."""
     avail = available_bytes() if available is None else int(available)
     if nbytes > avail:
         raise ConfigError(f"{option}: {what} needs about {format_bytes(nbytes)} of memory, only "

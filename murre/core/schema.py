@@ -10,9 +10,10 @@ import typing
 from dataclasses import asdict, fields, is_dataclass
 from typing import Any, Mapping, Union
 
+from murre.core.cli import quote_override
 from murre.core.errors import ConfigError
 
-__all__ = ["build_options", "to_plain", "verbatim", "hydra_quote", "verbatim_overrides", "schema_node"]
+__all__ = ["build_options", "to_plain", "verbatim", "verbatim_overrides", "schema_node"]
 
 _TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list",
                dict: "a mapping", type(None): "null"}
@@ -117,7 +118,7 @@ def schema_node(cls) -> dict:
 # ------------------------------------------------------------------------------------------ paths are data
 def verbatim(value: str) -> str:
     """A Hydra override value that composes to exactly ``value``: OmegaConf's interpolation escaped
-    (``${`` -> ``\\${``), then quoted for Hydra's override parser (:func:`hydra_quote`), so a path such as
+    (``${`` -> ``\\${``), then quoted for Hydra's override parser (:func:`murre.core.cli.quote_override`), so a path such as
     ``sc${oc.env:X,}`` is a folder name, not an interpolation."""
     s = str(value)
     out = []
@@ -137,30 +138,7 @@ def verbatim(value: str) -> str:
         else:
             out.append(s[i])
             i += 1
-    return hydra_quote("".join(out))
-
-
-def hydra_quote(value: str) -> str:
-    """``value`` as a single-quoted Hydra override value (Hydra's own escapes only: quotes, and backslashes
-    before a quote or at the end; interpolations in it stay interpolations)."""
-    s = str(value)
-    out = []
-    i = 0
-    while i < len(s):
-        if s[i] == "\\":
-            j = i
-            while j < len(s) and s[j] == "\\":
-                j += 1
-            n = j - i
-            out.append("\\" * (2 * n if j == len(s) or s[j] == "'" else n))
-            i = j
-        elif s[i] == "'":
-            out.append("\\'")
-            i += 1
-        else:
-            out.append(s[i])
-            i += 1
-    return "'" + "".join(out) + "'"
+    return quote_override("".join(out))
 
 
 def _is_path_key(key: str, path_keys) -> bool:

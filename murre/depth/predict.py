@@ -281,11 +281,12 @@ def _murre_settings(pipe, seed: int, predict_kwargs: dict) -> dict:
 
 
 def scene_fingerprint(pipe, checkpoint: Path | str | None = None, seed: int = 0, max_resolution: int | None = None,
-                      **predict_kwargs) -> str:
+                      conditioning: Mapping | None = None, **predict_kwargs) -> str:
     """The source fingerprint :func:`predict_scene` gives views predicted with these arguments (what
     ``is_finished(work_dir, name, fingerprint)`` checks): ranks that split the unfinished views use it."""
-    settings = {**_murre_settings(pipe, seed, predict_kwargs), "max_resolution": int(max_resolution or 0)}
-    return source_fingerprint(pipe, checkpoint, settings)
+    cond = {k: v for k, v in (conditioning or {}).items() if v is not None}
+    own = _murre_settings(pipe, seed, {**predict_kwargs, **{k: v for k, v in cond.items() if k == "max_depth"}})
+    return source_fingerprint(pipe, checkpoint, {**own, "max_resolution": int(max_resolution or 0)}, cond)
 
 
 def _empty_output(note: str, shape: tuple[int, int]):

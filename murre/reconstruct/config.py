@@ -6,9 +6,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from murre.core.cli import quote_override
 from murre.core.errors import ConfigError
 from murre.core.memory import check_fits
-from murre.core.schema import build_options, hydra_quote, schema_node, to_plain, verbatim_overrides
+from murre.core.schema import build_options, schema_node, to_plain, verbatim_overrides
 from murre.depth.baseline import BaselineOptions
 from murre.depth.conditioning import ConditioningConfig
 from murre.depth.options import ModelOptions
@@ -162,7 +163,7 @@ def options_from_argv(argv: Sequence[str], usage: str) -> tuple[Path, RunOptions
                           f"({usage})")
     try:
         cfg = load_config(command_line_overrides([a for a in argv if a not in scene]
-                                                 + [f"scene={hydra_quote(scene[0])}"]))
+                                                 + [f"scene={quote_override(scene[0])}"]))
     except Exception as e:  # Hydra's override / composition errors
         raise ConfigError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
     return Path(scene[0]), options_from_config(cfg)
