@@ -222,12 +222,12 @@ def test_training_options_are_checked_before_anything_is_built(tmp_path):
 
 
 def test_the_train_script_turns_them_into_one_line(tmp_path):
-    """scripts/train.py: exit 2 and one line (the script's behaviour, in a subprocess)."""
+    """scripts/train.py: exit 2 and one line, in a subprocess (the script's behaviour; torch and Lightning load in
+    it, ~8 s).  One case: every check above raises through the same UsageError -> one line rule."""
     base = ["experiment=debug", f"paths.data_dir={tmp_path / 'data'}", f"paths.log_dir={tmp_path / 'logs'}",
             f"hydra.run.dir={tmp_path / 'run'}", "logger=none"]
-    _one_line_error(_script("train.py", *base, "+module.optimzer.lr=1e-4"), "module.optimzer")
-    _one_line_error(_script("train.py", *base, f"ckpt_path={_truncated_checkpoint(tmp_path)}"), "truncated.ckpt")
-    _one_line_error(_script("train.py", *base, "effective_batch_size=3"), "effective_batch_size=3")
+    _one_line_error(_script("train.py", *base, f"ckpt_path={_truncated_checkpoint(tmp_path)}", "+module.optimzer.lr=1"),
+                    "module.optimzer")
 
 
 def test_export_of_a_truncated_checkpoint_names_the_file(tmp_path, capsys):

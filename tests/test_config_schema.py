@@ -47,9 +47,11 @@ OTHER_KNOBS = {"vae_fit.steps"}
 # The first of each is the knob's one default; the others are other knobs of the same name, each with its reason.
 ONE_DEFINITION = {
     "num_inference_steps": [("murre/depth/options.py", 10),  # InferenceDefaults: the release's DDIM steps
-                            ("murre/training/config.py", 1)],  # module=lcm: the distilled student's 1 LCM step
+                            ("murre/training/config.py", 1),  # module=lcm: the distilled student's 1 LCM step
+                            ("murre/reconstruct/bench.py", 1)],  # the scaling bench's tiny checkpoint (stored)
     "ensemble_size": [("murre/depth/options.py", 5),  # InferenceDefaults: the release's members
-                      ("murre/training/config.py", 1)],  # module.validation: one member, validation is cheap
+                      ("murre/training/config.py", 1),  # module.validation: one member, validation is cheap
+                      ("murre/reconstruct/bench.py", 2)],  # the scaling bench's tiny checkpoint (stored)
     "knn_k": [("murre/depth/knn.py", 3)],  # DEFAULT_KNN_K: the release's k
     "lr": [("murre/training/config.py", 3e-05),  # module.optimizer: the paper's Adam lr
            ("murre/training/config.py", 0.001)],  # vae_fit: the stand-in VAE's own optimiser
