@@ -48,7 +48,8 @@ def test_a_path_composes_verbatim(value):
     assert load_config([f"scene={verbatim(value)}"]).scene == value
     assert load_config(command_line_overrides([f"scene={hydra_quote(value)}"])).scene == value
     typed = load_config(command_line_overrides([f"work_dir={value}", "scene=/x"])).work_dir
-    assert typed == (value[1:-1] if value[0] == value[-1] and value[0] in "'\"" else value)
+    assert typed == (value[1:-1] if value[0] == value[-1] and value[0] in "'\"" else None if value == "null"
+                     else value)  # key=null: no path
 
 
 def test_command_line_paths_of_every_script_are_verbatim(tmp_path):

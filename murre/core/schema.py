@@ -149,7 +149,8 @@ def verbatim_overrides(overrides, path_keys) -> list[str]:
     """Command-line overrides with the values of path keys made verbatim (:func:`verbatim`): a path from the
     command line is data, never an interpolation.  ``path_keys``: dotted keys (``"work_dir"``,
     ``"model.checkpoint"``), or prefixes ending in ``.`` (``"paths."``: every key under it).  A value the
-    user quoted for Hydra (``'a b'``, ``"a b"``) is unquoted first; other overrides pass unchanged."""
+    user quoted for Hydra (``'a b'``, ``"a b"``) is unquoted first; ``key=null`` stays null (no path); other
+    overrides pass unchanged."""
     out = []
     for o in overrides:
         o = str(o)
@@ -158,6 +159,9 @@ def verbatim_overrides(overrides, path_keys) -> list[str]:
             continue
         key, value = o.split("=", 1)
         if not _is_path_key(key.lstrip("+~"), path_keys) or key.startswith("~"):
+            out.append(o)
+            continue
+        if value == "null":  # no path (a folder named so is ./null)
             out.append(o)
             continue
         if len(value) >= 2 and value[0] == value[-1] and value[0] in "'\"":
