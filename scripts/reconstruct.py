@@ -5,14 +5,19 @@
     python scripts/reconstruct.py SCENE_DIR model.checkpoint=/models/murre fusion=coarse depth.num_processes=2
 
 Hydra config: configs/reconstruct.yaml (groups sfm/, depth/, fusion/, evaluation/, report/, model/); see
-docs/reconstruct.md.  Bad input stops with a one-line "error: ..." naming the file and exit code 2.
+docs/reconstruct.md.  Bad input stops with a one-line "error: ..." naming the file and exit code 2.  Relative
+paths are relative to the folder the command runs in, also with ``hydra.job.chdir=true`` (Hydra's output
+folder then only holds Hydra's own files).
 """
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import get_original_cwd
 
 from murre.core.cli import quote_override, run_main, usage_errors
 from murre.reconstruct import command_line_overrides, reconstruct, register_configs
@@ -38,6 +43,8 @@ def main() -> None:
 
     @hydra.main(config_path=str(REPO / "configs"), config_name="reconstruct", version_base=None)
     def _app(cfg) -> None:
+        if HydraConfig.get().job.chdir:  # paths on the command line are the caller's: relative to where it ran
+            os.chdir(get_original_cwd())
         with usage_errors():  # one line naming the file or key, exit 2
             reconstruct(None, cfg)
 

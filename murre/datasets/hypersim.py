@@ -352,7 +352,6 @@ class HypersimSource(FrameSource):
         """Per scene: tone-mapped PNGs + known cameras -> triangulation (resumable)."""
         import cv2
 
-
         by_scene: dict[str, list[tuple[str, int]]] = {}
         for scene, cam, fid in self.selected():
             if self.color_path(scene, cam, fid).is_file():

@@ -303,7 +303,6 @@ class MurrePipeline(DiffusionPipeline):
         """
         from diffusers import DDIMScheduler
 
-
         parts = load_stable_diffusion_parts(path, allow_bin_weights=allow_bin_weights)
         embedding = encode_empty_prompt(parts.tokenizer, parts.text_encoder)
         scheduler = DDIMScheduler.from_config(parts.scheduler.config, **(scheduler_config or {}))

@@ -14,10 +14,12 @@ output, and under a launcher another process's failure (:class:`~murre.depth.dis
 """
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Callable, Sequence
 
 from murre.core.errors import ConfigError, SceneError, UsageError
+from murre.core.lock import work_lock
 from murre.core.schema import to_plain
 from murre.depth.distributed import view_group
 from murre.depth.predict import check_checkpoint, is_finished, pipeline_from_config, predict_scene, scene_fingerprint
@@ -76,8 +78,9 @@ def predict_depth(scene_dir: Path, opts: RunOptions, *, image_dir: Path | None =
     # under a launcher the ranks meet twice (views listed, views written); a rank's error reaches the others
     group = view_group(opts.depth.barrier_timeout_s, steps=2)
     if group is None:
-        return _predict(opts, model, None, work_dir, image_dir, all_names, log)
-    with group.guard():
+        with work_lock(work_dir):  # the lock every writer of a work folder takes
+            return _predict(opts, model, None, work_dir, image_dir, all_names, log)
+    with group.guard(), (work_lock(work_dir) if group.is_main else contextlib.nullcontext()):  # rank 0 holds it
         return _predict(opts, model, group, work_dir, image_dir, all_names, log)
 
 

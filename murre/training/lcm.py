@@ -314,7 +314,6 @@ def _score(pipe, datasets, steps: int, ensemble: int, seed: int, batch_size: int
            max_views: int | None = None) -> list[dict]:
     from torch.utils.data import default_collate
 
-
     results: list[dict] = []
     for ds in datasets:
         n = len(ds) if max_views is None else min(len(ds), int(max_views))
