@@ -20,13 +20,14 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import get_original_cwd
 
 from murre.core.cli import quote_override, run_main, usage_errors
-from murre.reconstruct import reconstruct, register_configs
+from murre.reconstruct import command_line_overrides, reconstruct, register_configs
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _rewrite_argv(argv: list[str]) -> list[str]:
-    """The first argument that is neither an option nor key=value is the scene folder."""
+    """The first argument that is neither an option nor key=value is the scene folder; paths (the scene,
+    work_dir=, model.checkpoint=, ...) are kept verbatim, never interpolated (murre.reconstruct.PATH_KEYS)."""
     out, seen = [], False
     for a in argv:
         if not seen and not a.startswith("-") and ("=" not in a or Path(a).exists()):
@@ -34,7 +35,7 @@ def _rewrite_argv(argv: list[str]) -> list[str]:
             seen = True
         else:
             out.append(a)
-    return out
+    return command_line_overrides(out)
 
 
 def main() -> None:

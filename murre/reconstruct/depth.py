@@ -11,13 +11,16 @@ import numpy as np
 
 from murre.core.atomic import check_free_space, read_json
 from murre.core.fingerprint import fingerprint as _hash
+from murre.depth.baseline import BaselineSource
+from murre.depth.conditioning import ConditioningConfig
+from murre.depth.options import ModelOptions
 from murre.depth.predict import capped_size, checkpoint_identity, depth_files, is_finished
 from murre.depth.stage import DepthStageError, run_sharded, run_share, run_views
-from murre.reconstruct.config import ConditioningOptions, DepthOptions
+from murre.reconstruct.config import DepthOptions
 
 
 def depth_stage(run, source: str, views: Sequence, image_dir: Path, sfm_fp: str, options: DepthOptions,
-                model: dict, conditioning: ConditioningOptions, progress: bool = True,
+                model: ModelOptions, conditioning: ConditioningConfig, progress: bool = True,
                 deterministic: bool = False) -> tuple[str, list[str]]:
     """The depth stage of a run (rank 0's part, or the only process's): the stage's fingerprint, the views
     still to compute (a view is finished when its sidecar carries the fingerprint), their depth on this
@@ -25,17 +28,19 @@ def depth_stage(run, source: str, views: Sequence, image_dir: Path, sfm_fp: str,
     (fingerprint, the views written without depth)."""
     work, log = run.work, run.log
     t0 = time.perf_counter()
+    cond = asdict(conditioning)
     if source == "murre":
-        mdl = {k: v for k, v in model.items() if k not in ("views_per_batch", "device", "channels_last")}
-        src_fp = {"model": mdl, "checkpoint": checkpoint_identity(str(model["checkpoint"])),
-                  "conditioning": asdict(conditioning)}
+        # (the fingerprint keeps the layout it had when max_depth was a model key: existing depth stays valid)
+        mdl = {k: v for k, v in asdict(model).items() if k not in ("views_per_batch", "device", "channels_last")}
+        mdl["max_depth"] = cond["max_depth"]
+        src_fp = {"model": mdl, "checkpoint": checkpoint_identity(str(model.checkpoint)),
+                  "conditioning": {k: v for k, v in cond.items() if k != "max_depth"}}
     else:
-        b = asdict(options.baseline)
-        if conditioning.knn_k is not None:
-            b["knn_k"] = int(conditioning.knn_k)
-        if conditioning.keep_near_outliers is not None:
-            b["keep_near_outliers"] = bool(conditioning.keep_near_outliers)
-        src_fp = {"baseline": b}
+        src_fp = {"baseline": BaselineSource(options.baseline, conditioning).depth_settings()}
+    if conditioning.knn_k == 0 or (source == "baseline" and src_fp["baseline"]["knn_k"] == 0):
+        log("[depth] conditioning.knn_k=0: KNN densification is off (the paper's k = 0 ablation): the depth "
+            + ("model sees only the SfM pixels" if source == "murre" else "is the SfM points' pixels alone, so "
+               "fusion gets little depth"))
     cap = int(options.max_resolution)
     capped = [v for v in views if cap and max(v.width, v.height) > cap]
     # the cap changes the depth of the views it shrinks only: their sizes are in the fingerprint
@@ -47,8 +52,8 @@ def depth_stage(run, source: str, views: Sequence, image_dir: Path, sfm_fp: str,
         "work_dir": str(work), "image_dir": str(image_dir), "source": source, "fingerprint": depth_fp,
         "min_points": options.min_points, "progress": bool(progress),
         "sizes": {v.name: [v.width, v.height] for v in views}, "max_resolution": cap,
-        "baseline": src_fp.get("baseline", asdict(options.baseline)), "model": dict(model),
-        "conditioning": asdict(conditioning), "deterministic": bool(deterministic),
+        "baseline": asdict(options.baseline), "model": asdict(model),
+        "conditioning": cond, "deterministic": bool(deterministic),
         "barrier_timeout_s": float(options.barrier_timeout_s),
     }
     names = [v.name for v in todo]
