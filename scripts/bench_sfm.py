@@ -15,13 +15,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 from pathlib import Path
 
+from murre.core.cli import run_main
+
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 
 def main(argv=None) -> int:
@@ -65,7 +64,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
-
-    with signals.cli("rerun the benchmark"):
-        sys.exit(main())
+    run_main(main, "finished runs are kept in --work; rerun the benchmark")

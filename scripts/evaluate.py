@@ -6,7 +6,7 @@
     python scripts/evaluate.py ablation=speed benchmark=replica data_root=/data/Replica run=true   # multirun
     python scripts/evaluate.py collect=multirun/eval_replica_speed/DATE   # re-print a sweep's table
 
-See docs/evaluation.md for the data layouts and every option (configs/evaluate.yaml, configs/benchmark/).
+See docs/evaluation.md for the data layouts and every option (configs/evaluate.yaml; the benchmarks' protocols: murre/benchmarks/config.py).
 """
 from __future__ import annotations
 
@@ -16,7 +16,10 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from murre.benchmarks.config import PATH_KEYS, register_configs
+from murre.core.schema import verbatim_overrides
+
+register_configs()  # the schema nodes (evaluate_schema, benchmark/<name>) before Hydra composes evaluate.yaml
 
 
 @hydra.main(version_base="1.3", config_path="../configs", config_name="evaluate")
@@ -50,7 +53,7 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("finished scenes are kept; rerun to resume"):
-        main()
+    sys.argv = [sys.argv[0]] + verbatim_overrides(sys.argv[1:], PATH_KEYS)  # paths are data, never interpolated
+    run_main(main, "finished scenes are kept; rerun to resume")

@@ -15,14 +15,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("MURRE_ROOT", str(REPO))
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
 
 
 def main(argv=None) -> int:
@@ -58,7 +55,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from murre import signals
+    from murre.core.cli import run_main
 
-    with signals.cli("prepared scenes are kept; rerun to resume"):
-        sys.exit(main())
+    run_main(main, "prepared scenes are kept; rerun to resume")

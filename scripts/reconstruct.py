@@ -5,58 +5,52 @@
     python scripts/reconstruct.py SCENE_DIR model.checkpoint=/models/murre fusion=coarse depth.num_processes=2
 
 Hydra config: configs/reconstruct.yaml (groups sfm/, depth/, fusion/, evaluation/, report/, model/); see
-docs/reconstruct.md.  Bad input stops with a one-line "error: ..." naming the file and exit code 2.
+docs/reconstruct.md.  Bad input stops with a one-line "error: ..." naming the file and exit code 2.  Relative
+paths are relative to the folder the command runs in, also with ``hydra.job.chdir=true`` (Hydra's output
+folder then only holds Hydra's own files).
 """
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import get_original_cwd
+
+from murre.core.cli import quote_override, run_main, usage_errors
+from murre.reconstruct import command_line_overrides, reconstruct, register_configs
+
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-
-
-def _quote(value: str) -> str:
-    """A Hydra override value that keeps any path verbatim (spaces, commas, quotes, '=')."""
-    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
 
 
 def _rewrite_argv(argv: list[str]) -> list[str]:
-    """The first argument that is neither an option nor key=value is the scene folder."""
+    """The first argument that is neither an option nor key=value is the scene folder; paths (the scene,
+    work_dir=, model.checkpoint=, ...) are kept verbatim, never interpolated (murre.reconstruct.PATH_KEYS)."""
     out, seen = [], False
     for a in argv:
         if not seen and not a.startswith("-") and ("=" not in a or Path(a).exists()):
-            out.append(f"scene={_quote(a)}")
+            out.append(f"scene={quote_override(a)}")
             seen = True
         else:
             out.append(a)
-    return out
+    return command_line_overrides(out)
 
 
 def main() -> None:
-    import hydra
-
-    from murre import signals
-    from murre.reconstruct import register_configs
-
     register_configs()  # the config groups' schemas (their defaults) live in the dataclasses
 
     @hydra.main(config_path=str(REPO / "configs"), config_name="reconstruct", version_base=None)
     def _app(cfg) -> None:
-        from murre.reconstruct import reconstruct
-        from murre.scene import SceneError
-
-        try:
+        if HydraConfig.get().job.chdir:  # paths on the command line are the caller's: relative to where it ran
+            os.chdir(get_original_cwd())
+        with usage_errors():  # one line naming the file or key, exit 2
             reconstruct(None, cfg)
-        except SceneError as e:
-            print(f"error: {e}", file=sys.stderr)
-            sys.exit(2)
 
     sys.argv = [sys.argv[0]] + _rewrite_argv(sys.argv[1:])
-    with signals.cli():  # SIGTERM/SIGHUP/Ctrl-C: the lock is released, exit 128 + signal with one line
-        _app()
+    _app()
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)  # SIGTERM/SIGHUP/Ctrl-C: the lock is released, exit 128 + signal with one line

@@ -20,7 +20,8 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
 def compose(overrides):
-    from hydra import compose as _compose, initialize_config_dir
+    from hydra import compose as _compose
+    from hydra import initialize_config_dir
 
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
         return _compose("evaluate", overrides=overrides)
@@ -261,7 +262,7 @@ def test_fused_tsdf_mesh_faces_the_cameras(tmp_path):
     import open3d as o3d
 
     from murre.fusion import FusionView, TsdfOptions, fuse_tsdf, scene_bounds
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     syn = generate_scene(tmp_path / "scene",
                          SyntheticSceneConfig(seed=3, kind="room", num_views=6, width=96, height=72))

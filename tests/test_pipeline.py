@@ -8,11 +8,11 @@ import pytest
 import torch
 
 from murre import MurrePipeline, MurrePipelineOutput
-from murre.model.codec import decode_depth
-from murre.model.text import encode_empty_prompt
-from murre.model.tiny import save_tiny_release, save_tiny_stable_diffusion
-from murre.pipeline import ensemble_median, pad_to_multiple, processing_size, unpad
-from murre.sparse import ViewPoints, save_view_points, sparse_path
+from murre.depth.model.codec import decode_depth
+from murre.depth.model.text import encode_empty_prompt
+from murre.depth.model.tiny import save_tiny_release, save_tiny_stable_diffusion
+from murre.depth.pipeline import ensemble_median, pad_to_multiple, processing_size, unpad
+from murre.depth.sparse import ViewPoints, save_view_points, sparse_path
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -45,7 +45,7 @@ def pipe(release):
 
 
 def test_release_layout_loads_offline_and_drops_text_encoder(release, pipe):
-    from murre.model.loading import load_text_encoder, load_tokenizer
+    from murre.depth.model.loading import load_text_encoder, load_tokenizer
     assert isinstance(pipe, MurrePipeline) and pipe.text_encoder is None and pipe.tokenizer is None
     expected = encode_empty_prompt(load_tokenizer(release / "tokenizer"), load_text_encoder(release / "text_encoder"))
     torch.testing.assert_close(pipe.empty_text_embedding, expected)
@@ -267,7 +267,7 @@ def test_from_stable_diffusion(tmp_path):
 
 
 def test_from_pretrained_errors(tmp_path):
-    from murre.model.loading import CheckpointError
+    from murre.depth.model.loading import CheckpointError
     with pytest.raises(CheckpointError, match="does not exist"):
         MurrePipeline.from_pretrained(tmp_path / "missing")
     save_tiny_release(tmp_path / "four", unet_in_channels=4)
@@ -293,7 +293,8 @@ def _scene(tmp_path, names=("a.png", "sub/b.png", "c.png")):
 
 def test_predict_scene_outputs_and_resume(pipe, tmp_path):
     import cv2
-    from murre.predict import depth_files, predict_scene
+
+    from murre.depth.predict import depth_files, predict_scene
     work, images, names = _scene(tmp_path)
     s1 = predict_scene(pipe, work, images, names, views_per_batch=2, progress=False, **KW)
     assert s1.predicted == names and not s1.skipped
@@ -323,9 +324,9 @@ def test_predict_scene_outputs_and_resume(pipe, tmp_path):
 def test_predict_scene_stage_arguments(pipe, tmp_path):
     """What reconstruct's depth stage passes to the one per-view loop: its own fingerprint, the SfM cameras'
     sizes (an image of another size is named), depth.min_points (a view below it is written without depth)."""
-    from murre.predict import depth_files, is_finished, predict_scene
+    from murre.depth.predict import depth_files, is_finished, predict_scene
+    from murre.depth.sparse import load_view_points
     from murre.scene import SceneError
-    from murre.sparse import load_view_points
     work, images, names = _scene(tmp_path)
     counts = {n: len(load_view_points(sparse_path(work, n))) for n in names}
     few = min(counts, key=counts.get)
@@ -352,8 +353,8 @@ def test_conditioning_override_leaves_the_checkpoint_config(pipe, tmp_path, monk
     """reconstruct's conditioning.* overrides reach build_conditioning as call arguments (predict_scene ->
     predict_views): the loaded pipeline's config is unchanged afterwards (it used to be rewritten with
     register_to_config)."""
-    import murre.pipeline as mp
-    from murre.predict import predict_scene
+    import murre.depth.pipeline as mp
+    from murre.depth.predict import predict_scene
     work, images, names = _scene(tmp_path, names=("a.png",))
     real, seen = mp.build_conditioning, []
 
@@ -375,13 +376,13 @@ def test_conditioning_override_leaves_the_checkpoint_config(pipe, tmp_path, monk
 
 
 def test_predict_scene_runs_the_baseline(tmp_path):
-    """The KNN baseline goes through the same loop (murre.baseline.BaselineSource): no image is read, the depth
+    """The KNN baseline goes through the same loop (murre.depth.baseline.BaselineSource): no image is read, the depth
     is baseline_depth's at the capped size, the sidecar records the baseline's options."""
     import shutil
 
-    from murre.baseline import BaselineOptions, BaselineSource, baseline_depth
-    from murre.predict import depth_files, predict_scene
-    from murre.sparse import load_view_points
+    from murre.depth.baseline import BaselineOptions, BaselineSource, baseline_depth
+    from murre.depth.predict import depth_files, predict_scene
+    from murre.depth.sparse import load_view_points
     work, images, names = _scene(tmp_path)
     shutil.rmtree(images)
     with pytest.raises(ValueError, match="needs the views' sizes"):
@@ -397,42 +398,90 @@ def test_predict_scene_runs_the_baseline(tmp_path):
         assert st["source"] == "baseline" and st["knn_k"] == 3 and st["max_resolution"] == 8 and st["fingerprint"] == "fp"
 
 
-def test_predict_depth_script(release, tmp_path, capsys):
+def _predict_depth_script():
     import importlib.util
     from pathlib import Path
     spec = importlib.util.spec_from_file_location(
         "predict_depth", Path(__file__).resolve().parents[1] / "scripts" / "predict_depth.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    work, images, names = _scene(tmp_path, names=("x.png", "y.png"))
-    args = [str(tmp_path / "scene"), "--checkpoint", str(release), "--image-dir", str(images), "--num-inference-steps", "1",
-            "--ensemble-size", "1", "--processing-resolution", "0", "--dtype", "fp32", "--device", "cpu", "--quiet"]
-    assert mod.main(args) == 0
+    return mod
+
+
+def test_predict_depth_script(release, tmp_path, capsys):
+    from murre.core.cli import run
+
+    mod = _predict_depth_script()
+    work, images, names = _scene(tmp_path)
+    scene = str(tmp_path / "scene")
+    args = [scene, f"model.checkpoint={release}", "--image-dir", str(images), "model.num_inference_steps=1",
+            "model.ensemble_size=1", "model.processing_resolution=0", "model.dtype=fp32", "model.device=cpu",
+            "progress=false"]
+    assert run(mod.main, args) == 0
     assert all((work / "depth" / f"{n}.npy").is_file() for n in names)
-    assert not (work / "depth" / "x.png.uncertainty.npy").exists()  # ensemble of 1: no uncertainty
-    assert mod.main(args + ["--names", "y.png", "--overwrite"]) == 0
-    with pytest.raises(SystemExit, match="unknown view names"):
-        mod.main(args + ["--names", "zzz.png"])
-    with pytest.raises(SystemExit, match="no finished SfM run"):  # without --image-dir: the SfM stage's images
-        mod.main([str(tmp_path / "scene"), "--checkpoint", str(release), "--quiet"])
-    capsys.readouterr()
-    # the checkpoint is checked before anything else: one line on stderr, exit code 2 (issue 17)
-    assert mod.main([str(tmp_path / "scene"), "--checkpoint", str(tmp_path), "--image-dir", str(images), "--quiet"]) == 2
-    assert "no model_index.json" in capsys.readouterr().err
+    assert not (work / "depth" / "a.png.uncertainty.npy").exists()  # ensemble of 1: no uncertainty
+    assert "predicted 3 view(s), skipped 0" in capsys.readouterr().out
+    assert run(mod.main, args + ["--names", "c.png", "a.png", "force=[depth]"]) == 0  # key=value after --names too
+    assert "predicted 2 view(s), skipped 0" in capsys.readouterr().out
+    # bad input: one line on stderr and exit code 2 (no SfM run exited 1, issue 25), nothing predicted
+    for extra, needle in (([f"model.checkpoint={release}", "--image-dir", str(images), "--names", "zzz.png"],
+                           "unknown view names: zzz.png"),
+                          ([f"model.checkpoint={release}"], "no finished SfM run"),  # no --image-dir: SfM's images
+                          (["--image-dir", str(images), "model.checkpoint=null"], "model.checkpoint is not set"),
+                          ([f"model.checkpoint={release}", "model.ensemble_size=0"], "model.ensemble_size must be"),
+                          # the checkpoint is checked before anything else (issue 17)
+                          ([f"model.checkpoint={tmp_path}", "--image-dir", str(images)], "no model_index.json")):
+        assert run(mod.main, [scene, *extra, "progress=false"]) == 2, extra
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ") and needle in err[0], err
+
+
+def test_predict_depth_script_deprecated_flags(release, tmp_path, capsys):
+    """The flags of the previous release still work for one release: each prints the key=value to use,
+    and they mean what those keys mean (the same fingerprint: the rerun with keys skips every view)."""
+    from murre.core.cli import run
+
+    mod = _predict_depth_script()
+    work, images, names = _scene(tmp_path)
+    scene = str(tmp_path / "scene")
+    old = [scene, "--checkpoint", str(release), "--image-dir", str(images), "--num-inference-steps", "1",
+           "--ensemble-size", "2", "--processing-resolution", "0", "--dtype", "fp32", "--device", "cpu", "--quiet",
+           "--max-resolution", "16", "--work-dir", str(work)]
+    assert run(mod.main, old) == 0
+    out = capsys.readouterr()
+    assert "predicted 3 view(s), skipped 0" in out.out
+    warnings = out.err.strip().splitlines()
+    assert f"warning: --checkpoint is deprecated and will be removed in murre 0.2; use model.checkpoint='{release}'" \
+        in warnings
+    for want in ("use model.num_inference_steps=1", "use model.ensemble_size=2", "use model.dtype='fp32'",
+                 "use progress=false", "use depth.max_resolution=16"):
+        assert sum(want in w for w in warnings) == 1, (want, warnings)
+    new = [scene, f"model.checkpoint={release}", "--image-dir", str(images), "model.num_inference_steps=1",
+           "model.ensemble_size=2", "model.processing_resolution=0", "model.dtype=fp32", "model.device=cpu",
+           "progress=false", "depth.max_resolution=16", f"work_dir={work}"]
+    assert run(mod.main, new) == 0
+    out = capsys.readouterr()
+    assert "predicted 0 view(s), skipped 3" in out.out and "deprecated" not in out.err
+    assert run(mod.main, old + ["--overwrite"]) == 0
+    assert "predicted 3 view(s), skipped 0" in capsys.readouterr().out
+    assert run(mod.main, [scene, "--checkpoint", str(release), "--image-dir", str(images), "--barrier-timeout-s", "0"]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "error: depth.barrier_timeout_s must be > 0, got 0.0"
 
 
 def test_model_config_yaml(release):
-    from pathlib import Path
 
     from omegaconf import OmegaConf
 
-    from murre.predict import pipeline_from_config
-    cfg = OmegaConf.load(Path(__file__).resolve().parents[1] / "configs" / "model" / "murre.yaml")
-    cfg.checkpoint, cfg.dtype, cfg.ensemble_size = str(release), "fp32", 2
+    from murre.depth.predict import pipeline_from_config
+    from murre.reconstruct import load_config
+
+    cfg = load_config(["scene=/x", f"model.checkpoint={release}", "model.dtype=fp32", "model.ensemble_size=2"]).model
     p, kwargs = pipeline_from_config(OmegaConf.to_container(cfg, resolve=True))
     assert isinstance(p, MurrePipeline) and kwargs == {"ensemble_size": 2, "match_input_resolution": True}
     with pytest.raises(ValueError, match=r"unknown config key\(s\) model\.foo"):  # the typed schema's message
         pipeline_from_config({"checkpoint": str(release), "foo": 1})
+    with pytest.raises(ValueError, match=r"model\.num_inference_steps must be at most 1000"):  # the scheduler's limit
+        pipeline_from_config({"checkpoint": str(release), "num_inference_steps": 100000})
 
 
 # scripts/bench_inference.py (ours against the release-style reference, tiny models) is tested in a child

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from murre.reconstruct import ConfigError, load_config, options_from_config, reconstruct, shard
-from murre.synthetic import SyntheticSceneConfig, generate_scene
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 REPO = Path(__file__).resolve().parents[1]
 FAST = ["fusion=coarse", "evaluation.num_samples=40000", "progress=false"]
@@ -29,7 +29,7 @@ def _quiet(*_):
 def test_model_group_and_bad_keys():
     cfg = load_config(["scene=/x", "model.checkpoint=/some/where"])
     run = options_from_config(cfg)
-    assert run.model["checkpoint"] == "/some/where"
+    assert run.model.checkpoint == "/some/where"
     from murre.reconstruct import ConfigError
 
     with pytest.raises(ConfigError, match="fusion.tsdf.voxel_sise"):
@@ -51,7 +51,7 @@ def test_model_group_and_bad_keys():
     ("fusion.points.max_relative_depth=0", "points max_relative_depth must be a positive number"),
     ("evaluation.num_samples=0", "evaluation.num_samples must be >= 1"),
     ("report.jpeg_quality=101", "report.jpeg_quality must be in [1, 100]"),
-    ("model.num_inference_steps=ten", "model.num_inference_steps must be an integer >= 1 or null, got 'ten'"),
+    ("model.num_inference_steps=ten", "model.num_inference_steps must be an integer or null, got 'ten'"),
     ("model.scheduler=euler", "model.scheduler must be ddim, lcm or null"),
     ("deterministic=yes", "deterministic must be true or false"),
     ("fusion.tsdf=3", "fusion.tsdf must be a mapping"),
@@ -136,7 +136,7 @@ def test_second_run_is_cached(done, tmp_path):
 
 
 def test_interrupted_depth_stage_resumes(done, tmp_path, monkeypatch):
-    import murre.predict as predict
+    import murre.depth.predict as predict
 
     scene, res, _ = done
     work = _copy_work(done, tmp_path / "w")
@@ -150,17 +150,18 @@ def test_interrupted_depth_stage_resumes(done, tmp_path, monkeypatch):
 
     monkeypatch.setattr(predict, "write_depth_outputs", dying)
     with pytest.raises(KeyboardInterrupt):
-        reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.knn_k=2"]), log=_quiet)
+        reconstruct(scene, load_config(FAST + [f"work_dir={work}", "conditioning.knn_k=2"]), log=_quiet)
     assert not (work / ".lock").exists()
     (work / "depth" / ".tmp_leftover.npy").write_bytes(b"half")  # as if killed mid-write
     monkeypatch.setattr(predict, "write_depth_outputs", real)
     logs = []
-    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "depth.baseline.knn_k=2"]), log=logs.append)
+    out = reconstruct(scene, load_config(FAST + [f"work_dir={work}", "conditioning.knn_k=2"]), log=logs.append)
     assert out.stages["depth"]["computed"] == 6 - 2
     assert not (work / "depth" / ".tmp_leftover.npy").exists()
     assert any("interrupted run" in line for line in logs)
 
 
+@pytest.mark.multiprocess  # depth.num_processes=2 spawns the workers
 def test_sharded_depth_matches_single_process(done, tmp_path):
     scene, res, _ = done
     work = _copy_work(done, tmp_path / "w")
@@ -173,17 +174,17 @@ def test_sharded_depth_matches_single_process(done, tmp_path):
 
 
 def test_murre_source_with_tiny_checkpoint(done, tmp_path, monkeypatch):
-    import murre.predict as predict
-    from murre.model.tiny import save_tiny_release
+    import murre.depth.stage as stage
+    from murre.depth.model.tiny import save_tiny_release
 
     scene, res, _ = done
-    real, loops = predict.predict_scene, []
+    real, loops = stage.predict_scene, []
 
     def spy(pipe, *a, **k):  # the stage's views go through the one per-view loop
         loops.append(type(pipe).__name__)
         return real(pipe, *a, **k)
 
-    monkeypatch.setattr(predict, "predict_scene", spy)
+    monkeypatch.setattr(stage, "predict_scene", spy)
     ckpt = save_tiny_release(tmp_path / "tiny", default_denoising_steps=1, default_ensemble_size=2)
     work = _copy_work(done, tmp_path / "w")
     logs = []
@@ -202,7 +203,7 @@ def test_murre_source_with_tiny_checkpoint(done, tmp_path, monkeypatch):
 @pytest.mark.parametrize("case", ["missing", "empty", "no_unet", "truncated_weights"])
 def test_checkpoint_is_checked_before_any_stage(done, tmp_path, case):
     """A bad model.checkpoint used to surface after SfM (minutes on real scenes)."""
-    from murre.model.tiny import save_tiny_release
+    from murre.depth.model.tiny import save_tiny_release
     from murre.scene import SceneError
 
     scene, res, _ = done
@@ -249,32 +250,34 @@ def _nan_weights(ckpt: Path) -> None:
 def test_predict_depth_source_and_nonfinite_weights(done, tmp_path, capsys):
     """predict_depth.py: a second run with other settings or another checkpoint recomputes (it used to say
     "skipped N finished"); NaN weights stop the run naming the checkpoint, and the good depth stays."""
-    from murre.model.tiny import save_tiny_release
+    from murre.depth.model.tiny import save_tiny_release
 
     scene, res, _ = done
     work = _copy_work(done, tmp_path / "w")
     a = save_tiny_release(tmp_path / "a", default_denoising_steps=1, default_ensemble_size=1)
     b = save_tiny_release(tmp_path / "b", seed=1, default_denoising_steps=1, default_ensemble_size=1)
-    pd = _load_script("predict_depth")
-    base = [str(scene), "--work-dir", str(work), "--image-dir", str(scene / "images"), "--processing-resolution",
-            "32", "--dtype", "fp32", "--quiet"]
+    from murre.core.cli import run
 
-    def run(*args):
-        rc = pd.main(base + list(args))
+    pd = _load_script("predict_depth")
+    base = [str(scene), f"work_dir={work}", "--image-dir", str(scene / "images"), "model.processing_resolution=32",
+            "model.dtype=fp32", "progress=false"]
+
+    def go(*args):
+        rc = run(pd.main, base + list(args))
         return rc, capsys.readouterr()
 
-    rc, out = run("--checkpoint", str(a))
+    rc, out = go(f"model.checkpoint={a}")
     assert rc == 0 and "predicted 6 view(s), skipped 0" in out.out
-    rc, out = run("--checkpoint", str(a))
+    rc, out = go(f"model.checkpoint={a}")
     assert "predicted 0 view(s), skipped 6" in out.out
-    rc, out = run("--checkpoint", str(a), "--ensemble-size", "2", "--num-inference-steps", "2")
+    rc, out = go(f"model.checkpoint={a}", "model.ensemble_size=2", "model.num_inference_steps=2")
     assert "predicted 6 view(s), skipped 0" in out.out  # other settings: recomputed
-    rc, out = run("--checkpoint", str(b), "--ensemble-size", "2", "--num-inference-steps", "2")
+    rc, out = go(f"model.checkpoint={b}", "model.ensemble_size=2", "model.num_inference_steps=2")
     assert "predicted 6 view(s), skipped 0" in out.out  # another checkpoint: recomputed
     good = {p.name: p.read_bytes() for p in (work / "depth").iterdir()}
     _nan_weights(b)
-    for extra in ((), ("--overwrite",)):
-        rc, out = run("--checkpoint", str(b), "--ensemble-size", "2", "--num-inference-steps", "2", *extra)
+    for extra in ((), ("force=[depth]",)):
+        rc, out = go(f"model.checkpoint={b}", "model.ensemble_size=2", "model.num_inference_steps=2", *extra)
         last = out.err.strip().splitlines()[-1]  # (after the loaders' progress bars)
         assert rc == 2 and last.startswith(f"error: {b}: the model predicted non-finite values"), out.err
         assert "Traceback" not in out.err
@@ -282,8 +285,8 @@ def test_predict_depth_source_and_nonfinite_weights(done, tmp_path, capsys):
 
 
 def test_nonfinite_weights_in_reconstruct(done, tmp_path):
-    from murre.model.tiny import save_tiny_release
-    from murre.predict import NonFiniteDepthError
+    from murre.depth.model.tiny import save_tiny_release
+    from murre.depth.predict import NonFiniteDepthError
 
     scene, res, _ = done
     ckpt = save_tiny_release(tmp_path / "bad", default_denoising_steps=1, default_ensemble_size=1)
@@ -303,7 +306,7 @@ def test_workers_die_with_their_parent(done, tmp_path):
     import signal
     import time
 
-    from murre.model.tiny import save_tiny_release
+    from murre.depth.model.tiny import save_tiny_release
 
     scene, res, _ = done
     ckpt = save_tiny_release(tmp_path / "tiny", default_denoising_steps=1, default_ensemble_size=1)
@@ -433,8 +436,8 @@ def test_cli_bad_override_and_missing_scene(tmp_path):
 
 
 def test_baseline_depth_unit():
-    from murre.baseline import BaselineOptions, baseline_depth, knn_spread
-    from murre.sparse import ViewPoints
+    from murre.depth.baseline import BaselineOptions, baseline_depth, knn_spread
+    from murre.depth.sparse import ViewPoints
 
     rng = np.random.default_rng(0)
     u, v = rng.uniform(0, 64, 40), rng.uniform(0, 48, 40)
@@ -448,5 +451,5 @@ def test_baseline_depth_unit():
     assert np.array_equal(knn_spread(d, valid), out.uncertainty)
     few = baseline_depth(vp.subset(np.arange(40) < 5), 64, 48, BaselineOptions(min_points=10))
     assert not few.depth.any() and "min_points" in few.note
-    sparse_only = baseline_depth(vp, 64, 48, BaselineOptions(knn_k=0))
+    sparse_only = baseline_depth(vp, 64, 48, BaselineOptions(), {"knn_k": 0})
     assert np.array_equal(sparse_only.depth > 0, valid) and sparse_only.uncertainty is None

@@ -9,21 +9,20 @@ import numpy as np
 import pycolmap
 import pytest
 
+from murre.depth.sparse import load_view_points, sparse_path
 from murre.scene import KnownView, colmap_to_opencv_K, write_known_model
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 from murre.sfm import SfmError, SfmOptions, run_sfm
 from murre.sfm.correspondences import PairMatches, assemble, grid_points
-from murre.sfm.dense import (DenseOptions, _sgbm, auto_grid_step, lr_check, pair_angles, rectify_pair,
-                             sample_disparity, select_pairs)
+from murre.sfm.dense import DenseOptions, _sgbm, auto_grid_step, lr_check, pair_angles, rectify_pair, sample_disparity, select_pairs
 from murre.sfm.features import resolve_sift_settings
 from murre.sfm.learned import LearnedMatcherError, LoftrOptions, find_weights, loftr_grid
-from murre.sparse import load_view_points, sparse_path
-from murre.synthetic import SyntheticSceneConfig, generate_scene
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _look_at(center, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """world-to-camera 3x4 (OpenCV axes), written out here independently of murre.synthetic."""
+    """world-to-camera 3x4 (OpenCV axes), written out here independently of murre.scene.synthetic."""
     z = np.asarray(target, float) - center
     z /= np.linalg.norm(z)
     x = np.cross(z, up)
@@ -332,18 +331,24 @@ class LoFTR(torch.nn.Module):
 
 
 @pytest.fixture
-def fake_kornia(tmp_path, monkeypatch):
+def fake_kornia(tmp_path):
+    """A stand-in ``kornia.feature`` first on the path; afterwards no ``kornia`` module is left behind (its own
+    monkeypatch, torn down after the test's: a test that set ``sys.modules["kornia"]`` through ``monkeypatch``
+    got the stand-in restored, and a later test importing kornia ran on it)."""
     pkg = tmp_path / "fake_kornia" / "kornia"
     (pkg / "feature").mkdir(parents=True)
     (pkg / "__init__.py").write_text("")
     (pkg / "feature" / "__init__.py").write_text(textwrap.dedent(FAKE_KORNIA))
-    for name in [m for m in sys.modules if m == "kornia" or m.startswith("kornia.")]:
-        monkeypatch.delitem(sys.modules, name)
-    monkeypatch.syspath_prepend(str(pkg.parent))
-    import kornia.feature as kf
+    with pytest.MonkeyPatch.context() as mp:
+        for name in [m for m in sys.modules if m == "kornia" or m.startswith("kornia.")]:
+            mp.delitem(sys.modules, name)
+        mp.syspath_prepend(str(pkg.parent))
+        import kornia.feature as kf
 
-    assert kf.__file__.startswith(str(pkg))
-    return kf
+        assert kf.__file__.startswith(str(pkg))
+        yield kf
+        for name in [m for m in sys.modules if m == "kornia" or m.startswith("kornia.")]:
+            del sys.modules[name]  # the stand-in; the context then puts back a real kornia it removed
 
 
 def _loftr_weights(folder: Path, good: bool = True) -> Path:

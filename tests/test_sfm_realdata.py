@@ -13,12 +13,12 @@ import cv2
 import numpy as np
 import pytest
 
-from murre.conditioning import build_conditioning
-from murre.geometry import apply_similarity, umeyama
-from murre.io.importers import import_scene
+from murre.core.geometry import apply_similarity, umeyama
+from murre.depth.conditioning import build_conditioning
+from murre.depth.sparse import load_view_points, sparse_path
 from murre.scene import read_model, views_from_reconstruction
+from murre.scene.importers import import_scene
 from murre.sfm import SfmOptions, load_sfm, run_sfm
-from murre.sparse import load_view_points, sparse_path
 from tests.conftest import shared_dataset
 
 pytestmark = pytest.mark.realdata
@@ -60,7 +60,8 @@ def test_fountain_triangulation_from_known_poses(fountain):
     assert ar <= 0.08
 
 
-def test_fountain_second_run_is_cached(fountain):
+def test_fountain_second_run_is_cached(fountain, tmp_path):
+    """Takes > 20 s: matching and triangulating the 33 real views again (sequential matcher) is the point."""
     src, scene, res = fountain
     again = run_sfm(scene, SfmOptions(), log=lambda s: None)
     assert all(st.get("cached") for st in again.summary["stages"].values())
@@ -68,7 +69,7 @@ def test_fountain_second_run_is_cached(fountain):
     # a changed option re-runs matching and what follows, not the features (in a copy: the
     # session-wide fountain scene must stay as it is)
     import shutil
-    copy = res.work_dir.parent.parent / "fountain_copy"
+    copy = tmp_path / "fountain_copy"
     shutil.copytree(scene, copy, symlinks=True)
     seq = run_sfm(copy, SfmOptions(matcher="sequential"), log=lambda s: None)
     st = seq.summary["stages"]
@@ -77,6 +78,7 @@ def test_fountain_second_run_is_cached(fountain):
 
 
 def test_middlebury_temple_from_images_alone(tmp_path):
+    """Incremental mapping of 16 real views from the images alone (no known poses: nothing to share)."""
     src = shared_dataset("middlebury_temple_sparse")
     gt_scene = tmp_path / "gt"
     import_scene("middlebury", src / "templeSR_par.txt", gt_scene)
@@ -146,6 +148,7 @@ def _run(scene, work, **kw):
 
 
 def test_fountain_dense_matcher(fountain, tmp_path):
+    """Takes > 20 s: the dense matcher (rectified SGBM per pair) on the 33 real views is what is measured."""
     src, scene, sift = fountain
     res, _ = _run(scene, tmp_path / "dense", matcher="dense")
     names = sorted(p.name for p in (src / "image").iterdir())
@@ -166,8 +169,8 @@ def test_fountain_dense_matcher(fountain, tmp_path):
 @pytest.fixture(scope="module")
 def dtu3(tmp_path_factory):
     """DTU scan24 (MonoSDF crops), the paper's 3 views 22/25/28, imported as a new user would."""
-    from murre.io.importers import import_cameras, populate_scene_images
     from murre.scene import write_known_model
+    from murre.scene.importers import import_cameras, populate_scene_images
 
     src = shared_dataset("dtu_scan24_monosdf")
     scene = tmp_path_factory.mktemp("dtu24")
@@ -217,8 +220,8 @@ def test_dtu_sift_and_dense_depths_agree(dtu3):
 
 @pytest.mark.parametrize("kind, views, arc", [("object", 8, 360.0), ("object", 3, 105.0)])
 def test_synthetic_error_distribution_both_modes(tmp_path, kind, views, arc):
-    """murre.synthetic scenes with exact depth: the error distribution of the sparse points, SIFT and dense."""
-    from murre.synthetic import SyntheticSceneConfig, generate_scene
+    """murre.scene.synthetic scenes with exact depth: the error distribution of the sparse points, SIFT and dense."""
+    from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
     syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=3 if views > 3 else 7, kind=kind, num_views=views,
                                                               arc_deg=arc, write_known_cameras=True))

@@ -5,8 +5,9 @@ import json
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 
-from murre.pipeline import MurrePipeline
+from murre.depth.pipeline import MurrePipeline
 from murre.training.lcm import MurreLCMModule, predicted_x0_eps
 from murre.training.run import run
 from tests.helpers.training import compose, debug_overrides
@@ -28,17 +29,15 @@ def test_x0_eps_parametrisations_agree(ptype):
 def test_lcm_distillation_and_export(debug_data, tmp_path):
     from murre.training.export import export_pipeline
 
-    # experiment=debug with the settings of experiment=lcm (one experiment per run) and a tiny teacher
-    lcm = compose(["experiment=lcm", f"paths.output_dir={tmp_path}"])
-    cfg = compose(debug_overrides(debug_data, tmp_path, f"module_class={lcm.module_class}",
-                                  f"+module.lcm={dict(lcm.module.lcm)}".replace("'", ""),
-                                  "module.pipeline_defaults.default_denoising_steps=1",
-                                  "module.validation.num_inference_steps=1", "trainer.max_steps=3",
+    # experiment=debug with the LCM module (module=lcm, experiment=lcm's; one experiment per run) and a tiny
+    # teacher: its defaults validate and export the student at 1 step
+    cfg = compose(debug_overrides(debug_data, tmp_path, "module=lcm", "trainer.max_steps=3",
                                   "trainer.val_check_interval=3", "module.optimizer.lr=1e-3"))
+    assert compose(["experiment=lcm", f"paths.output_dir={tmp_path}"]).module._target_ == cfg.module._target_
     parts = run(cfg)
     m = parts["module"]
     assert isinstance(m, MurreLCMModule)
-    teacher0 = MurreLCMModule(instantiate_tiny(), lcm=dict(cfg.module.lcm)).teacher_unet.state_dict()
+    teacher0 = MurreLCMModule(instantiate_tiny(), lcm=OmegaConf.to_container(cfg.module.lcm)).teacher_unet.state_dict()
     for k, v in m.teacher_unet.state_dict().items():  # the teacher never moves
         assert torch.equal(v, teacher0[k]), k
     s, tg = dict(m.unet.named_parameters()), dict(m.target_unet.named_parameters())
@@ -91,6 +90,7 @@ def debug_teacher(debug_data, tmp_path_factory):
     return out / "checkpoints" / "last.ckpt"
 
 
+@pytest.mark.slow  # the suite's longest in-process test: not in make test-fast
 def test_tiny_lcm_student_one_step_moves_towards_the_teachers_many_step_output(debug_data, debug_teacher, tmp_path):
     """The learning proof's direction, shortened (experiment=tiny_lcm as shipped -- consistency distillation plus
     the teacher-output term -- on the debug scenes at 32x32, 20 distillation steps, fixed seed): on the held-out
@@ -98,7 +98,8 @@ def test_tiny_lcm_student_one_step_moves_towards_the_teachers_many_step_output(d
     teacher's own 1 step is, both to its 10-step single member (what consistency distillation imitates) and to
     its default output (10 steps x 5 members, what the teacher-output term distils); on the training pool the
     1-step output fits the teacher's default output several times better than the teacher's 1 step.  At
-    initialisation student and teacher are the same function, so the margins are what the 20 steps learnt."""
+    initialisation student and teacher are the same function, so the margins are what the 20 steps learnt.
+    Takes > 20 s: 20 distillation steps, then the teacher's 10-step x 5-member outputs on every view."""
     out = tmp_path / "run"
     cfg = compose(["experiment=tiny_lcm", f"paths.data_dir={debug_data}", f"paths.output_dir={out}",
                    f"paths.log_dir={out / 'logs'}", *_QUIET, *_SMALL_DATA, f"teacher.checkpoint={debug_teacher}",
@@ -129,7 +130,7 @@ def test_teacher_output_pool_is_the_teachers_pipeline_output(debug_data, debug_t
     pipeline's normalised depth run with the same noise)."""
     from torch.utils.data import default_collate
 
-    from murre.model.codec import decode_depth, encode_depth
+    from murre.depth.model.codec import decode_depth, encode_depth
     from murre.training.components import from_murre
     from murre.training.teacher import ensure_teacher
 
@@ -165,10 +166,11 @@ def test_teacher_output_pool_is_the_teachers_pipeline_output(debug_data, debug_t
         assert decode_depth(m.vae, pool["target"][j:j + 1]).shape[-2:] == (32, 32)
 
 
+@pytest.mark.multiprocess  # ensure_teacher starts scripts/train.py
 def test_the_teacher_is_trained_once_then_reused(debug_data, tmp_path):
     """Without teacher.checkpoint the teacher is trained by scripts/train.py (a subprocess, fixed steps) and cached
     under a fingerprint of its config and samples: the second call finds it and retrains nothing; another
-    override is another teacher."""
+    override is another teacher.  Takes > 20 s: the teacher's training is a real scripts/train.py process."""
     from hydra.utils import instantiate
 
     from murre.training.teacher import ensure_teacher

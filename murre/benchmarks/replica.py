@@ -27,8 +27,8 @@ from murre.benchmarks.base import SceneSpec, fill_template, geometry_file
 from murre.benchmarks.paper import replica_scenes
 from murre.evaluation.common import EvaluationError, Geometry, filter_faces, load_geometry, read_npz_cameras, read_traj
 from murre.evaluation.metrics import mesh_metrics, sample_mesh_points
-from murre.io.importers import import_monosdf
 from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
+from murre.scene.importers import import_monosdf
 
 __all__ = ["REPLICA_CAMERA", "OBB_METHODS", "cull_frustum", "oriented_box", "obb_crop", "replica_metrics",
            "evaluate_replica_scene", "normal_consistency"]
@@ -184,14 +184,14 @@ def evaluate_replica_scene(pred_path: Path | str, scan_dir: Path | str, gt_path:
     """Cull, crop and score one scene.  ``mesh_space``: ``world`` (metres) or ``normalized`` (MonoSDF's
     frame; mapped with ``scale_mat_0`` of ``cameras.npz``)."""
     scan_dir = Path(scan_dir)
-    rec = load_geometry(pred_path)
+    rec = load_geometry(pred_path, what="reconstruction")
     if mesh_space == "normalized":
         rec = rec.transformed(read_npz_cameras(scan_dir / "cameras.npz").scale_mat)
     elif mesh_space != "world":
         raise ValueError(f"mesh_space must be 'normalized' or 'world', got {mesh_space!r}")
     if cull:
         rec = cull_frustum(rec, read_traj(scan_dir / traj_file), tuple(camera))
-    gt = load_geometry(gt_path)
+    gt = load_geometry(gt_path, what="ground-truth mesh")
     m = replica_metrics(rec, gt, n_samples=n_samples, threshold=threshold, obb_enlarge=obb_enlarge,
                         obb_method=obb_method, seed=seed, normals=normals)
     m["geometry"] = "mesh" if rec.is_mesh else "points"
@@ -219,18 +219,18 @@ def specs(cfg: dict, keys: list) -> list[SceneSpec]:
 def score(cfg: dict, spec: SceneSpec, pred: Path, ctx: dict) -> dict:
     """Score one Replica scene's prediction with the protocol in ``cfg.benchmark.protocol``."""
     p = cfg["benchmark"]["protocol"]
-    gt = fill_template(cfg["benchmark"]["gt"], data_root=cfg["data_root"], gt_root=cfg.get("gt_root") or cfg["data_root"],
+    gt = fill_template(cfg["benchmark"]["gt"], data_root=cfg["data_root"], gt_root=cfg["gt_root"] or cfg["data_root"],
                        gt_name=spec.extra["gt_name"], scene=spec.key)
     return evaluate_replica_scene(geometry_file(cfg, pred), spec.data_dir, gt, mesh_space=p["mesh_space"],
                                   camera=tuple(p["camera"]), cull=p["cull"], n_samples=p["n_samples"],
                                   threshold=p["threshold"], obb_enlarge=p["obb_enlarge"], obb_method=p["obb_method"],
-                                  seed=cfg.get("seed", 0), normals=p.get("normals", False), traj_file=p["traj_file"])
+                                  seed=cfg["seed"], normals=p["normals"], traj_file=p["traj_file"])
 
 
 def views(cfg: dict, spec: SceneSpec):
     """(known views, image folder) of one Replica scene, for ``run=true`` (``benchmark.prepare``)."""
     pp = cfg["benchmark"]["prepare"]
-    stride = int(pp.get("view_stride", 1))
+    stride = int(pp["view_stride"])
     normalized = cfg["benchmark"]["protocol"]["mesh_space"] == "normalized"
     if pp["images"] == "monosdf":
         views = import_monosdf(spec.data_dir / "cameras.npz", image_dir=spec.data_dir, normalize=normalized,

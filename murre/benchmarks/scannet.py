@@ -32,11 +32,10 @@ import numpy as np
 
 from murre.benchmarks.base import SceneSpec, fill_template, geometry_file
 from murre.benchmarks.paper import scannet_scenes
-from murre.evaluation.common import (EvaluationError, Geometry, load_geometry, merge_duplicate_vertices, read_matrix,
-                                     read_npz_cameras, save_geometry)
+from murre.evaluation.common import EvaluationError, Geometry, load_geometry, merge_duplicate_vertices, read_matrix, read_npz_cameras, save_geometry
 from murre.evaluation.metrics import nn_distances
-from murre.io.importers import import_monosdf
 from murre.scene import KnownView, invert_pose, opencv_to_colmap_K
+from murre.scene.importers import import_monosdf
 
 __all__ = ["voxel_downsample", "render_depth", "legacy_touched_units", "depth_to_distance", "LegacyTsdfVolume",
            "fuse_depth_maps", "refuse", "scannet_prf", "ManhattanFrames", "load_manhattan_frames",
@@ -445,9 +444,11 @@ def load_monosdf_frames(scan_dir: Path | str, stride: int = 10, width: int = 129
 def _read_scale_offset(scene_dir: Path, scale, offset) -> tuple[float, np.ndarray]:
     sf, of = scene_dir / "scale.txt", scene_dir / "offset.txt"
     if sf.is_file() and of.is_file():
-        s = float(sf.read_text().split()[0])
-        o = np.array([float(t) for t in of.read_text().replace(",", " ").split()[:3]])
-        return s, o
+        s = read_matrix(sf, (1, 1), "scale")[0, 0]
+        o = read_matrix(of, (1, 3), "offset")[0]
+        if not s > 0:
+            raise EvaluationError(f"{sf}: scale must be positive, got {s:g}")
+        return float(s), o
     if scale is None or offset is None:
         raise EvaluationError(f"{scene_dir}: no scale.txt/offset.txt and no scale/offset in the config")
     return float(scale), np.asarray(offset, np.float64)
@@ -480,7 +481,7 @@ def evaluate_scannet_scene(pred_path: Path | str, scene_dir: Path | str, gt_path
         raise ValueError(f"mesh_space must be 'normalized' or 'world', got {mesh_space!r}")
     P = PRESETS[preset]
     scene_dir = Path(scene_dir)
-    geom = load_geometry(pred_path, merge_vertices=True)
+    geom = load_geometry(pred_path, merge_vertices=True, what="reconstruction")
     if flip_faces and geom.is_mesh:
         geom = Geometry(geom.vertices, geom.faces[:, [0, 2, 1]].copy())
     vox = P["voxel"] if voxel is None else float(voxel)
@@ -523,7 +524,7 @@ def evaluate_scannet_scene(pred_path: Path | str, scene_dir: Path | str, gt_path
             info["warnings"].append("the re-fused mesh is empty (nothing was rendered at the test views)")
     if save_refused is not None:
         save_geometry(save_refused, geom)
-    gt = load_geometry(gt_path, merge_vertices=preset == "monosdf")
+    gt = load_geometry(gt_path, merge_vertices=preset == "monosdf", what="ground-truth mesh")
     m = scannet_prf(geom.vertices, gt.vertices, threshold=threshold, down_sample=down_sample)
     m.update(info)
     return m
@@ -555,21 +556,21 @@ def score(cfg: dict, spec: SceneSpec, pred: Path, ctx: dict) -> dict:
     """Score one ScanNet scene's prediction with the protocol in ``cfg.benchmark.protocol``."""
     p = cfg["benchmark"]["protocol"]
     gt_tpl = cfg["benchmark"]["gt"][p["preset"]]
-    gt = fill_template(gt_tpl, data_root=cfg["data_root"], gt_root=cfg.get("gt_root") or cfg["data_root"],
+    gt = fill_template(gt_tpl, data_root=cfg["data_root"], gt_root=cfg["gt_root"] or cfg["data_root"],
                        scene_dir=str(spec.data_dir), scene=spec.key)
     return evaluate_scannet_scene(geometry_file(cfg, pred), spec.data_dir, gt, preset=p["preset"],
                                   mesh_space=p["mesh_space"], scale=spec.extra.get("scale"),
-                                  offset=spec.extra.get("offset"), do_refuse=p["refuse"], voxel=p.get("voxel"),
-                                  depth_trunc=p.get("depth_trunc"), cull_backfaces=p["cull_backfaces"],
-                                  flip_faces=p.get("flip_faces", False), znear=p.get("znear", 0.05),
-                                  zfar=p.get("zfar", 100.0), threshold=p["threshold"], down_sample=p["down_sample"],
+                                  offset=spec.extra.get("offset"), do_refuse=p["refuse"], voxel=p["voxel"],
+                                  depth_trunc=p["depth_trunc"], cull_backfaces=p["cull_backfaces"],
+                                  flip_faces=p["flip_faces"], znear=p["znear"],
+                                  zfar=p["zfar"], threshold=p["threshold"], down_sample=p["down_sample"],
                                   frame_stride=p["monosdf_frame_stride"], monosdf_size=tuple(p["monosdf_size"]))
 
 
 def views(cfg: dict, spec: SceneSpec):
     """(known views, image folder) of one ScanNet scene, for ``run=true`` (``benchmark.prepare``)."""
     pp = cfg["benchmark"]["prepare"]
-    stride = int(pp.get("view_stride", 1))
+    stride = int(pp["view_stride"])
     p = cfg["benchmark"]["protocol"]
     if p["preset"] == "monosdf":
         views = import_monosdf(spec.data_dir / "cameras.npz", image_dir=spec.data_dir,

@@ -2,31 +2,28 @@
 the strict builder that checks types and names the key, and composing ``configs/reconstruct.yaml``."""
 from __future__ import annotations
 
-import json
-import types
-import typing
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence, Union
+from typing import Any, Sequence
 
-from murre.baseline import BaselineOptions
+from murre.core.cli import quote_override
+from murre.core.errors import ConfigError
+from murre.core.memory import check_fits
+from murre.core.schema import build_options, schema_node, to_plain, verbatim_overrides
+from murre.depth.baseline import BaselineOptions
+from murre.depth.conditioning import ConditioningConfig
+from murre.depth.options import ModelOptions
+from murre.depth.predict import DEFAULT_MAX_RESOLUTION
 from murre.evaluation.scene import EvaluationOptions
 from murre.fusion.points import PointFusionOptions
 from murre.fusion.tsdf import TsdfOptions
-from murre.predict import DEFAULT_MAX_RESOLUTION
-from murre.report import ReportOptions
-from murre.scene import SceneError
+from murre.reconstruct.report import ReportOptions
 from murre.sfm import SfmOptions
 
 STAGES = ("sfm", "depth", "fusion", "evaluation", "report")
 DEPTH_SOURCES = ("auto", "murre", "baseline")
 FUSION_METHODS = ("both", "tsdf", "points")
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
-
-
-class ConfigError(SceneError):
-    """A configuration value or key is wrong (one line)."""
-
 
 
 # ------------------------------------------------------------------------------------------ options
@@ -73,13 +70,6 @@ class FusionOptions:
 
 
 @dataclass
-class ConditioningOptions:
-    knn_k: int | None = None  # overrides the checkpoint's knn_k (murre) and depth.baseline.knn_k
-    use_distance: bool | None = None  # overrides the checkpoint's use_distance (murre)
-    keep_near_outliers: bool | None = None  # overrides the checkpoint's keep_near_outliers and the baseline's
-
-
-@dataclass
 class RunOptions:
     scene: str | None = None
     work_dir: str | None = None
@@ -91,110 +81,31 @@ class RunOptions:
     fusion: FusionOptions = field(default_factory=FusionOptions)
     evaluation: EvaluationOptions = field(default_factory=EvaluationOptions)
     report: ReportOptions = field(default_factory=ReportOptions)
-    conditioning: ConditioningOptions = field(default_factory=ConditioningOptions)
-    model: dict = field(default_factory=dict)  # the model group (configs/model/, murre.predict.validate_model_config)
+    # the depth's conditioning, Murre's and the baseline's: None = the model's own (the checkpoint's; the
+    # baseline's: the release's), murre.depth.conditioning.ConditioningConfig
+    conditioning: ConditioningConfig = field(default_factory=ConditioningConfig)
+    model: ModelOptions = field(default_factory=ModelOptions)  # the model group (configs/model/)
 
 
-_TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list",
-               dict: "a mapping", type(None): "null"}
+#: the keys whose values are paths: from the command line they are data, never interpolated
+#: (:func:`murre.core.schema.verbatim_overrides`)
+PATH_KEYS = ("scene", "work_dir", "model.checkpoint", "evaluation.gt_mesh", "evaluation.gt_depth_dir",
+             "evaluation.gt_cameras")
 
-
-def _type_words(tp) -> str:
-    if typing.get_origin(tp) in (Union, types.UnionType):
-        return " or ".join(_type_words(a) for a in typing.get_args(tp))
-    return _TYPE_WORDS.get(typing.get_origin(tp) or tp, getattr(tp, "__name__", str(tp)))
-
-
-def _coerce(value, tp, key: str):
-    """``value`` checked against the field's annotation ``tp`` (ints are accepted for floats, tuples for
-    lists); raises ConfigError naming the key.  This is the one place config *types* are checked; each
-    options class's ``validate()`` checks ranges and choices."""
-    origin = typing.get_origin(tp)
-    if tp is Any:
-        return value
-    if origin in (Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(value, a, key)
-            except ConfigError:
-                pass
-    elif tp is bool:
-        if isinstance(value, bool):
-            return value
-    elif tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    elif tp is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-    elif tp is str:
-        if isinstance(value, str):
-            return value
-    elif (origin or tp) is list:
-        if isinstance(value, (list, tuple)):
-            return list(value)
-    elif (origin or tp) is dict:
-        if isinstance(value, Mapping):
-            return dict(value)
-    else:
-        return value
-    raise ConfigError(f"{key} must be {_type_words(tp)}, got {value!r}")
-
-
-def _build(cls, data: Mapping | None, where: str):
-    """Instantiate dataclass ``cls`` from a mapping, recursively; unknown keys and values of the wrong
-    type raise ConfigError naming the key."""
-    if data is not None and not isinstance(data, Mapping):
-        raise ConfigError(f"{where or 'the config'} must be a mapping of options, got {data!r}")
-    data = dict(data or {})
-    names = {f.name: f for f in fields(cls)}
-    unknown = sorted(set(data) - set(names))
-    if unknown:
-        raise ConfigError(f"unknown config key(s) {', '.join(f'{where}.{k}' if where else k for k in unknown)} "
-                          f"(known: {', '.join(names)})")
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    defaults = cls()
-    for k, v in data.items():
-        cur = getattr(defaults, k)
-        key = f"{where}.{k}" if where else k
-        if is_dataclass(cur):
-            kwargs[k] = _build(type(cur), v, key)
-        else:
-            kwargs[k] = _coerce(v, hints.get(k, Any), key)
-    return cls(**kwargs)
-
-
-def _to_plain(cfg) -> dict:
-    if cfg is None:
-        return {}
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(cfg, DictConfig):
-            return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
-    except ImportError:  # pragma: no cover
-        pass
-    if is_dataclass(cfg):
-        return asdict(cfg)
-    return json.loads(json.dumps(dict(cfg), default=str))
+#: bytes per mesh surface sample of the evaluation (float64 xyz, its KD-tree, nearest distances and indices,
+#: for the GT's and the reconstruction's samples): what ``evaluation.num_samples`` costs
+EVALUATION_BYTES_PER_SAMPLE = 2 * (3 * 8 + 3 * 8 + 2 * 8 + 8)
 
 
 def options_from_config(cfg) -> RunOptions:
-    """Strictly typed options from a composed config (DictConfig, dict or RunOptions)."""
+    """Strictly typed options from a composed config (DictConfig, dict or RunOptions); ranges, choices and
+    what must fit in memory are checked here, before any stage runs (ConfigError naming the key)."""
     if isinstance(cfg, RunOptions):
         opts = cfg
     else:
-        d = _to_plain(cfg)
+        d = to_plain(cfg)
         d.pop("hydra", None)
-        model = d.pop("model", None) or {}
-        opts = _build(RunOptions, d, "")
-        opts.model = dict(model)
+        opts = build_options(RunOptions, d, "")
     force = opts.force
     if isinstance(force, str):
         force = [force]
@@ -206,25 +117,27 @@ def options_from_config(cfg) -> RunOptions:
         raise ConfigError(f"force: unknown stage(s) {', '.join(bad)} (stages: {', '.join(STAGES)}, all)")
     opts.force = force
     try:
-        for part in (opts.sfm, opts.depth, opts.fusion, opts.evaluation, opts.report):
+        for part in (opts.sfm, opts.depth, opts.fusion, opts.evaluation, opts.report, opts.model,
+                     opts.conditioning):
             part.validate()
-        from murre.predict import validate_model_config
-
-        validate_model_config(opts.model)
     except ConfigError:
         raise
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    if opts.evaluation.enabled:
+        check_fits(opts.evaluation.num_samples * EVALUATION_BYTES_PER_SAMPLE,
+                   f"evaluation.num_samples={opts.evaluation.num_samples}",
+                   "sampling the GT and reconstructed surfaces")
     return opts
 
 
 # The schema of each config group: its ``default`` option is the dataclass's defaults, registered in Hydra's
 # ConfigStore, so the group's YAML files under configs/ hold only what differs from the defaults
 # (tests/test_config_schema.py walks them).  The nodes carry the dataclass's keys and default values but
-# not its annotations: types are checked by :func:`_build`, which names the key in a one-line message
+# not its annotations: types are checked by :func:`murre.core.schema.build_options`, which names the key in a one-line message
 # (OmegaConf's own validation would stop ``hydra.main`` with a multi-line error before any murre code runs).
 GROUP_SCHEMAS = {"sfm": SfmOptions, "depth": DepthOptions, "fusion": FusionOptions, "evaluation": EvaluationOptions,
-                 "report": ReportOptions}
+                 "report": ReportOptions, "model": ModelOptions}
 
 
 def register_configs() -> None:
@@ -236,7 +149,7 @@ def register_configs() -> None:
     top = {k: v for k, v in asdict(RunOptions()).items() if k not in GROUP_SCHEMAS}
     cs.store(name="reconstruct_schema", node=top)  # the top level (the first entry of reconstruct.yaml's defaults)
     for group, cls in GROUP_SCHEMAS.items():
-        cs.store(group=group, name="default", node=asdict(cls()))
+        cs.store(group=group, name="default", node=schema_node(cls))
 
 
 def options_from_argv(argv: Sequence[str], usage: str) -> tuple[Path, RunOptions]:
@@ -248,12 +161,18 @@ def options_from_argv(argv: Sequence[str], usage: str) -> tuple[Path, RunOptions
     if len(scene) != 1 or scene[0].startswith("-"):
         raise ConfigError(f"expected one scene folder and key=value overrides, got {' '.join(argv) or 'nothing'} "
                           f"({usage})")
-    quoted = "'" + scene[0].replace("\\", "\\\\").replace("'", "\\'") + "'"
     try:
-        cfg = load_config([a for a in argv if a not in scene] + [f"scene={quoted}"])
+        cfg = load_config(command_line_overrides([a for a in argv if a not in scene]
+                                                 + [f"scene={quote_override(scene[0])}"]))
     except Exception as e:  # Hydra's override / composition errors
         raise ConfigError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
     return Path(scene[0]), options_from_config(cfg)
+
+
+def command_line_overrides(argv: Sequence[str]) -> list[str]:
+    """Overrides typed on a command line, with the values of :data:`PATH_KEYS` kept verbatim (a scene folder
+    named ``sc${x}`` is that folder, not an interpolation)."""
+    return verbatim_overrides(argv, PATH_KEYS)
 
 
 def load_config(overrides: Sequence[str] = (), config_dir: Path | str | None = None, config_name: str = "reconstruct"):
@@ -278,7 +197,7 @@ def load_config(overrides: Sequence[str] = (), config_dir: Path | str | None = N
 
 
 def _resolve_source(opts: RunOptions) -> str:
-    ckpt = opts.model.get("checkpoint")
+    ckpt = opts.model.checkpoint
     src = opts.depth.source
     if src == "auto":
         return "murre" if ckpt else "baseline"

@@ -27,6 +27,7 @@ Scenes (:func:`prepare_scene`; the real ones are skipped when ``data`` lacks the
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -34,7 +35,7 @@ from typing import Callable
 
 import numpy as np
 
-from murre.core.bench import cpu_description, load_average, markdown_table
+from murre.core.bench import cpu_model, load_text, markdown_table, simd_level
 
 __all__ = ["SCENES", "SWEEPS", "BenchScene", "Run", "prepare_scene", "run_variant", "run_bench", "choice_rows",
            "results_table", "point_angles"]
@@ -420,7 +421,7 @@ def run_variant(scene: BenchScene, opts: dict, work: Path, log=print, rerun: boo
     res = reconstruct(scene.folder, load_config(ov), log=lambda s: None)
     m = measure(scene, wd, res)
     m["run_s"] = time.perf_counter() - t0
-    m["load"] = load_average()
+    m["load"] = load_text()
     cache.parent.mkdir(parents=True, exist_ok=True)
     atomic_json(cache, {"scene": scene.name, "opts": opts, "metrics": m}, indent=1)
     log(f"  {scene.name} {json.dumps(opts)}: " + ", ".join(
@@ -539,7 +540,7 @@ def run_bench(scene_names, data: Path, work: Path, matchers=("sift", "dense"), k
               rerun: bool = False) -> dict:
     """Measure every sweep on every scene (one scene at a time); returns the tables and the raw runs."""
     defaults = _defaults()
-    cpu, load0 = cpu_description(), load_average()
+    cpu, load0 = f"{cpu_model()}, {simd_level()}, {os.cpu_count()} CPUs", load_text()
     scenes: dict[str, BenchScene] = {}
     runs: list[Run] = []
     choices: list[dict] = []
@@ -555,7 +556,7 @@ def run_bench(scene_names, data: Path, work: Path, matchers=("sift", "dense"), k
             sruns.append(Run(name, m, knob, value, opts, run_variant(sc, opts, work, log, rerun)))
         runs += sruns
         choices += choice_rows(sc, sruns, defaults)
-    return {"cpu": cpu, "load_start": load0, "load_end": load_average(), "defaults": defaults,
+    return {"cpu": cpu, "load_start": load0, "load_end": load_text(), "defaults": defaults,
             "scenes": {k: v.note for k, v in scenes.items()},
             "runs": [asdict(r) for r in runs], "results_table": results_table(scenes, runs),
             "choice_table": choice_table(choices), "all_within_bounds": all(c["ok"] for c in choices)}

@@ -3,7 +3,7 @@
 SD's VAE cannot be downloaded here and a random VAE is not an autoencoder, so the tiny learning proof
 first fits an ``AutoencoderKL`` on the same frames the UNet trains on, with the inputs the codec will
 give it: images in [-1, 1] and normalised GT depth maps as ``2n - 1`` replicated to 3 channels
-(:func:`murre.model.codec.encode_depth`).  Loss: MSE reconstruction (of the posterior sample) +
+(:func:`murre.depth.model.codec.encode_depth`).  Loss: MSE reconstruction (of the posterior sample) +
 ``kl_weight`` x KL, as latent-diffusion VAEs are trained (minus the perceptual/GAN terms).  Afterwards
 ``scaling_factor`` is set to 1 / std of the latent means (SD's 0.18215 plays that role), and the
 model is saved as a diffusers folder.  The result is cached under a fingerprint of the architecture,
@@ -20,6 +20,9 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from murre.depth.model.codec import decode_depth, encode_depth
+from murre.training.config import VaeFitOptions
 
 __all__ = ["fit_vae", "codec_depth_error"]
 
@@ -43,7 +46,6 @@ def _collect(datasets: Sequence, num_samples: int, seed: int) -> tuple[torch.Ten
 
 def codec_depth_error(vae, depths: torch.Tensor, batch_size: int = 32) -> float:
     """Mean |decode(encode(n)) - n| over normalised depth maps (B, 1, H, W): how well the codec carries depth."""
-    from murre.model.codec import decode_depth, encode_depth
 
     errs = []
     with torch.no_grad():
@@ -53,10 +55,14 @@ def codec_depth_error(vae, depths: torch.Tensor, batch_size: int = 32) -> float:
     return float(np.mean(errs))
 
 
-def fit_vae(datasets: Sequence, out_dir: Path | str, vae_config: dict, steps: int = 1500, batch_size: int = 16,
-            lr: float = 1e-3, kl_weight: float = 1e-6, num_samples: int = 512, seed: int = 0,
-            depth_fraction: float = 0.5, loss: str = "mse", log_every: int = 100, log: Callable[[str], None] = print,
-            max_seconds: float | None = None) -> Path:
+_D = VaeFitOptions  # the defaults: configs/train.yaml's vae_fit schema
+
+
+def fit_vae(datasets: Sequence, out_dir: Path | str, vae_config: dict, steps: int = _D.steps,
+            batch_size: int = _D.batch_size, lr: float = _D.lr, kl_weight: float = _D.kl_weight,
+            num_samples: int = _D.num_samples, seed: int = _D.seed, depth_fraction: float = _D.depth_fraction,
+            loss: str = _D.loss, log_every: int = _D.log_every, log: Callable[[str], None] = print,
+            max_seconds: float | None = _D.max_seconds) -> Path:
     """Train (or reuse) a VAE and return the folder it was saved to (``out_dir/<fingerprint>/vae``).
 
     ``depth_fraction``: share of depth maps in each batch (the rest are images); ``loss``: ``mse`` or ``l1``
