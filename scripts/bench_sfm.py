@@ -6,7 +6,7 @@ the KNN-baseline mesh's F-score, and whether each default is within 1 % F / 2 % 
                                 [--matchers sift dense] [--knobs KNOB ...] [--data ../shared/data]
                                 [--work DIR] [--rerun] [--json OUT.json]
 
-The measurement is murre.sfm.bench (scenes, sweeps, metrics: see its docstring).  Each run is a full
+The measurement is murre.reconstruct.bench_sfm (scenes, sweeps, metrics: see its docstring).  Each run is a full
 reconstruction with the KNN baseline depth; give ``--work`` to keep the SfM caches and the per-run results
 (a rerun measures only what is new).  Prints the CPU and the load beside the tables.
 """
@@ -24,7 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> int:
-    from murre.sfm.bench import SCENES, SWEEPS, run_bench
+    from murre.reconstruct.bench_sfm import SCENES, SWEEPS, run_bench
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)

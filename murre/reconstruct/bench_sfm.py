@@ -21,8 +21,8 @@ Scenes (:func:`prepare_scene`; the real ones are skipped when ``data`` lacks the
                  reconstruction of all 49 views (tracks >= 4 views, triangulation angle >= 10 deg,
                  reprojection error <= 1 px) observed in the view
 ``dtu10``        the same, views 0, 5, ..., 45
-``synthetic``    murre.synthetic object scene, 8 views 320x240, exact depth and mesh
-``synthetic3``   murre.synthetic object scene, 3 views 384x384 over 105 deg, exact depth and mesh
+``synthetic``    murre.scene.synthetic object scene, 8 views 320x240, exact depth and mesh
+``synthetic3``   murre.scene.synthetic object scene, 3 views 384x384 over 105 deg, exact depth and mesh
 """
 from __future__ import annotations
 
@@ -35,7 +35,19 @@ from typing import Callable
 
 import numpy as np
 
+from murre.core.atomic import atomic_json
 from murre.core.bench import cpu_model, load_text, markdown_table, simd_level
+from murre.core.fingerprint import fingerprint
+from murre.depth.predict import depth_files
+from murre.depth.sparse import load_view_points, sparse_path
+from murre.fusion import FusionView, TsdfOptions, fuse_tsdf, scene_bounds
+from murre.fusion.views import read_depth_file
+from murre.reconstruct import load_config, reconstruct
+from murre.scene import opencv_to_colmap_K, read_model, views_from_reconstruction, write_known_model
+from murre.scene.importers import import_7scenes, import_cameras, import_scene, populate_scene_images, read_intrinsics
+from murre.scene.synthetic import SyntheticSceneConfig, generate_scene, load_synthetic_scene
+from murre.sfm import SfmOptions, load_sfm, run_sfm
+from murre.sfm.dense import auto_grid_step
 
 __all__ = ["SCENES", "SWEEPS", "BenchScene", "Run", "prepare_scene", "run_variant", "run_bench", "choice_rows",
            "results_table", "point_angles"]
@@ -78,8 +90,6 @@ class Run:
 
 
 def _dtu_views(src: Path, keep_idx) -> list:
-    from murre.io.importers import import_cameras
-
     views = import_cameras("monosdf", src / "cameras.npz", image_dir=src, source_size=(1600, 1200))
     names = sorted(v.name for v in views)
     keep = {names[i] for i in keep_idx}
@@ -87,9 +97,6 @@ def _dtu_views(src: Path, keep_idx) -> list:
 
 
 def _known_scene(folder: Path, views, src: Path) -> None:
-    from murre.io.importers import populate_scene_images
-    from murre.scene import write_known_model
-
     if not (folder / "sparse" / "0").is_dir():
         write_known_model(folder, views)
         populate_scene_images(folder, views, src)
@@ -99,9 +106,6 @@ def _sensor_reference(src: Path, out: Path, voxel: float = 0.02) -> Path:
     """redkitchen's reference mesh: a TSDF of the Kinect depth with the depth camera's K and the poses."""
     import cv2
 
-    from murre.fusion import FusionView, TsdfOptions, fuse_tsdf, scene_bounds
-    from murre.io.importers import import_7scenes, read_intrinsics
-    from murre.scene import opencv_to_colmap_K
 
     if out.is_file():
         return out
@@ -149,7 +153,6 @@ def point_angles(rec) -> dict[int, float]:
 def _dtu_reference_points(src: Path, work: Path, log) -> dict[str, tuple]:
     """Per view of DTU scan24: (u, v, z) of the well-triangulated points of a SIFT reconstruction of all 49
     views (track >= 4 views, largest triangulation angle >= 10 deg, reprojection error <= 1 px)."""
-    from murre.sfm import SfmOptions, run_sfm
 
     cache = work / "dtu_all" / "reference_points.npz"
     if not cache.is_file():
@@ -180,7 +183,6 @@ def prepare_scene(name: str, data: Path, work: Path, log=print) -> BenchScene | 
     """The scene folder (made once under ``work``) and its references; None when its data is absent."""
     import cv2
 
-    from murre.io.importers import import_scene
 
     folder = work / name / "scene"
     if name == "fountain":
@@ -226,7 +228,6 @@ def prepare_scene(name: str, data: Path, work: Path, log=print) -> BenchScene | 
                           note=("views 22/25/28" if name == "dtu3" else "views 0, 5, ..., 45") +
                           " 384x384; AbsRel at the points of a 49-view SIFT reconstruction")
     if name in ("synthetic", "synthetic3"):
-        from murre.synthetic import SyntheticSceneConfig, generate_scene, load_synthetic_scene
 
         cfg = (SyntheticSceneConfig(seed=3, kind="object", num_views=8, write_known_cameras=True) if name == "synthetic"
                else SyntheticSceneConfig(seed=7, kind="object", num_views=3, arc_deg=105, width=384, height=384,
@@ -238,8 +239,6 @@ def prepare_scene(name: str, data: Path, work: Path, log=print) -> BenchScene | 
 
 
 def _defaults() -> dict:
-    from murre.sfm import SfmOptions
-
     o = SfmOptions()
     return {"min_triangulation_angle": o.min_triangulation_angle, "two_view_tracks": o.two_view_tracks,
             "dense.grid_step": o.dense.grid_step, "dense.num_neighbors": o.dense.num_neighbors}
@@ -248,7 +247,6 @@ def _defaults() -> dict:
 def grid_steps(longest: int, cells=(80, 120, 160)) -> list[int]:
     """The ``dense.grid_step`` values of a sweep over grid cells along the longest side, 0 where a value is the
     automatic step (so the default run is one run), without repeats."""
-    from murre.sfm.dense import auto_grid_step
 
     out = []
     for c in cells:
@@ -331,11 +329,6 @@ def _view_agreement(views, depths: dict, box) -> float:
 
 def measure(scene: BenchScene, work_dir: Path, res) -> dict:
     """The metrics of a finished reconstruction in ``work_dir``."""
-    from murre.fusion.views import read_depth_file
-    from murre.predict import depth_files
-    from murre.scene import views_from_reconstruction
-    from murre.sfm import load_sfm
-    from murre.sparse import load_view_points, sparse_path
 
     sfm = load_sfm(work_dir)
     views = views_from_reconstruction(sfm.reconstruction)
@@ -391,17 +384,12 @@ def measure(scene: BenchScene, work_dir: Path, res) -> dict:
 
 
 def _fingerprint(scene: BenchScene, opts: dict) -> str:
-    from murre.fingerprint import fingerprint
-
     return fingerprint({"v": BENCH_VERSION, "scene": scene.name, "opts": opts, "voxel": scene.voxel,
                         "thresholds": scene.thresholds})
 
 
 def run_variant(scene: BenchScene, opts: dict, work: Path, log=print, rerun: bool = False) -> dict:
     """Reconstruct ``scene`` with the sfm options ``opts`` (explicit values) and the KNN baseline; metrics."""
-    from murre.fingerprint import fingerprint
-    from murre.io.atomic import atomic_json
-    from murre.reconstruct import load_config, reconstruct
 
     fp = _fingerprint(scene, opts)
     cache = work / scene.name / "results" / f"{fp}.json"
@@ -530,8 +518,6 @@ def choice_table(rows: list[dict]) -> str:
 
 
 def _longest_side(folder: Path) -> int:
-    from murre.scene import read_model
-
     rec = read_model(folder / "sparse" / "0")
     return max(max(c.width, c.height) for c in rec.cameras.values())
 
