@@ -1,6 +1,11 @@
 """The one memory reader: this process's peak and current resident set size and the memory still available,
 for the training monitor, the estimates that refuse what cannot fit, and the benchmarks' peak-memory columns.
 
+:func:`check_fits` is the refusal: an option whose allocation is estimated before it happens
+(``evaluation.num_samples``, ``model.ensemble_size``, ...) is a one-line
+:class:`~murre.core.errors.ConfigError` naming the option and the estimate when it exceeds
+:func:`available_bytes`, rather than the kernel's OOM killer ending the run minutes later with no message.
+
 Peak RSS is the kernel's high-water mark (``resource.getrusage``: ``ru_maxrss``, kilobytes on Linux, bytes on
 macOS), of this process or of its waited-for children; the current RSS and the available memory come from
 psutil (``MemAvailable`` on Linux: what can be allocated without swapping).
@@ -13,7 +18,9 @@ from pathlib import Path
 
 import psutil
 
-__all__ = ["peak_rss_bytes", "rss_bytes", "available_bytes"]
+from murre.core.errors import ConfigError
+
+__all__ = ["peak_rss_bytes", "rss_bytes", "available_bytes", "check_fits", "format_bytes"]
 
 _MAXRSS_UNIT = 1 if sys.platform == "darwin" else 1024  # ru_maxrss: bytes on macOS, kilobytes elsewhere
 
@@ -45,3 +52,20 @@ def available_bytes() -> int:
         if limit.isdigit() and int(limit) < 1 << 60:
             avail = min(avail, max(int(limit) - usage, 0))
     return avail
+
+
+def format_bytes(n: float) -> str:
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= size:
+            return f"{n / size:.1f} {unit}"
+    return f"{int(n)} bytes"
+
+
+def check_fits(nbytes: float, option: str, what: str, available: int | None = None) -> None:
+    """Raise :class:`ConfigError` ``"<option>: <what> needs about X GB of memory, only Y GB available"`` when
+    ``nbytes`` (the caller's estimate of ``what``; a lower bound is fine) exceeds the available memory
+    (``available``, default :func:`available_bytes`)."""
+    avail = available_bytes() if available is None else int(available)
+    if nbytes > avail:
+        raise ConfigError(f"{option}: {what} needs about {format_bytes(nbytes)} of memory, only "
+                          f"{format_bytes(avail)} available")

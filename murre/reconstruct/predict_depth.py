@@ -97,7 +97,9 @@ def _predict(opts: RunOptions, model: dict, group, work_dir: Path, image_dir: Pa
     except ValueError as e:
         raise ConfigError(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
     seed, views_per_batch = int(model["seed"]), int(model["views_per_batch"])
-    fp = scene_fingerprint(pipe, model["checkpoint"], seed=seed, max_resolution=max_resolution, **kwargs)
+    cond = to_plain(opts.conditioning)  # conditioning.* (None: the checkpoint's), call arguments as in the depth stage
+    fp = scene_fingerprint(pipe, model["checkpoint"], seed=seed, max_resolution=max_resolution, conditioning=cond,
+                           **kwargs)
     if group is not None:
         # every rank lists the views unfinished for this source before any rank writes one, then takes its share
         todo = [n for n in names if overwrite or not is_finished(work_dir, n, fp)]
@@ -106,7 +108,8 @@ def _predict(opts: RunOptions, model: dict, group, work_dir: Path, image_dir: Pa
     try:
         summary = predict_scene(pipe, work_dir, image_dir, names, views_per_batch=views_per_batch,
                                 overwrite=overwrite, seed=seed, progress=bool(opts.progress),
-                                checkpoint=model["checkpoint"], max_resolution=max_resolution, log=log, **kwargs)
+                                checkpoint=model["checkpoint"], max_resolution=max_resolution, log=log,
+                                conditioning=cond, **kwargs)
     except UsageError:  # non-finite predictions, unwritable outputs, truncated images (group.guard tells the others)
         raise
     except (FileNotFoundError, ValueError) as e:  # a file the SfM stage should have written

@@ -162,7 +162,7 @@ def _reconstruct(run: _Run, opts: RunOptions) -> ReconstructionResult:
         log("WARNING: " + BASELINE_NOTE)
         log(bar)
     else:  # before any stage: a missing or broken checkpoint must not surface after minutes of SfM
-        check_checkpoint(opts.model["checkpoint"])
+        check_checkpoint(opts.model.checkpoint)
     if opts.deterministic:
         if opts.sfm.num_threads != 1:
             log(f"[reconstruct] deterministic=true: sfm.num_threads={opts.sfm.num_threads} -> 1 and deterministic "
@@ -177,7 +177,7 @@ def _reconstruct(run: _Run, opts: RunOptions) -> ReconstructionResult:
     fus_fp, (mesh_path, points_path), fusion_stats = _fusion_stage(run, opts.fusion, depth_fp, views,
                                                                    bool(opts.progress))
     gt, eval_fp, metrics = _evaluation_stage(run, opts.evaluation, fus_fp, mesh_path, points_path)
-    report_path = _report_stage(run, opts.report, eval_fp, source, opts.model.get("checkpoint"), sfm, views, gt,
+    report_path = _report_stage(run, opts.report, eval_fp, source, opts.model.checkpoint, sfm, views, gt,
                                 metrics, fusion_stats, opts.evaluation.gt_depth_scale, bool(opts.progress))
 
     summary = {"scene": str(run.scene_dir), "work_dir": str(run.work), "depth_source": source,
