@@ -71,7 +71,7 @@ def test_cpu_info_without_proc_cpuinfo_uses_torch_probes(monkeypatch):
 
 
 def test_runtime_plan_per_cpu_kind(fake_cpu):
-    """The measured per-kind choices (docs/reconstruct.md, "Inference speed on CPUs"): AMX: bf16, channels-last
+    """The measured per-kind choices (docs/measurements/inference.md): AMX: bf16, channels-last
     throughout; AVX-512 / AVX2 without AMX: fp32, the VAE channels-last, the UNet contiguous, the decoder one member at a
     time; explicit arguments win."""
     amx = runtime_plan("cpu", "auto", cpu=fake_cpu("Intel(R) Xeon(R) Platinum 8480+", SPR_FLAGS))

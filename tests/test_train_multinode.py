@@ -1,4 +1,4 @@
-"""Multi-node training config (docs/training.md, "Multi-GPU, multi-node, SLURM"): experiment=paper with
+"""Multi-node training config (docs/scale-out.md, "Training on many GPUs and nodes"): experiment=paper with
 trainer=ddp trainer.num_nodes=N composes, keeps the paper's effective batch, and the Trainer it instantiates
 takes its ranks from a SLURM allocation's environment (2 nodes x 2 tasks, the process of global rank 3)."""
 from __future__ import annotations

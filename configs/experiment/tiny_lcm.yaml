@@ -37,7 +37,7 @@ module:
     num_ddim_timesteps: 10   # t_i = 99, 199, ..., 999: the teacher's 10-step DDIM grid
     # the student's 1-step output is also pulled towards the teacher's actual output (its defaults: DDIM
     # 10 steps x 5 members, median), precomputed on one augmentation draw of the first 80 training frames
-    # (of 160; 80 and 150 steps keep the distillation under 20 minutes on 2 cores: docs/training.md section 11); no GT
+    # (of 160; 80 and 150 steps keep the distillation under 20 minutes on 2 cores: docs/measurements/training.md); no GT
     teacher_output: {weight: 1.0, views: 80}
   optimizer: {lr: 2.0e-4}
   lr_scheduler: {warmup_steps: 25}

@@ -78,7 +78,7 @@ class SfmOptions:
     max_epipolar_error: float = 4.0  # SIFT: two-view verification inlier threshold (px; COLMAP default 4)
     verification: str = "auto"  # SIFT: ransac | known_poses (epipolar check against the known cameras) | auto
     two_view_tracks: bool = True  # known poses: keep points seen by two images only (COLMAP drops them)
-    min_triangulation_angle: float = 5.0  # known poses: degrees; COLMAP's 1.5 keeps points 4-9 % off (docs/sfm.md)
+    min_triangulation_angle: float = 5.0  # known poses: degrees; COLMAP's 1.5 keeps points 4-9 % off (docs/measurements/sfm.md)
     undistort: bool = True
     seed: int = 0
     num_threads: int = -1

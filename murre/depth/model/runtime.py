@@ -6,8 +6,8 @@ Defaults (``dtype="auto"``, ``channels_last=None``):
   memory format (measured on a 2-core AMX CPU, full-size SD2 UNet at 384x512: one step 3.5 s fp32,
   1.2 s bf16 + channels-last; VAE decoder 12.3 s -> 2.8 s);
 * other CPUs (AVX-512 without AMX, AVX2 only): float32; the VAE channels-last, the UNet contiguous, the
-  decoder one member at a time (the per-phase profile of ``scripts/bench_cpu_options.py``, docs/reconstruct.md
-  section "Inference speed on CPUs");
+  decoder one member at a time (the per-phase profile of ``scripts/bench_cpu_options.py``,
+  docs/measurements/inference.md);
 * CUDA: bfloat16 where the GPU supports it, else float16; contiguous;
 * MPS: float16.
 
@@ -33,8 +33,8 @@ DTYPE_NAMES: dict[str, torch.dtype] = {
 }
 
 # Per-CPU choices for float32, per module (measured with scripts/bench_cpu_options.py, per phase, on an AVX-512
-# Xeon without AMX; the AVX2 path takes the same choices, not yet profiled separately: docs/reconstruct.md,
-# section "Inference speed on CPUs").
+# Xeon without AMX; the AVX2 path takes the same choices, not yet profiled separately:
+# docs/measurements/inference.md).
 UNET_CHANNELS_LAST_FP32_KINDS: tuple[str, ...] = ()
 VAE_CHANNELS_LAST_FP32_KINDS: tuple[str, ...] = ("avx512", "avx2")
 COMPILE_FP32_KINDS: tuple[str, ...] = ()
