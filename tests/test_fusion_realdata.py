@@ -9,7 +9,6 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from tests.conftest import shared_dataset
@@ -56,44 +55,15 @@ def test_fountain_baseline_mesh_fscore(fountain_sfm, tmp_path):
     assert m["0.05"]["fscore"] >= 0.85
 
 
-def _sensor_reference(scene: Path, src: Path, out: Path, voxel: float) -> Path:
-    """A reference mesh: TSDF of the Kinect depth with the depth camera's K and the poses."""
-    import cv2
-
-    from murre.fusion import FusionView, TsdfOptions, fuse_tsdf, scene_bounds
-    from murre.scene import opencv_to_colmap_K
-    from murre.scene.importers import import_7scenes, read_intrinsics
-
-    if out.is_file():
-        return out
-    K = opencv_to_colmap_K(read_intrinsics(src / "camera-intrinsics.txt"))
-    ddir = out.parent / "sensor_depth"
-    ddir.mkdir(parents=True, exist_ok=True)
-    views, centers = [], []
-    for v in import_7scenes(src):
-        png = cv2.imread(str(src / v.name.replace(".color.jpg", ".depth.png")), cv2.IMREAD_UNCHANGED)
-        d = png.astype(np.float32) / 1000.0
-        d[(png == 0) | (png == 65535)] = 0
-        p = ddir / f"{v.name}.npy"
-        np.save(p, d)
-        views.append(FusionView(v.name, 640, 480, K, v.cam_from_world, p, image_path=src / v.name))
-        centers.append(views[-1].center)
-    pts = np.concatenate([np.asarray(centers) + dz for dz in np.eye(3) * 1.5])
-    mesh = fuse_tsdf(views, scene_bounds(pts, 0.0), TsdfOptions(voxel_size=voxel, depth_max=4.0, trunc_voxels=4,
-                                                                 uncertainty_weights=False),
-                     log=lambda s: None, progress=False)
-    mesh.write(out)
-    return out
-
-
 def test_redkitchen_baseline_vs_sensor_reference(request):
     """Takes > 20 s on a fresh clone: SfM of 50 real frames, a TSDF of the sensor depth as the reference and the
     reconstruction at 2 cm (the scene and the reference are kept in pytest's cache for the next session)."""
     from murre.reconstruct import load_config, reconstruct
+    from murre.reconstruct.bench_sfm import sensor_reference
 
     src = shared_dataset("redkitchen")
     scene = _scene(request, "redkitchen", "7scenes", src)
-    ref = _sensor_reference(scene, src, scene.parent / "reference" / "sensor_tsdf.ply", voxel=0.02)
+    ref = sensor_reference(src, scene.parent / "reference" / "sensor_tsdf.ply", voxel=0.02)
     res = reconstruct(scene, load_config([
         "progress=false", "fusion.method=tsdf", "fusion.tsdf.voxel_size=0.02", "report.enabled=false",
         f"evaluation.gt_mesh={ref}", "evaluation.thresholds=[0.05]", "force=[depth,fusion,evaluation]"]),

@@ -189,16 +189,21 @@ def is_writable_dir(path: Path | str) -> bool:
     return p.is_dir() and os.access(p, os.W_OK | os.X_OK)
 
 
-def check_free_space(path: Path | str, needed_bytes: int, what: str) -> None:
-    """Raise :class:`OutputError` when the file system of ``path`` has less than ``needed_bytes`` free."""
+def free_bytes(path: Path | str) -> int | None:
+    """Free bytes on the file system that holds ``path`` (or its nearest existing parent); None when unknown."""
     p = Path(path)
     while not p.exists() and p.parent != p:
         p = p.parent
     try:
-        free = shutil.disk_usage(p).free
+        return shutil.disk_usage(p).free
     except OSError:
-        return
-    if free < needed_bytes:
+        return None
+
+
+def check_free_space(path: Path | str, needed_bytes: int, what: str) -> None:
+    """Raise :class:`OutputError` when the file system of ``path`` has less than ``needed_bytes`` free."""
+    free = free_bytes(path)
+    if free is not None and free < needed_bytes:
         raise OutputError(f"{path}: not enough free space for {what}: {_mb(free)} free, about "
                           f"{_mb(needed_bytes)} needed (free some space or use another work_dir=PATH)")
 

@@ -30,7 +30,7 @@ import shutil
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
 
-from murre.core.atomic import OUTPUT_ERRNOS, atomic_json, file_record, os_error_message, read_json, record_matches
+from murre.core.atomic import OUTPUT_ERRNOS, atomic_json, file_record, free_bytes, os_error_message, read_json, record_matches
 from murre.core.errors import OutputError, UsageError
 
 __all__ = ["StageRecords", "remove_leftovers", "TMP_PREFIX"]
@@ -238,14 +238,8 @@ def _disk_full(msg: str) -> bool:
 
 
 def _nearly_full(path: Path, need_bytes: int) -> bool:
-    p = Path(path)
-    while not p.exists() and p.parent != p:
-        p = p.parent
-    try:
-        free = shutil.disk_usage(p).free
-    except OSError:
-        return False
-    return free < max(int(need_bytes), 1 << 20)
+    free = free_bytes(path)
+    return free is not None and free < max(int(need_bytes), 1 << 20)
 
 
 def remove_leftovers(roots: Iterable[Path | str], recursive: Sequence[Path | str] = ()) -> int:

@@ -49,7 +49,7 @@ from murre.scene.synthetic import SyntheticSceneConfig, generate_scene, load_syn
 from murre.sfm import SfmOptions, load_sfm, run_sfm
 from murre.sfm.dense import auto_grid_step
 
-__all__ = ["SCENES", "SWEEPS", "BenchScene", "Run", "prepare_scene", "run_variant", "run_bench", "choice_rows",
+__all__ = ["sensor_reference", "SCENES", "SWEEPS", "BenchScene", "Run", "prepare_scene", "run_variant", "run_bench", "choice_rows",
            "results_table", "point_angles"]
 
 BENCH_VERSION = 1  # bump when a measurement changes, so cached results are not reused
@@ -102,10 +102,10 @@ def _known_scene(folder: Path, views, src: Path) -> None:
         populate_scene_images(folder, views, src)
 
 
-def _sensor_reference(src: Path, out: Path, voxel: float = 0.02) -> Path:
-    """redkitchen's reference mesh: a TSDF of the Kinect depth with the depth camera's K and the poses."""
-    import cv2
-
+def sensor_reference(src: Path, out: Path, voxel: float = 0.02) -> Path:
+    """redkitchen's reference mesh: a TSDF of the Kinect depth with the depth camera's K and the poses, written to
+    ``out`` (kept: a later call returns it).  The real-data fusion test scores against the same reference."""
+    import cv2  # lazy: cv2
 
     if out.is_file():
         return out
@@ -201,7 +201,7 @@ def prepare_scene(name: str, data: Path, work: Path, log=print) -> BenchScene | 
             return None
         if not (folder / "sparse" / "0").is_dir():
             import_scene("7scenes", src, folder)
-        ref = _sensor_reference(src, work / name / "reference" / "sensor_tsdf.ply")
+        ref = sensor_reference(src, work / name / "reference" / "sensor_tsdf.ply")
 
         def depth(n):
             png = cv2.imread(str(src / n.replace(".color.jpg", ".depth.png")), cv2.IMREAD_UNCHANGED)
