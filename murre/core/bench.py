@@ -21,16 +21,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-__all__ = ["markdown_table", "load_text", "cpu_model", "cpu_flags", "simd_level", "load_average", "machine_line", "PeakFlops", "measure_fp32_peak",
-           "fp32_peak_gflops", "rate", "si", "format_table", "print_table", "timed"]
+__all__ = ["read_cpuinfo", "markdown_table", "load_text", "cpu_model", "cpu_flags", "simd_level", "load_average",
+           "machine_line", "PeakFlops", "measure_fp32_peak", "fp32_peak_gflops", "rate", "si", "format_table",
+           "print_table", "timed"]
 
 CPUINFO = Path("/proc/cpuinfo")
 
 
-def _cpuinfo() -> tuple[str | None, frozenset[str]]:
+def read_cpuinfo(path: Path | str = CPUINFO) -> tuple[str | None, frozenset[str] | None]:
+    """The ``model name`` and the feature flags (``flags``, or ARM's ``Features``) of a ``/proc/cpuinfo``-style
+    file; None for what it lacks (or when it cannot be read)."""
     model, flags = None, None
     try:
-        for line in CPUINFO.read_text().splitlines():
+        for line in Path(path).read_text().splitlines():
             key, _, val = line.partition(":")
             key = key.strip()
             if key == "model name" and model is None:
@@ -41,6 +44,11 @@ def _cpuinfo() -> tuple[str | None, frozenset[str]]:
                 break
     except OSError:
         pass
+    return model, flags
+
+
+def _cpuinfo() -> tuple[str | None, frozenset[str]]:
+    model, flags = read_cpuinfo(CPUINFO)
     return model, flags or frozenset()
 
 

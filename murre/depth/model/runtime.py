@@ -19,9 +19,10 @@ import functools
 import os
 import platform
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
+
+from murre.core.bench import read_cpuinfo
 
 __all__ = ["CpuInfo", "detect_cpu", "cpu_has_amx_bf16", "resolve_device", "resolve_dtype", "default_channels_last",
            "default_compile", "default_decode_batch_size", "RuntimePlan", "runtime_plan", "DTYPE_NAMES"]
@@ -118,21 +119,8 @@ CPUINFO_PATH = "/proc/cpuinfo"
 
 
 def _cpuinfo_fields() -> tuple[str | None, set[str] | None]:
-    path = Path(CPUINFO_PATH)
-    model, flags = None, None
-    try:
-        for line in path.read_text().splitlines():
-            key, _, val = line.partition(":")
-            key = key.strip()
-            if key == "model name" and model is None:
-                model = val.strip()
-            elif key in ("flags", "Features") and flags is None:
-                flags = set(val.split())
-            if model is not None and flags is not None:
-                break
-    except OSError:
-        pass
-    return model, flags
+    model, flags = read_cpuinfo(CPUINFO_PATH)
+    return model, None if flags is None else set(flags)
 
 
 @functools.lru_cache(maxsize=1)
