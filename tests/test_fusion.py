@@ -15,6 +15,7 @@ from murre.fusion import (
     read_depth_file,
     read_mesh_ply,
     read_points_ply,
+    resolve_geometry,
     scene_bounds,
     write_mesh_ply,
 )
@@ -225,6 +226,60 @@ def test_bounds_are_robust():
     X = np.concatenate([rng.random((1000, 3)), [[1e6, 1e6, 1e6]]])
     b = scene_bounds(X)
     assert isinstance(b, Bounds) and b.diagonal < 3
+
+
+def _sphere_views(folder, radius=0.5, distance=10.0, n=6, f=900.0, w=160, h=120):
+    """Views on a ring ``distance`` from a sphere at the origin (an object much smaller than its cameras'
+    distance, like Middlebury's temple), with the sphere's exact depth (ray-sphere, plain numpy; 0 = sky)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)  # COLMAP: pixel centres at +0.5
+    rays = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u)], -1)
+    out = []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        c = distance * np.array([np.cos(a), 0.3, np.sin(a)])
+        z = -c / np.linalg.norm(c)  # looking at the origin
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])  # world -> camera rows
+        oc = R @ -c  # the sphere's centre in the camera frame
+        # |t r - oc| = radius, depth = t (r has z = 1)
+        A = (rays ** 2).sum(-1)
+        B = -2 * rays @ oc
+        disc = B ** 2 - 4 * A * (oc @ oc - radius ** 2)
+        depth = np.where(disc > 0, (-B - np.sqrt(np.maximum(disc, 0))) / (2 * A), 0.0).astype(np.float32)
+        p = folder / f"v{i}.npy"
+        np.save(p, depth)
+        out.append(FusionView(name=f"v{i}", width=w, height=h, K=K, cam_from_world=np.c_[R, -R @ c], depth_path=p))
+    return out
+
+
+def test_default_depth_cutoff_reaches_an_object_seen_from_afar(tmp_path, room):
+    """The default cut-off is depth_max_factor x the larger of the diagonal and the farthest camera's distance to
+    the far side of the scene: cameras 10 units from a unit-sized object keep its depth (a cut-off at the diagonal,
+    1.8 units, cut every pixel), and a room's cut-off stays its diagonal."""
+    views = _sphere_views(tmp_path / "sphere")
+    b = Bounds(np.full(3, -0.52), np.full(3, 0.52))
+    C = np.array([-v.cam_from_world[:, :3].T @ v.cam_from_world[:, 3] for v in views])
+    diag = np.sqrt(3) * 1.04
+    expected = max(diag, np.linalg.norm(C, axis=1).max() + diag / 2)  # the bounds' centre is the origin
+    geom = resolve_geometry(views, b, TsdfOptions(uncertainty_weights=False))
+    assert geom.depth_max == pytest.approx(expected) and expected > 10
+    assert resolve_geometry(views, b, TsdfOptions(depth_max_factor=2.0)).depth_max == pytest.approx(2 * expected)
+    assert resolve_geometry(views, b, TsdfOptions(depth_max=3.0)).depth_max == 3.0
+    mesh = fuse_tsdf(views, b, TsdfOptions(uncertainty_weights=False), **QUIET)
+    r = np.linalg.norm(mesh.vertices, axis=1)
+    assert len(mesh.vertices) > 500 and np.median(np.abs(r - 0.5)) < geom.voxel_size, np.median(np.abs(r - 0.5))
+    pts = fuse_points(views, tmp_path / "sphere.ply", PointFusionOptions(num_neighbors=2, min_consistent=1), bounds=b,
+                      voxel_size=geom.voxel_size, **QUIET)
+    assert pts.stats["depth_max"] == pytest.approx(expected) and pts.stats["points"] > 100
+    # cameras inside the bounds (a room): the cut-off is the diagonal, as before
+    rb = _bounds(room)
+    rviews = _views(room, tmp_path / "room")
+    rC = np.array([-v.cam_from_world[:, :3].T @ v.cam_from_world[:, 3] for v in rviews])
+    assert np.all((rC > rb.lo) & (rC < rb.hi))
+    assert resolve_geometry(rviews, rb, TsdfOptions()).depth_max == pytest.approx(np.linalg.norm(rb.hi - rb.lo))
 
 
 @pytest.mark.slow

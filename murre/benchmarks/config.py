@@ -138,7 +138,7 @@ class DtuBenchmark(BenchmarkOptions):
     prepare: DtuPrepare = field(default_factory=DtuPrepare)
     # run=true: the reconstruction's DTU route (configs/fusion/dtu.yaml: consistency-checked point cloud only), with
     # 3 views a pixel can agree with at most 2 others (min_consistent 1 here), and a depth cut-off well beyond the
-    # camera distance (the default, 1 x the SfM-point diagonal, is nearer than DTU's cameras); SfM points from the
+    # camera distance (10 x the default's, which ends at the far side of the SfM points); SfM points from the
     # dense detector-free matcher triangulated from the known cameras (the paper's DF-SfM triangulation mode)
     recon_overrides: list = field(default_factory=lambda: [
         "fusion=dtu", "fusion.points.min_consistent=1", "fusion.points.depth_max_factor=10", "sfm.matcher=dense"])

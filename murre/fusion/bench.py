@@ -81,7 +81,7 @@ def fuse_once(method: str, views, bounds, out_dir: Path, voxel: float | None = N
         raise ValueError(f"fusion method must be tsdf, points or points_full, got {method!r}")
     opt = replace(point_options or PointFusionOptions(), keep_all=method == "points_full")
     path = out_dir / f"{method}.ply"
-    r = fuse_points(views, path, opt, neighbors=neighbors, scene_diagonal=bounds.diagonal,
+    r = fuse_points(views, path, opt, neighbors=neighbors, bounds=bounds,
                     voxel_size=None if opt.keep_all else voxel, **quiet)
     s = r.stats
     return {"seconds": time.perf_counter() - t0, "pixels": s["pixels"], "checked": s["checked"],

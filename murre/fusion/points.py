@@ -52,7 +52,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from murre.fusion.ply import PointStreamWriter
-from murre.fusion.views import FusionView
+from murre.fusion.views import Bounds, FusionView, default_depth_max
 from murre.scene import SceneError
 
 __all__ = ["PointFusionOptions", "FusedPoints", "fuse_points", "neighbors_from_point_ids", "neighbors_by_distance",
@@ -65,7 +65,7 @@ class PointFusionOptions:
     min_consistent: int = 2  # keep a pixel that at least this many neighbours agree with
     max_reprojection_px: float = 1.0
     max_relative_depth: float = 0.01
-    depth_max: float | None = None  # scene units; None: depth_max_factor x scene diagonal
+    depth_max: float | None = None  # scene units; None: depth_max_factor x murre.fusion.views.default_depth_max
     depth_max_factor: float = 1.0
     stride: int = 1  # every stride-th pixel (both axes) of a reference view
     average: bool = True
@@ -442,7 +442,7 @@ def _view_at_voxel(ref: FusionView, D: np.ndarray, valid: np.ndarray, neighbours
 def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: PointFusionOptions | None = None,
                 neighbors: Mapping[str, Sequence[str]] | None = None, scene_diagonal: float | None = None,
                 log: Callable[[str], None] = print, progress: bool = True,
-                voxel_size: float | None = None) -> FusedPoints:
+                voxel_size: float | None = None, bounds: Bounds | None = None) -> FusedPoints:
     """Fuse the views into a coloured point cloud written to ``out_path`` (binary PLY, atomically).
 
     The output voxel is ``options.voxel_size``, else ``voxel_size`` (the reconstruction passes the TSDF's):
@@ -460,6 +460,8 @@ def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: Poin
     t0 = time.perf_counter()
     if opt.depth_max is not None:
         depth_max = float(opt.depth_max)
+    elif bounds is not None:
+        depth_max = default_depth_max(views, bounds, opt.depth_max_factor)
     elif scene_diagonal is not None:
         depth_max = opt.depth_max_factor * float(scene_diagonal)
     else:

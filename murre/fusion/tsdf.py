@@ -8,7 +8,8 @@ scale is arbitrary when the poses are unknown):
 
 * voxel = ``voxel_size`` or robust diagonal of the SfM points / ``voxel_divisions`` (the release's res/512),
   but never finer than ``min_voxel_footprint`` x the pixel footprint at the median camera distance;
-* truncation = ``trunc_voxels`` x voxel;  depth cut-off = ``depth_max`` or ``depth_max_factor`` x diagonal.
+* truncation = ``trunc_voxels`` x voxel;  depth cut-off = ``depth_max`` or ``depth_max_factor`` x the farthest a
+  view must see (:func:`murre.fusion.views.default_depth_max`: the diagonal, or farther for cameras outside the scene).
 
 Optional per-pixel weights from the ensemble uncertainty ``u`` (same units as depth):
 ``w = 1 / (1 + (u / (uncertainty_scale * truncation))^2)``; pixels with ``w < min_pixel_weight`` are skipped.
@@ -49,7 +50,7 @@ import numpy as np
 
 from murre.core.errors import ConfigError
 from murre.fusion.ply import write_mesh_ply
-from murre.fusion.views import Bounds, FusionView
+from murre.fusion.views import Bounds, FusionView, default_depth_max
 from murre.scene import SceneError
 
 __all__ = ["TsdfOptions", "TsdfGeometry", "FusedMesh", "resolve_geometry", "fuse_tsdf", "resolve_device",
@@ -77,7 +78,7 @@ class TsdfOptions:
     voxel_divisions: int = 512  # derived voxel = robust scene diagonal / voxel_divisions
     min_voxel_footprint: float = 1.0  # derived voxel >= this x pixel footprint at the median camera distance (0: off)
     trunc_voxels: float = 4.0  # truncation distance in voxels
-    depth_max: float | None = None  # scene units; None: depth_max_factor x scene diagonal
+    depth_max: float | None = None  # scene units; None: depth_max_factor x murre.fusion.views.default_depth_max
     depth_max_factor: float = 1.0
     block_resolution: int = 16  # voxels per block side
     weight_threshold: float = 1.5  # marching cubes uses voxels with (weighted) view count > this
@@ -212,7 +213,8 @@ def resolve_geometry(views: Sequence[FusionView], bounds: Bounds, options: TsdfO
             dist = np.median([np.linalg.norm(v.center - bounds.center) for v in views])
             focal = np.median([0.5 * (v.K[0, 0] + v.K[1, 1]) for v in views])
             voxel = max(voxel, options.min_voxel_footprint * dist / max(focal, 1e-9))
-    depth_max = float(options.depth_max) if options.depth_max is not None else options.depth_max_factor * diag
+    depth_max = (float(options.depth_max) if options.depth_max is not None
+                 else default_depth_max(views, bounds, options.depth_max_factor))
     blocks = (diag + depth_max) / (voxel * options.block_resolution)  # block coordinates: 21 bits per axis
     if not blocks < MAX_BLOCKS_PER_AXIS:
         key = "fusion.tsdf.voxel_size" if options.voxel_size is not None else "fusion.tsdf.voxel_divisions"

@@ -18,7 +18,7 @@ from murre.scene import SceneError, invert_pose, views_from_reconstruction
 from murre.scene.images import read_rgb
 from murre.sfm import load_sfm
 
-__all__ = ["FusionView", "fusion_views", "scene_bounds", "Bounds", "read_depth_file"]
+__all__ = ["FusionView", "fusion_views", "scene_bounds", "Bounds", "read_depth_file", "default_depth_max"]
 
 
 def read_depth_file(path: Path | str, log: Callable[[str], None] | None = None, what: str = "depth map") -> np.ndarray:
@@ -213,6 +213,18 @@ def scene_bounds(points: np.ndarray, percentile: float = 1.0, margin: float = 0.
     lo, hi = np.percentile(X, [percentile, 100 - percentile], axis=0)
     diag = max(float(np.linalg.norm(hi - lo)), 1e-9)
     return Bounds(lo - margin * diag, hi + margin * diag)
+
+
+def default_depth_max(views: Sequence[FusionView], bounds: Bounds, factor: float = 1.0) -> float:
+    """The fusions' default depth cut-off: ``factor`` x the farthest any view has to see into the scene, the
+    larger of the scene's diagonal and (over the views) the camera's distance to the bounds' centre plus half the
+    diagonal (the far side of the scene's bounding sphere).
+
+    Cameras inside the bounds (a room, a street) give the diagonal; cameras around a small object, farther from it
+    than its own size, give their distance to its far side, so the object's depth is not cut."""
+    diag = bounds.diagonal
+    reach = max((float(np.linalg.norm(np.asarray(v.center) - bounds.center)) for v in views), default=0.0) + 0.5 * diag
+    return float(factor) * max(diag, reach)
 
 
 def sfm_points(work_dir: Path | str) -> np.ndarray:

@@ -288,7 +288,7 @@ def bench_fusion(root: Path, n_views: int, repeats: int, width: int = 320, heigh
         "fusion, TSDF (Open3D native integration)":
             lambda: fuse_tsdf(views, bounds, TsdfOptions(voxel_size=voxel, uncertainty_weights=False), **quiet),
         "fusion, point cloud":
-            lambda: fuse_points(views, root / "points.ply", PointFusionOptions(), scene_diagonal=bounds.diagonal, **quiet),
+            lambda: fuse_points(views, root / "points.ply", PointFusionOptions(), bounds=bounds, **quiet),
     }
     times: dict[str, list[float]] = {k: [] for k in runs}
     sizes: dict[str, int] = {}

@@ -363,7 +363,7 @@ def _fuse(work: Path, fo: FusionOptions, log: Callable[[str], None], progress: b
         voxel = None
         if not fo.points.keep_all:
             voxel = fo.points.voxel_size or resolve_geometry(fviews, bounds, fo.tsdf).voxel_size
-        res = fuse_points(fviews, work / "points.ply", fo.points, neighbors=nb, scene_diagonal=bounds.diagonal,
+        res = fuse_points(fviews, work / "points.ply", fo.points, neighbors=nb, bounds=bounds,
                           log=log, progress=progress, voxel_size=voxel)
         stats["points"] = res.stats
     return stats
