@@ -57,7 +57,9 @@ def main(argv=None) -> int:
     print("\n" + out["results_table"])
     print("\nDefaults against the best value per scene (one knob at a time):\n")
     print(out["choice_table"])
-    print(f"\nevery default within the bounds on every scene: {'yes' if out['all_within_bounds'] else 'NO'}")
+    print(f"\nevery default within the bound (F where a reference mesh exists, else AbsRel) on every scene: "
+          f"{'yes' if out['all_within_bounds'] else 'NO'}; within both bounds: "
+          f"{'yes' if out['all_within_both'] else 'no'}")
     if a.json:
         a.json.write_text(json.dumps(out, indent=1, default=str))
     return 0

@@ -112,6 +112,44 @@ def test_known_poses_triangulation_on_synthetic(synthetic_known):
     assert np.median(np.concatenate(rel)) < 0.01
 
 
+def test_triangulation_angles_and_the_automatic_threshold(synthetic_known, tmp_path):
+    """min_triangulation_angle=auto (the default): the points of a 1.5 deg triangulation whose largest ray angle is
+    under a quarter of the scene's median one are dropped (threshold clipped to [1.5, 5] deg).  The angles are
+    checked against COLMAP's own calculate_triangulation_angle, the threshold against numpy."""
+    import pycolmap
+
+    from murre.scene import load_scene, read_model
+    from murre.sfm.reconstruction import point_triangulation_angles, triangulate_known
+
+    syn, res = synthetic_known
+    scene = load_scene(syn.root)
+    known, db = scene.known_reconstruction(), res.work_dir / "sfm" / "database.db"
+    st15, st_auto = {}, {}
+    rec15 = triangulate_known(known, db, scene.image_dir, tmp_path / "a", min_angle_deg=1.5, stats=st15)
+    ids, ang = point_triangulation_angles(rec15)
+    centers = {i: im.projection_center() for i, im in rec15.images.items()}
+    for pid, a in list(zip(ids, ang))[::25]:
+        p = rec15.points3D[int(pid)]
+        els = [e.image_id for e in p.track.elements]
+        ref = max(pycolmap.calculate_triangulation_angle(centers[i], centers[j], p.xyz)
+                  for k, i in enumerate(els) for j in els[k + 1:])
+        assert a == pytest.approx(np.degrees(ref), abs=1e-6)
+    assert st15 == {"min_triangulation_angle": 1.5, "median_triangulation_angle": pytest.approx(np.median(ang))}
+    # the synthetic ring's points meet at large angles: the threshold is the clip's top, 5 deg
+    expected = float(np.clip(0.25 * np.median(ang), 1.5, 5.0))
+    auto = triangulate_known(known, db, scene.image_dir, tmp_path / "b", min_angle_deg="auto", stats=st_auto)
+    assert st_auto["min_triangulation_angle"] == pytest.approx(expected)
+    assert auto.num_points3D() == int((ang >= expected).sum())
+    # the default run's record says what the scene got
+    rec_stats = res.summary["stages"]["reconstruction"]["stats"]
+    assert rec_stats["min_triangulation_angle"] == pytest.approx(expected)
+    assert read_model(res.work_dir / "sfm" / "reconstruction").num_points3D() == auto.num_points3D()
+    # a scene whose median angle is 4 deg gets 1.5 deg (the clip's bottom), one of 12 deg 3 deg
+    from murre.sfm.reconstruction import auto_min_angle
+    assert auto_min_angle(np.array([1.0, 4.0, 9.0])) == 1.5 and auto_min_angle(np.full(5, 12.0)) == 3.0
+    assert auto_min_angle(np.zeros(0)) == 1.5
+
+
 def test_summary_and_cache(synthetic_known):
     syn, res = synthetic_known
     s = res.summary
@@ -235,9 +273,22 @@ def test_bench_sfm_judges_defaults_against_the_best_value_per_scene(tmp_path):
     assert len(rows) == 1 and rows[0]["ok"] and rows[0]["f_best"] == 1.5 and rows[0]["e_best"] == 1.5
     assert rows[0]["f_loss"] == pytest.approx(0.005) and rows[0]["e_loss"] == pytest.approx(0.102 / 0.101 - 1)
     # 1.5 % of F lost: out of bounds, although the AbsRel is the best
-    assert not choice_rows(sc, [run(1.5, 0.400, 0.12), run(5.0, 0.394, 0.10)], defaults)[0]["ok"]
-    # 3 % more AbsRel: out of bounds, although the F is the best
-    assert not choice_rows(sc, [run(1.5, 0.39, 0.100), run(5.0, 0.40, 0.103)], defaults)[0]["ok"]
+    r = choice_rows(sc, [run(1.5, 0.400, 0.12), run(5.0, 0.394, 0.10)], defaults)[0]
+    assert not r["ok"] and not r["ok_both"]
+    # 3 % more AbsRel with the best F: within the scene's primary bound (F, it has a mesh), not within both
+    r = choice_rows(sc, [run(1.5, 0.39, 0.100), run(5.0, 0.40, 0.103)], defaults)[0]
+    assert r["ok"] and not r["ok_both"]
+    # without a mesh the depth error is the criterion
+    nomesh = BenchScene("n", tmp_path)
+    nrun = [Run("n", "sift", "min_triangulation_angle", v, {}, {"absrel": e}) for v, e in ((1.5, 0.100), (5.0, 0.103))]
+    assert not choice_rows(nomesh, nrun, defaults)[0]["ok"]
+    # a failed run is the worst of every figure: a failing default is out of bounds, a failing other value is not best
+    failed = Run("s", "sift", "min_triangulation_angle", 1.5, {}, {"error": "TSDF fusion: no valid depth in any view"})
+    r = choice_rows(sc, [failed, run(5.0, 0.30, 0.2)], defaults)[0]
+    assert r["ok"] and r["f_best"] == 5.0 and r["e_best"] == 5.0 and r["failed"] == [1.5]
+    r = choice_rows(sc, [run(1.5, 0.30, 0.2), Run("s", "sift", "min_triangulation_angle", 5.0, {}, failed.metrics)],
+                    defaults)[0]
+    assert not r["ok"] and not r["ok_both"] and r["f_loss"] == 1.0
     # knobs are judged separately; a knob whose default was not measured is not judged
     rows = choice_rows(sc, [run(5.0, 0.4, 0.1), run(True, 0.4, 0.1, "two_view_tracks"),
                             run(False, 0.3, 0.2, "two_view_tracks")], defaults)

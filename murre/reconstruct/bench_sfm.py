@@ -37,6 +37,7 @@ import numpy as np
 
 from murre.core.atomic import atomic_json
 from murre.core.bench import cpu_model, load_text, markdown_table, simd_level
+from murre.core.errors import UsageError
 from murre.core.fingerprint import fingerprint
 from murre.depth.predict import depth_files
 from murre.depth.sparse import load_view_points, sparse_path
@@ -48,20 +49,21 @@ from murre.scene.importers import import_7scenes, import_cameras, import_scene, 
 from murre.scene.synthetic import SyntheticSceneConfig, generate_scene, load_synthetic_scene
 from murre.sfm import SfmOptions, load_sfm, run_sfm
 from murre.sfm.dense import auto_grid_step
+from murre.sfm.reconstruction import point_triangulation_angles
 
 __all__ = ["sensor_reference", "SCENES", "SWEEPS", "BenchScene", "Run", "prepare_scene", "run_variant", "run_bench", "choice_rows",
-           "results_table", "point_angles"]
+           "results_table"]
 
 BENCH_VERSION = 1  # bump when a measurement changes, so cached results are not reused
 SCENES = ("fountain", "redkitchen", "temple", "dtu3", "dtu10", "synthetic", "synthetic3")
 
 # knob -> values swept (one knob at a time, the others at the package default), per matcher
 SWEEPS: dict[str, dict[str, list]] = {
-    "sift": {"min_triangulation_angle": [1.5, 3.0, 5.0], "two_view_tracks": [True, False]},
+    "sift": {"min_triangulation_angle": [1.5, 3.0, 5.0, "auto"], "two_view_tracks": [True, False]},
     # dense.grid_step: as grid cells along the images' longest side (step = longest side / cells, rounded, >= 2);
     # 80 cells is the automatic step (0) of murre.sfm.dense.auto_grid_step
-    "dense": {"min_triangulation_angle": [1.5, 5.0], "two_view_tracks": [True, False], "dense.grid_step": [80, 120, 160],
-              "dense.num_neighbors": [2, 4, 6]},
+    "dense": {"min_triangulation_angle": [1.5, 5.0, "auto"], "two_view_tracks": [True, False], "dense.grid_step": [80, 120, 160],
+              "dense.num_neighbors": [2, 4, 6, 8]},
 }
 TRIANGULATION_KNOBS = ("min_triangulation_angle", "two_view_tracks")  # the rest changes the matching
 
@@ -129,27 +131,6 @@ def sensor_reference(src: Path, out: Path, voxel: float = 0.02) -> Path:
     return out
 
 
-def point_angles(rec) -> dict[int, float]:
-    """point3D id -> the largest angle (degrees) between two of its rays (camera centre to point)."""
-    centers = {iid: im.projection_center() for iid, im in rec.images.items()}
-    out = {}
-    ids = list(rec.points3D)
-    for c0 in range(0, len(ids), 4096):
-        chunk = ids[c0:c0 + 4096]
-        L = max(len(rec.points3D[p].track.elements) for p in chunk)
-        rays = np.zeros((len(chunk), L, 3))
-        for k, p in enumerate(chunk):
-            pt = rec.points3D[p]
-            C = np.array([centers[e.image_id] for e in pt.track.elements])
-            r = C - pt.xyz
-            rays[k, :len(C)] = r / np.linalg.norm(r, axis=1, keepdims=True)
-        dots = np.einsum("pic,pjc->pij", rays, rays)
-        dots[dots == 0] = 1.0  # padding
-        ang = np.degrees(np.arccos(np.clip(dots.min(axis=(1, 2)), -1, 1)))
-        out.update(zip(chunk, ang.tolist()))
-    return out
-
-
 def _dtu_reference_points(src: Path, work: Path, log) -> dict[str, tuple]:
     """Per view of DTU scan24: (u, v, z) of the well-triangulated points of a SIFT reconstruction of all 49
     views (track >= 4 views, largest triangulation angle >= 10 deg, reprojection error <= 1 px)."""
@@ -160,7 +141,7 @@ def _dtu_reference_points(src: Path, work: Path, log) -> dict[str, tuple]:
         _known_scene(folder, _dtu_views(src, range(49)), src)
         log("[bench] DTU scan24, 49 views: SIFT reconstruction for the reference points")
         rec = run_sfm(folder, SfmOptions(), work_dir=work / "dtu_all" / "work", log=lambda s: None).reconstruction
-        ang = point_angles(rec)
+        ang = dict(zip(*(x.tolist() for x in point_triangulation_angles(rec))))
         rows = []
         for pid, p in rec.points3D.items():
             if len(p.track.elements) < 4 or ang[pid] < 10.0 or p.error > 1.0:
@@ -406,8 +387,16 @@ def run_variant(scene: BenchScene, opts: dict, work: Path, log=print, rerun: boo
     else:
         ov.append("evaluation.enabled=false")
     t0 = time.perf_counter()
-    res = reconstruct(scene.folder, load_config(ov), log=lambda s: None)
-    m = measure(scene, wd, res)
+    try:
+        res = reconstruct(scene.folder, load_config(ov), log=lambda s: None)
+        m = measure(scene, wd, res)
+    except UsageError as e:  # e.g. too few points for any depth: the setting fails on this scene, a result too
+        try:
+            m = measure(scene, wd, None)
+        except UsageError:
+            m = {}
+        m = {k: v for k, v in m.items() if k not in ("absrel", "agreement")}
+        m["error"] = str(e).splitlines()[0]
     m["run_s"] = time.perf_counter() - t0
     m["load"] = load_text()
     cache.parent.mkdir(parents=True, exist_ok=True)
@@ -431,7 +420,9 @@ def criterion(scene: BenchScene, m: dict) -> tuple[str, float, bool] | None:
 
 def choice_rows(scene: BenchScene, runs: list[Run], defaults: dict) -> list[dict]:
     """Per (matcher, knob): the best value on this scene by F (1 % bound) and by AbsRel (2 % bound), the
-    default's value and its loss against the best; ``ok`` when the default is within both bounds."""
+    default's value and its loss against the best.  ``ok``: the default is within the bound of the scene's primary
+    figure (:func:`criterion`: F where a reference mesh exists, else the depth error); ``ok_both``: within both
+    bounds.  A run that failed (``error``) counts as the worst value of every figure."""
     rows = []
     keys = sorted({(r.matcher, r.knob) for r in runs})
     for matcher, knob in keys:
@@ -441,18 +432,33 @@ def choice_rows(scene: BenchScene, runs: list[Run], defaults: dict) -> list[dict
             continue
         d = dflt[0].metrics
         row = {"scene": scene.name, "matcher": matcher, "knob": knob, "default": defaults[knob], "ok": True}
+        failed = [r.value for r in rs if "error" in r.metrics]  # a run that failed is the worst on every figure
+        row["failed"] = failed
         fkey = f"F@{scene.thresholds[0]}" if scene.thresholds else None
-        if fkey and all(fkey in r.metrics for r in rs):
-            best = max(rs, key=lambda r: r.metrics[fkey])
-            loss = 1.0 - d[fkey] / best.metrics[fkey] if best.metrics[fkey] > 0 else 0.0
-            row.update(f_key=fkey, f_best=best.value, f_best_v=best.metrics[fkey], f_default=d[fkey], f_loss=loss)
-            row["ok"] &= loss <= 0.01 + 1e-12
-        ekey = "absrel" if "absrel" in d else ("agreement" if "agreement" in d else None)
-        if ekey and all(ekey in r.metrics and np.isfinite(r.metrics[ekey]) for r in rs):
-            best = min(rs, key=lambda r: r.metrics[ekey])
-            loss = d[ekey] / best.metrics[ekey] - 1.0 if best.metrics[ekey] > 0 else 0.0
-            row.update(e_key=ekey, e_best=best.value, e_best_v=best.metrics[ekey], e_default=d[ekey], e_loss=loss)
-            row["ok"] &= loss <= 0.02 + 1e-12
+
+        def f_of(r):
+            return 0.0 if "error" in r.metrics else r.metrics[fkey]
+
+        if fkey and all(fkey in r.metrics or "error" in r.metrics for r in rs):
+            best = max(rs, key=f_of)
+            loss = 1.0 - f_of(dflt[0]) / f_of(best) if f_of(best) > 0 else 0.0
+            row.update(f_key=fkey, f_best=best.value, f_best_v=f_of(best), f_default=f_of(dflt[0]), f_loss=loss)
+            row["f_ok"] = loss <= 0.01 + 1e-12
+        ekeys = [k for k in ("absrel", "agreement") if any(k in r.metrics for r in rs)]
+        ekey = ekeys[0] if ekeys else None
+
+        def e_of(r):
+            v = r.metrics.get(ekey, np.inf) if "error" not in r.metrics else np.inf
+            return v if np.isfinite(v) else np.inf
+
+        if ekey and any(np.isfinite(e_of(r)) for r in rs):
+            best = min(rs, key=e_of)
+            loss = e_of(dflt[0]) / e_of(best) - 1.0 if e_of(best) > 0 else 0.0
+            row.update(e_key=ekey, e_best=best.value, e_best_v=e_of(best), e_default=e_of(dflt[0]), e_loss=loss)
+            row["e_ok"] = loss <= 0.02 + 1e-12
+        # the issue's rule: F where the scene has a reference mesh, else the depth error; both are shown
+        row["ok"] = row.get("f_ok", row.get("e_ok", True)) and "error" not in d
+        row["ok_both"] = row.get("f_ok", True) and row.get("e_ok", True) and "error" not in d
         rows.append(row)
     return rows
 
@@ -487,6 +493,11 @@ def results_table(scenes: dict[str, BenchScene], runs: list[Run]) -> str:
             continue
         seen.add(key)
         m, sc = r.metrics, scenes[r.scene]
+        if "error" in m:
+            rows.append([r.scene, r.matcher, f"{r.knob} = {_value(r.value)}", f"{m['obs_per_view']:.0f}"
+                         if "obs_per_view" in m else "-", "-", f"failed: {m['error']}", "-", "-", "-", "-",
+                         f"{m.get('run_s', 0):.0f}"])
+            continue
         f = ""
         pr = ""
         if sc.thresholds and f"F@{sc.thresholds[0]}" in m:
@@ -505,7 +516,8 @@ def results_table(scenes: dict[str, BenchScene], runs: list[Run]) -> str:
 
 def choice_table(rows: list[dict]) -> str:
     header = ["scene", "matcher", "knob", "default", "F: best value (F)", "F: default (loss)",
-              "AbsRel: best value", "AbsRel: default (loss)", "within 1 % F / 2 % AbsRel"]
+              "AbsRel or agreement: best value", "... default (loss)", "failed", "within the bound (F, else AbsRel)",
+              "within both"]
     out = []
     for r in rows:
         out.append([r["scene"], r["matcher"], r["knob"], _value(r["default"]),
@@ -513,7 +525,8 @@ def choice_table(rows: list[dict]) -> str:
                     f"{r['f_default']:.4f} ({100 * r['f_loss']:+.2f} %)" if "f_best" in r else "-",
                     f"{_value(r['e_best'])} ({r['e_best_v']:.4f})" if "e_best" in r else "-",
                     f"{r['e_default']:.4f} ({100 * r['e_loss']:+.2f} %)" if "e_best" in r else "-",
-                    "yes" if r["ok"] else "**no**"])
+                    ", ".join(_value(v) for v in r.get("failed", ())) or "-",
+                    "yes" if r["ok"] else "**no**", "yes" if r.get("ok_both", r["ok"]) else "no"])
     return markdown_table(header, out)
 
 
@@ -545,4 +558,5 @@ def run_bench(scene_names, data: Path, work: Path, matchers=("sift", "dense"), k
     return {"cpu": cpu, "load_start": load0, "load_end": load_text(), "defaults": defaults,
             "scenes": {k: v.note for k, v in scenes.items()},
             "runs": [asdict(r) for r in runs], "results_table": results_table(scenes, runs),
-            "choice_table": choice_table(choices), "all_within_bounds": all(c["ok"] for c in choices)}
+            "choice_table": choice_table(choices), "all_within_bounds": all(c["ok"] for c in choices),
+            "all_within_both": all(c["ok_both"] for c in choices)}

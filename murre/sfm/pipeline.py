@@ -78,7 +78,9 @@ class SfmOptions:
     max_epipolar_error: float = 4.0  # SIFT: two-view verification inlier threshold (px; COLMAP default 4)
     verification: str = "auto"  # SIFT: ransac | known_poses (epipolar check against the known cameras) | auto
     two_view_tracks: bool = True  # known poses: keep points seen by two images only (COLMAP drops them)
-    min_triangulation_angle: float = 5.0  # known poses: degrees; COLMAP's 1.5 keeps points 4-9 % off (docs/measurements/sfm.md)
+    # known poses: degrees, or auto: a quarter of the scene's median triangulation angle, clipped to [1.5, 5]
+    # (murre.sfm.reconstruction.auto_min_angle; what fixed values cost per scene: docs/measurements/sfm.md)
+    min_triangulation_angle: float | str = "auto"
     undistort: bool = True
     seed: int = 0
     num_threads: int = -1
@@ -110,8 +112,8 @@ class SfmOptions:
                                              and not isinstance(self.max_ratio, bool) and 0 < self.max_ratio <= 1)):
             raise ValueError(f"sfm.max_ratio must be in (0, 1] or 'auto', got {self.max_ratio!r}")
         a = self.min_triangulation_angle
-        if isinstance(a, bool) or not isinstance(a, (int, float)) or not 0 <= a < 90:
-            raise ValueError(f"sfm.min_triangulation_angle must be in [0, 90) degrees, got {a!r}")
+        if a != "auto" and (isinstance(a, bool) or not isinstance(a, (int, float)) or not 0 <= a < 90):
+            raise ValueError(f"sfm.min_triangulation_angle must be in [0, 90) degrees or 'auto', got {a!r}")
         self.dense.validate()
         self.loftr.validate()
         if self.mapper not in MAPPERS:
@@ -421,11 +423,12 @@ def _run_sfm(scene: Scene, options: SfmOptions, work: Path, force: bool, log: Ca
         rec = read_model(raw_dir)
     else:
         t0 = time.perf_counter()
+        rec_stats: dict = {}
         with running("reconstruction", raw_dir), tempfile.TemporaryDirectory(dir=sfm, prefix=".tmp_rec_") as tmp:
             if known is not None:
                 log("[sfm] triangulating points from the known poses")
                 rec = triangulate_known(known, db, image_dir, tmp, two_view_tracks=options.two_view_tracks,
-                                        min_angle_deg=options.min_triangulation_angle)
+                                        min_angle_deg=options.min_triangulation_angle, stats=rec_stats)
             else:
                 log(f"[sfm] {options.mapper} mapping")
                 rec = map_unknown(db, image_dir, Path(tmp) / "models", options.mapper, options.seed,
@@ -436,7 +439,10 @@ def _run_sfm(scene: Scene, options: SfmOptions, work: Path, force: bool, log: Ca
             if rec.num_points3D() == 0:
                 raise SfmError(f"{image_dir}: SfM triangulated no 3D point (no verified matches between the images)")
             write_model(rec, raw_dir)
-        done("reconstruction", t0, [raw_dir])
+        if options.min_triangulation_angle == "auto" and "min_triangulation_angle" in rec_stats:
+            log(f"[sfm] min_triangulation_angle=auto: {rec_stats['min_triangulation_angle']:.2f} deg for this scene "
+                f"(median triangulation angle {rec_stats['median_triangulation_angle']:.2f} deg)")
+        done("reconstruction", t0, [raw_dir], rec_stats or None)
 
     # 4. undistortion to pinhole
     model_dir = sfm / "model"

@@ -6,30 +6,85 @@ import shutil
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
+
 from murre.scene import read_model, write_model
 
 MAPPERS = ("incremental", "global")
 
 
+# sfm.min_triangulation_angle=auto: triangulate at COLMAP's 1.5 deg, then drop the points whose triangulation angle
+# is under AUTO_ANGLE_FRACTION x the scene's median one (their depth error, which grows as 1 / angle, is more than
+# 4x the median point's), the threshold clipped to AUTO_ANGLE_RANGE.  Video with small baselines (7-Scenes) keeps
+# COLMAP's 1.5 deg, a capture around an object (fountain) about 3 deg, wide baselines 5: docs/measurements/sfm.md
+AUTO_ANGLE_FRACTION = 0.25
+AUTO_ANGLE_RANGE = (1.5, 5.0)
+
+
+def point_triangulation_angles(rec) -> tuple[np.ndarray, np.ndarray]:
+    """(point3D ids, their triangulation angles in degrees): over pairs of a point's rays (camera centre to point),
+    the largest angle, each pair's folded to at most 90 deg as COLMAP's triangulation and its filter test it."""
+    centers = {iid: np.asarray(im.projection_center(), np.float64) for iid, im in rec.images.items()}
+    ids = np.array(sorted(rec.points3D), np.int64)
+    out = np.zeros(len(ids))
+    for c0 in range(0, len(ids), 4096):
+        chunk = ids[c0:c0 + 4096]
+        tracks = [rec.points3D[int(p)].track.elements for p in chunk]
+        L = max(len(t) for t in tracks)
+        rays = np.zeros((len(chunk), L, 3))
+        for k, (p, t) in enumerate(zip(chunk, tracks)):
+            r = np.array([centers[e.image_id] for e in t]) - np.asarray(rec.points3D[int(p)].xyz)
+            rays[k, :len(t)] = r / np.linalg.norm(r, axis=1, keepdims=True)
+        dots = np.einsum("pic,pjc->pij", rays, rays)
+        pad = np.linalg.norm(rays, axis=2) == 0
+        dots[pad[:, :, None] | pad[:, None, :]] = 1.0
+        # COLMAP's CalculateTriangulationAngle: min(angle, 180 deg - angle) = arccos(|cos|)
+        out[c0:c0 + len(chunk)] = np.degrees(np.arccos(np.clip(np.abs(dots).min(axis=(1, 2)), 0.0, 1.0)))
+    return ids, out
+
+
+def auto_min_angle(angles: np.ndarray) -> float:
+    """The threshold (degrees) ``min_triangulation_angle=auto`` uses for points with these triangulation angles."""
+    if len(angles) == 0:
+        return AUTO_ANGLE_RANGE[0]
+    return float(np.clip(AUTO_ANGLE_FRACTION * np.median(angles), *AUTO_ANGLE_RANGE))
+
+
 def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, out_dir: Path | str,
-                      two_view_tracks: bool = True, min_angle_deg: float = 5.0):
+                      two_view_tracks: bool = True, min_angle_deg: float | str = "auto", stats: dict | None = None):
     """Triangulate points from the database's verified matches with the poses of ``known_rec`` kept fixed.
 
     ``two_view_tracks``: keep points observed by two images only (COLMAP ignores such tracks by default,
     which leaves sparse view sets with almost no points).  ``min_angle_deg``: the smallest triangulation
-    angle of a point, when it is created and in the final filter (COLMAP's default is 1.5)."""
+    angle of a point, when it is created and in the final filter (COLMAP's default is 1.5); ``"auto"``: the
+    scene's own (:func:`auto_min_angle` of the angles of the points triangulated at 1.5 deg).  ``stats``
+    receives ``min_triangulation_angle`` (the threshold used, degrees) and ``median_triangulation_angle``."""
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    auto = min_angle_deg == "auto"
+    first = AUTO_ANGLE_RANGE[0] if auto else float(min_angle_deg)
     rec = pycolmap.Reconstruction(known_rec)  # copy: the caller's model stays point-free
     opts = pycolmap.IncrementalPipelineOptions()
     opts.triangulation.ignore_two_view_tracks = not two_view_tracks
-    opts.triangulation.min_angle = float(min_angle_deg)
-    opts.mapper.filter_min_tri_angle = float(min_angle_deg)
-    return pycolmap.triangulate_points(rec, str(database), str(image_dir), str(out_dir),
-                                       clear_points=True, options=opts, refine_intrinsics=False)
+    opts.triangulation.min_angle = first
+    opts.mapper.filter_min_tri_angle = first
+    rec = pycolmap.triangulate_points(rec, str(database), str(image_dir), str(out_dir),
+                                      clear_points=True, options=opts, refine_intrinsics=False)
+    used = first
+    if rec is not None and rec.num_points3D():
+        ids, angles = point_triangulation_angles(rec)
+        if auto:
+            used = auto_min_angle(angles)
+            for pid in ids[angles < used]:
+                rec.delete_point3D(int(pid))
+        if stats is not None:
+            stats["median_triangulation_angle"] = float(np.median(angles))
+    if stats is not None:
+        stats["min_triangulation_angle"] = used
+    return rec
 
 
 def map_unknown(database: Path | str, image_dir: Path | str, out_dir: Path | str,
