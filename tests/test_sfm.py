@@ -295,6 +295,32 @@ def test_bench_sfm_judges_defaults_against_the_best_value_per_scene(tmp_path):
     assert [r["knob"] for r in rows] == ["min_triangulation_angle", "two_view_tracks"] and all(r["ok"] for r in rows)
     assert choice_rows(sc, [run(1.5, 0.4, 0.1)], defaults) == []
     assert grid_steps(640) == [0, 5, 4] and grid_steps(384) == [0, 3, 2] and grid_steps(1600) == [0, 13, 10]
+def test_bench_sfm_heldout_absrel_against_numpy():
+    """The temple's and DTU's figure: the KNN densification (k=3, weights 1/distance between pixel centres) of a
+    view's points without those within 2 px of a held-out reference point, read at that point; the expectation
+    is brute-force numpy."""
+    from murre.depth.sparse import ViewPoints
+    from murre.reconstruct.bench_sfm import heldout_absrel
+
+    rng = np.random.default_rng(0)
+    W, H = 64, 48
+    cols, rows = rng.integers(0, W, 14), rng.integers(0, H, 14)
+    cols[0], rows[0] = 31, 21  # within 2 px of the held-out point: left out
+    keep = ~((np.abs(cols - 30) <= 2) & (np.abs(rows - 20) <= 2))
+    z = rng.uniform(2.0, 3.0, 14)
+    vp = ViewPoints("a", W, H, cols + 0.5, rows + 0.5, z, np.zeros(14), np.full(14, 2))
+    ref = {"a": (np.array([30.5]), np.array([20.5]), np.array([2.5]))}
+    d = np.hypot(cols[keep] - 30, rows[keep] - 20)
+    nn = np.argsort(d)[:3]
+    pred = np.sum(z[keep][nn] / d[nn]) / np.sum(1 / d[nn])
+    a, n = heldout_absrel({"a": vp}, ref, folds=1)
+    assert n == 1 and a == pytest.approx(abs(pred - 2.5) / 2.5, rel=1e-4)
+    # two folds over two reference points: each is predicted without the other's neighbours
+    ref2 = {"a": (np.array([30.5, 5.5]), np.array([20.5, 40.5]), np.array([2.5, 2.2]))}
+    a2, n2 = heldout_absrel({"a": vp}, ref2, folds=2)
+    assert n2 == 2 and np.isfinite(a2)
+
+
 def _flags(res) -> dict:
     return {k: bool(v.get("cached")) for k, v in res.summary["stages"].items()}
 

@@ -15,10 +15,12 @@ Scenes (:func:`prepare_scene`; the real ones are skipped when ``data`` lacks the
                  F at 2 and 5 cm vs ``mesh.ply`` (TSDF 1 cm)
 ``redkitchen``   7-Scenes redkitchen, 50 frames, colour K 525; AbsRel vs the Kinect depth (not registered to
                  the colour camera: a floor under every value), F at 5 cm vs a TSDF (2 cm) of the sensor depth
-``temple``       Middlebury templeSparseRing, 16 views, exact calibration, no depth: the densified depths'
-                 agreement between neighbouring views (known poses), inside the README's bounding box
-``dtu3``         DTU scan24 (MonoSDF crops), views 22/25/28, no geometry: AbsRel at the points of a SIFT
-                 reconstruction of all 49 views (tracks >= 4 views, triangulation angle >= 10 deg,
+``temple``       Middlebury templeSparseRing, 16 views, exact calibration, no depth: AbsRel at held-out reference
+                 points (:func:`heldout_absrel`; the points of a SIFT triangulation of the 16 views seen by >= 3
+                 views, triangulation angle >= 10 deg, reprojection error <= 1 px), and the densified depths'
+                 agreement between neighbouring views inside the README's bounding box (shown, not judged)
+``dtu3``         DTU scan24 (MonoSDF crops), views 22/25/28, no geometry: AbsRel at held-out reference points
+                 of a SIFT reconstruction of all 49 views (tracks >= 4 views, triangulation angle >= 10 deg,
                  reprojection error <= 1 px) observed in the view
 ``dtu10``        the same, views 0, 5, ..., 45
 ``synthetic``    murre.scene.synthetic object scene, 8 views 320x240, exact depth and mesh
@@ -66,6 +68,8 @@ SWEEPS: dict[str, dict[str, list]] = {
               "dense.num_neighbors": [2, 4, 6, 8]},
 }
 TRIANGULATION_KNOBS = ("min_triangulation_angle", "two_view_tracks")  # the rest changes the matching
+HOLDOUT_FOLDS = 5  # heldout_absrel: a fifth of the reference points held out at a time
+HOLDOUT_RADIUS_PX = 2.0  # ... and the view's own points within 2 px of them left out
 
 
 @dataclass
@@ -75,6 +79,7 @@ class BenchScene:
     depth: Callable[[str], np.ndarray] | None = None  # view name -> reference depth (scene units, 0 = none)
     points: Callable[[str], tuple] | None = None  # view name -> (u, v, z) reference points (COLMAP pixels)
     box: tuple | None = None  # (lo, hi) world box of the object: depth agreement between views inside it
+    holdout: bool = False  # AbsRel at the reference points held out of the densification (heldout_absrel)
     mesh: Path | None = None
     voxel: float | None = None  # TSDF voxel of the baseline mesh (None: the fusion's automatic one)
     thresholds: list = field(default_factory=list)  # F-score thresholds; the first one is the criterion's
@@ -131,20 +136,17 @@ def sensor_reference(src: Path, out: Path, voxel: float = 0.02) -> Path:
     return out
 
 
-def _dtu_reference_points(src: Path, work: Path, log) -> dict[str, tuple]:
-    """Per view of DTU scan24: (u, v, z) of the well-triangulated points of a SIFT reconstruction of all 49
-    views (track >= 4 views, largest triangulation angle >= 10 deg, reprojection error <= 1 px)."""
-
-    cache = work / "dtu_all" / "reference_points.npz"
+def _reference_points(folder: Path, work: Path, options: SfmOptions, min_track: int, log, what: str) -> dict:
+    """Per view: (u, v, z) of the well-triangulated points of a SIFT reconstruction of ``folder`` (known poses):
+    track >= ``min_track`` views, triangulation angle >= 10 deg, reprojection error <= 1 px.  Cached in ``work``."""
+    cache = work / "reference_points.npz"
     if not cache.is_file():
-        folder = work / "dtu_all" / "scene"
-        _known_scene(folder, _dtu_views(src, range(49)), src)
-        log("[bench] DTU scan24, 49 views: SIFT reconstruction for the reference points")
-        rec = run_sfm(folder, SfmOptions(), work_dir=work / "dtu_all" / "work", log=lambda s: None).reconstruction
+        log(f"[bench] {what}: SIFT reconstruction for the reference points")
+        rec = run_sfm(folder, options, work_dir=work / "work", log=lambda s: None).reconstruction
         ang = dict(zip(*(x.tolist() for x in point_triangulation_angles(rec))))
         rows = []
         for pid, p in rec.points3D.items():
-            if len(p.track.elements) < 4 or ang[pid] < 10.0 or p.error > 1.0:
+            if len(p.track.elements) < min_track or ang[pid] < 10.0 or p.error > 1.0:
                 continue
             for e in p.track.elements:
                 im = rec.images[e.image_id]
@@ -152,12 +154,51 @@ def _dtu_reference_points(src: Path, work: Path, log) -> dict[str, tuple]:
                 z = (im.cam_from_world() * p.xyz)[2]
                 rows.append((im.name, xy[0], xy[1], z))
         names = np.array([r[0] for r in rows])
-        arr = np.array([r[1:] for r in rows], np.float64)
+        arr = np.array([r[1:] for r in rows], np.float64).reshape(-1, 3)
         cache.parent.mkdir(parents=True, exist_ok=True)
         np.savez(cache, names=names, uvz=arr)
     with np.load(cache) as f:
         names, uvz = f["names"], f["uvz"]
     return {n: tuple(uvz[names == n].T) for n in np.unique(names)}
+
+
+def _dtu_reference_points(src: Path, work: Path, log) -> dict[str, tuple]:
+    """Per view of DTU scan24: the reference points of a SIFT reconstruction of all 49 views (tracks >= 4)."""
+    folder = work / "dtu_all" / "scene"
+    if not (folder / "sparse" / "0").is_dir():
+        _known_scene(folder, _dtu_views(src, range(49)), src)
+    return _reference_points(folder, work / "dtu_all", SfmOptions(), 4, log, "DTU scan24, 49 views")
+
+
+def heldout_absrel(points: dict, ref: dict, folds: int = HOLDOUT_FOLDS, radius: float = HOLDOUT_RADIUS_PX,
+                   conditioning=None) -> tuple[float, int]:
+    """AbsRel of the KNN-densified depth at reference points it did not see: per view and fold, every
+    ``folds``-th reference point is held out, the view's points within ``radius`` px of a held-out one are
+    removed, the rest densified (:func:`murre.depth.baseline.baseline_depth`) and read at the held-out pixels.
+    ``points``: view name -> :class:`~murre.depth.sparse.ViewPoints`; ``ref``: view name -> (u, v, z)."""
+    from scipy.spatial import cKDTree
+
+    from murre.depth.baseline import baseline_depth
+
+    errs = []
+    for name, vp in points.items():
+        ru, rv, rz = (np.asarray(x, np.float64) for x in ref.get(name, (np.zeros(0),) * 3))
+        for k in range(folds):
+            ho = np.arange(k, len(rz), folds)
+            if len(ho) == 0:
+                continue
+            keep = np.ones(len(vp), bool)
+            if len(vp):
+                d, _ = cKDTree(np.c_[ru[ho], rv[ho]]).query(np.c_[vp.u, vp.v])
+                keep = d > radius
+            D = baseline_depth(vp.subset(keep), vp.width, vp.height, conditioning=conditioning).depth
+            iu = np.clip(ru[ho].astype(int), 0, vp.width - 1)
+            iv = np.clip(rv[ho].astype(int), 0, vp.height - 1)
+            dd = D[iv, iu]
+            errs.append(np.where(dd > 0, np.abs(dd - rz[ho]) / rz[ho], np.nan))  # no depth: counted apart
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    ok = np.isfinite(e)
+    return (float(np.mean(e[ok])) if ok.any() else float("nan")), int(ok.sum())
 
 
 def prepare_scene(name: str, data: Path, work: Path, log=print) -> BenchScene | None:
@@ -197,17 +238,20 @@ def prepare_scene(name: str, data: Path, work: Path, log=print) -> BenchScene | 
         if not (folder / "sparse" / "0").is_dir():
             import_scene("middlebury", src / "templeSR_par.txt", folder)
         lo, hi = np.array([-0.073568, 0.021728, -0.012445]), np.array([0.028855, 0.181892, 0.062736])
-        return BenchScene(name, folder, box=(lo, hi),
-                          note="16 views 640x480, no depth: densified depth agreement between neighbouring views")
+        ref = _reference_points(folder, work / name / "reference", SfmOptions(two_view_tracks=False,
+                                min_triangulation_angle=1.5), 3, log, "temple, 16 views")
+        return BenchScene(name, folder, box=(lo, hi), points=lambda n: ref.get(n, (np.zeros(0),) * 3), holdout=True,
+                          note="16 views 640x480, no depth: AbsRel at held-out points seen by >= 3 views (and the "
+                               "densified depths' agreement between neighbouring views)")
     if name in ("dtu3", "dtu10"):
         src = data / "dtu_scan24_monosdf"
         if not src.is_dir():
             return None
         _known_scene(folder, _dtu_views(src, (22, 25, 28) if name == "dtu3" else range(0, 49, 5)), src)
         ref = _dtu_reference_points(src, work, log)
-        return BenchScene(name, folder, points=lambda n: ref.get(n, (np.zeros(0),) * 3),
+        return BenchScene(name, folder, points=lambda n: ref.get(n, (np.zeros(0),) * 3), holdout=True,
                           note=("views 22/25/28" if name == "dtu3" else "views 0, 5, ..., 45") +
-                          " 384x384; AbsRel at the points of a 49-view SIFT reconstruction")
+                          " 384x384; AbsRel at held-out points of a 49-view SIFT reconstruction")
     if name in ("synthetic", "synthetic3"):
 
         cfg = (SyntheticSceneConfig(seed=3, kind="object", num_views=8, write_known_cameras=True) if name == "synthetic"
@@ -317,7 +361,7 @@ def measure(scene: BenchScene, work_dir: Path, res) -> dict:
     out = {"points": r["points"], "obs_per_view": r["mean_observations_per_image"], "track": r["mean_track_length"],
            "reproj_px": r["mean_reprojection_error"], "sfm_s_per_view": sfm.summary["seconds_per_view"],
            "views": len(views)}
-    depths, sparse_rel, absrel, n_px, empty = {}, [], [], 0, 0
+    depths, sparse_rel, absrel, n_px, empty, held = {}, [], [], 0, 0, {}
     for v in views:
         f = depth_files(work_dir, v.name).depth
         D = read_depth_file(f) if f.is_file() else np.zeros((v.height, v.width), np.float32)
@@ -334,6 +378,8 @@ def measure(scene: BenchScene, work_dir: Path, res) -> dict:
             Gs = _resized(G, sd.shape)
             sm &= Gs > 0
             sparse_rel.append(np.abs(sd[sm] - Gs[sm]) / Gs[sm])
+        elif scene.points is not None and scene.holdout:
+            held[v.name] = load_view_points(sparse_path(work_dir, v.name))
         elif scene.points is not None:
             pu, pv, pz = scene.points(v.name)
             if len(pz) == 0:
@@ -346,6 +392,9 @@ def measure(scene: BenchScene, work_dir: Path, res) -> dict:
             absrel.append(float(np.mean(np.abs(d[ok] - pz[ok]) / pz[ok])) if ok.any() else float("nan"))
             n_px += int(ok.sum())
     out["views_without_depth"] = empty
+    if held:
+        a, n = heldout_absrel(held, {name: scene.points(name) for name in held})
+        absrel, n_px = [a], n
     if absrel:
         out["absrel"] = float(np.nanmean(absrel))
         out["absrel_pixels"] = n_px
@@ -366,7 +415,7 @@ def measure(scene: BenchScene, work_dir: Path, res) -> dict:
 
 def _fingerprint(scene: BenchScene, opts: dict) -> str:
     return fingerprint({"v": BENCH_VERSION, "scene": scene.name, "opts": opts, "voxel": scene.voxel,
-                        "thresholds": scene.thresholds})
+                        "thresholds": scene.thresholds, **({"holdout": HOLDOUT_FOLDS} if scene.holdout else {})})
 
 
 def run_variant(scene: BenchScene, opts: dict, work: Path, log=print, rerun: bool = False) -> dict:
