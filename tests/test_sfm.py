@@ -258,8 +258,9 @@ def test_changed_image_invalidates_features(tmp_path):
 
 
 def test_bench_sfm_judges_defaults_against_the_best_value_per_scene(tmp_path):
-    """murre.reconstruct.bench_sfm: a default passes when it is within 1 % of the best F (relative) and 2 % of the best AbsRel
-    on the scene, knob by knob; grid sweeps are in cells along the longest side, the automatic step as 0."""
+    """murre.reconstruct.bench_sfm: a default passes when it is within 1 % of the best F (relative) on a scene with a
+    reference mesh, else within 2 % of the best AbsRel, knob by knob (``ok_both``: within both); grid sweeps are in
+    cells along the longest side, the automatic step as 0."""
     from murre.reconstruct.bench_sfm import BenchScene, Run, choice_rows, grid_steps
 
     sc = BenchScene("s", tmp_path, mesh=tmp_path / "m.ply", thresholds=[0.05])

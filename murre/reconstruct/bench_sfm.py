@@ -65,7 +65,7 @@ SWEEPS: dict[str, dict[str, list]] = {
     # dense.grid_step: as grid cells along the images' longest side (step = longest side / cells, rounded, >= 2);
     # 80 cells is the automatic step (0) of murre.sfm.dense.auto_grid_step
     "dense": {"min_triangulation_angle": [1.5, 5.0, "auto"], "two_view_tracks": [True, False], "dense.grid_step": [80, 120, 160],
-              "dense.num_neighbors": [2, 4, 6, 8]},
+              "dense.num_neighbors": [4, 8, 12, 16]},
 }
 TRIANGULATION_KNOBS = ("min_triangulation_angle", "two_view_tracks")  # the rest changes the matching
 HOLDOUT_FOLDS = 5  # heldout_absrel: a fifth of the reference points held out at a time

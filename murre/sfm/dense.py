@@ -27,7 +27,9 @@ from murre.sfm.correspondences import PairMatches, grid_points
 class DenseOptions:
     """Options of ``sfm.matcher=dense`` (and the pair selection shared with ``sfm.matcher=loftr``)."""
 
-    num_neighbors: int = 4  # views paired with each view (the union of these pairs is matched)
+    # views paired with each view (the union of these pairs is matched); 16: the KNN-baseline mesh's F-score still
+    # grew to 16 on redkitchen (4 lost 20 %), within 0.3 % of the best on fountain (docs/measurements/sfm.md)
+    num_neighbors: int = 16
     min_angle_deg: float = 2.0  # triangulation-angle range of a usable pair, at the views' fixation depth
     max_angle_deg: float = 40.0
     target_angle_deg: float = 10.0  # pairs are ranked by |log(angle / target)|
@@ -126,7 +128,7 @@ def pair_angles(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return tri, view
 
 
-def select_pairs(poses: np.ndarray, num_neighbors: int = 4, min_angle_deg: float = 2.0,
+def select_pairs(poses: np.ndarray, num_neighbors: int = DenseOptions.num_neighbors, min_angle_deg: float = 2.0,
                  max_angle_deg: float = 40.0, max_view_angle_deg: float = 60.0,
                  visible: np.ndarray | None = None, target_angle_deg: float = 10.0) -> list[tuple[int, int]]:
     """Pairs (i < j) of view indices to match densely: each view's ``num_neighbors`` best partners.
