@@ -270,7 +270,7 @@ def test_prepared_scene_is_prepared_again_when_an_sfm_default_changes(synth_scen
 
     @dataclasses.dataclass
     class NewDefaults(murre.sfm.SfmOptions):
-        min_triangulation_angle: float = angle + 1.0
+        min_triangulation_angle: float | str = 3.0 if angle == "auto" else angle + 1.0
 
     monkeypatch.setattr(murre.datasets.scene_folder, "SfmOptions", NewDefaults)
     assert prepare_scene(scene, {}, **quiet)["status"] == "done"

@@ -41,6 +41,7 @@ from murre.core.atomic import atomic_json
 from murre.core.bench import cpu_model, load_text, markdown_table, simd_level
 from murre.core.errors import UsageError
 from murre.core.fingerprint import fingerprint
+from murre.depth.baseline import baseline_depth
 from murre.depth.predict import depth_files
 from murre.depth.sparse import load_view_points, sparse_path
 from murre.fusion import FusionView, TsdfOptions, fuse_tsdf, scene_bounds
@@ -177,8 +178,6 @@ def heldout_absrel(points: dict, ref: dict, folds: int = HOLDOUT_FOLDS, radius: 
     removed, the rest densified (:func:`murre.depth.baseline.baseline_depth`) and read at the held-out pixels.
     ``points``: view name -> :class:`~murre.depth.sparse.ViewPoints`; ``ref``: view name -> (u, v, z)."""
     from scipy.spatial import cKDTree
-
-    from murre.depth.baseline import baseline_depth
 
     errs = []
     for name, vp in points.items():
