@@ -444,7 +444,7 @@ def run_variant(scene: BenchScene, opts: dict, work: Path, log=print, rerun: boo
         except UsageError:
             m = {}
         m = {k: v for k, v in m.items() if k not in ("absrel", "agreement")}
-        m["error"] = str(e).splitlines()[0]
+        m["error"] = str(e).splitlines()[0].replace(str(work), "WORK")  # tables carry no machine paths
     m["run_s"] = time.perf_counter() - t0
     m["load"] = load_text()
     cache.parent.mkdir(parents=True, exist_ok=True)
