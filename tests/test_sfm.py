@@ -150,6 +150,26 @@ def test_triangulation_angles_and_the_automatic_threshold(synthetic_known, tmp_p
     assert auto_min_angle(np.zeros(0)) == 1.5
 
 
+def test_a_changed_auto_angle_rule_recomputes_the_triangulation(tmp_path, monkeypatch):
+    """The reconstruction stage's fingerprint holds the rule of min_triangulation_angle=auto, not only the word."""
+    import murre.sfm.pipeline
+
+    syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=4, kind="object", num_views=4, arc_deg=90,
+                                                              write_known_cameras=True))
+    run_sfm(syn.root, SfmOptions(), log=lambda s: None)
+    again = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
+    assert again.summary["stages"]["reconstruction"].get("cached")
+    monkeypatch.setattr(murre.sfm.pipeline, "AUTO_ANGLE_FRACTION", 0.3)
+    changed = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
+    assert not changed.summary["stages"]["reconstruction"].get("cached")
+    assert changed.summary["stages"]["matching"].get("cached")
+    fixed = run_sfm(syn.root, SfmOptions(min_triangulation_angle=5.0), log=lambda s: None)  # a number: rule not in it
+    monkeypatch.setattr(murre.sfm.pipeline, "AUTO_ANGLE_FRACTION", 0.25)
+    assert not fixed.summary["stages"]["reconstruction"].get("cached")
+    assert run_sfm(syn.root, SfmOptions(min_triangulation_angle=5.0), log=lambda s: None).summary["stages"][
+        "reconstruction"].get("cached")
+
+
 def test_summary_and_cache(synthetic_known):
     syn, res = synthetic_known
     s = res.summary

@@ -40,7 +40,7 @@ from murre.sfm.detector_free import match_detector_free
 from murre.sfm.features import CAMERA_MODES, extract_features, resolve_sift_settings, seed_database_from_model
 from murre.sfm.learned import LearnedMatcherError, LoftrOptions, check_loftr, find_weights
 from murre.sfm.matching import DETECTOR_FREE_MATCHERS, MATCHERS, match_features, resolve_matcher
-from murre.sfm.reconstruction import MAPPERS, map_unknown, triangulate_known
+from murre.sfm.reconstruction import AUTO_ANGLE_FRACTION, AUTO_ANGLE_RANGE, MAPPERS, map_unknown, triangulate_known
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 CACHE_VERSION = 3  # bump when a stage changes what it computes, so old caches are not reused
@@ -339,7 +339,10 @@ def _run_sfm(scene: Scene, options: SfmOptions, work: Path, force: bool, log: Ca
     fp["matching"] = _hash([fp["features"], matcher, match_opts])
     fp["reconstruction"] = _hash([fp["matching"], options.mapper if known is None else "triangulate", options.seed,
                                   options.min_num_matches, options.abs_pose_min_num_inliers,
-                                  [options.two_view_tracks, options.min_triangulation_angle] if known is not None else None])
+                                  [options.two_view_tracks, options.min_triangulation_angle,
+                                   *([AUTO_ANGLE_FRACTION, list(AUTO_ANGLE_RANGE)]  # the rule of "auto" is part of it
+                                     if options.min_triangulation_angle == "auto" else [])]
+                                  if known is not None else None])
     fp["undistortion"] = _hash([fp["reconstruction"], options.undistort])
     fp["sparse"] = _hash([fp["undistortion"], 1])
 
