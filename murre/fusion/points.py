@@ -440,7 +440,7 @@ def _view_at_voxel(ref: FusionView, D: np.ndarray, valid: np.ndarray, neighbours
 
 
 def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: PointFusionOptions | None = None,
-                neighbors: Mapping[str, Sequence[str]] | None = None, scene_diagonal: float | None = None,
+                neighbors: Mapping[str, Sequence[str]] | None = None,
                 log: Callable[[str], None] = print, progress: bool = True,
                 voxel_size: float | None = None, bounds: Bounds | None = None) -> FusedPoints:
     """Fuse the views into a coloured point cloud written to ``out_path`` (binary PLY, atomically).
@@ -448,7 +448,8 @@ def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: Poin
     The output voxel is ``options.voxel_size``, else ``voxel_size`` (the reconstruction passes the TSDF's):
     with one, the check runs at the output's resolution and the points are merged per voxel (see the module
     docstring); with ``options.keep_all`` or without a voxel, every pixel is checked and every consistent
-    pixel is a point."""
+    pixel is a point.  Depth beyond ``options.depth_max`` is ignored; left unset, the cut-off is
+    :func:`murre.fusion.views.default_depth_max` of ``bounds`` (no cut-off without bounds)."""
     from tqdm.auto import tqdm
 
     opt = options or PointFusionOptions()
@@ -462,8 +463,6 @@ def fuse_points(views: Sequence[FusionView], out_path: Path | str, options: Poin
         depth_max = float(opt.depth_max)
     elif bounds is not None:
         depth_max = default_depth_max(views, bounds, opt.depth_max_factor)
-    elif scene_diagonal is not None:
-        depth_max = opt.depth_max_factor * float(scene_diagonal)
     else:
         depth_max = np.inf
     voxel = None if opt.keep_all else (opt.voxel_size if opt.voxel_size is not None else voxel_size)

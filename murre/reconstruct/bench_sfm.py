@@ -454,22 +454,10 @@ def run_variant(scene: BenchScene, opts: dict, work: Path, log=print, rerun: boo
     return m
 
 
-def criterion(scene: BenchScene, m: dict) -> tuple[str, float, bool] | None:
-    """(name, value, higher is better) of the scene's primary downstream figure: the F-score at the first
-    threshold where a reference mesh exists, else the densified-depth error (AbsRel, or the views' agreement)."""
-    if scene.mesh is not None and f"F@{scene.thresholds[0]}" in m:
-        return f"F@{scene.thresholds[0]}", m[f"F@{scene.thresholds[0]}"], True
-    if "absrel" in m:
-        return "AbsRel", m["absrel"], False
-    if "agreement" in m:
-        return "agreement", m["agreement"], False
-    return None
-
-
 def choice_rows(scene: BenchScene, runs: list[Run], defaults: dict) -> list[dict]:
     """Per (matcher, knob): the best value on this scene by F (1 % bound) and by AbsRel (2 % bound), the
     default's value and its loss against the best.  ``ok``: the default is within the bound of the scene's primary
-    figure (:func:`criterion`: F where a reference mesh exists, else the depth error); ``ok_both``: within both
+    figure (F where a reference mesh exists, else the depth error); ``ok_both``: within both
     bounds.  A run that failed (``error``) counts as the worst value of every figure."""
     rows = []
     keys = sorted({(r.matcher, r.knob) for r in runs})
