@@ -114,7 +114,7 @@ def test_known_poses_triangulation_on_synthetic(synthetic_known):
 
 def test_triangulation_angles_and_the_automatic_threshold(synthetic_known, tmp_path):
     """min_triangulation_angle=auto (the default): the points of a 1.5 deg triangulation whose largest ray angle is
-    under a quarter of the scene's median one are dropped (threshold clipped to [1.5, 5] deg).  The angles are
+    under a fifth of the scene's median one are dropped (threshold clipped to [1.5, 5] deg).  The angles are
     checked against COLMAP's own calculate_triangulation_angle, the threshold against numpy."""
     import pycolmap
 
@@ -136,7 +136,7 @@ def test_triangulation_angles_and_the_automatic_threshold(synthetic_known, tmp_p
         assert a == pytest.approx(np.degrees(ref), abs=1e-6)
     assert st15 == {"min_triangulation_angle": 1.5, "median_triangulation_angle": pytest.approx(np.median(ang))}
     # the synthetic ring's points meet at large angles: the threshold is the clip's top, 5 deg
-    expected = float(np.clip(0.25 * np.median(ang), 1.5, 5.0))
+    expected = float(np.clip(0.2 * np.median(ang), 1.5, 5.0))
     auto = triangulate_known(known, db, scene.image_dir, tmp_path / "b", min_angle_deg="auto", stats=st_auto)
     assert st_auto["min_triangulation_angle"] == pytest.approx(expected)
     assert auto.num_points3D() == int((ang >= expected).sum())
@@ -144,9 +144,9 @@ def test_triangulation_angles_and_the_automatic_threshold(synthetic_known, tmp_p
     rec_stats = res.summary["stages"]["reconstruction"]["stats"]
     assert rec_stats["min_triangulation_angle"] == pytest.approx(expected)
     assert read_model(res.work_dir / "sfm" / "reconstruction").num_points3D() == auto.num_points3D()
-    # a scene whose median angle is 4 deg gets 1.5 deg (the clip's bottom), one of 12 deg 3 deg
+    # a scene whose median angle is 7 deg gets 1.5 deg (the clip's bottom), one of 15 deg 3 deg
     from murre.sfm.reconstruction import auto_min_angle
-    assert auto_min_angle(np.array([1.0, 4.0, 9.0])) == 1.5 and auto_min_angle(np.full(5, 12.0)) == 3.0
+    assert auto_min_angle(np.array([1.0, 7.0, 9.0])) == 1.5 and auto_min_angle(np.full(5, 15.0)) == 3.0
     assert auto_min_angle(np.zeros(0)) == 1.5
 
 
@@ -159,12 +159,13 @@ def test_a_changed_auto_angle_rule_recomputes_the_triangulation(tmp_path, monkey
     run_sfm(syn.root, SfmOptions(), log=lambda s: None)
     again = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
     assert again.summary["stages"]["reconstruction"].get("cached")
-    monkeypatch.setattr(murre.sfm.pipeline, "AUTO_ANGLE_FRACTION", 0.3)
+    rule = murre.sfm.pipeline.AUTO_ANGLE_FRACTION
+    monkeypatch.setattr(murre.sfm.pipeline, "AUTO_ANGLE_FRACTION", rule + 0.1)
     changed = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
     assert not changed.summary["stages"]["reconstruction"].get("cached")
     assert changed.summary["stages"]["matching"].get("cached")
     fixed = run_sfm(syn.root, SfmOptions(min_triangulation_angle=5.0), log=lambda s: None)  # a number: rule not in it
-    monkeypatch.setattr(murre.sfm.pipeline, "AUTO_ANGLE_FRACTION", 0.25)
+    monkeypatch.setattr(murre.sfm.pipeline, "AUTO_ANGLE_FRACTION", rule)
     assert not fixed.summary["stages"]["reconstruction"].get("cached")
     assert run_sfm(syn.root, SfmOptions(min_triangulation_angle=5.0), log=lambda s: None).summary["stages"][
         "reconstruction"].get("cached")
@@ -315,7 +316,7 @@ def test_bench_sfm_judges_defaults_against_the_best_value_per_scene(tmp_path):
                             run(False, 0.3, 0.2, "two_view_tracks")], defaults)
     assert [r["knob"] for r in rows] == ["min_triangulation_angle", "two_view_tracks"] and all(r["ok"] for r in rows)
     assert choice_rows(sc, [run(1.5, 0.4, 0.1)], defaults) == []
-    assert grid_steps(640) == [0, 5, 4] and grid_steps(384) == [0, 3, 2] and grid_steps(1600) == [0, 13, 10]
+    assert grid_steps(640) == [0, 8, 5, 4] and grid_steps(384) == [0, 5, 3, 2] and grid_steps(1600) == [0, 20, 13, 10]
 def test_bench_sfm_heldout_absrel_against_numpy():
     """The temple's and DTU's figure: the KNN densification (k=3, weights 1/distance between pixel centres) of a
     view's points without those within 2 px of a held-out reference point, read at that point; the expectation

@@ -185,6 +185,68 @@ def test_grid_step_auto():
     assert auto_grid_step(100, 80) == 2 and auto_grid_step(640, 480, 3) == 3
 
 
+def _pose_error(cam_from_world: np.ndarray, rng, deg: float, shift: float) -> np.ndarray:
+    """The camera turned by ``deg`` about a random axis and its centre moved by ``shift`` x its distance from the
+    origin in a random direction: a pose as far off as an RGB-D trajectory's."""
+    R = cv2.Rodrigues(np.deg2rad(deg) * rng.normal(size=3) / np.sqrt(3))[0] @ cam_from_world[:, :3]
+    C = -cam_from_world[:, :3].T @ cam_from_world[:, 3]
+    C = C + shift * np.linalg.norm(C) * rng.normal(size=3) / np.sqrt(3)
+    return np.hstack([R, (-R @ C)[:, None]])
+
+
+def test_the_automatic_grid_is_fine_only_where_the_points_are_precise(tmp_path, monkeypatch):
+    """grid_step=0: the coarse grid (longest side / 80) is triangulated as a probe; exact poses reproject within
+    half of FINE_GRID_MAX_ERROR of the focal length and are matched again on the fine grid (/ 160); poses about
+    0.1 deg and 0.5 % off are not (their points reproject over twice the threshold).  The probe's error measure
+    is checked against a numpy reprojection of the final model."""
+    import murre.sfm.pipeline
+    from murre.sfm.dense import FINE_GRID_MAX_ERROR
+    from murre.sfm.reconstruction import mean_angular_error
+
+    syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=3, kind="object", num_views=6, arc_deg=90,
+                                                              write_known_cameras=True))
+    coarse, fine = 4, 2  # 320x240 images: 320 / 80, 320 / 160
+    exact = run_sfm(syn.root, SfmOptions(matcher="dense"), log=lambda s: None)
+    st = exact.summary["stages"]["matching"]["stats"]
+    assert st["grid_probe"]["refined"] and st["grid_probe"]["coarse_grid_step"] == [coarse, coarse]
+    assert st["grid_step"] == [fine, fine] and st["grid_probe"]["mean_angular_error"] < FINE_GRID_MAX_ERROR / 2
+    # mean_angular_error: the mean over points of their mean reprojection error, over the focal length (numpy)
+    rec = exact.reconstruction
+    per_point = []
+    for p in rec.points3D.values():
+        e = []
+        for el in p.track.elements:
+            im = rec.images[el.image_id]
+            K = im.camera.calibration_matrix()
+            x = im.cam_from_world().matrix() @ np.append(p.xyz, 1.0)
+            e.append(np.linalg.norm((K @ x)[:2] / x[2] - im.points2D[el.point2D_idx].xy))
+        per_point.append(np.mean(e))
+    focal = np.median([rec.images[i].camera.mean_focal_length() for i in rec.reg_image_ids()])
+    assert mean_angular_error(rec) == pytest.approx(np.mean(per_point) / focal, rel=1e-6, abs=1e-12)
+
+    noisy = tmp_path / "noisy"
+    (noisy / "images").mkdir(parents=True)
+    views, rng = [], np.random.default_rng(0)
+    for v in syn.views:
+        (noisy / "images" / v.name).write_bytes(syn.image_path(v.name).read_bytes())
+        views.append(KnownView(v.name, v.width, v.height, v.K, _pose_error(v.cam_from_world, rng, 0.1, 0.005)))
+    write_known_model(noisy, views)
+    off = run_sfm(noisy, SfmOptions(matcher="dense"), log=lambda s: None)
+    st_off = off.summary["stages"]["matching"]["stats"]
+    print(f"\nprobe error / focal: exact {st['grid_probe']['mean_angular_error']:.2g}, "
+          f"poses off {st_off['grid_probe']['mean_angular_error']:.2g}")
+    assert not st_off["grid_probe"]["refined"] and st_off["grid_step"] == [coarse, coarse]
+    assert st_off["grid_probe"]["mean_angular_error"] > 2 * FINE_GRID_MAX_ERROR
+    # the rule is part of the matching stage's fingerprint; an explicit step has no probe
+    again = run_sfm(noisy, SfmOptions(matcher="dense"), log=lambda s: None)
+    assert again.summary["stages"]["matching"].get("cached")
+    monkeypatch.setattr(murre.sfm.pipeline, "FINE_GRID_MAX_ERROR", 2 * FINE_GRID_MAX_ERROR)
+    assert not run_sfm(noisy, SfmOptions(matcher="dense"), log=lambda s: None).summary["stages"]["matching"].get("cached")
+    fixed = run_sfm(noisy, SfmOptions(matcher="dense", dense=DenseOptions(grid_step=coarse)), log=lambda s: None)
+    assert "grid_probe" not in fixed.summary["stages"]["matching"]["stats"]
+    assert fixed.summary["stages"]["matching"]["stats"]["grid_step"] == [coarse, coarse]
+
+
 # ------------------------------------------------------------------------------------- end to end
 def _gt_rel_errors(syn, res) -> tuple[np.ndarray, float]:
     rel, px = [], []
@@ -215,7 +277,8 @@ def test_dense_mode_on_synthetic(synthetic_scene):
     rel, px = _gt_rel_errors(syn, res)
     print(f"\nsynthetic dense: {px:.0f} px/view, rel. error median {100 * np.median(rel):.3f} %, "
           f"p99 {100 * np.percentile(rel, 99):.2f} %, > 5 %: {100 * np.mean(rel > 0.05):.2f} %")
-    assert px > 2000  # 320x240 at grid step 4: 4800 grid keypoints per view
+    assert st["grid_probe"]["refined"] and st["grid_step"] == [2, 2]  # exact poses: the fine grid (320 / 160)
+    assert px > 2000
     assert np.median(rel) < 0.005 and np.mean(rel > 0.05) < 0.01
     rec = res.reconstruction
     assert max(p.track.length() for p in rec.points3D.values()) >= 3  # shared grid keypoints chain pairs

@@ -51,8 +51,8 @@ from murre.scene import opencv_to_colmap_K, read_model, views_from_reconstructio
 from murre.scene.importers import import_7scenes, import_cameras, import_scene, populate_scene_images, read_intrinsics
 from murre.scene.synthetic import SyntheticSceneConfig, generate_scene, load_synthetic_scene
 from murre.sfm import SfmOptions, load_sfm, run_sfm
-from murre.sfm.dense import auto_grid_step
-from murre.sfm.reconstruction import point_triangulation_angles
+from murre.sfm.dense import AUTO_GRID_CELLS, FINE_GRID_CELLS, FINE_GRID_MAX_ERROR
+from murre.sfm.reconstruction import AUTO_ANGLE_FRACTION, AUTO_ANGLE_RANGE, point_triangulation_angles
 
 __all__ = ["sensor_reference", "SCENES", "SWEEPS", "BenchScene", "Run", "prepare_scene", "run_variant", "run_bench", "choice_rows",
            "results_table"]
@@ -63,9 +63,10 @@ SCENES = ("fountain", "redkitchen", "temple", "dtu3", "dtu10", "synthetic", "syn
 # knob -> values swept (one knob at a time, the others at the package default), per matcher
 SWEEPS: dict[str, dict[str, list]] = {
     "sift": {"min_triangulation_angle": [1.5, 3.0, 5.0, "auto"], "two_view_tracks": [True, False]},
-    # dense.grid_step: as grid cells along the images' longest side (step = longest side / cells, rounded, >= 2);
-    # 80 cells is the automatic step (0) of murre.sfm.dense.auto_grid_step
-    "dense": {"min_triangulation_angle": [1.5, 5.0, "auto"], "two_view_tracks": [True, False], "dense.grid_step": [80, 120, 160],
+    # dense.grid_step: "auto" (0), or grid cells along the images' longest side (step = longest side / cells,
+    # rounded, >= 2); the automatic grid is 80 cells, or 160 where the 80-cell points are precise
+    "dense": {"min_triangulation_angle": [1.5, 5.0, "auto"], "two_view_tracks": [True, False],
+              "dense.grid_step": ["auto", 80, 120, 160],
               "dense.num_neighbors": [4, 8, 12, 16]},
 }
 TRIANGULATION_KNOBS = ("min_triangulation_angle", "two_view_tracks")  # the rest changes the matching
@@ -268,14 +269,13 @@ def _defaults() -> dict:
             "dense.grid_step": o.dense.grid_step, "dense.num_neighbors": o.dense.num_neighbors}
 
 
-def grid_steps(longest: int, cells=(80, 120, 160)) -> list[int]:
-    """The ``dense.grid_step`` values of a sweep over grid cells along the longest side, 0 where a value is the
-    automatic step (so the default run is one run), without repeats."""
+def grid_steps(longest: int, cells=("auto", 80, 120, 160)) -> list[int]:
+    """The ``dense.grid_step`` values of a sweep over grid cells along the longest side: ``"auto"`` is 0 (the
+    automatic grid, coarse or fine by the points' precision), a number the explicit step, without repeats."""
 
     out = []
     for c in cells:
-        step = max(2, int(round(longest / c)))
-        step = 0 if step == auto_grid_step(longest, longest) else step
+        step = 0 if c == "auto" else max(2, int(round(longest / c)))
         if step not in out:
             out.append(step)
     return out
@@ -360,6 +360,11 @@ def measure(scene: BenchScene, work_dir: Path, res) -> dict:
     out = {"points": r["points"], "obs_per_view": r["mean_observations_per_image"], "track": r["mean_track_length"],
            "reproj_px": r["mean_reprojection_error"], "sfm_s_per_view": sfm.summary["seconds_per_view"],
            "views": len(views)}
+    match = (sfm.summary["stages"].get("matching") or {}).get("stats") or {}
+    if "grid_step" in match:  # the dense matcher's grid (the automatic one's probe: its precision)
+        out["grid_step"] = match["grid_step"][0]
+        if "grid_probe" in match:
+            out["grid_probe_error"] = match["grid_probe"]["mean_angular_error"]
     depths, sparse_rel, absrel, n_px, empty, held = {}, [], [], 0, 0, {}
     for v in views:
         f = depth_files(work_dir, v.name).depth
@@ -412,9 +417,21 @@ def measure(scene: BenchScene, work_dir: Path, res) -> dict:
     return out
 
 
+def auto_rules(opts: dict) -> dict:
+    """The rules behind the automatic values among ``opts`` (a changed rule is a new measurement)."""
+    rules = {}
+    if opts.get("min_triangulation_angle") == "auto":
+        rules["angle"] = [AUTO_ANGLE_FRACTION, list(AUTO_ANGLE_RANGE)]
+    if opts.get("matcher") == "dense" and opts.get("dense.grid_step") == 0:
+        rules["grid"] = [AUTO_GRID_CELLS, FINE_GRID_CELLS, FINE_GRID_MAX_ERROR]
+    return rules
+
+
 def _fingerprint(scene: BenchScene, opts: dict) -> str:
+    rules = auto_rules(opts)
     return fingerprint({"v": BENCH_VERSION, "scene": scene.name, "opts": opts, "voxel": scene.voxel,
-                        "thresholds": scene.thresholds, **({"holdout": HOLDOUT_FOLDS} if scene.holdout else {})})
+                        "thresholds": scene.thresholds, **({"holdout": HOLDOUT_FOLDS} if scene.holdout else {}),
+                        **({"rules": rules} if rules else {})})
 
 
 def run_variant(scene: BenchScene, opts: dict, work: Path, log=print, rerun: bool = False) -> dict:
@@ -520,7 +537,7 @@ def _value(v) -> str:
 
 def results_table(scenes: dict[str, BenchScene], runs: list[Run]) -> str:
     header = ["scene", "matcher", "knob = value", "points/view", "sparse med. err %", "AbsRel (or agreement)",
-              "F (thr)", "P / R", "reproj. px", "SfM s/view", "run s"]
+              "F (thr)", "P / R", "reproj. px", "grid px (probe: error / focal)", "SfM s/view", "run s"]
     rows = []
     seen = set()
     for r in runs:
@@ -531,7 +548,7 @@ def results_table(scenes: dict[str, BenchScene], runs: list[Run]) -> str:
         m, sc = r.metrics, scenes[r.scene]
         if "error" in m:
             rows.append([r.scene, r.matcher, f"{r.knob} = {_value(r.value)}", f"{m['obs_per_view']:.0f}"
-                         if "obs_per_view" in m else "-", "-", f"failed: {m['error']}", "-", "-", "-", "-",
+                         if "obs_per_view" in m else "-", "-", f"failed: {m['error']}", "-", "-", "-", "-", "-",
                          f"{m.get('run_s', 0):.0f}"])
             continue
         f = ""
@@ -542,11 +559,13 @@ def results_table(scenes: dict[str, BenchScene], runs: list[Run]) -> str:
             t = sc.thresholds[0]
             pr = f"{m[f'P@{t}']:.3f} / {m[f'R@{t}']:.3f}"
         err = _fmt(m.get("absrel", m.get("agreement")))
-        if "agreement" in m:
+        if "absrel" not in m and "agreement" in m:
             err += " (agreement)"
+        grid = "-" if "grid_step" not in m else str(m["grid_step"]) + (
+            f" ({m['grid_probe_error']:.2g})" if m.get("grid_probe_error") is not None else "")
         rows.append([r.scene, r.matcher, f"{r.knob} = {_value(r.value)}", f"{m['obs_per_view']:.0f}",
                      _fmt(100 * m["sparse_median_rel"], 2) if "sparse_median_rel" in m else "-", err, f or "-",
-                     pr or "-", f"{m['reproj_px']:.3f}", f"{m['sfm_s_per_view']:.2f}", f"{m.get('run_s', 0):.0f}"])
+                     pr or "-", f"{m['reproj_px']:.3f}", grid, f"{m['sfm_s_per_view']:.2f}", f"{m.get('run_s', 0):.0f}"])
     return markdown_table(header, rows)
 
 

@@ -34,7 +34,9 @@ class DenseOptions:
     max_angle_deg: float = 40.0
     target_angle_deg: float = 10.0  # pairs are ranked by |log(angle / target)|
     max_view_angle_deg: float = 60.0  # maximum angle between the two optical axes
-    grid_step: int = 0  # keypoint grid spacing in original-image pixels; 0 = auto (longest side / 80, >= 2)
+    # keypoint grid spacing in original-image pixels; 0 = auto: longest side / 80 (>= 2), refined to longest side
+    # / 160 where those points are precise (mean reprojection error < FINE_GRID_MAX_ERROR of the focal length)
+    grid_step: int = 0
     max_image_size: int = 1024  # longest side of the rectified images (SGBM cost grows with their area)
     block_size: int = 5  # SGBM matching block (odd)
     uniqueness_ratio: int = 10  # SGBM: best cost must beat the second best by this many percent
@@ -55,14 +57,24 @@ class DenseOptions:
             raise ValueError("sfm.dense.max_error must be > 0")
 
 
-def auto_grid_step(width: int, height: int, step: int = 0) -> int:
-    """The grid spacing of an image: ``step`` when given, else max(2, round(longest side / 80)).
+# grid_step=0 (auto): the coarse grid first; where its points are precise, the fine one
+AUTO_GRID_CELLS = 80  # cells along the longest side: the 1/8 grid of a LoFTR-style matcher at 640 px
+FINE_GRID_CELLS = 160
+# mean reprojection error / focal length (radians) under which the coarse points count as precise (a probe
+# triangulation at 1.5 deg): calibrated captures (DTU, Middlebury) and exact synthetic poses have 0.15-1.9e-4
+# and gain from the fine grid; RGB-D trajectories (7-Scenes, fountain) have 10.7-11.9e-4 and lose, their SGBM
+# errors are correlated at the fine grid's spacing (docs/measurements/sfm.md, 2026-12-21)
+FINE_GRID_MAX_ERROR = 5e-4
+
+
+def auto_grid_step(width: int, height: int, step: int = 0, cells: int = AUTO_GRID_CELLS) -> int:
+    """The grid spacing of an image: ``step`` when given, else max(2, round(longest side / cells)).
 
     80 cells along the longest side is the coarse (1/8) grid of a LoFTR-style matcher at 640 px, the
     density of the DF-SfM points the paper's model was trained with."""
     if step > 0:
         return int(step)
-    return max(2, int(round(max(width, height) / 80.0)))
+    return max(2, int(round(max(width, height) / float(cells))))
 
 
 # --------------------------------------------------------------------------------------- pair selection
@@ -478,20 +490,23 @@ def known_view_pairs(rec, opts: DenseOptions) -> list[tuple[int, int]]:
 
 
 def dense_pair_matches(rec, pairs: list[tuple[int, int]], opts: DenseOptions, read_gray: Callable,
-                       log: Callable[[str], None] = print) -> tuple[dict[int, np.ndarray], list[PairMatches], dict]:
+                       log: Callable[[str], None] = print, cells: int = AUTO_GRID_CELLS,
+                       ) -> tuple[dict[int, np.ndarray], list[PairMatches], dict]:
     """SGBM correspondences for ``pairs`` (indices into the sorted image ids) of a posed reconstruction;
-    ``read_gray(k)`` gives image k as 8-bit grayscale.  Returns (keypoint grid per image id, PairMatches, stats)."""
+    ``read_gray(k)`` gives image k as 8-bit grayscale; ``cells``: the automatic grid's cells along the longest
+    side (``opts.grid_step`` > 0 overrides it).  Returns (keypoint grid per image id, PairMatches, stats)."""
     ids = sorted(rec.images)
     images = [rec.images[i] for i in ids]
     cams = [rec.cameras[im.camera_id] for im in images]
     poses = np.stack([im.cam_from_world().matrix() for im in images])
     C, axes = _centers_axes(poses)
     fixation = C + fixation_depths(poses)[:, None] * axes
-    steps = [auto_grid_step(c.width, c.height, opts.grid_step) for c in cams]
+    steps = [auto_grid_step(c.width, c.height, opts.grid_step, cells) for c in cams]
     grids = {ids[k]: grid_points(c.width, c.height, steps[k]) for k, c in enumerate(cams)}
     out: list[PairMatches] = []
     skipped = 0
-    log(f"[sfm] dense stereo (SGBM) on {len(pairs)} view pairs")
+    log(f"[sfm] dense stereo (SGBM) on {len(pairs)} view pairs, grid step {min(steps)}"
+        + (f"-{max(steps)}" if max(steps) > min(steps) else "") + " px")
     for a, b in pairs:
         r = match_pair(read_gray(a), cams[a], poses[a], read_gray(b), cams[b], poses[b], grids[ids[a]],
                        grids[ids[b]], fixation[[a, b]], opts)

@@ -3,6 +3,7 @@ correspondences from the dense or the learned matcher on the images' keypoint gr
 database (:mod:`murre.sfm.correspondences`) and verified against the known poses."""
 from __future__ import annotations
 
+import tempfile
 import time
 from pathlib import Path
 
@@ -10,8 +11,9 @@ import numpy as np
 
 from murre.core.errors import SceneError, SfmError
 from murre.sfm.correspondences import assemble, verify_known_poses, write_correspondences
-from murre.sfm.dense import dense_pair_matches, known_view_pairs
+from murre.sfm.dense import FINE_GRID_CELLS, FINE_GRID_MAX_ERROR, dense_pair_matches, known_view_pairs
 from murre.sfm.learned import learned_pair_matches
+from murre.sfm.reconstruction import mean_angular_error, triangulate_known
 
 __all__ = ["match_detector_free"]
 
@@ -21,7 +23,11 @@ def match_detector_free(known_rec, image_dir: Path | str, database: Path | str, 
     """``sfm.matcher=dense|loftr`` for known cameras: pairs of neighbouring views, their correspondences on
     the images' keypoint grids, written to ``database`` and verified against the known poses.
 
-    ``database`` must hold the known model's cameras and images (their ids are the model's)."""
+    ``database`` must hold the known model's cameras and images (their ids are the model's).  The dense
+    matcher's automatic grid (``grid_step=0``) matches on the coarse grid, triangulates those matches (COLMAP's
+    1.5 deg, two-view tracks kept) and, when the points' mean reprojection error is under
+    :data:`~murre.sfm.dense.FINE_GRID_MAX_ERROR` of the focal length, matches again on the fine grid
+    (``stats['grid_probe']`` says what it measured)."""
     import cv2
 
     ids = sorted(known_rec.images)
@@ -46,15 +52,33 @@ def match_detector_free(known_rec, image_dir: Path | str, database: Path | str, 
     if not pairs:
         raise SfmError(f"{image_dir}: sfm.matcher={matcher} found no pair of views to match (triangulation angles "
                        f"outside [{dense_opts.min_angle_deg}, {dense_opts.max_angle_deg}] deg or no overlap)")
-    if matcher == "dense":
-        grids, pms, stats = dense_pair_matches(known_rec, pairs, dense_opts, read_gray, log)
-    elif matcher == "loftr":
-        grids, pms, stats = learned_pair_matches(known_rec, pairs, loftr_opts, read_gray, log)
-    else:
+    if matcher not in ("dense", "loftr"):
         raise ValueError(f"detector-free matcher must be dense or loftr, got {matcher!r}")
-    keypoints, matches = assemble(grids, pms)
-    write_correspondences(database, keypoints, matches)
-    verify_known_poses(known_rec, database, dense_opts.max_error, num_threads=num_threads)
+
+    def match(**kw):
+        if matcher == "dense":
+            grids, pms, st = dense_pair_matches(known_rec, pairs, dense_opts, read_gray, log, **kw)
+        else:
+            grids, pms, st = learned_pair_matches(known_rec, pairs, loftr_opts, read_gray, log)
+        kps, ms = assemble(grids, pms)
+        write_correspondences(database, kps, ms)
+        verify_known_poses(known_rec, database, dense_opts.max_error, num_threads=num_threads)
+        return st, kps, ms
+
+    stats, keypoints, matches = match()
+    if matcher == "dense" and dense_opts.grid_step == 0:
+        with tempfile.TemporaryDirectory(dir=Path(database).parent, prefix=".tmp_grid_probe_") as tmp:
+            probe = triangulate_known(known_rec, database, image_dir, tmp, two_view_tracks=True, min_angle_deg=1.5)
+        error = mean_angular_error(probe)
+        refine = error is not None and error < FINE_GRID_MAX_ERROR
+        coarse = stats["grid_step"]
+        log(f"[sfm] dense grid: the coarse grid's points reproject within {error or 0:.2g} rad on average "
+            f"({'<' if refine else '>='} {FINE_GRID_MAX_ERROR:g}): "
+            + ("matching again on the fine grid" if refine else "the coarse grid is kept"))
+        if refine:
+            stats, keypoints, matches = match(cells=FINE_GRID_CELLS)
+        stats["grid_probe"] = {"coarse_grid_step": coarse, "mean_angular_error": error, "refined": refine,
+                               "max_error": FINE_GRID_MAX_ERROR}
     import pycolmap
 
     db = pycolmap.Database.open(str(database))

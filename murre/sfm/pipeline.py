@@ -35,7 +35,7 @@ from murre.core.stages import StageRecords
 from murre.depth.sparse import all_view_points, save_view_points, sparse_path
 from murre.scene import Scene, SceneError, load_scene, read_model, write_model
 from murre.scene.images import verify_image
-from murre.sfm.dense import DenseOptions
+from murre.sfm.dense import AUTO_GRID_CELLS, FINE_GRID_CELLS, FINE_GRID_MAX_ERROR, DenseOptions, auto_grid_step
 from murre.sfm.detector_free import match_detector_free
 from murre.sfm.features import CAMERA_MODES, extract_features, resolve_sift_settings, seed_database_from_model
 from murre.sfm.learned import LearnedMatcherError, LoftrOptions, check_loftr, find_weights
@@ -78,7 +78,7 @@ class SfmOptions:
     max_epipolar_error: float = 4.0  # SIFT: two-view verification inlier threshold (px; COLMAP default 4)
     verification: str = "auto"  # SIFT: ransac | known_poses (epipolar check against the known cameras) | auto
     two_view_tracks: bool = True  # known poses: keep points seen by two images only (COLMAP drops them)
-    # known poses: degrees, or auto: a quarter of the scene's median triangulation angle, clipped to [1.5, 5]
+    # known poses: degrees, or auto: a fifth of the scene's median triangulation angle, clipped to [1.5, 5]
     # (murre.sfm.reconstruction.auto_min_angle; what fixed values cost per scene: docs/measurements/sfm.md)
     min_triangulation_angle: float | str = "auto"
     undistort: bool = True
@@ -158,7 +158,8 @@ def sfm_space_needs(image_stats: dict[str, list], options: "SfmOptions", matcher
 
     * features: every image's keypoints (SIFT: at most ``num_features``, the resolved ``max_num_features``,
       and one per :data:`PIXELS_PER_FEATURE` pixels of the image as SIFT sees it, at most ``max_image_size``
-      on the long side; ``num_features=None`` for a detector-free matcher: its keypoint grid) at
+      on the long side; ``num_features=None`` for a detector-free matcher: its keypoint grid, the automatic
+      one at its fine step) at
       :data:`DB_BYTES_PER_FEATURE`, times :data:`WAL_PEAK_FACTOR` for the write-ahead log;
     * matching: the matched pairs' matches and inlier matches (a quarter of the features, 8 bytes each,
       twice), times the same factor;
@@ -166,8 +167,8 @@ def sfm_space_needs(image_stats: dict[str, list], options: "SfmOptions", matcher
       when a camera may be distorted the undistorted images (written in the input format: 1.2 x the inputs);
     * sparse: the per-view points (40 bytes per keypoint at most)."""
 
-    def grid(w: int, h: int) -> int:
-        step = options.dense.grid_step or max(2, max(w, h) // 80)
+    def grid(w: int, h: int) -> int:  # the automatic grid at its finest (where the probe refines it)
+        step = auto_grid_step(w, h, options.dense.grid_step, FINE_GRID_CELLS)
         return (w // step + 1) * (h // step + 1)
 
     def sift(w: int, h: int) -> int:
@@ -329,8 +330,9 @@ def _run_sfm(scene: Scene, options: SfmOptions, work: Path, force: bool, log: Ca
         verification = "known_poses" if known is not None else "ransac"
     if verification == "known_poses" and known is None:
         raise SfmError(f"{scene.root}: sfm.verification=known_poses needs known cameras (sparse/0)")
-    if matcher == "dense":
-        match_opts = o["dense"]
+    if matcher == "dense":  # the automatic grid's rule is part of it (a changed rule matches again)
+        match_opts = {**o["dense"], **({"auto_grid": [AUTO_GRID_CELLS, FINE_GRID_CELLS, FINE_GRID_MAX_ERROR]}
+                                       if options.dense.grid_step == 0 else {})}
     elif matcher == "loftr":
         match_opts = {"dense": o["dense"], "loftr": {**o["loftr"], "weights": _weights_fingerprint(options.loftr)}}
     else:

@@ -15,9 +15,10 @@ MAPPERS = ("incremental", "global")
 
 # sfm.min_triangulation_angle=auto: triangulate at COLMAP's 1.5 deg, then drop the points whose triangulation angle
 # is under AUTO_ANGLE_FRACTION x the scene's median one (their depth error, which grows as 1 / angle, is more than
-# 4x the median point's), the threshold clipped to AUTO_ANGLE_RANGE.  Video with small baselines (7-Scenes) keeps
-# COLMAP's 1.5 deg, a capture around an object (fountain) about 3 deg, wide baselines 5: docs/measurements/sfm.md
-AUTO_ANGLE_FRACTION = 0.25
+# 5x the median point's), the threshold clipped to AUTO_ANGLE_RANGE.  Video with small baselines (7-Scenes) keeps
+# COLMAP's 1.5 deg, a capture around an object (fountain) 2.5-3.3 deg, wide baselines 5.  A quarter instead of a
+# fifth lost 1.5 % F on 7-Scenes with the dense matcher (1.8 deg there): docs/measurements/sfm.md, 2026-12-21
+AUTO_ANGLE_FRACTION = 0.2
 AUTO_ANGLE_RANGE = (1.5, 5.0)
 
 
@@ -48,6 +49,15 @@ def auto_min_angle(angles: np.ndarray) -> float:
     if len(angles) == 0:
         return AUTO_ANGLE_RANGE[0]
     return float(np.clip(AUTO_ANGLE_FRACTION * np.median(angles), *AUTO_ANGLE_RANGE))
+
+
+def mean_angular_error(rec) -> float | None:
+    """The mean over the model's points of their mean reprojection error (COLMAP's), divided by the median focal
+    length of its registered views' cameras (radians, so comparable across image sizes); None without points."""
+    if rec is None or not rec.num_points3D():
+        return None
+    focal = np.median([rec.images[i].camera.mean_focal_length() for i in rec.reg_image_ids()])
+    return float(rec.compute_mean_reprojection_error() / focal)
 
 
 def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, out_dir: Path | str,
