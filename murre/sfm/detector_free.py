@@ -72,8 +72,8 @@ def match_detector_free(known_rec, image_dir: Path | str, database: Path | str, 
         error = mean_angular_error(probe)
         refine = error is not None and error < FINE_GRID_MAX_ERROR
         coarse = stats["grid_step"]
-        log(f"[sfm] dense grid: the coarse grid's points reproject within {error or 0:.2g} rad on average "
-            f"({'<' if refine else '>='} {FINE_GRID_MAX_ERROR:g}): "
+        log(f"[sfm] dense grid: the coarse grid's points reproject {error or 0:.2g} x the focal length off on "
+            f"average ({'<' if refine else '>='} {FINE_GRID_MAX_ERROR:g}): "
             + ("matching again on the fine grid" if refine else "the coarse grid is kept"))
         if refine:
             stats, keypoints, matches = match(cells=FINE_GRID_CELLS)
