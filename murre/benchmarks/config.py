@@ -156,7 +156,9 @@ class DtuBenchmark(BenchmarkOptions):
         "benchmark.recon_overrides": "Murre's DTU fusion parameters (Fusibile consistency, TSDF res, depth_max) are "
         "unspecified (issue #27); SfM: the paper triangulates DTU's known cameras with DF-SfM (LoFTR matches), whose "
         "weights cannot be downloaded here, so sfm.matcher=dense (rectified SGBM, left-right checked) stands in "
-        "(sfm.matcher=loftr with sfm.loftr.weights=DIR where LoFTR weights exist locally)",
+        "(sfm.matcher=loftr with sfm.loftr.weights=DIR where LoFTR weights exist locally); its automatic grid takes "
+        "the fine step (longest side / 160) on DTU's calibrated views, about 4x LoFTR's coarse density: "
+        "sfm.dense.grid_step=N fixes it",
         "seed": "the reference's down-sampling shuffle is unseeded; ours is seeded"})
 
 
