@@ -152,20 +152,20 @@ def test_triangulation_angles_and_the_automatic_threshold(synthetic_known, tmp_p
 
 def test_a_changed_auto_angle_rule_recomputes_the_triangulation(tmp_path, monkeypatch):
     """The reconstruction stage's fingerprint holds the rule of min_triangulation_angle=auto, not only the word."""
-    import murre.sfm.pipeline
+    import murre.sfm.reconstruction
 
     syn = generate_scene(tmp_path / "s", SyntheticSceneConfig(seed=4, kind="object", num_views=4, arc_deg=90,
                                                               write_known_cameras=True))
     run_sfm(syn.root, SfmOptions(), log=lambda s: None)
     again = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
     assert again.summary["stages"]["reconstruction"].get("cached")
-    rule = murre.sfm.pipeline.AUTO_ANGLE_FRACTION
-    monkeypatch.setattr(murre.sfm.pipeline, "AUTO_ANGLE_FRACTION", rule + 0.1)
+    rule = murre.sfm.reconstruction.AUTO_ANGLE_FRACTION
+    monkeypatch.setattr(murre.sfm.reconstruction, "AUTO_ANGLE_FRACTION", rule + 0.1)
     changed = run_sfm(syn.root, SfmOptions(), log=lambda s: None)
     assert not changed.summary["stages"]["reconstruction"].get("cached")
     assert changed.summary["stages"]["matching"].get("cached")
     fixed = run_sfm(syn.root, SfmOptions(min_triangulation_angle=5.0), log=lambda s: None)  # a number: rule not in it
-    monkeypatch.setattr(murre.sfm.pipeline, "AUTO_ANGLE_FRACTION", rule)
+    monkeypatch.setattr(murre.sfm.reconstruction, "AUTO_ANGLE_FRACTION", rule)
     assert not fixed.summary["stages"]["reconstruction"].get("cached")
     assert run_sfm(syn.root, SfmOptions(min_triangulation_angle=5.0), log=lambda s: None).summary["stages"][
         "reconstruction"].get("cached")

@@ -199,7 +199,7 @@ def test_the_automatic_grid_is_fine_only_where_the_points_are_precise(tmp_path, 
     half of FINE_GRID_MAX_ERROR of the focal length and are matched again on the fine grid (/ 160); poses about
     0.1 deg and 0.5 % off are not (their points reproject over twice the threshold).  The probe's error measure
     is checked against a numpy reprojection of the final model."""
-    import murre.sfm.pipeline
+    import murre.sfm.dense
     from murre.sfm.dense import FINE_GRID_MAX_ERROR
     from murre.sfm.reconstruction import mean_angular_error
 
@@ -240,7 +240,7 @@ def test_the_automatic_grid_is_fine_only_where_the_points_are_precise(tmp_path, 
     # the rule is part of the matching stage's fingerprint; an explicit step has no probe
     again = run_sfm(noisy, SfmOptions(matcher="dense"), log=lambda s: None)
     assert again.summary["stages"]["matching"].get("cached")
-    monkeypatch.setattr(murre.sfm.pipeline, "FINE_GRID_MAX_ERROR", 2 * FINE_GRID_MAX_ERROR)
+    monkeypatch.setattr(murre.sfm.dense, "FINE_GRID_MAX_ERROR", 2 * FINE_GRID_MAX_ERROR)
     assert not run_sfm(noisy, SfmOptions(matcher="dense"), log=lambda s: None).summary["stages"]["matching"].get("cached")
     fixed = run_sfm(noisy, SfmOptions(matcher="dense", dense=DenseOptions(grid_step=coarse)), log=lambda s: None)
     assert "grid_probe" not in fixed.summary["stages"]["matching"]["stats"]

@@ -51,8 +51,8 @@ from murre.scene import opencv_to_colmap_K, read_model, views_from_reconstructio
 from murre.scene.importers import import_7scenes, import_cameras, import_scene, populate_scene_images, read_intrinsics
 from murre.scene.synthetic import SyntheticSceneConfig, generate_scene, load_synthetic_scene
 from murre.sfm import SfmOptions, load_sfm, run_sfm
-from murre.sfm.dense import AUTO_GRID_CELLS, FINE_GRID_CELLS, FINE_GRID_MAX_ERROR
-from murre.sfm.reconstruction import AUTO_ANGLE_FRACTION, AUTO_ANGLE_RANGE, point_triangulation_angles
+from murre.sfm.dense import auto_grid_rule
+from murre.sfm.reconstruction import auto_angle_rule, point_triangulation_angles
 
 __all__ = ["sensor_reference", "SCENES", "SWEEPS", "BenchScene", "Run", "prepare_scene", "run_variant", "run_bench", "choice_rows",
            "results_table"]
@@ -421,9 +421,9 @@ def auto_rules(opts: dict) -> dict:
     """The rules behind the automatic values among ``opts`` (a changed rule is a new measurement)."""
     rules = {}
     if opts.get("min_triangulation_angle") == "auto":
-        rules["angle"] = [AUTO_ANGLE_FRACTION, list(AUTO_ANGLE_RANGE)]
+        rules["angle"] = auto_angle_rule()
     if opts.get("matcher") == "dense" and opts.get("dense.grid_step") == 0:
-        rules["grid"] = [AUTO_GRID_CELLS, FINE_GRID_CELLS, FINE_GRID_MAX_ERROR]
+        rules["grid"] = auto_grid_rule()
     return rules
 
 

@@ -67,6 +67,11 @@ FINE_GRID_CELLS = 160
 FINE_GRID_MAX_ERROR = 5e-4
 
 
+def auto_grid_rule() -> list:
+    """The rule of ``grid_step=0`` as data, for the fingerprints of what it decides (a changed rule is new work)."""
+    return [AUTO_GRID_CELLS, FINE_GRID_CELLS, FINE_GRID_MAX_ERROR]
+
+
 def auto_grid_step(width: int, height: int, step: int = 0, cells: int = AUTO_GRID_CELLS) -> int:
     """The grid spacing of an image: ``step`` when given, else max(2, round(longest side / cells)).
 

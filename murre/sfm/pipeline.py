@@ -35,12 +35,12 @@ from murre.core.stages import StageRecords
 from murre.depth.sparse import all_view_points, save_view_points, sparse_path
 from murre.scene import Scene, SceneError, load_scene, read_model, write_model
 from murre.scene.images import verify_image
-from murre.sfm.dense import AUTO_GRID_CELLS, FINE_GRID_CELLS, FINE_GRID_MAX_ERROR, DenseOptions, auto_grid_step
+from murre.sfm.dense import FINE_GRID_CELLS, DenseOptions, auto_grid_rule, auto_grid_step
 from murre.sfm.detector_free import match_detector_free
 from murre.sfm.features import CAMERA_MODES, extract_features, resolve_sift_settings, seed_database_from_model
 from murre.sfm.learned import LearnedMatcherError, LoftrOptions, check_loftr, find_weights
 from murre.sfm.matching import DETECTOR_FREE_MATCHERS, MATCHERS, match_features, resolve_matcher
-from murre.sfm.reconstruction import AUTO_ANGLE_FRACTION, AUTO_ANGLE_RANGE, MAPPERS, map_unknown, triangulate_known
+from murre.sfm.reconstruction import MAPPERS, auto_angle_rule, map_unknown, triangulate_known
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 CACHE_VERSION = 3  # bump when a stage changes what it computes, so old caches are not reused
@@ -331,8 +331,7 @@ def _run_sfm(scene: Scene, options: SfmOptions, work: Path, force: bool, log: Ca
     if verification == "known_poses" and known is None:
         raise SfmError(f"{scene.root}: sfm.verification=known_poses needs known cameras (sparse/0)")
     if matcher == "dense":  # the automatic grid's rule is part of it (a changed rule matches again)
-        match_opts = {**o["dense"], **({"auto_grid": [AUTO_GRID_CELLS, FINE_GRID_CELLS, FINE_GRID_MAX_ERROR]}
-                                       if options.dense.grid_step == 0 else {})}
+        match_opts = {**o["dense"], **({"auto_grid": auto_grid_rule()} if options.dense.grid_step == 0 else {})}
     elif matcher == "loftr":
         match_opts = {"dense": o["dense"], "loftr": {**o["loftr"], "weights": _weights_fingerprint(options.loftr)}}
     else:
@@ -342,7 +341,7 @@ def _run_sfm(scene: Scene, options: SfmOptions, work: Path, force: bool, log: Ca
     fp["reconstruction"] = _hash([fp["matching"], options.mapper if known is None else "triangulate", options.seed,
                                   options.min_num_matches, options.abs_pose_min_num_inliers,
                                   [options.two_view_tracks, options.min_triangulation_angle,
-                                   *([AUTO_ANGLE_FRACTION, list(AUTO_ANGLE_RANGE)]  # the rule of "auto" is part of it
+                                   *(auto_angle_rule()  # the rule of "auto" is part of it
                                      if options.min_triangulation_angle == "auto" else [])]
                                   if known is not None else None])
     fp["undistortion"] = _hash([fp["reconstruction"], options.undistort])

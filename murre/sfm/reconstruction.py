@@ -22,6 +22,11 @@ AUTO_ANGLE_FRACTION = 0.2
 AUTO_ANGLE_RANGE = (1.5, 5.0)
 
 
+def auto_angle_rule() -> list:
+    """The rule of ``min_triangulation_angle=auto`` as data, for the fingerprints of what it decides."""
+    return [AUTO_ANGLE_FRACTION, list(AUTO_ANGLE_RANGE)]
+
+
 def point_triangulation_angles(rec) -> tuple[np.ndarray, np.ndarray]:
     """(point3D ids, their triangulation angles in degrees): over pairs of a point's rays (camera centre to point),
     the largest angle, each pair's folded to at most 90 deg as COLMAP's triangulation and its filter test it."""
