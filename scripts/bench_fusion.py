@@ -11,8 +11,8 @@ runs in a fresh process that reports its peak RSS (VmHWM), its RSS after the imp
 With ``--work-dir``: the fusions of a reconstruction's work folder (its depth, SfM and the fusion stage's
 default options), interleaved: TSDF, point fusion at the output's resolution, point fusion with
 ``keep_all`` (every pixel checked); then the output-resolution cloud against the full-resolution one merged
-per voxel (counts, Chamfer distance in voxels).  The logic is in ``murre.fusion.bench`` (the work-folder mode:
-``murre.reconstruct.bench``, which reads a work folder as reconstruct's fusion stage does).
+per voxel (counts, Chamfer distance in voxels).  The logic is in ``murre.fusion.bench`` (the work folder is
+read as its fusion stage reads it, ``murre.fusion.work``).
 """
 from __future__ import annotations
 
@@ -25,7 +25,6 @@ from pathlib import Path
 def main(argv=None) -> int:
     from murre.core.bench import machine_line, print_table
     from murre.fusion import bench
-    from murre.reconstruct import bench as reconstruct_bench
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, nargs="+", default=[20, 200])
@@ -50,10 +49,10 @@ def main(argv=None) -> int:
     print(machine_line(), flush=True)
     if a.work_dir:
         with tempfile.TemporaryDirectory(prefix="bench_fusion_") as tmp:
-            rows, cmp = reconstruct_bench.fusion_work_dir_benchmark(a.work_dir, Path(tmp), a.methods or ["tsdf", "points", "points_full"],
-                                                 a.repeats, a.threads)
+            rows, cmp = bench.fusion_work_dir_benchmark(a.work_dir, Path(tmp), a.methods or ["tsdf", "points", "points_full"],
+                                                        a.repeats, a.threads)
         print()
-        print_table(rows, reconstruct_bench.FUSION_WORK_DIR_COLUMNS, f"{machine_line()}; median of {a.repeats} interleaved round(s)")
+        print_table(rows, bench.FUSION_WORK_DIR_COLUMNS, f"{machine_line()}; median of {a.repeats} interleaved round(s)")
         if cmp:
             print(f"\noutput resolution vs full resolution merged per voxel ({cmp['voxel']:.4g}): "
                   f"{cmp['points']} vs {cmp['full_points']} points (ratio {cmp['count_ratio']:.4f}), Chamfer "

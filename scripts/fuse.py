@@ -6,7 +6,7 @@ WORK/mesh.ply (TSDF) and WORK/points.ply (consistency-checked point cloud), in t
     python scripts/fuse.py SCENE_DIR work_dir=W fusion=coarse fusion.method=tsdf fusion.tsdf.voxel_size=0.01
 
 The options are reconstruct's: the same config (configs/reconstruct.yaml, the ``fusion`` group whose
-schema is ``murre.reconstruct.FusionOptions``), the same keys and the same defaults, so this script and
+schema is ``murre.fusion.work.FusionOptions``), the same keys and the same defaults, so this script and
 the fusion stage of ``scripts/reconstruct.py`` give the same mesh from the same depth.  Only ``fusion.*``,
 ``work_dir`` and ``progress`` are used.  Sizes are in scene units; left out, they are derived from the
 extent of the SfM points.  Bad input stops with a one-line error and exit code 2.
@@ -18,7 +18,8 @@ from pathlib import Path
 
 from murre.core.cli import run_main
 from murre.core.errors import SceneError
-from murre.reconstruct import fuse_work_dir, options_from_argv
+from murre.fusion import fuse_work_dir
+from murre.reconstruct import options_from_argv
 
 USAGE = "python scripts/fuse.py SCENE_DIR [work_dir=W] [fusion.method=tsdf] ..."
 

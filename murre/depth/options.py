@@ -1,5 +1,6 @@
-"""The depth model's options: the model group of the configs (:class:`ModelOptions`, ``configs/model/``) and
-the inference defaults a checkpoint stores (:class:`InferenceDefaults`).
+"""The depth stage's options: the model group of the configs (:class:`ModelOptions`, ``configs/model/``), the
+inference defaults a checkpoint stores (:class:`InferenceDefaults`) and the stage's own group
+(:class:`DepthOptions`, ``configs/depth/``: the source, the processes, the size cap).
 
 One name per knob: ``num_inference_steps``, ``ensemble_size``, ``processing_resolution``, ``alignment`` (the
 pipeline's call arguments).  A checkpoint's ``model_index.json`` stores its defaults under the release's
@@ -8,14 +9,20 @@ is the one place those names are mapped to ours (:meth:`InferenceDefaults.from_c
 :meth:`InferenceDefaults.checkpoint_config` writes them)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Mapping
 
 from murre.core.errors import ConfigError
 from murre.depth.align import ALIGNMENT_METHODS
+from murre.depth.baseline import BaselineOptions
 
-__all__ = ["ModelOptions", "InferenceDefaults", "CHECKPOINT_KEYS", "PREDICT_KEYS", "DTYPES", "SCHEDULERS"]
+__all__ = ["ModelOptions", "InferenceDefaults", "DepthOptions", "resolve_source", "CHECKPOINT_KEYS", "PREDICT_KEYS",
+           "DTYPES", "SCHEDULERS", "DEPTH_SOURCES", "DEFAULT_MAX_RESOLUTION"]
 
+#: default cap on the longer side of a depth map (px): the model predicts at its processing resolution
+#: (768 for the release) and upsamples, so larger maps only cost time, memory and disk
+DEFAULT_MAX_RESOLUTION = 2048
+DEPTH_SOURCES = ("auto", "murre", "baseline")
 DTYPES = ("auto", "fp32", "float32", "fp16", "float16", "half", "bf16", "bfloat16")
 SCHEDULERS = ("ddim", "lcm")
 
@@ -112,3 +119,38 @@ class ModelOptions:
 #: the model group's keys that are call arguments of ``MurrePipeline.predict_views`` (the rest: runtime)
 PREDICT_KEYS = ("num_inference_steps", "ensemble_size", "processing_resolution", "match_input_resolution",
                 "alignment", "batch_size")
+
+
+@dataclass
+class DepthOptions:
+    """The depth group (``configs/depth/``, reconstruct's ``depth.*``): which source gives the depth, how many
+    processes share the views, the size cap, the baseline source's options."""
+
+    source: str = "auto"  # auto (murre when model.checkpoint is set, else baseline) | murre | baseline
+    num_processes: int = 1  # >1 without a launcher: views split across spawned processes (one GPU each when available)
+    min_points: int = 10  # views with fewer SfM points get no depth (both sources)
+    max_resolution: int = DEFAULT_MAX_RESOLUTION  # longer side of a depth map (px); larger images are downscaled; 0: no cap
+    barrier_timeout_s: float = 6 * 3600.0  # several processes: how long one waits for the others at a meeting point
+    baseline: BaselineOptions = field(default_factory=BaselineOptions)
+
+    def validate(self) -> None:
+        if self.source not in DEPTH_SOURCES:
+            raise ConfigError(f"depth.source must be one of {DEPTH_SOURCES}, got {self.source!r}")
+        if self.num_processes < 1:
+            raise ConfigError(f"depth.num_processes must be >= 1, got {self.num_processes}")
+        if self.min_points < 1:
+            raise ConfigError(f"depth.min_points must be >= 1, got {self.min_points}")
+        if self.max_resolution < 0 or 0 < self.max_resolution < 16:
+            raise ConfigError(f"depth.max_resolution must be 0 (no cap) or >= 16 px, got {self.max_resolution}")
+        if not self.barrier_timeout_s > 0:
+            raise ConfigError(f"depth.barrier_timeout_s must be > 0, got {self.barrier_timeout_s}")
+        self.baseline.validate()
+
+
+def resolve_source(depth: DepthOptions, checkpoint: str | None) -> str:
+    """``murre`` or ``baseline``: ``depth.source``, where ``auto`` is murre when there is a checkpoint."""
+    if depth.source == "auto":
+        return "murre" if checkpoint else "baseline"
+    if depth.source == "murre" and not checkpoint:
+        raise ConfigError("depth.source=murre needs model.checkpoint=PATH (a local Murre checkpoint folder)")
+    return depth.source

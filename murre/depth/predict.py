@@ -44,13 +44,9 @@ from murre.scene.images import read_rgb, verify_image
 __all__ = ["DepthFiles", "depth_files", "is_finished", "depth_to_png16", "colorize_depth", "write_depth_outputs",
            "load_depth", "view_generator", "predict_scene", "SceneSummary", "pipeline_from_config",
            "PREDICT_KEYS", "ModelOptions", "model_options", "NonFiniteDepthError", "check_finite_outputs",
-           "checkpoint_identity", "source_fingerprint", "check_checkpoint", "capped_size", "resize_view",
-           "DEFAULT_MAX_RESOLUTION"]
+           "checkpoint_identity", "source_fingerprint", "check_checkpoint", "capped_size", "resize_view"]
 
 PNG16_MAX = 65535
-#: default cap on the longer side of a depth map (px): the model predicts at its processing resolution
-#: (768 for the release) and upsamples, so larger maps only cost time, memory and disk
-DEFAULT_MAX_RESOLUTION = 2048
 
 
 class NonFiniteDepthError(UsageError):

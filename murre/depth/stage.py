@@ -2,11 +2,11 @@
 on spawned local processes (a gloo group) or on launched ranks (``accelerate launch`` / ``torchrun``).
 
 All of them run the same code, :func:`run_share`; the views of a shard go through :func:`run_views`.  The
-*job* crosses process boundaries, so it holds plain values only: ``work_dir``, ``image_dir``, ``source``
-(``murre`` | ``baseline``), ``fingerprint``, ``min_points``, ``progress``, ``sizes``, ``max_resolution``,
-``baseline`` (the BaselineOptions fields), ``model`` (the model group), ``conditioning`` (overrides),
-``deterministic``, ``barrier_timeout_s``.  The caller (reconstruct's depth stage) decides which views are
-still to compute and records the stage."""
+*job* (:func:`depth_job`) crosses process boundaries, so it holds plain values only: ``work_dir``,
+``image_dir``, ``source`` (``murre`` | ``baseline``), ``fingerprint``, ``min_points``, ``progress``, ``sizes``,
+``max_resolution``, ``baseline`` (the BaselineOptions fields), ``model`` (the model group), ``conditioning``
+(overrides), ``deterministic``, ``barrier_timeout_s``.  The caller (reconstruct's depth stage) decides which
+views are still to compute and records the stage."""
 from __future__ import annotations
 
 import os
@@ -22,10 +22,11 @@ from murre.core.schema import build_options
 from murre.depth.baseline import BaselineOptions, BaselineSource
 from murre.depth.conditioning import ConditioningConfig
 from murre.depth.distributed import spawn_group
+from murre.depth.options import DepthOptions, ModelOptions
 from murre.depth.predict import pipeline_from_config, predict_scene
 from murre.depth.sparse import sparse_path
 
-__all__ = ["DepthStageError", "shard", "run_views", "run_share", "run_sharded", "follow_depth_job"]
+__all__ = ["DepthStageError", "shard", "depth_job", "run_views", "run_share", "run_sharded", "follow_depth_job"]
 
 
 class DepthStageError(UsageError):
@@ -37,6 +38,19 @@ def shard(items: Sequence, rank: int, world: int) -> list:
     if world < 1 or not 0 <= rank < world:
         raise ValueError(f"bad shard {rank}/{world}")
     return list(items[rank::world])
+
+
+def depth_job(work_dir: Path | str, image_dir: Path | str, views: Sequence, source: str, fingerprint: str,
+              options: DepthOptions, model: ModelOptions, conditioning: ConditioningConfig, *, progress: bool = True,
+              deterministic: bool = False) -> dict:
+    """The job of a depth stage: its views' sizes (``views``: anything with ``name``, ``width``, ``height``),
+    the source, the stage's ``fingerprint`` and its options, as plain values."""
+    return {"work_dir": str(work_dir), "image_dir": str(image_dir), "source": source, "fingerprint": fingerprint,
+            "min_points": int(options.min_points), "progress": bool(progress),
+            "sizes": {v.name: [int(v.width), int(v.height)] for v in views},
+            "max_resolution": int(options.max_resolution), "baseline": asdict(options.baseline),
+            "model": asdict(model), "conditioning": asdict(conditioning), "deterministic": bool(deterministic),
+            "barrier_timeout_s": float(options.barrier_timeout_s)}
 
 
 def run_views(job: dict, names: Sequence[str], device: str | None = None, position: int = 0,

@@ -5,8 +5,8 @@ Two benchmarks, each printing beside a stage's time its work and rate:
 * :func:`rss_benchmark`: peak memory (RSS) and time of the TSDF and the point fusion against the number of
   views (a synthetic room rendered at each count, each fusion in a fresh process): streaming means the
   volume, not the views.
-* the fusions of a reconstruction's work folder: :func:`murre.reconstruct.bench.fusion_work_dir_benchmark`
-  (it reads the work folder as reconstruct's fusion stage does), with :func:`fuse_once` and :func:`chamfer`.
+* :func:`fusion_work_dir_benchmark`: the fusions of a reconstruction's work folder (read as its fusion stage
+  reads it, :func:`murre.fusion.work.fuse_work_dir`), with :func:`fuse_once` and :func:`chamfer`.
 
 Work: the TSDF integrates every pixel with depth into the voxels of its blocks; the point fusion checks
 pixels against up to ``num_neighbors`` neighbours each (``checked`` pixels x neighbours = the checks).
@@ -14,6 +14,7 @@ pixels against up to ``num_neighbors`` neighbours each (``checked`` pixels x nei
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -24,12 +25,17 @@ from typing import Callable
 
 import numpy as np
 
-from murre.core.bench import rate, si
+from murre.core.bench import machine_line, rate, si
 from murre.core.memory import peak_rss_bytes, rss_bytes
-from murre.fusion import FusionView, PointFusionOptions, TsdfOptions, fuse_points, fuse_tsdf, scene_bounds
+from murre.fusion.ply import read_points_ply
+from murre.fusion.points import PointFusionOptions, VoxelMerge, fuse_points
+from murre.fusion.tsdf import TsdfOptions, fuse_tsdf, resolve_geometry
+from murre.fusion.views import FusionView, fusion_views, scene_bounds, sfm_points
+from murre.fusion.work import FusionOptions, point_neighbors
 from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
-__all__ = ["prepare_room", "room_views", "fuse_once", "rss_worker", "rss_benchmark", "chamfer"]
+__all__ = ["prepare_room", "room_views", "fuse_once", "rss_worker", "rss_benchmark", "chamfer", "fusion_work_dir_inputs",
+           "fusion_work_dir_benchmark", "FUSION_WORK_DIR_COLUMNS"]
 
 
 def prepare_room(folder: Path, n: int, width: int, height: int, seed: int = 11) -> float:
@@ -162,3 +168,68 @@ def chamfer(A: np.ndarray, B: np.ndarray) -> tuple[float, float, float]:
     ab = float(cKDTree(B).query(A)[0].mean())
     ba = float(cKDTree(A).query(B)[0].mean())
     return 0.5 * (ab + ba), ab, ba
+
+
+# ------------------------------------------------------------------------------ fusion of a work folder
+def fusion_work_dir_inputs(work_dir: Path, fusion_options=None):
+    """(views, bounds, neighbours, voxel, options) of a reconstruction's work folder, as its fusion stage
+    sees them (:func:`murre.fusion.work.fuse_work_dir`)."""
+    fo = fusion_options or FusionOptions()
+    fo.validate()
+    views = fusion_views(work_dir, log=lambda s: None, max_resolution=fo.max_resolution)
+    bounds = scene_bounds(sfm_points(work_dir))
+    voxel = fo.points.voxel_size or resolve_geometry(views, bounds, fo.tsdf).voxel_size
+    return views, bounds, point_neighbors(work_dir, views, fo), voxel, fo
+
+
+def _merged_full_cloud(path: Path, voxel: float) -> np.ndarray:
+    """The full-resolution cloud (every consistent pixel) merged per voxel: the default output before the
+    output-resolution check."""
+    P, C = read_points_ply(path)
+    m = VoxelMerge(voxel)
+    m.add(P, C if C is not None else np.zeros_like(P))
+    return m.result()[0]
+
+
+def fusion_work_dir_benchmark(work_dir: Path, out_dir: Path, methods=("tsdf", "points", "points_full"), repeats: int = 1,
+                       threads: int | None = None, say: Callable[[str], None] = print) -> tuple[list[dict], dict]:
+    """The fusions of a work folder, interleaved ``repeats`` times (median time); returns the rows and the
+    comparison of the output-resolution cloud with the full-resolution one (when both ran).  ``threads``:
+    the point fusion's (``points.threads``; the TSDF's are Open3D's, ``OMP_NUM_THREADS``)."""
+    views, bounds, nb, voxel, fo = fusion_work_dir_inputs(work_dir)
+    if threads is not None:
+        fo.points.threads = int(threads)
+    pixels_in = depth_pixels(views)
+    w, h = views[0].capped_size() or views[0].depth_size
+    say(f"{work_dir}: {len(views)} views, depth {w}x{h}, {si(pixels_in)}px with depth, voxel {voxel:.4g}; "
+        f"point fusion threads {fo.points.threads or 'all'}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
+    runs: dict[str, list[dict]] = {m: [] for m in methods}
+    for r in range(max(1, repeats)):
+        for m in methods:
+            res = fuse_once(m, views, bounds, out_dir, voxel=voxel, tsdf_options=fo.tsdf, point_options=fo.points,
+                            neighbors=nb)
+            runs[m].append(res)
+            say(f"  round {r + 1}: {m} {res['seconds']:.2f} s -> {res['output']}  ({machine_line()})")
+    labels = {"tsdf": "tsdf", "points": "points (output resolution)", "points_full": "points keep_all (every pixel)"}
+    rows = []
+    for m in methods:
+        med = sorted(runs[m], key=lambda x: x["seconds"])[(len(runs[m]) - 1) // 2]  # the (lower) median run
+        rows.append(result_row(labels[m], med, pixels_in))
+    if "tsdf" in runs:  # per round (the runs of one round saw the same load), then the median
+        for row, m in zip(rows, methods):
+            per_round = sorted(a["seconds"] / b["seconds"] for a, b in zip(runs[m], runs["tsdf"]))
+            row["s / tsdf"] = per_round[(len(per_round) - 1) // 2]
+            row["s / tsdf per round"] = " ".join(f"{x:.2f}" for x in (a["seconds"] / b["seconds"]
+                                                                        for a, b in zip(runs[m], runs["tsdf"])))
+    comparison = {}
+    if "points" in runs and "points_full" in runs:
+        fast = read_points_ply(runs["points"][-1]["path"])[0]
+        full = _merged_full_cloud(Path(runs["points_full"][-1]["path"]), voxel)
+        cd, ab, ba = chamfer(fast, full)
+        comparison = {"voxel": voxel, "points": len(fast), "full_points": len(full), "count_ratio": len(fast) / len(full),
+                      "chamfer_voxels": cd / voxel, "fast_to_full_voxels": ab / voxel, "full_to_fast_voxels": ba / voxel,
+                      "checked_fraction": runs["points"][-1]["checked"] / max(runs["points"][-1]["pixels"], 1)}
+    return rows, comparison
+
+
+FUSION_WORK_DIR_COLUMNS = ["fusion", "s", "s / tsdf", "s / tsdf per round", "input px", "input px/s", "work", "work/s", "checks/s", "output"]

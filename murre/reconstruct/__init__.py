@@ -33,12 +33,13 @@ Configuration: ``configs/reconstruct.yaml`` (Hydra) or any mapping with the same
 
 The package, one module per job::
 
-    config.py    the options dataclasses (the one schema, registered in Hydra's ConfigStore), the strict
-                 builder (types checked, keys named), load_config / options_from_config / options_from_argv
+    config.py    RunOptions (the one schema, registered in Hydra's ConfigStore; each group's dataclass lives
+                 in its stage: murre.depth.options.DepthOptions, murre.fusion.work.FusionOptions, ...),
+                 load_config / options_from_config / options_from_argv
     depth.py     the depth stage of a run: fingerprint, views to compute, record (the views themselves run in
                  murre.depth.stage: one process, spawned processes or launched ranks)
     report.py    report.html: one self-contained page per run
-    run.py       reconstruct(): the options, each stage given its own, run.json, fuse_work_dir, the summary
+    run.py       reconstruct(): the options, each stage given its own, run.json, the summary
 
 The work folder's infrastructure lives in murre.core, shared with SfM and the scripts: the stage engine
 (murre.core.stages: fingerprints, records, outputs, why a stage runs again), the lock (murre.core.lock) and
@@ -46,15 +47,14 @@ the atomic writes (murre.core.atomic).
 """
 from murre.core.errors import ConfigError
 from murre.depth.conditioning import ConditioningConfig
-from murre.depth.options import ModelOptions
+from murre.depth.options import DepthOptions, ModelOptions
 from murre.depth.stage import DepthStageError, shard
+from murre.fusion.work import FusionOptions, fuse_work_dir
 from murre.reconstruct.config import (
                                       CONFIG_DIR,
                                       GROUP_SCHEMAS,
                                       PATH_KEYS,
                                       STAGES,
-                                      DepthOptions,
-                                      FusionOptions,
                                       RunOptions,
                                       command_line_overrides,
                                       load_config,
@@ -62,7 +62,7 @@ from murre.reconstruct.config import (
                                       options_from_config,
                                       register_configs,
 )
-from murre.reconstruct.run import BASELINE_NOTE, ReconstructionResult, format_run_summary, fuse_work_dir, reconstruct
+from murre.reconstruct.run import BASELINE_NOTE, ReconstructionResult, format_run_summary, reconstruct
 
 __all__ = ["reconstruct", "load_config", "options_from_config", "options_from_argv", "RunOptions", "DepthOptions",
            "FusionOptions", "ConditioningConfig", "ModelOptions", "ReconstructionResult", "ConfigError", "DepthStageError",

@@ -29,32 +29,26 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from murre.core.bench import machine_line, si
+from murre.depth.conditioning import ConditioningConfig
 from murre.depth.distributed import view_group
-from murre.depth.stage import run_share, run_views
+from murre.depth.options import DepthOptions, ModelOptions
+from murre.depth.stage import depth_job, run_share, run_views
 from murre.fusion import (
     FusionView,
     PointFusionOptions,
     TsdfOptions,
     fuse_points,
     fuse_tsdf,
-    fusion_views,
-    read_points_ply,
-    resolve_geometry,
     scene_bounds,
-    sfm_points,
 )
-from murre.fusion.bench import chamfer, depth_pixels, fuse_once, result_row
-from murre.fusion.points import VoxelMerge
-from murre.reconstruct.config import FusionOptions, load_config
-from murre.reconstruct.run import point_neighbors, reconstruct
+from murre.reconstruct.config import load_config
+from murre.reconstruct.run import reconstruct
 from murre.scene import KnownView, views_from_reconstruction, write_known_model
 from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 from murre.sfm import load_sfm
 
 __all__ = ["UNCAPPED", "RECONSTRUCT_CASES", "make_scene", "run_once", "bench_reconstruct", "reconstruct_table",
-           "depth_worker", "bench_depth", "bench_fusion", "scaling_table", "temporary_root",
-           "fusion_work_dir_inputs", "fusion_work_dir_benchmark", "FUSION_WORK_DIR_COLUMNS"]
+           "depth_worker", "bench_depth", "bench_fusion", "scaling_table", "temporary_root"]
 
 REPO = Path(__file__).resolve().parents[2]
 RECONSTRUCT_SCRIPT = REPO / "scripts" / "reconstruct.py"
@@ -68,7 +62,6 @@ def make_scene(out: Path, mode: str) -> Path:
     """12 synthetic views at 320x240 with known cameras; ``mixed``: view 5 upscaled to 8000x6000;
     ``large``: every view upscaled to 3072x2304 (about 7 MP, like Strecha's 6 MP fountain-P11)."""
     import cv2
-    import numpy as np
 
     syn = generate_scene(out, SyntheticSceneConfig(seed=0, kind="object", num_views=12, width=320, height=240))
     views = []
@@ -212,12 +205,10 @@ def bench_depth(root: Path, n_views: int, repeats: int, log: Callable[[str], Non
     sfm = load_sfm(scene / "murre")
     views = views_from_reconstruction(sfm.reconstruction)
     meta = json.loads(next((scene / "murre" / "depth").glob("*.json")).read_text())
-    job = {"work_dir": str(scene / "murre"), "image_dir": str(sfm.image_dir), "source": "murre",
-           "fingerprint": meta["settings"]["fingerprint"], "min_points": 10, "progress": False,
-           "sizes": {v.name: [v.width, v.height] for v in views}, "baseline": {},
-           "model": {"checkpoint": str(ckpt), "processing_resolution": 64, "dtype": "fp32", "device": "cpu",
-                     "views_per_batch": 1},
-           "conditioning": {"knn_k": None, "use_distance": None, "keep_near_outliers": None}}
+    model_options = ModelOptions(checkpoint=str(ckpt), processing_resolution=64, dtype="fp32", device="cpu",
+                                 views_per_batch=1)
+    job = depth_job(scene / "murre", sfm.image_dir, views, "murre", meta["settings"]["fingerprint"], DepthOptions(),
+                    model_options, ConditioningConfig(), progress=False)
     (scene / "bench_job.json").write_text(json.dumps({"job": job, "names": [v.name for v in views]}))
     worker = root / "depth_worker.py"
     worker.write_text(_WORKER)
@@ -262,7 +253,6 @@ def bench_fusion(root: Path, n_views: int, repeats: int, width: int = 320, heigh
     an uncertainty map beside each depth map (the default), Open3D's own integration (``uncertainty_weights=
     false``) and the point fusion, each in this process, interleaved ``repeats`` times: rows as
     :func:`bench_depth`'s (no wall columns)."""
-    import numpy as np
     import open3d as o3d
 
     log(f"synthetic room: {n_views} views at {width}x{height} ...")
@@ -323,68 +313,3 @@ def temporary_root(prefix: str, keep: Path | None = None) -> Path:
     root = Path(keep or tempfile.mkdtemp(prefix=prefix))
     root.mkdir(parents=True, exist_ok=True)
     return root
-
-
-# ------------------------------------------------------------------------- fusion of a work folder
-def fusion_work_dir_inputs(work_dir: Path, fusion_options=None):
-    """(views, bounds, neighbours, voxel, options) of a reconstruction's work folder, as its fusion stage
-    sees them (``murre.reconstruct.fuse_work_dir``)."""
-    fo = fusion_options or FusionOptions()
-    fo.validate()
-    views = fusion_views(work_dir, log=lambda s: None, max_resolution=fo.max_resolution)
-    bounds = scene_bounds(sfm_points(work_dir))
-    voxel = fo.points.voxel_size or resolve_geometry(views, bounds, fo.tsdf).voxel_size
-    return views, bounds, point_neighbors(work_dir, views, fo), voxel, fo
-
-
-def _merged_full_cloud(path: Path, voxel: float) -> np.ndarray:
-    """The full-resolution cloud (every consistent pixel) merged per voxel: the default output before the
-    output-resolution check."""
-    P, C = read_points_ply(path)
-    m = VoxelMerge(voxel)
-    m.add(P, C if C is not None else np.zeros_like(P))
-    return m.result()[0]
-
-
-def fusion_work_dir_benchmark(work_dir: Path, out_dir: Path, methods=("tsdf", "points", "points_full"), repeats: int = 1,
-                       threads: int | None = None, say: Callable[[str], None] = print) -> tuple[list[dict], dict]:
-    """The fusions of a work folder, interleaved ``repeats`` times (median time); returns the rows and the
-    comparison of the output-resolution cloud with the full-resolution one (when both ran).  ``threads``:
-    the point fusion's (``points.threads``; the TSDF's are Open3D's, ``OMP_NUM_THREADS``)."""
-    views, bounds, nb, voxel, fo = fusion_work_dir_inputs(work_dir)
-    if threads is not None:
-        fo.points.threads = int(threads)
-    pixels_in = depth_pixels(views)
-    w, h = views[0].capped_size() or views[0].depth_size
-    say(f"{work_dir}: {len(views)} views, depth {w}x{h}, {si(pixels_in)}px with depth, voxel {voxel:.4g}; "
-        f"point fusion threads {fo.points.threads or 'all'}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
-    runs: dict[str, list[dict]] = {m: [] for m in methods}
-    for r in range(max(1, repeats)):
-        for m in methods:
-            res = fuse_once(m, views, bounds, out_dir, voxel=voxel, tsdf_options=fo.tsdf, point_options=fo.points,
-                            neighbors=nb)
-            runs[m].append(res)
-            say(f"  round {r + 1}: {m} {res['seconds']:.2f} s -> {res['output']}  ({machine_line()})")
-    labels = {"tsdf": "tsdf", "points": "points (output resolution)", "points_full": "points keep_all (every pixel)"}
-    rows = []
-    for m in methods:
-        med = sorted(runs[m], key=lambda x: x["seconds"])[(len(runs[m]) - 1) // 2]  # the (lower) median run
-        rows.append(result_row(labels[m], med, pixels_in))
-    if "tsdf" in runs:  # per round (the runs of one round saw the same load), then the median
-        for row, m in zip(rows, methods):
-            per_round = sorted(a["seconds"] / b["seconds"] for a, b in zip(runs[m], runs["tsdf"]))
-            row["s / tsdf"] = per_round[(len(per_round) - 1) // 2]
-            row["s / tsdf per round"] = " ".join(f"{x:.2f}" for x in (a["seconds"] / b["seconds"]
-                                                                        for a, b in zip(runs[m], runs["tsdf"])))
-    comparison = {}
-    if "points" in runs and "points_full" in runs:
-        fast = read_points_ply(runs["points"][-1]["path"])[0]
-        full = _merged_full_cloud(Path(runs["points_full"][-1]["path"]), voxel)
-        cd, ab, ba = chamfer(fast, full)
-        comparison = {"voxel": voxel, "points": len(fast), "full_points": len(full), "count_ratio": len(fast) / len(full),
-                      "chamfer_voxels": cd / voxel, "fast_to_full_voxels": ab / voxel, "full_to_fast_voxels": ba / voxel,
-                      "checked_fraction": runs["points"][-1]["checked"] / max(runs["points"][-1]["pixels"], 1)}
-    return rows, comparison
-
-
-FUSION_WORK_DIR_COLUMNS = ["fusion", "s", "s / tsdf", "s / tsdf per round", "input px", "input px/s", "work", "work/s", "checks/s", "output"]

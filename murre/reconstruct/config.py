@@ -1,5 +1,6 @@
-"""reconstruct's configuration: the options dataclasses (the one schema, registered in Hydra's ConfigStore),
-the strict builder that checks types and names the key, and composing ``configs/reconstruct.yaml``."""
+"""reconstruct's configuration: :class:`RunOptions` (the one schema, registered in Hydra's ConfigStore; each
+group's dataclass lives in its stage's package), the checks run before any stage, and composing
+``configs/reconstruct.yaml``."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
@@ -10,65 +11,18 @@ from murre.core.cli import quote_override
 from murre.core.errors import ConfigError
 from murre.core.memory import check_fits
 from murre.core.schema import build_options, schema_node, to_plain, verbatim_overrides
-from murre.depth.baseline import BaselineOptions
 from murre.depth.conditioning import ConditioningConfig
-from murre.depth.options import ModelOptions
-from murre.depth.predict import DEFAULT_MAX_RESOLUTION
+from murre.depth.options import DepthOptions, ModelOptions
 from murre.evaluation.scene import EvaluationOptions
-from murre.fusion.points import PointFusionOptions
-from murre.fusion.tsdf import TsdfOptions
+from murre.fusion.work import FusionOptions
 from murre.reconstruct.report import ReportOptions
 from murre.sfm import SfmOptions
 
 STAGES = ("sfm", "depth", "fusion", "evaluation", "report")
-DEPTH_SOURCES = ("auto", "murre", "baseline")
-FUSION_METHODS = ("both", "tsdf", "points")
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
 
 # ------------------------------------------------------------------------------------------ options
-@dataclass
-class DepthOptions:
-    source: str = "auto"  # auto (murre when model.checkpoint is set, else baseline) | murre | baseline
-    num_processes: int = 1  # >1 without a launcher: views split across spawned processes (one GPU each when available)
-    min_points: int = 10  # views with fewer SfM points get no depth (both sources)
-    max_resolution: int = DEFAULT_MAX_RESOLUTION  # longer side of a depth map (px); larger images are downscaled; 0: no cap
-    barrier_timeout_s: float = 6 * 3600.0  # several processes: how long one waits for the others at a meeting point
-    baseline: BaselineOptions = field(default_factory=BaselineOptions)
-
-    def validate(self) -> None:
-        if self.source not in DEPTH_SOURCES:
-            raise ConfigError(f"depth.source must be one of {DEPTH_SOURCES}, got {self.source!r}")
-        if self.num_processes < 1:
-            raise ConfigError(f"depth.num_processes must be >= 1, got {self.num_processes}")
-        if self.min_points < 1:
-            raise ConfigError(f"depth.min_points must be >= 1, got {self.min_points}")
-        if self.max_resolution < 0 or 0 < self.max_resolution < 16:
-            raise ConfigError(f"depth.max_resolution must be 0 (no cap) or >= 16 px, got {self.max_resolution}")
-        if not self.barrier_timeout_s > 0:
-            raise ConfigError(f"depth.barrier_timeout_s must be > 0, got {self.barrier_timeout_s}")
-        self.baseline.validate()
-
-
-@dataclass
-class FusionOptions:
-    method: str = "both"  # both | tsdf (mesh.ply) | points (points.ply)
-    neighbors: str = "shared_points"  # point fusion neighbours: shared_points (SfM covisibility) | distance
-    max_resolution: int = DEFAULT_MAX_RESOLUTION  # depth maps with a longer side above this are read downscaled; 0: no cap
-    tsdf: TsdfOptions = field(default_factory=TsdfOptions)
-    points: PointFusionOptions = field(default_factory=PointFusionOptions)
-
-    def validate(self) -> None:
-        if self.method not in FUSION_METHODS:
-            raise ConfigError(f"fusion.method must be one of {FUSION_METHODS}, got {self.method!r}")
-        if self.neighbors not in ("shared_points", "distance"):
-            raise ConfigError(f"fusion.neighbors must be shared_points or distance, got {self.neighbors!r}")
-        if self.max_resolution < 0 or 0 < self.max_resolution < 16:
-            raise ConfigError(f"fusion.max_resolution must be 0 (no cap) or >= 16 px, got {self.max_resolution}")
-        self.tsdf.validate()
-        self.points.validate()
-
-
 @dataclass
 class RunOptions:
     scene: str | None = None
@@ -194,13 +148,3 @@ def load_config(overrides: Sequence[str] = (), config_dir: Path | str | None = N
         if was:
             gh.clear()
             gh.initialize(saved)  # type: ignore[arg-type]
-
-
-def _resolve_source(opts: RunOptions) -> str:
-    ckpt = opts.model.checkpoint
-    src = opts.depth.source
-    if src == "auto":
-        return "murre" if ckpt else "baseline"
-    if src == "murre" and not ckpt:
-        raise ConfigError("depth.source=murre needs model.checkpoint=PATH (a local Murre checkpoint folder)")
-    return src

@@ -13,10 +13,9 @@ from murre.core.atomic import check_free_space, read_json
 from murre.core.fingerprint import fingerprint as _hash
 from murre.depth.baseline import BaselineSource
 from murre.depth.conditioning import ConditioningConfig
-from murre.depth.options import ModelOptions
+from murre.depth.options import DepthOptions, ModelOptions
 from murre.depth.predict import capped_size, checkpoint_identity, depth_files, is_finished
-from murre.depth.stage import DepthStageError, run_sharded, run_share, run_views
-from murre.reconstruct.config import DepthOptions
+from murre.depth.stage import DepthStageError, depth_job, run_sharded, run_share, run_views
 
 
 def depth_stage(run, source: str, views: Sequence, image_dir: Path, sfm_fp: str, options: DepthOptions,
@@ -48,14 +47,8 @@ def depth_stage(run, source: str, views: Sequence, image_dir: Path, sfm_fp: str,
                      + ([{v.name: capped_size(v.width, v.height, cap) for v in capped}] if capped else []))
     forced = "depth" in run.records.force
     todo = [v for v in views if forced or not is_finished(work, v.name, depth_fp)]
-    job = {
-        "work_dir": str(work), "image_dir": str(image_dir), "source": source, "fingerprint": depth_fp,
-        "min_points": options.min_points, "progress": bool(progress),
-        "sizes": {v.name: [v.width, v.height] for v in views}, "max_resolution": cap,
-        "baseline": asdict(options.baseline), "model": asdict(model),
-        "conditioning": cond, "deterministic": bool(deterministic),
-        "barrier_timeout_s": float(options.barrier_timeout_s),
-    }
+    job = depth_job(work, image_dir, views, source, depth_fp, options, model, conditioning, progress=progress,
+                    deterministic=deterministic)
     names = [v.name for v in todo]
     if capped:
         big = max(capped, key=lambda v: v.width * v.height)

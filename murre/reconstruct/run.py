@@ -9,8 +9,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-import numpy as np
-
 import murre
 from murre.core.atomic import OUTPUT_ERRNOS, OutputError, ensure_dir, is_writable_dir, os_error_message, read_json
 from murre.core.errors import ConfigError, SceneError
@@ -18,14 +16,12 @@ from murre.core.fingerprint import fingerprint as _hash
 from murre.core.lock import work_lock
 from murre.core.stages import StageRecords, remove_leftovers
 from murre.depth.distributed import view_group
+from murre.depth.options import resolve_source
 from murre.depth.predict import check_checkpoint, depth_files
-from murre.depth.sparse import load_view_points, sparse_path
 from murre.depth.stage import follow_depth_job
 from murre.evaluation.scene import EvaluationOptions, evaluate_reconstruction, find_ground_truth, similarity_to_gt, write_metrics
-from murre.fusion.points import fuse_points, neighbors_by_distance, neighbors_from_point_ids
-from murre.fusion.tsdf import fuse_tsdf, resolve_geometry
-from murre.fusion.views import fusion_views, scene_bounds, sfm_points
-from murre.reconstruct.config import FusionOptions, RunOptions, _resolve_source, load_config, options_from_config
+from murre.fusion.work import FusionOptions, fuse_work_dir
+from murre.reconstruct.config import RunOptions, load_config, options_from_config
 from murre.reconstruct.depth import depth_stage
 from murre.reconstruct.report import ReportOptions, write_report
 from murre.scene import load_scene, views_from_reconstruction
@@ -155,7 +151,7 @@ def _reconstruct(run: _Run, opts: RunOptions) -> ReconstructionResult:
     """The stages in order, each given its own options."""
     log = run.log
     run.records.header = run.header(opts)
-    source = _resolve_source(opts)
+    source = resolve_source(opts.depth, opts.model.checkpoint)
     if source == "baseline":
         bar = "=" * 100
         log(bar)
@@ -321,68 +317,6 @@ def _retire(run: _Run, stage: str) -> None:
         run.log(f"[{stage}] off in this run: removed what an earlier run of it wrote "
                 f"({', '.join(sorted(run.records.rel(p) for p in files)[:3])}{', ...' if len(files) > 3 else ''})")
     run.records.forget(stage)
-
-
-def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, log: Callable[[str], None] = print,
-                  progress: bool = True) -> dict:
-    """Fuse the depth maps of a work folder into ``mesh.ply`` / ``points.ply`` there; returns the stats.
-
-    The views are the SfM model's registered views with a finished depth map, in the SfM frame.  Depth
-    maps larger than ``options.max_resolution`` are read downscaled; the points are fused at the TSDF
-    voxel (``points.voxel_size`` if set: one point per voxel, checked at that resolution) unless
-    ``points.keep_all`` (every pixel checked, every consistent pixel a point).  Holds the work folder's lock
-    (:mod:`murre.core.lock`)."""
-    work = Path(work_dir)
-    fo = options or FusionOptions()
-    try:
-        fo.validate()
-    except ConfigError:
-        raise
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-    with work_lock(work):
-        return _fuse(work, fo, log, progress)
-
-
-def _fuse(work: Path, fo: FusionOptions, log: Callable[[str], None], progress: bool) -> dict:
-    fviews = fusion_views(work, log=log, max_resolution=fo.max_resolution)
-    big = [v for v in fviews if v.capped_size() is not None]
-    if big:
-        v = big[0]
-        log(f"[fusion] {len(big)} depth map(s) larger than fusion.max_resolution={fo.max_resolution} px are read "
-            f"downscaled, e.g. {v.name!r} {v.depth_size[0]}x{v.depth_size[1]} -> "
-            f"{'x'.join(map(str, v.capped_size()))} (fusion.max_resolution=0 keeps the full size)")
-    bounds = scene_bounds(sfm_points(work))
-    stats = {}
-    if fo.method in ("both", "tsdf"):
-        mesh = fuse_tsdf(fviews, bounds, fo.tsdf, log=log, progress=progress)
-        mesh.write(work / "mesh.ply")
-        stats["tsdf"] = mesh.stats
-    if fo.method in ("both", "points"):
-        nb = point_neighbors(work, fviews, fo)
-        voxel = None
-        if not fo.points.keep_all:
-            voxel = fo.points.voxel_size or resolve_geometry(fviews, bounds, fo.tsdf).voxel_size
-        res = fuse_points(fviews, work / "points.ply", fo.points, neighbors=nb, bounds=bounds,
-                          log=log, progress=progress, voxel_size=voxel)
-        stats["points"] = res.stats
-    return stats
-
-
-def point_neighbors(work_dir: Path | str, fviews, options: FusionOptions) -> dict[str, list[str]]:
-    """Point fusion's neighbours of each view: ``options.neighbors`` (shared SfM points, where a view has
-    none the nearest cameras) among ``fviews`` of the work folder."""
-    k = options.points.num_neighbors
-    nb = neighbors_by_distance(fviews, k)
-    if options.neighbors == "shared_points":
-        ids = {}
-        for v in fviews:
-            p = sparse_path(work_dir, v.name)
-            vp = load_view_points(p) if p.is_file() else None
-            ids[v.name] = vp.point3D_id if vp is not None and vp.point3D_id is not None else np.zeros(0, np.int64)
-        shared = neighbors_from_point_ids(ids, k)
-        nb = {n: (shared.get(n) or nb[n]) for n in nb}
-    return nb
 
 
 def format_run_summary(r: ReconstructionResult) -> str:
