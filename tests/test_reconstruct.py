@@ -424,6 +424,30 @@ def test_fuse_script_gives_reconstructs_mesh(done, tmp_path):
     assert len(before) > 100 and before.shape == after.shape and np.allclose(before, after, atol=1e-6)
 
 
+def test_bench_fusion_reads_a_work_folder_as_the_stage_does(done, tmp_path, capsys):
+    """scripts/bench_fusion.py --work-dir: the point fusions of a reconstruction's work folder, each a table row,
+    then the output-resolution cloud against the full one; its output-resolution cloud is the one the fusion
+    stage writes at the default options (the same views, neighbours and voxel)."""
+    import importlib.util
+
+    from murre.fusion import FusionOptions, fuse_work_dir, read_points_ply
+
+    scene, res, _ = done
+    scene = Path(shutil.copytree(scene, tmp_path / "scene"))  # (the work folder refers to the scene's images)
+    work = scene / res.work_dir.relative_to(done[0])
+    spec = importlib.util.spec_from_file_location("bench_fusion", REPO / "scripts" / "bench_fusion.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--work-dir", str(work), "--methods", "points", "points_full"]) == 0
+    out = capsys.readouterr().out
+    fast = next(ln for ln in out.splitlines() if ln.startswith("| points (output resolution) |"))
+    assert next(ln for ln in out.splitlines() if ln.startswith("| points keep_all (every pixel) |"))
+    stats = fuse_work_dir(work, FusionOptions(method="points"), log=_quiet, progress=False)
+    n = len(read_points_ply(work / "points.ply")[0])
+    assert n == stats["points"]["points"] > 100 and fast.rstrip(" |").endswith(f"| {n} points"), (fast, n)
+    assert "output resolution vs full resolution merged per voxel" in out and "CPU: " in out
+
+
 def test_cli_bad_override_and_missing_scene(tmp_path):
     r = subprocess.run([sys.executable, str(REPO / "scripts" / "reconstruct.py"), str(tmp_path / "nope"),
                         "progress=false"], capture_output=True, text=True, timeout=120)
