@@ -10,13 +10,14 @@ import pycolmap
 import pytest
 
 from murre.depth.sparse import load_view_points, sparse_path
-from murre.scene import KnownView, colmap_to_opencv_K, write_known_model
+from murre.scene import KnownView, colmap_to_opencv_K, read_model, write_known_model
 from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 from murre.sfm import SfmError, SfmOptions, run_sfm
 from murre.sfm.correspondences import PairMatches, assemble, grid_points
 from murre.sfm.dense import DenseOptions, _sgbm, auto_grid_step, lr_check, pair_angles, rectify_pair, sample_disparity, select_pairs
 from murre.sfm.features import resolve_sift_settings
 from murre.sfm.learned import LearnedMatcherError, LoftrOptions, find_weights, loftr_grid
+from murre.sfm.reconstruction import triangulate_known
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -231,8 +232,19 @@ def test_the_automatic_grid_is_fine_only_where_the_points_are_precise(tmp_path, 
         (noisy / "images" / v.name).write_bytes(syn.image_path(v.name).read_bytes())
         views.append(KnownView(v.name, v.width, v.height, v.K, _pose_error(v.cam_from_world, rng, 0.1, 0.005)))
     write_known_model(noisy, views)
+    calls = []
+    triangulate = pycolmap.triangulate_points
+    monkeypatch.setattr(pycolmap, "triangulate_points", lambda *a, **k: calls.append(1) or triangulate(*a, **k))
     off = run_sfm(noisy, SfmOptions(matcher="dense"), log=lambda s: None)
+    monkeypatch.setattr(pycolmap, "triangulate_points", triangulate)
     st_off = off.summary["stages"]["matching"]["stats"]
+    # the coarse grid kept: the reconstruction stage's first pass is the probe's triangulation (one COLMAP
+    # triangulation in all), and its model is the one a triangulation of its own gives, to the bit
+    assert len(calls) == 1 and off.summary["stages"]["reconstruction"]["stats"]["first_pass_reused"]
+    own = triangulate_known(read_model(noisy / "sparse" / "0"), off.work_dir / "sfm" / "database.db", noisy / "images",
+                            tmp_path / "own", min_angle_deg="auto")
+    assert _points(own) == _points(read_model(off.work_dir / "sfm" / "reconstruction")) != []
+    assert "first_pass_reused" not in exact.summary["stages"]["reconstruction"]["stats"]  # refined: another database
     print(f"\nprobe error / focal: exact {st['grid_probe']['mean_angular_error']:.2g}, "
           f"poses off {st_off['grid_probe']['mean_angular_error']:.2g}")
     assert not st_off["grid_probe"]["refined"] and st_off["grid_step"] == [coarse, coarse]
@@ -245,6 +257,22 @@ def test_the_automatic_grid_is_fine_only_where_the_points_are_precise(tmp_path, 
     fixed = run_sfm(noisy, SfmOptions(matcher="dense", dense=DenseOptions(grid_step=coarse)), log=lambda s: None)
     assert "grid_probe" not in fixed.summary["stages"]["matching"]["stats"]
     assert fixed.summary["stages"]["matching"]["stats"]["grid_step"] == [coarse, coarse]
+
+
+def _points(rec) -> list:
+    """A model's points as (track, xyz), sorted: equal lists are the same points to the bit."""
+    return sorted((tuple((e.image_id, e.point2D_idx) for e in p.track.elements), tuple(p.xyz))
+                  for p in rec.points3D.values())
+
+
+def test_the_probe_serves_only_the_first_pass_of_its_own_settings():
+    from murre.sfm.detector_free import PROBE_MIN_ANGLE, PROBE_TWO_VIEW_TRACKS
+    from murre.sfm.reconstruction import Triangulation
+
+    probe = Triangulation(object(), PROBE_TWO_VIEW_TRACKS, PROBE_MIN_ANGLE)
+    assert probe.serves(True, "auto") and probe.serves(True, 1.5)  # the defaults' first pass: COLMAP's 1.5 deg
+    assert not probe.serves(False, "auto") and not probe.serves(True, 5) and not probe.serves(True, 2.0)
+    assert not Triangulation(None, True, 1.5).serves(True, "auto")
 
 
 # ------------------------------------------------------------------------------------- end to end

@@ -13,13 +13,18 @@ from murre.core.errors import SceneError, SfmError
 from murre.sfm.correspondences import assemble, verify_known_poses, write_correspondences
 from murre.sfm.dense import FINE_GRID_CELLS, FINE_GRID_MAX_ERROR, dense_pair_matches, known_view_pairs
 from murre.sfm.learned import learned_pair_matches
-from murre.sfm.reconstruction import mean_angular_error, triangulate_known
+from murre.sfm.reconstruction import Triangulation, mean_angular_error, triangulate_known
 
 __all__ = ["match_detector_free"]
 
+# the grid probe's triangulation: COLMAP's angle, two-view tracks kept (the reconstruction stage's first pass under
+# the defaults, sfm.min_triangulation_angle=auto and sfm.two_view_tracks=true, which then reuses it)
+PROBE_MIN_ANGLE = 1.5
+PROBE_TWO_VIEW_TRACKS = True
+
 
 def match_detector_free(known_rec, image_dir: Path | str, database: Path | str, matcher: str, dense_opts,
-                        loftr_opts=None, num_threads: int = -1, log=print) -> dict:
+                        loftr_opts=None, num_threads: int = -1, log=print) -> tuple[dict, Triangulation | None]:
     """``sfm.matcher=dense|loftr`` for known cameras: pairs of neighbouring views, their correspondences on
     the images' keypoint grids, written to ``database`` and verified against the known poses.
 
@@ -27,7 +32,11 @@ def match_detector_free(known_rec, image_dir: Path | str, database: Path | str, 
     matcher's automatic grid (``grid_step=0``) matches on the coarse grid, triangulates those matches (COLMAP's
     1.5 deg, two-view tracks kept) and, when the points' mean reprojection error is under
     :data:`~murre.sfm.dense.FINE_GRID_MAX_ERROR` of the focal length, matches again on the fine grid
-    (``stats['grid_probe']`` says what it measured)."""
+    (``stats['grid_probe']`` says what it measured).
+
+    Returns (stats, the probe's :class:`~murre.sfm.reconstruction.Triangulation` when the database holds the
+    matches it triangulated, i.e. the coarse grid was kept; else None): the reconstruction stage's first pass
+    when its settings are the probe's."""
     import cv2
 
     ids = sorted(known_rec.images)
@@ -66,9 +75,11 @@ def match_detector_free(known_rec, image_dir: Path | str, database: Path | str, 
         return st, kps, ms
 
     stats, keypoints, matches = match()
+    kept = None
     if matcher == "dense" and dense_opts.grid_step == 0:
         with tempfile.TemporaryDirectory(dir=Path(database).parent, prefix=".tmp_grid_probe_") as tmp:
-            probe = triangulate_known(known_rec, database, image_dir, tmp, two_view_tracks=True, min_angle_deg=1.5)
+            probe = triangulate_known(known_rec, database, image_dir, tmp, two_view_tracks=PROBE_TWO_VIEW_TRACKS,
+                                      min_angle_deg=PROBE_MIN_ANGLE)
         error = mean_angular_error(probe)
         refine = error is not None and error < FINE_GRID_MAX_ERROR
         coarse = stats["grid_step"]
@@ -77,6 +88,8 @@ def match_detector_free(known_rec, image_dir: Path | str, database: Path | str, 
             + ("matching again on the fine grid" if refine else "the coarse grid is kept"))
         if refine:
             stats, keypoints, matches = match(cells=FINE_GRID_CELLS)
+        elif probe is not None:
+            kept = Triangulation(probe, PROBE_TWO_VIEW_TRACKS, PROBE_MIN_ANGLE)
         stats["grid_probe"] = {"coarse_grid_step": coarse, "mean_angular_error": error, "refined": refine,
                                "max_error": FINE_GRID_MAX_ERROR}
     import pycolmap
@@ -89,4 +102,4 @@ def match_detector_free(known_rec, image_dir: Path | str, database: Path | str, 
     stats.update(matches=int(sum(len(m) for m in matches.values())), verified_matches=inliers,
                  keypoints_per_image=float(np.mean([len(k) for k in keypoints.values()])),
                  seconds_matching=time.perf_counter() - t0)
-    return stats
+    return stats, kept

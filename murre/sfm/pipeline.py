@@ -397,14 +397,15 @@ def _run_sfm(scene: Scene, options: SfmOptions, work: Path, force: bool, log: Ca
         done("features", t0, [db])
 
     # 2. matching
+    probe = None  # the dense grid probe's triangulation of this database, when this run matched it
     if not fresh("matching", [db]):
         t0 = time.perf_counter()
         stats = None
         with running("matching", db):
             _clear_matches(db)
             if detector_free:
-                stats = match_detector_free(known, image_dir, db, matcher, options.dense, options.loftr,
-                                            num_threads=options.num_threads, log=log)
+                stats, probe = match_detector_free(known, image_dir, db, matcher, options.dense, options.loftr,
+                                                   num_threads=options.num_threads, log=log)
                 if stats["verified_matches"] == 0:
                     raise SfmError(f"{image_dir}: sfm.matcher={matcher} found no correspondence consistent with "
                                    f"the known poses in {stats['pairs']} view pairs")
@@ -430,9 +431,12 @@ def _run_sfm(scene: Scene, options: SfmOptions, work: Path, force: bool, log: Ca
         rec_stats: dict = {}
         with running("reconstruction", raw_dir), tempfile.TemporaryDirectory(dir=sfm, prefix=".tmp_rec_") as tmp:
             if known is not None:
-                log("[sfm] triangulating points from the known poses")
+                reuse = probe is not None and probe.serves(options.two_view_tracks, options.min_triangulation_angle)
+                log("[sfm] triangulating points from the known poses"
+                    + (": the dense grid probe's triangulation (the same database and settings)" if reuse else ""))
                 rec = triangulate_known(known, db, image_dir, tmp, two_view_tracks=options.two_view_tracks,
-                                        min_angle_deg=options.min_triangulation_angle, stats=rec_stats)
+                                        min_angle_deg=options.min_triangulation_angle, stats=rec_stats,
+                                        first_pass=probe)
             else:
                 log(f"[sfm] {options.mapper} mapping")
                 rec = map_unknown(db, image_dir, Path(tmp) / "models", options.mapper, options.seed,

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -65,15 +66,34 @@ def mean_angular_error(rec) -> float | None:
     return float(rec.compute_mean_reprojection_error() / focal)
 
 
+@dataclass
+class Triangulation:
+    """A triangulation of a database's matches with the known poses fixed, as COLMAP made it (no angle filter
+    of ours): the model and the two settings it was made with."""
+
+    model: object  # pycolmap.Reconstruction
+    two_view_tracks: bool
+    min_angle_deg: float
+
+    def serves(self, two_view_tracks: bool, min_angle_deg: float | str) -> bool:
+        """Whether this is the first pass of :func:`triangulate_known` with these settings."""
+        first = AUTO_ANGLE_RANGE[0] if min_angle_deg == "auto" else float(min_angle_deg)
+        return self.model is not None and (self.two_view_tracks, self.min_angle_deg) == (bool(two_view_tracks), first)
+
+
 def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, out_dir: Path | str,
-                      two_view_tracks: bool = True, min_angle_deg: float | str = "auto", stats: dict | None = None):
+                      two_view_tracks: bool = True, min_angle_deg: float | str = "auto", stats: dict | None = None,
+                      first_pass: Triangulation | None = None):
     """Triangulate points from the database's verified matches with the poses of ``known_rec`` kept fixed.
 
     ``two_view_tracks``: keep points observed by two images only (COLMAP ignores such tracks by default,
     which leaves sparse view sets with almost no points).  ``min_angle_deg``: the smallest triangulation
     angle of a point, when it is created and in the final filter (COLMAP's default is 1.5); ``"auto"``: the
     scene's own (:func:`auto_min_angle` of the angles of the points triangulated at 1.5 deg).  ``stats``
-    receives ``min_triangulation_angle`` (the threshold used, degrees) and ``median_triangulation_angle``."""
+    receives ``min_triangulation_angle`` (the threshold used, degrees) and ``median_triangulation_angle``.
+    ``first_pass``: a :class:`Triangulation` of the same database and poses made before (the dense grid's
+    probe), used instead of triangulating again when it :meth:`~Triangulation.serves` these settings
+    (COLMAP's triangulation is deterministic: the model is the same; ``stats['first_pass_reused']`` says so)."""
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
@@ -81,13 +101,17 @@ def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, ou
     out_dir.mkdir(parents=True, exist_ok=True)
     auto = min_angle_deg == "auto"
     first = AUTO_ANGLE_RANGE[0] if auto else float(min_angle_deg)
-    rec = pycolmap.Reconstruction(known_rec)  # copy: the caller's model stays point-free
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.triangulation.ignore_two_view_tracks = not two_view_tracks
-    opts.triangulation.min_angle = first
-    opts.mapper.filter_min_tri_angle = first
-    rec = pycolmap.triangulate_points(rec, str(database), str(image_dir), str(out_dir),
-                                      clear_points=True, options=opts, refine_intrinsics=False)
+    reuse = first_pass is not None and first_pass.serves(two_view_tracks, min_angle_deg)
+    if reuse:
+        rec = pycolmap.Reconstruction(first_pass.model)  # copy: the filter below deletes points
+    else:
+        rec = pycolmap.Reconstruction(known_rec)  # copy: the caller's model stays point-free
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.triangulation.ignore_two_view_tracks = not two_view_tracks
+        opts.triangulation.min_angle = first
+        opts.mapper.filter_min_tri_angle = first
+        rec = pycolmap.triangulate_points(rec, str(database), str(image_dir), str(out_dir),
+                                          clear_points=True, options=opts, refine_intrinsics=False)
     used = first
     if rec is not None and rec.num_points3D():
         ids, angles = point_triangulation_angles(rec)
@@ -99,6 +123,8 @@ def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, ou
             stats["median_triangulation_angle"] = float(np.median(angles))
     if stats is not None:
         stats["min_triangulation_angle"] = used
+        if first_pass is not None:
+            stats["first_pass_reused"] = reuse
     return rec
 
 
