@@ -77,8 +77,13 @@ class Triangulation:
 
     def serves(self, two_view_tracks: bool, min_angle_deg: float | str) -> bool:
         """Whether this is the first pass of :func:`triangulate_known` with these settings."""
-        first = AUTO_ANGLE_RANGE[0] if min_angle_deg == "auto" else float(min_angle_deg)
-        return self.model is not None and (self.two_view_tracks, self.min_angle_deg) == (bool(two_view_tracks), first)
+        return self.model is not None and \
+            (self.two_view_tracks, self.min_angle_deg) == (bool(two_view_tracks), _first_angle(min_angle_deg))
+
+
+def _first_angle(min_angle_deg: float | str) -> float:
+    """The angle :func:`triangulate_known` triangulates at (``auto``: COLMAP's, before the scene's own filter)."""
+    return AUTO_ANGLE_RANGE[0] if min_angle_deg == "auto" else float(min_angle_deg)
 
 
 def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, out_dir: Path | str,
@@ -100,7 +105,7 @@ def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, ou
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     auto = min_angle_deg == "auto"
-    first = AUTO_ANGLE_RANGE[0] if auto else float(min_angle_deg)
+    first = _first_angle(min_angle_deg)
     reuse = first_pass is not None and first_pass.serves(two_view_tracks, min_angle_deg)
     if reuse:
         rec = pycolmap.Reconstruction(first_pass.model)  # copy: the filter below deletes points
