@@ -29,9 +29,9 @@ from murre.core.bench import machine_line, rate, si
 from murre.core.memory import peak_rss_bytes, rss_bytes
 from murre.fusion.ply import read_points_ply
 from murre.fusion.points import PointFusionOptions, VoxelMerge, fuse_points
-from murre.fusion.tsdf import TsdfOptions, fuse_tsdf, resolve_geometry
-from murre.fusion.views import FusionView, fusion_views, scene_bounds, sfm_points
-from murre.fusion.work import FusionOptions, point_neighbors
+from murre.fusion.tsdf import TsdfOptions, fuse_tsdf
+from murre.fusion.views import FusionView, scene_bounds
+from murre.fusion.work import FusionOptions, point_neighbors, point_voxel, work_dir_views
 from murre.scene.synthetic import SyntheticSceneConfig, generate_scene
 
 __all__ = ["prepare_room", "room_views", "fuse_once", "rss_worker", "rss_benchmark", "chamfer", "fusion_work_dir_inputs",
@@ -176,10 +176,8 @@ def fusion_work_dir_inputs(work_dir: Path, fusion_options=None):
     sees them (:func:`murre.fusion.work.fuse_work_dir`)."""
     fo = fusion_options or FusionOptions()
     fo.validate()
-    views = fusion_views(work_dir, log=lambda s: None, max_resolution=fo.max_resolution)
-    bounds = scene_bounds(sfm_points(work_dir))
-    voxel = fo.points.voxel_size or resolve_geometry(views, bounds, fo.tsdf).voxel_size
-    return views, bounds, point_neighbors(work_dir, views, fo), voxel, fo
+    views, bounds = work_dir_views(work_dir, fo, log=lambda s: None)
+    return views, bounds, point_neighbors(work_dir, views, fo), point_voxel(views, bounds, fo), fo
 
 
 def _merged_full_cloud(path: Path, voxel: float) -> np.ndarray:

@@ -17,7 +17,7 @@ from murre.fusion.points import PointFusionOptions, fuse_points, neighbors_by_di
 from murre.fusion.tsdf import TsdfOptions, fuse_tsdf, resolve_geometry
 from murre.fusion.views import FusionView, fusion_views, scene_bounds, sfm_points
 
-__all__ = ["FusionOptions", "FUSION_METHODS", "fuse_work_dir", "point_neighbors"]
+__all__ = ["FusionOptions", "FUSION_METHODS", "fuse_work_dir", "point_neighbors", "work_dir_views", "point_voxel"]
 
 FUSION_METHODS = ("both", "tsdf", "points")
 
@@ -62,15 +62,25 @@ def fuse_work_dir(work_dir: Path | str, options: FusionOptions | None = None, lo
         return _fuse(work, fo, log, progress)
 
 
+def work_dir_views(work: Path | str, options: FusionOptions, log: Callable[[str], None] = print):
+    """(views, bounds) of a work folder as its fusion reads them: the registered views with a finished depth map
+    (read capped at ``options.max_resolution``) and the bounds of the SfM points."""
+    return fusion_views(work, log=log, max_resolution=options.max_resolution), scene_bounds(sfm_points(work))
+
+
+def point_voxel(fviews: list[FusionView], bounds, options: FusionOptions) -> float:
+    """The point fusion's voxel: ``points.voxel_size``, else the TSDF's (derived from the scene)."""
+    return options.points.voxel_size or resolve_geometry(fviews, bounds, options.tsdf).voxel_size
+
+
 def _fuse(work: Path, fo: FusionOptions, log: Callable[[str], None], progress: bool) -> dict:
-    fviews = fusion_views(work, log=log, max_resolution=fo.max_resolution)
+    fviews, bounds = work_dir_views(work, fo, log)
     big = [v for v in fviews if v.capped_size() is not None]
     if big:
         v = big[0]
         log(f"[fusion] {len(big)} depth map(s) larger than fusion.max_resolution={fo.max_resolution} px are read "
             f"downscaled, e.g. {v.name!r} {v.depth_size[0]}x{v.depth_size[1]} -> "
             f"{'x'.join(map(str, v.capped_size()))} (fusion.max_resolution=0 keeps the full size)")
-    bounds = scene_bounds(sfm_points(work))
     stats = {}
     if fo.method in ("both", "tsdf"):
         mesh = fuse_tsdf(fviews, bounds, fo.tsdf, log=log, progress=progress)
@@ -78,9 +88,7 @@ def _fuse(work: Path, fo: FusionOptions, log: Callable[[str], None], progress: b
         stats["tsdf"] = mesh.stats
     if fo.method in ("both", "points"):
         nb = point_neighbors(work, fviews, fo)
-        voxel = None
-        if not fo.points.keep_all:
-            voxel = fo.points.voxel_size or resolve_geometry(fviews, bounds, fo.tsdf).voxel_size
+        voxel = None if fo.points.keep_all else point_voxel(fviews, bounds, fo)
         res = fuse_points(fviews, work / "points.ply", fo.points, neighbors=nb, bounds=bounds,
                           log=log, progress=progress, voxel_size=voxel)
         stats["points"] = res.stats
