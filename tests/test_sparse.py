@@ -57,6 +57,38 @@ def test_view_points_visibility_and_filters():
     assert np.any(np.isclose(vp.u, u) & np.isclose(vp.z, 2.0))
 
 
+def test_point_table_matches_the_points_one_by_one():
+    """murre.scene.point_table: the same ids, positions, errors and tracks as looking each point up in pycolmap,
+    sorted by id although the points were added in another order (ids 109, 9, 107, 3)."""
+    from murre.scene import point_table
+
+    K = np.array([[100.0, 0, 40.0], [0, 100.0, 30.0], [0, 0, 1]])
+    rec = reconstruction_from_views([KnownView(n, 80, 60, K, np.eye(4)[:3]) for n in ("a.png", "b.png", "c.png")])
+    for im_id in (1, 2, 3):
+        rec.image(im_id).points2D = pycolmap.Point2DList([pycolmap.Point2D(np.array([1.0 + k, 1.0])) for k in range(4)])
+    free = {1: 0, 2: 0, 3: 0}
+    for pid, x, seen in ((109, [0.3, 0.0, 5.0], (2, 1, 3)), (9, [0.2, 0.1, 6.0], (1,)), (107, [0.0, 0.2, 7.0], (3, 2)),
+                         (3, [0.1, 0.1, 8.0], (2, 1))):
+        p = pycolmap.Point3D()
+        p.xyz, p.error = np.array(x), 0.25 + pid
+        for im_id in seen:
+            p.track.add_element(im_id, free[im_id])
+            free[im_id] += 1
+        rec.add_point3D_with_id(pid, p)
+    t = point_table(rec)
+    want = sorted(rec.points3D)
+    assert want == [3, 9, 107, 109] and t.ids.tolist() == want and t.ids.dtype == np.int64
+    for row, pid in enumerate(want):
+        p = rec.points3D[pid]
+        np.testing.assert_array_equal(t.xyz[row], p.xyz)
+        assert t.error[row] == p.error and t.track_length[row] == p.track.length()
+        assert t.obs_image[t.obs_point == row].tolist() == [e.image_id for e in p.track.elements]
+    assert np.all(np.diff(t.obs_point) >= 0) and len(t.obs_point) == sum(t.track_length) == 8
+    assert t.rows_seen_in(2).tolist() == [0, 2, 3] and t.rows_seen_in(1).tolist() == [0, 1, 3]
+    empty = point_table(pycolmap.Reconstruction())
+    assert empty.ids.shape == (0,) and empty.xyz.shape == (0, 3) and empty.obs_image.shape == (0,)
+
+
 def test_rasterize_pixel_centres_follow_resize():
     # a point at the centre of pixel (col 7, row 3) of a 20x10 image ...
     u, v = np.array([7.5]), np.array([3.5])

@@ -20,7 +20,7 @@ import numpy as np
 
 from murre.core.atomic import atomic_write
 from murre.core.errors import SceneError
-from murre.scene import View, views_from_reconstruction
+from murre.scene import PointTable, View, point_table, views_from_reconstruction
 
 __all__ = ["ViewPoints", "view_points", "all_view_points", "save_view_points", "load_view_points",
            "sparse_path", "rasterize"]
@@ -91,22 +91,19 @@ def rasterize(u, v, z, src_w: int, src_h: int, dst_w: int, dst_h: int) -> tuple[
     return depth, valid
 
 
-def view_points(rec, view: View | int) -> ViewPoints:
-    """Project the points observed in one registered image (SfM visibility)."""
+def view_points(rec, view: View | int, table: PointTable | None = None) -> ViewPoints:
+    """Project the points observed in one registered image (SfM visibility: the points whose track holds it).
+    ``table``: the reconstruction's :func:`~murre.scene.point_table`, when several views are projected."""
     image_id = view.image_id if isinstance(view, View) else int(view)
     img = rec.images[image_id]
     cam = rec.cameras[img.camera_id]
-    p2d = img.points2D
-    ids = np.array([p.point3D_id for p in p2d if p.has_point3D()], dtype=np.int64)
+    t = point_table(rec) if table is None else table
+    rows = t.rows_seen_in(image_id)
     W, H = int(cam.width), int(cam.height)
-    empty = ViewPoints(img.name, W, H, *(np.zeros(0) for _ in range(4)), np.zeros(0, np.int64), ids[:0])
-    if ids.size == 0:
-        return empty
-    ids = np.unique(ids)
-    pts = rec.points3D
-    xyz = np.array([pts[i].xyz for i in ids], dtype=np.float64)
-    err = np.array([pts[i].error for i in ids], dtype=np.float64)
-    trk = np.array([pts[i].track.length() for i in ids], dtype=np.int64)
+    if rows.size == 0:
+        return ViewPoints(img.name, W, H, *(np.zeros(0) for _ in range(4)), np.zeros(0, np.int64),
+                          np.zeros(0, np.int64))
+    ids, xyz, err, trk = t.ids[rows], t.xyz[rows], t.error[rows], t.track_length[rows]
     T = np.asarray(img.cam_from_world().matrix())
     Xc = xyz @ T[:, :3].T + T[:, 3]
     z = Xc[:, 2]
@@ -119,7 +116,8 @@ def view_points(rec, view: View | int) -> ViewPoints:
 
 
 def all_view_points(rec) -> list[ViewPoints]:
-    return [view_points(rec, v) for v in views_from_reconstruction(rec)]
+    table = point_table(rec)
+    return [view_points(rec, v, table) for v in views_from_reconstruction(rec)]
 
 
 def sparse_path(work_dir: Path | str, name: str) -> Path:

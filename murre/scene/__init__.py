@@ -6,6 +6,7 @@ from murre.core.errors import SceneError
 from murre.scene.folder import (
                                 IMAGE_EXTENSIONS,
                                 KnownView,
+                                PointTable,
                                 Scene,
                                 View,
                                 colmap_to_opencv_K,
@@ -15,6 +16,7 @@ from murre.scene.folder import (
                                 list_images,
                                 load_scene,
                                 opencv_to_colmap_K,
+                                point_table,
                                 project_points,
                                 read_model,
                                 reconstruction_from_views,
@@ -26,6 +28,6 @@ from murre.scene.folder import (
 )
 
 __all__ = ["SceneError", "IMAGE_EXTENSIONS", "KnownView", "Scene", "View", "colmap_to_opencv_K", "find_model_dir",
-           "invert_pose", "iter_chunks", "list_images", "load_scene", "opencv_to_colmap_K", "project_points",
+           "invert_pose", "iter_chunks", "list_images", "load_scene", "opencv_to_colmap_K", "PointTable", "point_table", "project_points",
            "read_model", "reconstruction_from_views", "to_3x4", "validate_known_model", "views_from_reconstruction",
            "write_known_model", "write_model"]

@@ -300,6 +300,47 @@ def views_from_reconstruction(rec) -> list[View]:
     return sorted(out, key=lambda v: v.name)
 
 
+@dataclass(frozen=True)
+class PointTable:
+    """A reconstruction's 3D points as arrays, sorted by point id, with their tracks flattened point by point
+    (a track element of point ``ids[obs_point[t]]`` is seen in image ``obs_image[t]``): one pass over pycolmap's
+    points instead of one lookup per point and view (each lookup copies the point and its track)."""
+
+    ids: np.ndarray  # (P,) int64, ascending
+    xyz: np.ndarray  # (P, 3) float64
+    error: np.ndarray  # (P,) float64, COLMAP's mean reprojection error
+    track_length: np.ndarray  # (P,) int64
+    obs_point: np.ndarray  # (T,) int64: the row of ids each track element belongs to (non-decreasing)
+    obs_image: np.ndarray  # (T,) int64: its image id
+
+    def rows_seen_in(self, image_id: int) -> np.ndarray:
+        """The rows of the points observed in image ``image_id``, ascending (each once)."""
+        return np.unique(self.obs_point[self.obs_image == int(image_id)])
+
+
+def point_table(rec) -> PointTable:
+    """The :class:`PointTable` of a pycolmap reconstruction."""
+    ids, xyz, err, n, img = [], [], [], [], []
+    for pid, p in rec.points3D.items():
+        ids.append(pid)
+        xyz.append(p.xyz)
+        err.append(p.error)
+        els = p.track.elements
+        n.append(len(els))
+        img.extend(e.image_id for e in els)
+    ids_a = np.asarray(ids, np.int64)
+    n_a = np.asarray(n, np.int64)
+    order = np.argsort(ids_a, kind="stable")
+    starts = np.cumsum(n_a) - n_a
+    length = n_a[order]
+    # element t of the sorted layout comes from position starts[order[row]] + (t - first element of row)
+    first = np.cumsum(length) - length
+    take = np.repeat(starts[order] - first, length) + np.arange(int(length.sum()))
+    return PointTable(ids_a[order], np.asarray(xyz, np.float64).reshape(-1, 3)[order],
+                      np.asarray(err, np.float64)[order], length,
+                      np.repeat(np.arange(len(ids_a)), length), np.asarray(img, np.int64)[take])
+
+
 @dataclass
 class Scene:
     root: Path

@@ -9,7 +9,7 @@ from typing import Sequence
 
 import numpy as np
 
-from murre.scene import read_model, write_model
+from murre.scene import PointTable, point_table, read_model, write_model
 
 MAPPERS = ("incremental", "global")
 
@@ -28,26 +28,33 @@ def auto_angle_rule() -> list:
     return [AUTO_ANGLE_FRACTION, list(AUTO_ANGLE_RANGE)]
 
 
-def point_triangulation_angles(rec) -> tuple[np.ndarray, np.ndarray]:
+def point_triangulation_angles(rec, table: PointTable | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(point3D ids, their triangulation angles in degrees): over pairs of a point's rays (camera centre to point),
-    the largest angle, each pair's folded to at most 90 deg as COLMAP's triangulation and its filter test it."""
-    centers = {iid: np.asarray(im.projection_center(), np.float64) for iid, im in rec.images.items()}
-    ids = np.array(sorted(rec.points3D), np.int64)
-    out = np.zeros(len(ids))
-    for c0 in range(0, len(ids), 4096):
-        chunk = ids[c0:c0 + 4096]
-        tracks = [rec.points3D[int(p)].track.elements for p in chunk]
-        L = max(len(t) for t in tracks)
-        rays = np.zeros((len(chunk), L, 3))
-        for k, (p, t) in enumerate(zip(chunk, tracks)):
-            r = np.array([centers[e.image_id] for e in t]) - np.asarray(rec.points3D[int(p)].xyz)
-            rays[k, :len(t)] = r / np.linalg.norm(r, axis=1, keepdims=True)
-        dots = np.einsum("pic,pjc->pij", rays, rays)
-        pad = np.linalg.norm(rays, axis=2) == 0
+    the largest angle, each pair's folded to at most 90 deg as COLMAP's triangulation and its filter test it.
+    ``table``: the model's :func:`~murre.scene.point_table`, when the caller has it."""
+    t = point_table(rec) if table is None else table
+    image_ids = np.array(sorted(rec.images), np.int64)
+    centers = np.array([np.asarray(rec.images[int(i)].projection_center(), np.float64) for i in image_ids])
+    out = np.zeros(len(t.ids))
+    if not len(t.ids):
+        return t.ids, out
+    rays = centers[np.searchsorted(image_ids, t.obs_image)] - t.xyz[t.obs_point]
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    first = np.cumsum(t.track_length) - t.track_length
+    slot = np.arange(len(t.obs_point)) - first[t.obs_point]  # an element's place in its point's track
+    for c0 in range(0, len(t.ids), 4096):  # padded (points, L, 3) blocks: bounded memory
+        c1 = min(c0 + 4096, len(t.ids))
+        e0, e1 = first[c0], first[c1 - 1] + t.track_length[c1 - 1]
+        n = t.track_length[c0:c1]
+        L = int(n.max())
+        block = np.zeros((c1 - c0, L, 3))
+        block[t.obs_point[e0:e1] - c0, slot[e0:e1]] = rays[e0:e1]
+        dots = np.einsum("pic,pjc->pij", block, block)
+        pad = np.arange(L)[None, :] >= n[:, None]
         dots[pad[:, :, None] | pad[:, None, :]] = 1.0
         # COLMAP's CalculateTriangulationAngle: min(angle, 180 deg - angle) = arccos(|cos|)
-        out[c0:c0 + len(chunk)] = np.degrees(np.arccos(np.clip(np.abs(dots).min(axis=(1, 2)), 0.0, 1.0)))
-    return ids, out
+        out[c0:c1] = np.degrees(np.arccos(np.clip(np.abs(dots).min(axis=(1, 2)), 0.0, 1.0)))
+    return t.ids, out
 
 
 def auto_min_angle(angles: np.ndarray) -> float:
