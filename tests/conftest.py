@@ -21,11 +21,15 @@ import pytest
 
 from tests.helpers.shared import COMPLETE, code_fingerprint, files_fingerprint, shared_build
 
-# xdist workers share the cores: each gets its share of OpenMP threads (set before numpy, torch, open3d load);
-# torch's own pool is set to 1 thread by the tests of tiny models
-if os.environ.get("PYTEST_XDIST_WORKER_COUNT") and "OMP_NUM_THREADS" not in os.environ:
+# xdist workers share the cores: each gets its share of OpenMP threads (set before numpy, torch, open3d load) and
+# of OpenCV's own pool (SGBM, remap, resize: OpenCV's pthreads ignore OMP_NUM_THREADS; with 3 workers on 2 cores
+# its 2 threads cost 12 % more CPU for the same SGBM, docs/measurements/tests.md); torch's own pool is set to 1
+# thread by the tests of tiny models.  Child processes inherit both.
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     _cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    os.environ["OMP_NUM_THREADS"] = str(max(1, _cores // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+    _share = str(max(1, _cores // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+    for _var in ("OMP_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
+        os.environ.setdefault(_var, _share)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("MURRE_SHARED_DATA", REPO.parent / "shared" / "data"))

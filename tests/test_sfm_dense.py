@@ -213,15 +213,20 @@ def test_the_automatic_grid_is_fine_only_where_the_points_are_precise(tmp_path, 
     assert st["grid_step"] == [fine, fine] and st["grid_probe"]["mean_angular_error"] < FINE_GRID_MAX_ERROR / 2
     # mean_angular_error: the mean over points of their mean reprojection error, over the focal length (numpy)
     rec = exact.reconstruction
-    per_point = []
-    for p in rec.points3D.values():
-        e = []
-        for el in p.track.elements:
-            im = rec.images[el.image_id]
-            K = im.camera.calibration_matrix()
-            x = im.cam_from_world().matrix() @ np.append(p.xyz, 1.0)
-            e.append(np.linalg.norm((K @ x)[:2] / x[2] - im.points2D[el.point2D_idx].xy))
-        per_point.append(np.mean(e))
+    err_sum, n_obs = {}, {}  # per point: its observations' reprojection errors (pinhole K, image by image)
+    xyz = {i: p.xyz for i, p in rec.points3D.items()}
+    for im in (rec.images[i] for i in rec.reg_image_ids()):
+        obs = [(q.point3D_id, *q.xy) for q in im.points2D if q.has_point3D()]
+        pid = np.array([o[0] for o in obs], np.int64)
+        xy = np.array([o[1:] for o in obs])
+        X = np.array([xyz[i] for i in pid.tolist()])
+        x = (np.c_[X, np.ones(len(X))] @ im.cam_from_world().matrix().T) @ im.camera.calibration_matrix().T
+        e = np.linalg.norm(x[:, :2] / x[:, 2:] - xy, axis=1)
+        for i, ei in zip(pid.tolist(), e.tolist()):
+            err_sum[i] = err_sum.get(i, 0.0) + ei
+            n_obs[i] = n_obs.get(i, 0) + 1
+    per_point = [err_sum[i] / n_obs[i] for i in err_sum]
+    assert len(per_point) == rec.num_points3D()
     focal = np.median([rec.images[i].camera.mean_focal_length() for i in rec.reg_image_ids()])
     assert mean_angular_error(rec) == pytest.approx(np.mean(per_point) / focal, rel=1e-6, abs=1e-12)
 
