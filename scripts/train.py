@@ -17,7 +17,7 @@ from pathlib import Path
 import hydra
 
 from murre.core.schema import verbatim_overrides
-from murre.training.config import PATH_KEYS, register_resolvers
+from murre.training.config import PATH_KEYS, register_resolvers, train_options
 
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("MURRE_ROOT", str(REPO))
@@ -39,8 +39,21 @@ def _data_error(e: BaseException):
     return None
 
 
+def _one_line(e: BaseException) -> None:
+    """Exit 2 with the one-line message of a usage or data error behind ``e``; re-raise anything else (a bug)."""
+    de = _data_error(e)
+    if de is None:
+        raise e
+    print(f"error: {str(de).splitlines()[0]}", file=sys.stderr, flush=True)
+    sys.exit(2)
+
+
 @hydra.main(config_path=str(REPO / "configs"), config_name="train", version_base="1.3")
 def main(cfg) -> None:
+    try:  # the schema first: a misspelt key or a bad value is one line before torch and Lightning load (~10 s)
+        train_options(cfg)
+    except Exception as e:  # noqa: BLE001 - data problems become one line; anything else is a bug
+        _one_line(e)
     from murre.training.run import NonFiniteLossError, run
 
     try:
@@ -49,11 +62,7 @@ def main(cfg) -> None:
         print(f"error: {e}", file=sys.stderr, flush=True)
         sys.exit(1)
     except Exception as e:  # noqa: BLE001 - data problems become one line; anything else is a bug
-        de = _data_error(e)
-        if de is None:
-            raise
-        print(f"error: {str(de).splitlines()[0]}", file=sys.stderr, flush=True)
-        sys.exit(2)
+        _one_line(e)
 
 
 if __name__ == "__main__":
