@@ -16,7 +16,7 @@ import pytest
 from murre.core.geometry import apply_similarity, umeyama
 from murre.depth.conditioning import build_conditioning
 from murre.depth.sparse import load_view_points, sparse_path
-from murre.scene import read_model, views_from_reconstruction
+from murre.scene import KnownView, read_model, views_from_reconstruction, write_known_model
 from murre.scene.importers import import_scene
 from murre.sfm import SfmOptions, load_sfm, run_sfm
 from tests.conftest import shared_dataset
@@ -148,20 +148,30 @@ def _run(scene, work, **kw):
 
 
 def test_fountain_dense_matcher(fountain, tmp_path):
-    """Takes > 20 s: the dense matcher (rectified SGBM per pair) on the 33 real views is what is measured."""
+    """The dense matcher (rectified SGBM per pair) on every other view of the capture (17 of 33, the same
+    ring at twice the baseline): every view registered, the sparse depth within 2 % of the sensor's (median)
+    and at least twice as many sparse pixels per view as SIFT on all 33.  The whole capture (164 pairs, 3x
+    the time) is scripts/bench_sfm.py's (docs/measurements/sfm.md)."""
     src, scene, sift = fountain
-    res, _ = _run(scene, tmp_path / "dense", matcher="dense")
-    names = sorted(p.name for p in (src / "image").iterdir())
-    depth = dict(zip(names, sorted((src / "depth").iterdir())))
+    views = views_from_reconstruction(read_model(scene / "sparse" / "0"))[::2]
+    half = tmp_path / "half"
+    (half / "images").mkdir(parents=True)
+    for v in views:
+        (half / "images" / v.name).symlink_to((scene / "images" / v.name).resolve())
+    write_known_model(half, [KnownView(v.name, v.width, v.height, v.K, v.cam_from_world) for v in views])
+    res, _ = _run(half, tmp_path / "dense", matcher="dense")
+    names = [v.name for v in views]
+    depth = dict(zip(sorted(p.name for p in (src / "image").iterdir()), sorted((src / "depth").iterdir())))
     rel, px = _sparse_vs_depth(res.work_dir, names,
                                lambda n: cv2.imread(str(depth[n]), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0)
     rel_s, px_s = _sparse_vs_depth(sift.work_dir, names,
                                    lambda n: cv2.imread(str(depth[n]), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000)
     st = res.summary["stages"]["matching"]["stats"]
-    print(f"\nfountain dense: {px:.0f} sparse px/view ({st['pairs']} pairs), {_distribution(rel)}; "
+    print(f"\nfountain dense, {len(names)} views: {px:.0f} sparse px/view ({st['pairs']} pairs), {_distribution(rel)}; "
           f"{_seconds_per_view(res):.2f} s/view on {_cpu()}")
-    print(f"fountain SIFT:  {px_s:.0f} sparse px/view, {_distribution(rel_s)}; {_seconds_per_view(sift):.2f} s/view")
-    assert res.summary["reconstruction"]["registered_images"] == 33
+    print(f"fountain SIFT (33 views), the same views: {px_s:.0f} sparse px/view, {_distribution(rel_s)}; "
+          f"{_seconds_per_view(sift):.2f} s/view")
+    assert len(names) == 17 and res.summary["reconstruction"]["registered_images"] == 17
     assert np.median(rel) <= 0.02
     assert px >= 2 * px_s
 
