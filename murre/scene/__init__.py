@@ -27,7 +27,7 @@ from murre.scene.folder import (
                                 write_model,
 )
 
-__all__ = ["SceneError", "IMAGE_EXTENSIONS", "KnownView", "Scene", "View", "colmap_to_opencv_K", "find_model_dir",
-           "invert_pose", "iter_chunks", "list_images", "load_scene", "opencv_to_colmap_K", "PointTable", "point_table", "project_points",
-           "read_model", "reconstruction_from_views", "to_3x4", "validate_known_model", "views_from_reconstruction",
-           "write_known_model", "write_model"]
+__all__ = ["SceneError", "IMAGE_EXTENSIONS", "KnownView", "PointTable", "Scene", "View", "colmap_to_opencv_K",
+           "find_model_dir", "invert_pose", "iter_chunks", "list_images", "load_scene", "opencv_to_colmap_K",
+           "point_table", "project_points", "read_model", "reconstruction_from_views", "to_3x4", "validate_known_model",
+           "views_from_reconstruction", "write_known_model", "write_model"]

@@ -9,7 +9,7 @@ from typing import Sequence
 
 import numpy as np
 
-from murre.scene import PointTable, point_table, read_model, write_model
+from murre.scene import point_table, read_model, write_model
 
 MAPPERS = ("incremental", "global")
 
@@ -28,11 +28,10 @@ def auto_angle_rule() -> list:
     return [AUTO_ANGLE_FRACTION, list(AUTO_ANGLE_RANGE)]
 
 
-def point_triangulation_angles(rec, table: PointTable | None = None) -> tuple[np.ndarray, np.ndarray]:
+def point_triangulation_angles(rec) -> tuple[np.ndarray, np.ndarray]:
     """(point3D ids, their triangulation angles in degrees): over pairs of a point's rays (camera centre to point),
-    the largest angle, each pair's folded to at most 90 deg as COLMAP's triangulation and its filter test it.
-    ``table``: the model's :func:`~murre.scene.point_table`, when the caller has it."""
-    t = point_table(rec) if table is None else table
+    the largest angle, each pair's folded to at most 90 deg as COLMAP's triangulation and its filter test it."""
+    t = point_table(rec)
     image_ids = np.array(sorted(rec.images), np.int64)
     centers = np.array([np.asarray(rec.images[int(i)].projection_center(), np.float64) for i in image_ids])
     out = np.zeros(len(t.ids))
