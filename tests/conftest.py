@@ -23,7 +23,7 @@ from tests.helpers.shared import COMPLETE, code_fingerprint, files_fingerprint, 
 
 # xdist workers share the cores: each gets its share of OpenMP threads (set before numpy, torch, open3d load) and
 # of OpenCV's own pool (SGBM, remap, resize: OpenCV's pthreads ignore OMP_NUM_THREADS; with 3 workers on 2 cores
-# its 2 threads cost 12 % more CPU for the same SGBM, docs/measurements/tests.md); torch's own pool is set to 1
+# its 2 threads cost 14 % more CPU for the same SGBM, docs/measurements/tests.md); torch's own pool is set to 1
 # thread by the tests of tiny models.  Child processes inherit both.
 if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     _cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1

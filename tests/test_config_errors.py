@@ -22,9 +22,9 @@ NASTY = ["sc${oc.env:NO_SUCH_VAR,}", "a b,c=d", "it's", "a\\b", "a\\${x}", "a\\\
          "x'y\\'z", "a$b", "a${", "[1,2]", "null", "1e9", "~/x", "${a}${b}\\${c}", '"dq"', "a=b", "${}"]
 
 
-def _script(name: str, *args: str, cwd: Path | None = None, timeout: int = 180):
+def _script(name: str, *args: str, cwd: Path | None = None, timeout: int = 180, env: dict | None = None):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
-           "OMP_NUM_THREADS": "1"}
+           "OMP_NUM_THREADS": "1", **(env or {})}
     env.pop("MURRE_CHECKPOINT", None)
     return subprocess.run([sys.executable, str(REPO / "scripts" / name), *args], capture_output=True, text=True,
                           timeout=timeout, env=env, cwd=cwd)
@@ -229,6 +229,11 @@ def test_the_train_script_turns_them_into_one_line(tmp_path):
             f"hydra.run.dir={tmp_path / 'run'}", "logger=none"]
     _one_line_error(_script("train.py", *base, f"ckpt_path={_truncated_checkpoint(tmp_path)}", "+module.optimzer.lr=1"),
                     "module.optimzer")
+    # the schema is checked before torch and Lightning load (Python's own list of the modules it imported)
+    r = _script("train.py", *base, "+module.optimzer.lr=1", env={"PYTHONPROFILEIMPORTTIME": "1"})
+    imported = {ln.rsplit("|", 1)[-1].strip() for ln in r.stderr.splitlines() if ln.startswith("import time:")}
+    assert r.returncode == 2 and "unknown config key(s) module.optimzer" in r.stderr
+    assert "murre.training.config" in imported and not {"torch", "pytorch_lightning"} & imported
 
 
 def test_export_of_a_truncated_checkpoint_names_the_file(tmp_path, capsys):
