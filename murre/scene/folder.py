@@ -304,7 +304,7 @@ def views_from_reconstruction(rec) -> list[View]:
 class PointTable:
     """A reconstruction's 3D points as arrays, sorted by point id, with their tracks flattened point by point
     (a track element of point ``ids[obs_point[t]]`` is seen in image ``obs_image[t]``): one pass over pycolmap's
-    points instead of one lookup per point and view (each lookup copies the point and its track)."""
+    points instead of a few Python-level pycolmap calls per point and view."""
 
     ids: np.ndarray  # (P,) int64, ascending
     xyz: np.ndarray  # (P, 3) float64
