@@ -124,7 +124,7 @@ def triangulate_known(known_rec, database: Path | str, image_dir: Path | str, ou
         rec = pycolmap.triangulate_points(rec, str(database), str(image_dir), str(out_dir),
                                           clear_points=True, options=opts, refine_intrinsics=False)
     used = first
-    if rec is not None and rec.num_points3D():
+    if rec is not None and rec.num_points3D() and (auto or stats is not None):  # (the grid probe needs neither)
         ids, angles = point_triangulation_angles(rec)
         if auto:
             used = auto_min_angle(angles)
